@@ -1,0 +1,34 @@
+# rolls developer entry points. `make test` on a fresh clone does everything (setup included).
+SHELL := /bin/bash
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.rolls-setup-stamp
+
+.PHONY: setup test test-all bench bench-adapters clean
+
+setup: $(STAMP)
+
+$(STAMP): requirements.txt setup.py setup.cfg package.xml
+	@$(PYTHON) -c 'import sys; assert sys.version_info[:2] == (3, 11), f"rolls needs Python 3.11, found {sys.version.split()[0]} ($(PYTHON))"'
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip setuptools wheel
+	$(PY) -m pip install --quiet -r requirements.txt
+	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .
+	touch $(STAMP)
+
+# The README's test command; .ci/run calls exactly this.
+test: setup
+	$(PY) -m pytest -q
+
+test-all: setup
+	$(PY) -m pytest -q -m "slow or not slow"
+
+bench: setup
+	$(VENV)/bin/rolls bench
+
+bench-adapters: setup
+	$(VENV)/bin/rolls bench --suite adapters
+
+clean:
+	rm -rf $(VENV) build install log *.egg-info

@@ -1,0 +1,154 @@
+"""GridSpec: the one source of truth for the occupancy grid's geometry.
+
+Frame: ``grid_frame`` (by default the LiDAR frame of the training data, as in the paper),
+metric units, x forward, y left, z up (REP 103). Index ``(i, j, k)`` addresses the voxel whose
+lower corner is ``(x_min + i*vx, y_min + j*vy, z_min + k*vz)``. Arrays over the grid are laid
+out ``[X, Y, Z]`` (3D) and ``[X, Y]`` (BEV); every shape in the project comes from here.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from .errors import RollsError
+
+
+def _pair(v: Sequence[float], name: str) -> tuple[float, float]:
+    try:
+        lo, hi = float(v[0]), float(v[1])
+    except (TypeError, ValueError, IndexError) as exc:
+        raise RollsError(f"grid: {name} must be [min, max], got {v!r}") from exc
+    if not (np.isfinite(lo) and np.isfinite(hi)) or hi <= lo:
+        raise RollsError(f"grid: {name} must be finite with min < max, got {v!r}")
+    return lo, hi
+
+
+@dataclass(frozen=True)
+class GridSpec:
+    """Axis-aligned voxel grid.
+
+    Attributes:
+        x_range, y_range, z_range: ``(min, max)`` bounds in metres, max exclusive.
+        voxel_size: edge length in metres, one value or ``(vx, vy, vz)``.
+        frame_id: the frame the grid lives in.
+    """
+
+    x_range: tuple[float, float] = (0.0, 51.2)
+    y_range: tuple[float, float] = (-25.6, 25.6)
+    z_range: tuple[float, float] = (-3.0, 3.0)
+    voxel_size: float | tuple[float, float, float] = 0.4
+    frame_id: str = "lidar"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "x_range", _pair(self.x_range, "x_range"))
+        object.__setattr__(self, "y_range", _pair(self.y_range, "y_range"))
+        object.__setattr__(self, "z_range", _pair(self.z_range, "z_range"))
+        vs = self.voxel_size
+        if np.isscalar(vs):
+            vs = (vs, vs, vs)
+        try:
+            vs = tuple(float(v) for v in vs)
+        except (TypeError, ValueError) as exc:
+            raise RollsError(f"grid: voxel_size must be a number or 3 numbers, got {self.voxel_size!r}") from exc
+        if len(vs) != 3 or not all(np.isfinite(v) and v > 0 for v in vs):
+            raise RollsError(f"grid: voxel_size must be positive, got {self.voxel_size!r}")
+        object.__setattr__(self, "voxel_size", vs)
+        for name, (lo, hi), v in zip("xyz", self.ranges, vs):
+            n = (hi - lo) / v
+            if abs(n - round(n)) > 1e-6 * max(1.0, n):
+                raise RollsError(f"grid: {name} extent {hi - lo:g} m is not a whole number of {v:g} m voxels")
+
+    # ---- shapes -------------------------------------------------------------------------
+    @property
+    def ranges(self) -> tuple[tuple[float, float], ...]:
+        return (self.x_range, self.y_range, self.z_range)
+
+    @property
+    def voxel(self) -> np.ndarray:
+        """``[3]`` float64 voxel edge lengths (vx, vy, vz) in metres."""
+        return np.asarray(self.voxel_size, dtype=np.float64)
+
+    @property
+    def lower(self) -> np.ndarray:
+        """``[3]`` float64 lower corner of the grid (x_min, y_min, z_min)."""
+        return np.array([r[0] for r in self.ranges], dtype=np.float64)
+
+    @property
+    def upper(self) -> np.ndarray:
+        """``[3]`` float64 upper corner (exclusive)."""
+        return np.array([r[1] for r in self.ranges], dtype=np.float64)
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """``(X, Y, Z)`` voxel counts; the paper default is (128, 128, 15)."""
+        return tuple(int(round((hi - lo) / v)) for (lo, hi), v in zip(self.ranges, self.voxel_size))
+
+    @property
+    def bev_shape(self) -> tuple[int, int]:
+        """``(X, Y)`` cell counts of the bird's-eye-view plane."""
+        return self.shape[:2]
+
+    @property
+    def num_voxels(self) -> int:
+        x, y, z = self.shape
+        return x * y * z
+
+    # ---- metric <-> index ---------------------------------------------------------------
+    def in_bounds(self, points: np.ndarray) -> np.ndarray:
+        """``[N]`` bool: the xyz of ``points [N, >=3]`` lies inside the grid (max exclusive)."""
+        p = np.asarray(points)[:, :3]
+        return np.all((p >= self.lower) & (p < self.upper), axis=1)
+
+    def point_to_index(self, points: np.ndarray) -> np.ndarray:
+        """``[N, 3]`` int64 voxel index of each point's xyz (unclipped; check ``in_bounds``)."""
+        p = np.asarray(points, dtype=np.float64)[:, :3]
+        return np.floor((p - self.lower) / self.voxel).astype(np.int64)
+
+    def point_to_cell(self, points: np.ndarray) -> np.ndarray:
+        """``[N, 2]`` int64 BEV cell index (i, j) of each point's xy."""
+        return self.point_to_index(points)[:, :2]
+
+    def index_to_center(self, index: np.ndarray) -> np.ndarray:
+        """``[N, 3]`` float64 metric centre of voxels ``index [N, 3]``."""
+        return self.lower + (np.asarray(index, dtype=np.float64) + 0.5) * self.voxel
+
+    def cell_to_center(self, cell: np.ndarray) -> np.ndarray:
+        """``[N, 2]`` float64 metric xy centre of BEV cells ``cell [N, 2]``."""
+        return self.lower[:2] + (np.asarray(cell, dtype=np.float64) + 0.5) * self.voxel[:2]
+
+    def voxel_centers(self) -> np.ndarray:
+        """``[X, Y, Z, 3]`` float32 metric centres of every voxel."""
+        axes = [lo + (np.arange(n) + 0.5) * v for (lo, _), n, v in zip(self.ranges, self.shape, self.voxel_size)]
+        return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).astype(np.float32)
+
+    def axis_centers(self, axis: int) -> np.ndarray:
+        """``[n]`` float64 centres of the voxels along ``axis`` (0 = x, 1 = y, 2 = z)."""
+        lo, _ = self.ranges[axis]
+        return lo + (np.arange(self.shape[axis]) + 0.5) * self.voxel_size[axis]
+
+    def normalize(self, points: np.ndarray) -> np.ndarray:
+        """``[N, 3]`` xyz mapped to [-1, 1] per axis (the ``align_corners=False`` convention of
+        ``torch.nn.functional.grid_sample``): -1 is the lower grid edge, +1 the upper."""
+        p = np.asarray(points, dtype=np.float64)[:, :3]
+        return (2.0 * (p - self.lower) / (self.upper - self.lower) - 1.0).astype(np.float32)
+
+    # ---- (de)serialisation --------------------------------------------------------------
+    def to_dict(self) -> dict:
+        return {
+            "x_range": list(self.x_range),
+            "y_range": list(self.y_range),
+            "z_range": list(self.z_range),
+            "voxel_size": list(self.voxel_size),
+            "frame_id": self.frame_id,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "GridSpec":
+        if not isinstance(d, dict):
+            raise RollsError(f"grid: expected a mapping, got {type(d).__name__}")
+        unknown = set(d) - {"x_range", "y_range", "z_range", "voxel_size", "frame_id"}
+        if unknown:
+            raise RollsError(f"grid: unknown keys {sorted(unknown)}")
+        return cls(**d)

@@ -1,0 +1,1 @@
+"""rolls_ros: the rclpy node and live replay. Thin: parsing, threading, publishing."""
