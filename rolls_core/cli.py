@@ -19,7 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("rolls_core.train.cli", "train a model (stage1, teacher, stage2, baselines, heads)"),
     "eval": ("rolls_core.eval.cli", "evaluate checkpoints on bags: CD / NFCD / AR / L2, report"),
     "replay": ("rolls_ros.replay", "run the node's pipeline over a bag (offline or --live over DDS)"),
-    "bench": ("rolls_core.bench", "latency benchmarks (adapters, predictor)"),
+    "bench": ("rolls_core.benchmarks", "latency benchmarks (adapters, predictor)"),
     "info": ("rolls_core.checkpoint", "print a checkpoint's model card"),
 }
 
