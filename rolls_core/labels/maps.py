@@ -1,0 +1,48 @@
+"""BEV label maps over the grid: the LiDAR height map and the radar mask (the paper's M)."""
+from __future__ import annotations
+
+import numpy as np
+
+from ..grid import GridSpec
+
+
+def _cells(points: np.ndarray, grid: GridSpec) -> tuple[np.ndarray, np.ndarray]:
+    """Flat BEV cell index ``i * Y + j`` and z of the points inside the grid (3D bounds)."""
+    p = np.asarray(points)[:, :3]
+    inside = grid.in_bounds(p)
+    p = p[inside]
+    ij = grid.point_to_cell(p)
+    # float rounding at the upper edge can give index X or Y for a point just inside
+    nx, ny = grid.bev_shape
+    ij[:, 0] = np.minimum(ij[:, 0], nx - 1)
+    ij[:, 1] = np.minimum(ij[:, 1], ny - 1)
+    return ij[:, 0] * ny + ij[:, 1], p[:, 2]
+
+
+def height_map(points: np.ndarray, grid: GridSpec) -> tuple[np.ndarray, np.ndarray]:
+    """LiDAR height map: max z per xy cell, as height above the grid floor.
+
+    Args:
+        points: ``[N, >=3]`` grid frame (m); points outside the grid's 3D bounds are ignored.
+        grid: the grid.
+
+    Returns:
+        ``height [X, Y]`` float32 ``max z - z_min`` (m, >= 0; 0 where invalid) and
+        ``valid [X, Y]`` bool (the cell holds at least one point).
+    """
+    flat, z = _cells(points, grid)
+    nx, ny = grid.bev_shape
+    top = np.full(nx * ny, -np.inf, dtype=np.float64)
+    np.maximum.at(top, flat, z.astype(np.float64))
+    valid = np.isfinite(top)
+    height = np.where(valid, top - grid.z_range[0], 0.0).astype(np.float32)
+    return height.reshape(nx, ny), valid.reshape(nx, ny)
+
+
+def radar_mask(points: np.ndarray, grid: GridSpec) -> np.ndarray:
+    """``[X, Y]`` bool: the cell holds at least one radar point (grid frame, 3D bounds)."""
+    flat, _ = _cells(points, grid)
+    nx, ny = grid.bev_shape
+    mask = np.zeros(nx * ny, dtype=bool)
+    mask[flat] = True
+    return mask.reshape(nx, ny)
