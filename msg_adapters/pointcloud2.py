@@ -7,6 +7,7 @@ view of ``data`` (in the style of sensor_msgs_py.point_cloud2); no per-point Pyt
 """
 from __future__ import annotations
 
+import array
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable, Sequence
 
@@ -31,91 +32,130 @@ DEFAULT_ALIASES: dict[str, tuple[str, ...]] = {
 
 
 def _msg_name(msg: Any) -> str:
-    hdr = getattr(msg, "header", None)
-    frame = getattr(hdr, "frame_id", "") if hdr is not None else ""
+    try:
+        frame = str(msg.header.frame_id)
+    except Exception:  # a malformed message must still get a readable error
+        frame = "?"
     return f"PointCloud2(frame_id={frame!r})"
 
 
-def _as_buffer(data: Any) -> memoryview | bytes:
-    """The message's data without copying where possible (rclpy gives array.array, rosbags ndarray)."""
-    if isinstance(data, np.ndarray):
-        return data.view(np.uint8).reshape(-1) if data.dtype != np.uint8 else data.reshape(-1)
-    if isinstance(data, (bytes, bytearray, memoryview)):
-        return data
-    try:
-        return memoryview(data).cast("B")
-    except TypeError:
-        return bytes(data)  # e.g. a list of ints: one unavoidable copy
+def as_byte_buffer(data: Any, where: str) -> np.ndarray:
+    """A message's ``data`` as a 1-D uint8 array, without copying where possible.
 
-
-def pointcloud2_dtype(fields: Iterable[Any], point_step: int, bigendian: bool = False,
-                      where: str = "PointCloud2") -> np.dtype:
-    """The structured dtype of one point: each PointField at its offset, itemsize ``point_step``.
-
-    A field with ``count > 1`` becomes a sub-array of that length.
+    rclpy gives ``array.array('B')``, rosbags a uint8 ndarray; bytes, bytearray and
+    memoryview work as well, a list of ints costs one copy. Raises :class:`AdapterError`.
     """
-    names, formats, offsets = [], [], []
+    try:
+        if isinstance(data, np.ndarray):
+            if data.dtype.hasobject or data.dtype.names is not None:
+                raise TypeError(f"array of {data.dtype}")
+            return np.ascontiguousarray(data).reshape(-1).view(np.uint8)
+        if isinstance(data, str):
+            raise TypeError("str")
+        try:
+            return np.frombuffer(memoryview(data).cast("B"), dtype=np.uint8)
+        except TypeError:
+            return np.asarray(data, dtype=np.uint8).reshape(-1) if len(data) else np.zeros(0, np.uint8)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise AdapterError(f"{where}: data is not a byte buffer ({type(data).__name__}: {exc})") from exc
+
+
+def pointcloud2_dtype(fields: Iterable[Any], point_step: int | None, bigendian: bool = False,
+                      where: str = "PointCloud2") -> np.dtype:
+    """The structured dtype of one point: each PointField at its offset, itemsize ``point_step``
+    (``None``: just past the last field, for empty clouds that leave point_step 0).
+
+    A field with ``count > 1`` becomes a sub-array of that length; a field with ``count == 0``
+    occupies nothing and is left out. Raises :class:`AdapterError` for unknown datatypes,
+    empty or duplicate names, negative offsets, fields that overlap or do not fit ``point_step``.
+    """
+    names, formats, spans = [], [], []
     order = ">" if bigendian else "<"
+    seen: set[str] = set()
+    try:
+        fields = list(fields)
+    except TypeError as exc:
+        raise AdapterError(f"{where}: fields is not a list ({exc})") from exc
     for f in fields:
-        name, dt, off, cnt = str(f.name), int(f.datatype), int(f.offset), int(f.count)
-        if dt not in DATATYPES:
-            raise AdapterError(f"{where}: field {name!r} has unknown datatype {dt}")
-        if name in names:
-            raise AdapterError(f"{where}: duplicate field name {name!r}")
+        try:
+            name, dt, off, cnt = str(f.name), int(f.datatype), int(f.offset), int(f.count)
+        except (AttributeError, TypeError, ValueError, OverflowError) as exc:
+            raise AdapterError(f"{where}: a field is not a PointField ({exc})") from exc
         if not name:
             raise AdapterError(f"{where}: a field has an empty name")
+        if name in seen:
+            raise AdapterError(f"{where}: duplicate field name {name!r}")
+        seen.add(name)
+        if dt not in DATATYPES:
+            raise AdapterError(f"{where}: field {name!r} has unknown datatype {dt}")
         if off < 0 or cnt < 0:
-            raise AdapterError(f"{where}: field {name!r} has a negative offset or count")
+            raise AdapterError(f"{where}: field {name!r} has a negative offset ({off}) or count ({cnt})")
         if cnt == 0:
             continue  # a zero-count field occupies nothing
         base = DATATYPES[dt].newbyteorder(order)
         size = base.itemsize * cnt
-        if off + size > point_step:
+        if point_step is not None and off + size > point_step:
             raise AdapterError(
                 f"{where}: field {name!r} (offset {off}, {size} bytes) does not fit point_step {point_step}")
         names.append(name)
         formats.append(base if cnt == 1 else np.dtype((base, (cnt,))))
-        offsets.append(off)
+        spans.append((off, off + size, name))
+    spans_sorted = sorted(spans)
+    for (_, end, a), (start, _, b) in zip(spans_sorted, spans_sorted[1:]):
+        if start < end:
+            raise AdapterError(f"{where}: fields {a!r} and {b!r} overlap (bytes {start}..{end - 1})")
     try:
-        return np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step})
-    except (ValueError, TypeError) as exc:  # e.g. overlapping fields numpy refuses
+        itemsize = point_step if point_step is not None else max((s[1] for s in spans), default=0)
+        return np.dtype({"names": names, "formats": formats, "offsets": [s[0] for s in spans],
+                         "itemsize": itemsize})
+    except (ValueError, TypeError, OverflowError, MemoryError) as exc:  # e.g. an itemsize numpy refuses
         raise AdapterError(f"{where}: fields cannot form a point layout ({exc})") from exc
 
 
-def read_points(msg: Any) -> np.ndarray:
-    """PointCloud2 -> structured array ``[height * width]`` (a view into ``msg.data`` when the
-    rows are contiguous; otherwise rows are gathered once). Raises :class:`AdapterError`."""
-    where = _msg_name(msg)
+def _layout(msg: Any, where: str) -> tuple[int, int, int, int, bool, list, Any]:
     try:
         height, width = int(msg.height), int(msg.width)
         point_step, row_step = int(msg.point_step), int(msg.row_step)
         fields = list(msg.fields)
         bigendian = bool(msg.is_bigendian)
         data = msg.data
-    except (AttributeError, TypeError, ValueError) as exc:
+    except (AttributeError, TypeError, ValueError, OverflowError) as exc:
         raise AdapterError(f"{where}: not a PointCloud2 ({exc})") from exc
-    if height < 0 or width < 0 or point_step < 0 or row_step < 0:
-        raise AdapterError(f"{where}: negative height/width/point_step/row_step")
+    if min(height, width, point_step, row_step) < 0:
+        raise AdapterError(f"{where}: negative height/width/point_step/row_step "
+                           f"({height}/{width}/{point_step}/{row_step})")
+    return height, width, point_step, row_step, bigendian, fields, data
+
+
+def read_points(msg: Any, organized: bool = False) -> np.ndarray:
+    """PointCloud2 -> structured array ``[height * width]`` (``[height, width]`` with
+    ``organized=True``), one field per PointField, in the cloud's own byte order.
+
+    A zero-copy view of ``msg.data`` (point_step padding is skipped by the dtype, row_step
+    padding by the row stride); only the flat result of a cloud with row padding is gathered
+    (one vectorized copy). Every view lies inside the buffer: ``data`` shorter than
+    ``height * row_step`` is an error. Raises :class:`AdapterError` naming the problem.
+    """
+    where = _msg_name(msg)
+    height, width, point_step, row_step, bigendian, fields, data = _layout(msg, where)
     n = height * width
-    if n and point_step <= 0:
-        raise AdapterError(f"{where}: point_step is 0 for a non-empty cloud")
-    dtype = pointcloud2_dtype(fields, max(point_step, 1), bigendian, where) if point_step > 0 else \
-        pointcloud2_dtype([], 1, bigendian, where)
+    if n and point_step == 0:
+        raise AdapterError(f"{where}: point_step is 0 for a non-empty cloud ({height}x{width})")
+    dtype = pointcloud2_dtype(fields, None if n == 0 and point_step == 0 else point_step, bigendian, where)
     if n == 0:
-        return np.zeros(0, dtype=dtype)
+        return np.zeros((height, width) if organized else 0, dtype=dtype)
     if row_step < width * point_step:
         raise AdapterError(f"{where}: row_step {row_step} < width {width} * point_step {point_step}")
-    buf = _as_buffer(data)
-    nbytes = len(buf) if not isinstance(buf, np.ndarray) else buf.nbytes
-    needed = (height - 1) * row_step + width * point_step
-    if nbytes < needed:
-        raise AdapterError(f"{where}: data has {nbytes} bytes, height*row_step needs {height * row_step}")
-    if row_step == width * point_step:
-        return np.frombuffer(buf, dtype=dtype, count=n)
-    # Padding between rows: view each row, then gather rows (one copy, vectorized).
-    raw = np.frombuffer(buf, dtype=np.uint8, count=needed)
-    rows = np.lib.stride_tricks.as_strided(raw, shape=(height, width * point_step), strides=(row_step, 1))
-    return np.ascontiguousarray(rows).view(dtype).reshape(n)
+    buf = as_byte_buffer(data, where)
+    if buf.size < height * row_step:
+        raise AdapterError(f"{where}: data has {buf.size} bytes, height {height} * row_step {row_step} "
+                           f"needs {height * row_step}")
+    # ndarray with explicit strides: a view, bounds checked above; padding is never read.
+    grid = np.ndarray(shape=(height, width), dtype=dtype, buffer=buf, offset=0,
+                      strides=(row_step, point_step))
+    if organized:
+        return grid
+    return grid.reshape(n)  # a view when rows are contiguous, one gather otherwise
 
 
 @dataclass
@@ -123,10 +163,11 @@ class CloudFeatures:
     """Result of :func:`pointcloud2_to_features`.
 
     Attributes:
-        features: ``[N, 5]`` float32 x, y, z, power, doppler (sensor frame, metres, m/s).
-        dropped_nonfinite: rows removed because a used value was NaN or Inf.
-        missing: optional features absent from the cloud (filled with 0).
-        source_fields: feature name -> field name used.
+        features: ``[N, 5]`` float32 x, y, z, power, doppler (the cloud's frame; metres, the
+            vendor's power unit, m/s).
+        dropped_nonfinite: rows removed because one of the five values was NaN or Inf.
+        missing: optional features absent from the cloud (their column is 0).
+        source_fields: feature name -> the cloud's field name it was read from.
     """
 
     features: np.ndarray
@@ -135,53 +176,73 @@ class CloudFeatures:
     source_fields: dict[str, str] = field(default_factory=dict)
 
 
-def _first_column(points: np.ndarray, name: str) -> np.ndarray:
-    col = points[name]
-    return col[:, 0] if col.ndim > 1 else col
+def resolve_feature_fields(names: Sequence[str], aliases: dict[str, Sequence[str]] | None = None,
+                           where: str = "PointCloud2") -> tuple[dict[str, str], tuple[str, ...]]:
+    """Map FEATURE_NAMES to a cloud's field names: ``({feature: field}, missing)``.
 
-
-def pointcloud2_to_features(msg: Any, aliases: dict[str, Sequence[str]] | None = None) -> CloudFeatures:
-    """PointCloud2 -> ``[N, 5]`` float32 (x, y, z, power, doppler) with NaN/Inf rows dropped.
-
-    ``aliases`` overrides the lookup list of ``power`` / ``doppler`` field names
-    (DESIGN.md section 3). Missing x, y or z is an :class:`AdapterError`; missing optional
-    features are 0 and listed in ``missing``.
+    x, y, z must be present by those names; power and doppler take the first match of
+    their alias list (:data:`DEFAULT_ALIASES`, overridden per key by ``aliases``).
     """
-    where = _msg_name(msg)
-    points = read_points(msg)
-    names = points.dtype.names or ()
     for axis in ("x", "y", "z"):
         if axis not in names:
             raise AdapterError(f"{where}: required field {axis!r} is missing (fields: {list(names)})")
     table = dict(DEFAULT_ALIASES)
     if aliases:
         table.update({k: tuple(v) for k, v in aliases.items()})
-    out = np.zeros((points.shape[0], 5), dtype=np.float32)
     used, missing = {}, []
-    for col, feat in enumerate(FEATURE_NAMES):
+    for feat in FEATURE_NAMES:
         candidates = (feat,) if feat in ("x", "y", "z") else table.get(feat, ())
         src = next((c for c in candidates if c in names), None)
         if src is None:
             missing.append(feat)
-            continue
-        used[feat] = src
-        out[:, col] = _first_column(points, src)  # converts dtype/endianness in one pass
-    finite = np.isfinite(out).all(axis=1)
-    dropped = int(finite.size - np.count_nonzero(finite))
-    if dropped:
-        out = out[finite]
-    return CloudFeatures(out, dropped, tuple(missing), used)
+        else:
+            used[feat] = src
+    return used, tuple(missing)
 
 
-def _datatype_of(dt: np.dtype, where: str) -> int:
+def pointcloud2_to_features(msg: Any, aliases: dict[str, Sequence[str]] | None = None) -> CloudFeatures:
+    """PointCloud2 -> ``[N, 5]`` float32 (x, y, z, power, doppler) with NaN/Inf rows dropped.
+
+    ``aliases`` overrides the lookup list of ``power`` / ``doppler`` field names
+    (DESIGN.md section 3). A field with ``count > 1`` contributes its first element. Missing
+    x, y or z is an :class:`AdapterError` (except for an empty cloud with no fields at all,
+    e.g. a default-constructed message, which gives ``[0, 5]``); missing optional features
+    are 0 and listed in ``missing``. Values too large for float32 become Inf and are dropped.
+    """
+    where = _msg_name(msg)
+    points = read_points(msg)
+    names = points.dtype.names or ()
+    if points.size == 0 and not names:
+        return CloudFeatures(np.zeros((0, 5), np.float32), 0, FEATURE_NAMES[3:], {})
+    used, missing = resolve_feature_fields(names, aliases, where)
+    out = np.empty((points.shape[0], 5), dtype=np.float32)
+    with np.errstate(over="ignore", invalid="ignore"):  # float64 -> float32 overflow is dropped below
+        for col, feat in enumerate(FEATURE_NAMES):
+            if feat in used:
+                src = points[used[feat]]
+                out[:, col] = src[:, 0] if src.ndim > 1 else src  # converts type and byte order in one pass
+            else:
+                out[:, col] = 0.0
+    fin = np.isfinite(out)
+    if fin.all():  # the common case: one contiguous pass, no per-row reduction
+        return CloudFeatures(out, 0, missing, used)
+    keep = fin[:, 0] & fin[:, 1] & fin[:, 2] & fin[:, 3] & fin[:, 4]  # 4x faster than all(axis=1)
+    return CloudFeatures(out[keep], int(keep.size - np.count_nonzero(keep)), missing, used)
+
+
+def _datatype_of(dt: np.dtype, name: str) -> int:
     key = dt.str[1:]
-    if key not in _NP_TO_DATATYPE:
-        raise AdapterError(f"{where}: numpy type {dt} has no PointField datatype")
+    if dt.names is not None or key not in _NP_TO_DATATYPE:
+        raise AdapterError(f"numpy_to_pointcloud2: field {name!r} has type {dt}, which has no PointField "
+                           f"datatype (use int8/16/32, uint8/16/32, float32/64)")
     return _NP_TO_DATATYPE[key]
 
 
 def structured_to_fields(dtype: np.dtype, field_factory: Callable[..., Any]) -> list[Any]:
-    """PointFields for a structured dtype; ``field_factory(name=, offset=, datatype=, count=)``."""
+    """PointFields for a structured dtype; ``field_factory(name=, offset=, datatype=, count=)``.
+
+    A sub-array field of shape ``s`` becomes one PointField with ``count = prod(s)``.
+    """
     out = []
     for name in dtype.names or ():
         sub, off = dtype.fields[name][:2]
@@ -191,30 +252,64 @@ def structured_to_fields(dtype: np.dtype, field_factory: Callable[..., Any]) -> 
     return out
 
 
-def numpy_to_pointcloud2(points: np.ndarray, header: Any, msg_factory: Callable[..., Any],
-                         field_factory: Callable[..., Any], height: int = 1,
-                         data_as: str = "bytes") -> Any:
-    """Structured array ``[N]`` (or ``[H, W]``) -> PointCloud2 built with the given factories.
+def fill_uint8(buf: np.ndarray, msg_factory: Any, data_as: str = "auto") -> Any:
+    """A uint8 ``[n]`` buffer in the form a message class's ``uint8[]`` field wants.
 
-    For rclpy: ``msg_factory=sensor_msgs.msg.PointCloud2``, ``field_factory=PointField``.
-    For rosbags: the typestore's classes; pass ``data_as="ndarray"`` (rosbags wants uint8
-    arrays). Byte order follows the array's dtype.
+    ``data_as``: ``"ndarray"`` (rosbags classes need it for CDR), ``"array"``
+    (``array.array('B')``: rclpy takes it without a per-element check), ``"bytes"``, or
+    ``"auto"``: ndarray for rosbags classes (they carry ``__msgtype__``), array otherwise.
     """
+    if data_as == "auto":
+        data_as = "ndarray" if hasattr(msg_factory, "__msgtype__") else "array"
+    if data_as == "ndarray":
+        return buf
+    if data_as == "array":
+        out = array.array("B")
+        out.frombytes(buf)  # one memcpy; array.array('B', bytes) would be two
+        return out
+    if data_as == "bytes":
+        return buf.tobytes()
+    raise AdapterError(f"data_as must be 'auto', 'ndarray', 'array' or 'bytes', got {data_as!r}")
+
+
+def numpy_to_pointcloud2(points: np.ndarray, header: Any, msg_factory: Callable[..., Any] | None = None,
+                         field_factory: Callable[..., Any] | None = None, height: int = 1,
+                         data_as: str = "auto", classes: Any = None) -> Any:
+    """Structured array ``[N]`` (or organized ``[H, W]``) -> PointCloud2.
+
+    The point layout is the array's dtype as it is: field offsets, padding (``itemsize`` >
+    the fields) and byte order (all fields must share one) go into the message unchanged, so
+    ``read_points`` of the result gives back the same array. ``height`` splits a flat array
+    into rows. Message classes come from ``classes`` (:func:`msg_adapters.rclpy_classes` or
+    :func:`msg_adapters.rosbags_classes`) or explicitly:
+    rclpy ``msg_factory=sensor_msgs.msg.PointCloud2, field_factory=sensor_msgs.msg.PointField``;
+    rosbags ``typestore.types['sensor_msgs/msg/PointCloud2']`` and ``.../PointField``.
+    ``header`` is a Header of the same flavour. See :func:`fill_uint8` for ``data_as``.
+    """
+    if classes is not None:
+        msg_factory = msg_factory or classes.PointCloud2
+        field_factory = field_factory or classes.PointField
+    if msg_factory is None or field_factory is None:
+        raise AdapterError("numpy_to_pointcloud2: give classes= or msg_factory= and field_factory=")
     points = np.asarray(points)
     if points.dtype.names is None:
-        raise AdapterError("numpy_to_pointcloud2: expected a structured array")
+        raise AdapterError(f"numpy_to_pointcloud2: expected a structured array, got dtype {points.dtype}")
     if points.ndim == 2:
         height = points.shape[0]
+    elif points.ndim != 1:
+        raise AdapterError(f"numpy_to_pointcloud2: expected [N] or [H, W] points, got shape {points.shape}")
     n = points.size
-    width = n // height if height else 0
-    if height * width != n:
+    if height < 1 or n % height:
         raise AdapterError(f"numpy_to_pointcloud2: {n} points do not split into {height} rows")
-    orders = {points.dtype.fields[nm][0].base.byteorder for nm in points.dtype.names}
-    bigendian = ">" in orders or (np.little_endian is False and "=" in orders)
+    width = n // height
+    orders = {points.dtype.fields[nm][0].base.byteorder for nm in points.dtype.names} - {"|"}
+    orders = {("<" if np.little_endian else ">") if o == "=" else o for o in orders}
+    if len(orders) > 1:
+        raise AdapterError("numpy_to_pointcloud2: fields mix little- and big-endian types")
+    fields = structured_to_fields(points.dtype, field_factory)
     raw = np.ascontiguousarray(points).reshape(-1)
     buf = raw.view(np.uint8).reshape(-1) if n else np.zeros(0, np.uint8)
-    data = buf if data_as == "ndarray" else buf.tobytes()
-    fields = structured_to_fields(points.dtype, field_factory)
     return msg_factory(header=header, height=height if n else 1, width=width if n else 0, fields=fields,
-                       is_bigendian=bigendian, point_step=points.dtype.itemsize,
-                       row_step=points.dtype.itemsize * width, data=data, is_dense=False)
+                       is_bigendian=orders == {">"}, point_step=int(points.dtype.itemsize),
+                       row_step=int(points.dtype.itemsize * width), data=fill_uint8(buf, msg_factory, data_as),
+                       is_dense=False)
