@@ -1,0 +1,121 @@
+"""Configuration of ``rolls labels``: topics (with dataset presets), pairing, extrinsics, cache.
+
+YAML layout (every key optional)::
+
+    data:    {preset: msc_rad4r, lidar_topic: /os_cloud_node/points, pair_tolerance: 0.05,
+              radar_to_lidar: [x, y, z, roll, pitch, yaw]}
+    grid:    {x_range: [0, 51.2], y_range: [-25.6, 25.6], z_range: [-3, 3], voxel_size: 0.4}
+    queries: {num_queries: 8192, occupied_fraction: 0.5, near_empty_fraction: 0.25, surface_offset: 0.1}
+    cache:   {shard_frames: 64, lidar_max_points: 120000, lidar_dtype: float16, seed: 0}
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+
+from ..errors import RollsError
+from ..grid import GridSpec
+from ..labels import QueryConfig
+
+# Topic / frame defaults per dataset. The LiDAR topics and all frame names of the public
+# datasets are our best guess from their drivers' defaults (Ouster ``os_cloud_node``, Livox
+# ``livox_ros_driver`` with PointCloud2 output); set them in the YAML when a bag differs.
+# A cloud's non-empty ``header.frame_id`` always wins over the preset's frame name.
+PRESETS: dict[str, dict[str, str | None]] = {
+    "simulator": {"radar_topic": "/radar/points", "lidar_topic": "/lidar/points",
+                  "radar_frame": "radar", "lidar_frame": "lidar", "gt_topic": "/eval/occupancy_gt"},
+    "msc_rad4r": {"radar_topic": "/oculii_radar/point_cloud", "lidar_topic": "/os_cloud_node/points",
+                  "radar_frame": "oculii_radar", "lidar_frame": "os_sensor", "gt_topic": None},
+    "ntu4dradlm": {"radar_topic": "/radar_enhanced_pcl", "lidar_topic": "/livox/lidar",
+                   "radar_frame": "radar", "lidar_frame": "livox_frame", "gt_topic": None},
+}
+
+
+@dataclass
+class DataConfig:
+    """Where the scans are in a bag and how radar meets LiDAR.
+
+    Attributes:
+        preset: ``simulator`` (default), ``msc_rad4r`` or ``ntu4dradlm``; fills the fields left None.
+        radar_topic, lidar_topic: sensor_msgs/PointCloud2 topics.
+        radar_frame, lidar_frame: frame names used when a cloud's header has none.
+        gt_topic: simulator ground truth (voxel centres x y z label); None or missing -> no GT.
+        pair_tolerance: max |radar stamp - LiDAR stamp| in seconds for a pair (default 50 ms).
+        radar_to_lidar: ``[x, y, z, roll, pitch, yaw]`` (m, rad): the radar's pose in the LiDAR
+            frame, used when the bag's ``/tf_static`` cannot connect the two frames.
+        extrinsic_source: ``auto`` (tf_static, else config), ``tf_static`` or ``config``.
+    """
+
+    preset: str = "simulator"
+    radar_topic: str | None = None
+    lidar_topic: str | None = None
+    radar_frame: str | None = None
+    lidar_frame: str | None = None
+    gt_topic: str | None = None
+    pair_tolerance: float = 0.05
+    radar_to_lidar: list[float] | None = None
+    extrinsic_source: str = "auto"
+
+    def __post_init__(self) -> None:
+        if self.preset not in PRESETS:
+            raise RollsError(f"data.preset must be one of {sorted(PRESETS)}, got {self.preset!r}")
+        for key, value in PRESETS[self.preset].items():
+            if getattr(self, key) is None:
+                setattr(self, key, value)
+
+    def validate(self) -> None:
+        if not self.radar_topic or not self.lidar_topic:
+            raise RollsError("data: radar_topic and lidar_topic must be set")
+        if not self.pair_tolerance > 0:
+            raise RollsError(f"data.pair_tolerance must be > 0 s, got {self.pair_tolerance}")
+        if self.radar_to_lidar is not None and len(self.radar_to_lidar) != 6:
+            raise RollsError(f"data.radar_to_lidar must be [x, y, z, roll, pitch, yaw], got {self.radar_to_lidar}")
+        if self.extrinsic_source not in ("auto", "tf_static", "config"):
+            raise RollsError(f"data.extrinsic_source must be auto, tf_static or config, got {self.extrinsic_source!r}")
+        if self.extrinsic_source == "config" and self.radar_to_lidar is None:
+            raise RollsError("data.extrinsic_source is 'config' but data.radar_to_lidar is not set")
+
+
+@dataclass
+class CacheConfig:
+    """How the cache is written.
+
+    Attributes:
+        shard_frames: frames per shard (one shard never mixes bags).
+        lidar_max_points: LiDAR points kept per frame for the teacher input (random subsample
+            above it; 0 keeps all). Queries and height maps always use every point.
+        lidar_dtype: ``float16`` (half the disk; ~3 cm steps at 50 m, intensity clipped at
+            65504) or ``float32``.
+        seed: seed of the query sampling and the subsampling (per frame: seed, bag, index).
+    """
+
+    shard_frames: int = 64
+    lidar_max_points: int = 120000
+    lidar_dtype: str = "float16"
+    seed: int = 0
+
+    def validate(self) -> None:
+        if self.shard_frames < 1:
+            raise RollsError(f"cache.shard_frames must be >= 1, got {self.shard_frames}")
+        if self.lidar_max_points < 0:
+            raise RollsError(f"cache.lidar_max_points must be >= 0, got {self.lidar_max_points}")
+        if self.lidar_dtype not in ("float16", "float32"):
+            raise RollsError(f"cache.lidar_dtype must be float16 or float32, got {self.lidar_dtype!r}")
+
+
+@dataclass
+class LabelsConfig:
+    """Everything ``rolls labels`` depends on; its hash keys the cache."""
+
+    data: DataConfig = field(default_factory=DataConfig)
+    grid: GridSpec = field(default_factory=GridSpec)
+    queries: QueryConfig = field(default_factory=QueryConfig)
+    cache: CacheConfig = field(default_factory=CacheConfig)
+
+    def validate(self) -> None:
+        for f in fields(self):
+            sub = getattr(self, f.name)
+            if hasattr(sub, "validate"):
+                try:
+                    sub.validate()
+                except RollsError as exc:
+                    raise RollsError(f"{f.name}: {exc}") from exc
