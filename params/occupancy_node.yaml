@@ -1,0 +1,22 @@
+# rolls occupancy node parameters (ROS 2 --params-file format). Every name, range and meaning
+# is declared in rolls_ros/params.py; `occupancy_node --help` lists them. `*` = fixed once running.
+occupancy_node:
+  ros__parameters:
+    input_topic: /radar/points        # * radar sensor_msgs/PointCloud2 (sensor-data QoS)
+    radar_frame: radar                # frame_id the clouds must carry; "" accepts any
+    checkpoint: ""                    # * model checkpoint (.pt); "" = bundled rolls_core/weights/default.pt
+    device: cpu                       # * cpu | cuda | auto
+    threads: 2                        # * torch intra-op threads
+    radar_to_grid:                    # radar pose in the grid frame (the LiDAR frame of the training data)
+      xyz: [0.0, 0.0, 0.0]            # metres
+      rpy: [0.0, 0.0, 0.0]            # radians, R = Rz(yaw) Ry(pitch) Rx(roll)
+    fields:                           # PointField names, comma-separated; "" = built-in alias lists
+      power: ""                       #   (power, Power, rcs, RCS, intensity, snr, snr_db)
+      doppler: ""                     #   (doppler, Doppler, velocity, v, v_r, v_doppler_mps)
+    max_points: 100000                # bigger clouds are rejected and counted
+    publish:
+      height: true                    # /rolls/height, sensor_msgs/Image 32FC1
+      occupancy_3d: true              # /rolls/occupancy_3d, occupied voxel centres x y z prob
+    occupancy_3d:
+      threshold: 0.5                  # voxels with p >= threshold go to /rolls/occupancy_3d
+    diagnostics_period: 1.0           # * seconds between /diagnostics messages

@@ -1,0 +1,206 @@
+"""The occupancy node's parameters, declared in one place.
+
+:data:`PARAMS` is the single table of every parameter: name, default, type, description,
+range or choices, and whether it may change while the node runs. The live node declares
+ROS parameters (with descriptors) from it; ``rolls replay --params`` reads the same YAML file
+(``params/occupancy_node.yaml``, ROS ``--params-file`` format) and validates it against the
+same table, so the node and offline replay cannot drift apart. No rclpy here.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from rolls_core.errors import RollsError
+
+NODE_NAME = "occupancy_node"
+DEVICES = ("cpu", "cuda", "auto")
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One parameter: ``kind`` is ``str | int | float | bool | float3`` (3 doubles)."""
+
+    name: str
+    default: Any
+    kind: str
+    description: str
+    low: float | None = None
+    high: float | None = None
+    choices: tuple[str, ...] = ()
+    runtime: bool = True  # False: read-only once the node runs (changing it needs a restart)
+
+    def constraint_text(self) -> str:
+        if self.choices:
+            return "one of " + ", ".join(self.choices)
+        if self.low is not None:
+            return f"{self.low:g} <= value <= {self.high:g}" + (" (each of 3)" if self.kind == "float3" else "")
+        return ""
+
+
+PARAMS: tuple[ParamSpec, ...] = (
+    ParamSpec("input_topic", "/radar/points", "str", "radar sensor_msgs/PointCloud2 topic (sensor-data QoS)",
+              runtime=False),
+    ParamSpec("radar_frame", "radar", "str",
+              "frame_id the radar clouds must carry (the extrinsic maps this frame); empty accepts any frame"),
+    ParamSpec("checkpoint", "", "str", "model checkpoint (.pt); empty = the bundled default model",
+              runtime=False),
+    ParamSpec("device", "cpu", "str", "inference device", choices=DEVICES, runtime=False),
+    ParamSpec("threads", 2, "int", "torch intra-op threads for inference", low=1, high=64, runtime=False),
+    ParamSpec("radar_to_grid.xyz", [0.0, 0.0, 0.0], "float3",
+              "radar origin in the grid frame, metres (x y z)", low=-100.0, high=100.0),
+    ParamSpec("radar_to_grid.rpy", [0.0, 0.0, 0.0], "float3",
+              "radar orientation in the grid frame, radians (roll pitch yaw, R = Rz Ry Rx)",
+              low=-math.pi, high=math.pi),
+    ParamSpec("fields.power", "", "str",
+              "comma-separated PointField names tried for radar power; empty = built-in aliases"),
+    ParamSpec("fields.doppler", "", "str",
+              "comma-separated PointField names tried for Doppler velocity; empty = built-in aliases"),
+    ParamSpec("max_points", 100000, "int", "clouds with more points are rejected (counted, not processed)",
+              low=1, high=10_000_000),
+    ParamSpec("publish.height", True, "bool", "publish /rolls/height (sensor_msgs/Image 32FC1)"),
+    ParamSpec("publish.occupancy_3d", True, "bool", "publish /rolls/occupancy_3d (occupied voxel centres)"),
+    ParamSpec("occupancy_3d.threshold", 0.5, "float", "probability at or above which a voxel goes to "
+              "/rolls/occupancy_3d", low=0.0, high=1.0),
+    ParamSpec("diagnostics_period", 1.0, "float", "seconds between /diagnostics messages", low=0.1, high=60.0,
+              runtime=False),
+)
+SPECS: dict[str, ParamSpec] = {p.name: p for p in PARAMS}
+
+
+def check_value(spec: ParamSpec, value: Any) -> Any:
+    """``value`` converted to the spec's type; raises :class:`RollsError` with the reason."""
+    where = f"parameter {spec.name!r}"
+    if spec.kind == "bool":
+        if not isinstance(value, bool):
+            raise RollsError(f"{where}: expected true/false, got {value!r}")
+        return value
+    if spec.kind == "str":
+        if not isinstance(value, str):
+            raise RollsError(f"{where}: expected a string, got {value!r}")
+        if spec.choices and value not in spec.choices:
+            raise RollsError(f"{where}: {value!r} is not {spec.constraint_text()}")
+        return value
+    if spec.kind == "int":
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise RollsError(f"{where}: expected an integer, got {value!r}")
+        values = [value]
+    elif spec.kind == "float":
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise RollsError(f"{where}: expected a number, got {value!r}")
+        value = float(value)
+        values = [value]
+    elif spec.kind == "float3":
+        try:
+            values = [float(v) for v in value]
+        except (TypeError, ValueError):
+            raise RollsError(f"{where}: expected 3 numbers, got {value!r}") from None
+        if len(values) != 3 or any(isinstance(v, bool) for v in value):
+            raise RollsError(f"{where}: expected 3 numbers, got {list(value)!r}")
+        value = values
+    else:  # pragma: no cover - the table above is the only source of kinds
+        raise AssertionError(spec.kind)
+    for v in values:
+        if not math.isfinite(v):
+            raise RollsError(f"{where}: {v!r} is not finite")
+        if spec.low is not None and not (spec.low <= v <= spec.high):
+            raise RollsError(f"{where}: {v:g} is outside {spec.constraint_text()}")
+    return value
+
+
+def _aliases(text: str) -> tuple[str, ...]:
+    return tuple(s.strip() for s in text.split(",") if s.strip())
+
+
+@dataclass(frozen=True)
+class NodeConfig:
+    """Validated parameter values (see :data:`PARAMS` for meanings and units)."""
+
+    values: dict = field(default_factory=lambda: {p.name: p.default for p in PARAMS})
+
+    def __getitem__(self, name: str) -> Any:
+        return self.values[name]
+
+    @classmethod
+    def from_values(cls, values: dict, where: str = "parameters") -> "NodeConfig":
+        """Defaults updated with ``values`` (flat dotted names), every value checked."""
+        unknown = sorted(set(values) - set(SPECS))
+        if unknown:
+            raise RollsError(f"{where}: unknown parameter(s) {unknown}; known: {sorted(SPECS)}")
+        merged = {p.name: p.default for p in PARAMS}
+        for name, v in values.items():
+            try:
+                merged[name] = check_value(SPECS[name], v)
+            except RollsError as exc:
+                raise RollsError(f"{where}: {exc}") from None
+        return cls(merged)
+
+    def replace(self, changes: dict, running: bool = False) -> "NodeConfig":
+        """A new config with ``changes``; with ``running`` read-only parameters are refused."""
+        if running:
+            frozen = sorted(n for n in changes if n in SPECS and not SPECS[n].runtime)
+            if frozen:
+                raise RollsError(f"parameter {frozen[0]!r} cannot change while the node runs; restart the node")
+        return NodeConfig.from_values({**self.values, **changes})
+
+    # ---- typed views used by the pipeline --------------------------------------------------
+    @property
+    def extrinsic(self) -> tuple[list[float], list[float]]:
+        """``(xyz metres, rpy radians)`` of the radar in the grid frame."""
+        return list(self.values["radar_to_grid.xyz"]), list(self.values["radar_to_grid.rpy"])
+
+    @property
+    def aliases(self) -> dict[str, tuple[str, ...]]:
+        """Field alias overrides for ``msg_adapters.pointcloud2_to_features`` (only non-empty ones)."""
+        out = {}
+        for feat in ("power", "doppler"):
+            names = _aliases(self.values[f"fields.{feat}"])
+            if names:
+                out[feat] = names
+        return out
+
+
+def load_params_file(path: str | Path, node_name: str = NODE_NAME) -> NodeConfig:
+    """Read a ROS 2 ``--params-file`` YAML (``<node>: ros__parameters: {...}``, ``/**`` also
+    matches) into a :class:`NodeConfig`. Nested mappings flatten to dotted names."""
+    from rolls_core.config import load_yaml
+
+    data = load_yaml(path)
+    params: dict = {}
+    for key in ("/**", node_name, "/" + node_name):
+        section = data.get(key)
+        if section is None:
+            continue
+        if not isinstance(section, dict) or not isinstance(section.get("ros__parameters", {}), dict):
+            raise RollsError(f"{path}: {key!r} must hold a 'ros__parameters' mapping")
+        params.update(_flatten(section.get("ros__parameters", {})))
+    if not params and data:
+        raise RollsError(f"{path}: no '{node_name}: ros__parameters:' section (top-level keys: {sorted(data)})")
+    return NodeConfig.from_values(params, where=str(path))
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        name = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flatten(v, name + "."))
+        else:
+            out[name] = v
+    return out
+
+
+def default_params_file() -> Path | None:
+    """``params/occupancy_node.yaml`` of the source tree or the installed share directory."""
+    here = Path(__file__).resolve().parents[1] / "params" / "occupancy_node.yaml"
+    if here.is_file():
+        return here
+    try:
+        from ament_index_python.packages import get_package_share_directory
+
+        share = Path(get_package_share_directory("rolls_ros")) / "params" / "occupancy_node.yaml"
+        return share if share.is_file() else None
+    except Exception:  # noqa: BLE001 - no ament index (plain venv): there is no installed copy
+        return None

@@ -1,0 +1,338 @@
+"""The occupancy pipeline shared by the live node and offline replay (no rclpy here).
+
+``OccupancyPipeline.process(cloud)`` runs decode -> transform -> predict -> build messages for
+one radar ``sensor_msgs/PointCloud2`` (an rclpy or a rosbags message: msg_adapters duck-types
+both) and returns the output messages of DESIGN.md section 7 built with one flavour of message
+classes (``msg_adapters.rclpy_classes()`` for the node, ``rosbags_classes()`` for bag writing).
+Because the node and ``rolls replay`` call the same object, a test of one is a test of the other.
+
+Frames: the cloud is in the radar frame (``radar_frame`` parameter); the extrinsic
+``radar_to_grid.xyz / .rpy`` maps it into the grid frame (``predictor.grid.frame_id``), in
+which every output is expressed. Stamps: every output carries the input cloud's stamp.
+"""
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import Counter, deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+import msg_adapters
+from msg_adapters import AdapterError, pointcloud2_to_features
+from rolls_core.errors import RollsError
+
+from .params import NodeConfig
+
+OCCUPANCY_TOPIC = "/rolls/occupancy"
+HEIGHT_TOPIC = "/rolls/height"
+OCCUPANCY_3D_TOPIC = "/rolls/occupancy_3d"
+BEV_SEG_TOPIC = "/rolls/bev_segmentation"
+DIAGNOSTICS_TOPIC = "/diagnostics"
+DIAGNOSTIC_NAME = "rolls occupancy_node"
+
+# x y z prob, float32: the layout of /rolls/occupancy_3d points.
+OCC3D_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("prob", "<f4")])
+# rgb8 colours of the semantic labels (DESIGN.md section 4): unlabeled, ground, building, vehicle,
+# pedestrian, vegetation, pole.
+BEV_PALETTE = np.array([[0, 0, 0], [128, 64, 128], [70, 70, 70], [0, 0, 142], [220, 20, 60], [107, 142, 35],
+                        [153, 153, 153]], dtype=np.uint8)
+
+
+class InputRejected(RollsError):
+    """A radar cloud the pipeline will not process; ``kind`` is a short counter name."""
+
+    def __init__(self, kind: str, message: str):
+        super().__init__(message)
+        self.kind = kind
+
+
+def rpy_to_matrix(rpy) -> np.ndarray:
+    """``[3, 3]`` float64 rotation for roll, pitch, yaw (radians): R = Rz(yaw) Ry(pitch) Rx(roll),
+    the fixed-axis XYZ convention of ROS (tf2 ``setRPY``)."""
+    r, p, y = (float(v) for v in rpy)
+    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    return np.array([
+        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+        [-sp, cp * sr, cp * cr],
+    ])
+
+
+def stamp_ns(stamp: Any) -> int:
+    """Integer nanoseconds of a ``builtin_interfaces/Time``-like object."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+@dataclass
+class PipelineOutput:
+    """One processed cloud.
+
+    Attributes:
+        stamp_ns: the input cloud's stamp (ns), also on every output message.
+        result: the Predictor's ``OccupancyResult`` (arrays in the grid frame).
+        messages: output topic -> message (only the enabled outputs).
+        timings: stage -> ms: ``decode``, ``transform``, ``predict``, ``build``, ``total``.
+        num_points: radar points given to the predictor.
+    """
+
+    stamp_ns: int
+    result: Any
+    messages: dict[str, Any]
+    timings: dict[str, float]
+    num_points: int
+
+
+@dataclass
+class PipelineStats:
+    """Counters and latency windows shown on /diagnostics (thread-safe)."""
+
+    window: int = 1000
+    counters: Counter = field(default_factory=Counter)
+    errors: Counter = field(default_factory=Counter)
+    last_error: str = ""
+
+    def __post_init__(self):
+        self._lock = threading.Lock()
+        self.latency_ms: deque = deque(maxlen=self.window)  # end-to-end, set by the caller
+        self.predict_ms: deque = deque(maxlen=self.window)
+        self.outside_ms: deque = deque(maxlen=self.window)
+        self.arrivals: deque = deque(maxlen=self.window)  # monotonic seconds of received clouds
+
+    def count(self, name: str, n: int = 1) -> None:
+        with self._lock:
+            self.counters[name] += n
+
+    def error(self, kind: str, message: str) -> None:
+        with self._lock:
+            self.errors[kind] += 1
+            self.last_error = message
+
+    def arrival(self, t: float) -> None:
+        with self._lock:
+            self.counters["clouds_received"] += 1
+            self.arrivals.append(t)
+
+    def latency(self, total_ms: float, predict_ms: float) -> None:
+        with self._lock:
+            self.latency_ms.append(total_ms)
+            self.predict_ms.append(predict_ms)
+            self.outside_ms.append(total_ms - predict_ms)
+
+    def snapshot(self, now: float | None = None) -> dict:
+        """Plain numbers: latency p50/p99 (ms), input rate (Hz over the last 5 s), counters."""
+        with self._lock:
+            lat, pred, out = (np.asarray(d, dtype=np.float64) for d in (self.latency_ms, self.predict_ms,
+                                                                         self.outside_ms))
+            now = time.monotonic() if now is None else now
+            recent = [t for t in self.arrivals if now - t <= 5.0]
+            rate = (len(recent) - 1) / (recent[-1] - recent[0]) if len(recent) > 1 and recent[-1] > recent[0] \
+                else 0.0
+            snap = {
+                "latency_p50_ms": float(np.median(lat)) if lat.size else float("nan"),
+                "latency_p99_ms": float(np.percentile(lat, 99)) if lat.size else float("nan"),
+                "predict_p50_ms": float(np.median(pred)) if pred.size else float("nan"),
+                "outside_predictor_p50_ms": float(np.median(out)) if out.size else float("nan"),
+                "input_rate_hz": float(rate),
+                "errors_total": int(sum(self.errors.values())),
+                "last_error": self.last_error,
+            }
+            snap.update({k: int(v) for k, v in self.counters.items()})
+            snap.update({f"errors.{k}": int(v) for k, v in self.errors.items()})
+        return snap
+
+
+class OccupancyPipeline:
+    """decode -> transform -> predict -> build messages, for one radar cloud at a time.
+
+    Args:
+        predictor: a ``rolls_core.inference.Predictor`` (``grid``, ``model_id``, ``has_bev_seg``,
+            ``set_radar_pose``, ``predict``).
+        config: the node's parameters (:class:`~rolls_ros.params.NodeConfig`).
+        classes: ``msg_adapters.MessageClasses`` to build output messages with.
+        diag_classes: :class:`DiagnosticClasses` of the same flavour (for /diagnostics).
+    """
+
+    def __init__(self, predictor: Any, config: NodeConfig, classes: Any, diag_classes: "DiagnosticClasses"):
+        self.predictor = predictor
+        self.grid = predictor.grid
+        vx, vy, _ = self.grid.voxel_size
+        if abs(vx - vy) > 1e-9:  # OccupancyGrid has one resolution for both axes
+            raise RollsError(f"grid of {getattr(predictor, 'model_id', 'the model')}: OccupancyGrid needs square "
+                             f"cells, voxel size is {vx:g} x {vy:g} m")
+        self.classes = classes
+        self.diag_classes = diag_classes
+        self.stats = PipelineStats()
+        self._config_lock = threading.Lock()
+        self.config = config
+        self.apply_config(config)
+
+    # ---- configuration ----------------------------------------------------------------------
+    def apply_config(self, config: NodeConfig) -> None:
+        """Take new parameter values (run-time changes included); thread-safe."""
+        xyz, rpy = config.extrinsic
+        rotation = rpy_to_matrix(rpy).astype(np.float32)
+        translation = np.asarray(xyz, dtype=np.float32)
+        with self._config_lock:
+            self.config = config
+            self._rotation_t = np.ascontiguousarray(rotation.T)  # points are rows: p' = p R^T + t
+            self._translation = translation
+            self._aliases = config.aliases
+            self.predictor.set_radar_pose(xyz, rpy)
+
+    # ---- stages -----------------------------------------------------------------------------
+    def decode(self, cloud: Any) -> tuple[np.ndarray, Any, int]:
+        """PointCloud2 -> (``[N, 5]`` float32 x y z power doppler in the grid frame, stamp, dropped
+        non-finite rows). Raises :class:`InputRejected` naming the problem."""
+        config = self.config
+        try:
+            header = cloud.header
+            frame = str(header.frame_id)
+            stamp = header.stamp
+            n = int(cloud.height) * int(cloud.width)
+        except (AttributeError, TypeError, ValueError) as exc:
+            raise InputRejected("malformed", f"radar cloud is not a PointCloud2 ({exc})") from None
+        expected = config["radar_frame"]
+        if expected and frame != expected:
+            raise InputRejected("wrong_frame", f"radar cloud in frame {frame!r}, expected {expected!r} "
+                                               "(parameter radar_frame)")
+        if n > config["max_points"]:  # checked before decoding: a 2M-point cloud costs nothing
+            raise InputRejected("too_many_points", f"radar cloud ({frame!r}) has {n} points, more than "
+                                                   f"max_points={config['max_points']}")
+        try:
+            feats = pointcloud2_to_features(cloud, aliases=self._aliases or None)
+        except AdapterError as exc:
+            raise InputRejected("bad_cloud", str(exc)) from None
+        points = feats.features
+        if points.shape[0] == 0:
+            what = f"all {feats.dropped_nonfinite} points are NaN/Inf" if feats.dropped_nonfinite else "no points"
+            raise InputRejected("empty", f"radar cloud ({frame!r}) has {what}")
+        return points, stamp, feats.dropped_nonfinite
+
+    def transform(self, points: np.ndarray) -> np.ndarray:
+        """``[N, 5]`` radar-frame features -> grid frame (xyz rotated + shifted; power and Doppler,
+        a radial speed, are frame-independent scalars)."""
+        out = points.copy()
+        out[:, :3] = points[:, :3] @ self._rotation_t + self._translation
+        return out
+
+    def process(self, cloud: Any) -> PipelineOutput:
+        """Run one cloud end to end. Raises :class:`InputRejected` for a bad cloud (counted in
+        :attr:`stats`) and :class:`RollsError` if the predictor refuses the points."""
+        t0 = time.perf_counter()
+        try:
+            points, stamp, dropped = self.decode(cloud)
+        except InputRejected as exc:
+            self.stats.error(exc.kind, str(exc))
+            raise
+        if dropped:
+            self.stats.count("nonfinite_points_dropped", dropped)
+        t1 = time.perf_counter()
+        points = self.transform(points)
+        t2 = time.perf_counter()
+        try:
+            result = self.predictor.predict(points)
+        except RollsError as exc:
+            self.stats.error("predict", str(exc))
+            raise
+        t3 = time.perf_counter()
+        messages = self.build_messages(result, stamp)
+        t4 = time.perf_counter()
+        self.stats.count("clouds_processed")
+        timings = {"decode": (t1 - t0) * 1e3, "transform": (t2 - t1) * 1e3, "predict": (t3 - t2) * 1e3,
+                   "build": (t4 - t3) * 1e3, "total": (t4 - t0) * 1e3}
+        return PipelineOutput(stamp_ns(stamp), result, messages, timings, int(points.shape[0]))
+
+    def build_messages(self, result: Any, stamp: Any) -> dict[str, Any]:
+        """The enabled output messages for one ``OccupancyResult``, all stamped ``stamp``."""
+        c, config, grid = self.classes, self.config, self.grid
+        header = c.header(grid.frame_id, stamp)
+        out = {OCCUPANCY_TOPIC: msg_adapters.numpy_to_occupancy_grid(result.obstacle_grid, grid, header, classes=c)}
+        if config["publish.height"]:
+            out[HEIGHT_TOPIC] = msg_adapters.numpy_to_image(result.height_map, "32FC1", header, classes=c)
+        if config["publish.occupancy_3d"]:
+            out[OCCUPANCY_3D_TOPIC] = msg_adapters.numpy_to_pointcloud2(
+                self.occupied_voxels(result.occupancy, config["occupancy_3d.threshold"]), header, classes=c)
+        if self.predictor.has_bev_seg and getattr(result, "bev_seg", None) is not None:
+            seg = np.asarray(result.bev_seg, dtype=np.uint8)
+            out[BEV_SEG_TOPIC] = msg_adapters.numpy_to_image(seg, "mono8", header, classes=c)
+            out[BEV_SEG_TOPIC + "/color"] = msg_adapters.numpy_to_image(
+                BEV_PALETTE[np.minimum(seg, len(BEV_PALETTE) - 1)], "rgb8", header, classes=c)
+        return out
+
+    def occupied_voxels(self, occupancy: np.ndarray, threshold: float) -> np.ndarray:
+        """``[M]`` OCC3D_DTYPE: centres (grid frame, m) and probability of voxels with p >= threshold."""
+        idx = np.argwhere(occupancy >= threshold)
+        pts = np.empty(idx.shape[0], dtype=OCC3D_DTYPE)
+        centres = self.grid.index_to_center(idx)
+        pts["x"], pts["y"], pts["z"] = centres[:, 0], centres[:, 1], centres[:, 2]
+        pts["prob"] = occupancy[idx[:, 0], idx[:, 1], idx[:, 2]]
+        return pts
+
+    # ---- diagnostics -----------------------------------------------------------------------
+    def diagnostics(self, stamp: Any, extra: dict | None = None, level: int | None = None) -> Any:
+        """``diagnostic_msgs/DiagnosticArray`` with the latency p50/p99, drops, input rate, error
+        counters and model id. Level: WARN while errors have been counted since the previous call."""
+        snap = self.stats.snapshot()
+        snap.update(extra or {})
+        errors = snap["errors_total"]
+        new_errors = errors - getattr(self, "_errors_at_last_diag", 0)
+        self._errors_at_last_diag = errors
+        if level is None:
+            level = 1 if new_errors else 0
+        message = (f"{new_errors} bad input(s) since last report; last: {snap['last_error']}" if new_errors
+                   else "ok")
+        values = {"model_id": str(getattr(self.predictor, "model_id", "")),
+                  "grid_frame": self.grid.frame_id,
+                  "bev_segmentation": "published" if self.predictor.has_bev_seg else "skipped: model has no BEV head",
+                  **{k: v for k, v in snap.items() if k != "last_error"}}
+        return self.diag_classes.array(stamp, level, DIAGNOSTIC_NAME, message, str(values["model_id"]),
+                                       values, self.classes)
+
+
+@dataclass(frozen=True)
+class DiagnosticClasses:
+    """diagnostic_msgs classes of one flavour (rclpy or rosbags); ``level_as_bytes`` for rclpy,
+    whose ``byte`` fields take ``bytes``."""
+
+    DiagnosticArray: Any
+    DiagnosticStatus: Any
+    KeyValue: Any
+    level_as_bytes: bool
+
+    def array(self, stamp: Any, level: int, name: str, message: str, hardware_id: str, values: dict,
+              classes: Any) -> Any:
+        kvs = [self.KeyValue(key=str(k), value=_fmt(v)) for k, v in values.items()]
+        lvl = bytes([level]) if self.level_as_bytes else int(level)
+        status = self.DiagnosticStatus(level=lvl, name=name, message=message, hardware_id=hardware_id, values=kvs)
+        return self.DiagnosticArray(header=classes.header("", stamp), status=[status])
+
+
+def _fmt(v: Any) -> str:
+    return f"{v:.3f}" if isinstance(v, float) else str(v)
+
+
+def rclpy_diagnostic_classes() -> DiagnosticClasses:
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+    return DiagnosticClasses(DiagnosticArray, DiagnosticStatus, KeyValue, level_as_bytes=True)
+
+
+def rosbags_diagnostic_classes(typestore: Any) -> DiagnosticClasses:
+    t = typestore.types
+    return DiagnosticClasses(t["diagnostic_msgs/msg/DiagnosticArray"], t["diagnostic_msgs/msg/DiagnosticStatus"],
+                             t["diagnostic_msgs/msg/KeyValue"], level_as_bytes=False)
+
+
+def load_predictor(config: NodeConfig) -> Any:
+    """The Predictor named by the ``checkpoint``/``device``/``threads`` parameters (empty checkpoint:
+    the bundled default). Raises :class:`RollsError` for a missing or foreign checkpoint."""
+    try:
+        from rolls_core.inference import Predictor
+    except ImportError as exc:  # a broken install: say so in one line rather than a traceback
+        raise RollsError(f"the inference module cannot be imported ({exc})") from exc
+    return Predictor.from_checkpoint(config["checkpoint"] or None, device=config["device"],
+                                     threads=config["threads"])
