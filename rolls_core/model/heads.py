@@ -1,0 +1,96 @@
+"""Height heads and the occupancy head.
+
+The occupancy head fuses the three sampled plane features with learned per-plane,
+per-channel weights ``a_p = softmax_p(theta)[p] in R^C`` (they do not depend on the sampled
+features), ``f = sum_p a_p * T_p(q)``, and decodes ``f`` with an MLP. Because the sampling
+(bilinear, a linear map of the plane) and the fusion are linear, the MLP's first layer
+``W1 f + b1 = sum_p T'_p(q) + b1`` with ``T'_p = (W1 diag(a_p)) T_p``: the first layer can be
+applied to the planes once (a 1x1 conv) and then sampled. That is what makes the dense
+inference path (:meth:`OccupancyHead.project_planes`) exact, not an approximation.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+class HeightHead(nn.Module):
+    """1x1 conv + ReLU (the paper's sigma): ``[B, C, X', Y'] -> [B, X, Y]`` height above the grid
+    floor (m); bilinearly upsampled to the grid when the plane is coarser."""
+
+    def __init__(self, c_in: int, bev_shape: tuple[int, int], bias_init: float):
+        super().__init__()
+        self.conv = nn.Conv2d(c_in, 1, 1)
+        nn.init.constant_(self.conv.bias, bias_init)
+        self.bev_shape = tuple(bev_shape)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = self.conv(x)
+        if tuple(h.shape[-2:]) != self.bev_shape:
+            h = F.interpolate(h, size=self.bev_shape, mode="bilinear", align_corners=False)
+        return torch.relu(h)[:, 0]
+
+
+def sample_plane(plane: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Bilinear sample of ``plane [B, C, H, W]`` at normalised coordinates ``u`` (along H) and
+    ``v`` (along W), both ``[B, Q]`` in [-1, 1] (align_corners=False, border padding) -> ``[B, Q, C]``."""
+    grid = torch.stack([v, u], dim=-1)[:, :, None, :]  # grid_sample wants (W coord, H coord)
+    out = F.grid_sample(plane, grid, mode="bilinear", padding_mode="border", align_corners=False)
+    return out[..., 0].transpose(1, 2)
+
+
+class OccupancyHead(nn.Module):
+    """Sample T_BEV, T_FV, T_SV at queries, fuse, decode an occupancy logit.
+
+    ``forward(planes, qn [B, Q, 3])`` with ``qn`` the queries normalised to [-1, 1] per axis
+    (``GridSpec.normalize``) returns logits ``[B, Q]``.
+    """
+
+    def __init__(self, c: int, hidden: tuple[int, ...]):
+        super().__init__()
+        self.plane_logits = nn.Parameter(torch.zeros(3, c))  # equal weights 1/3 at init
+        dims = (c, *(int(h) for h in hidden))
+        self.first = nn.Linear(dims[0], dims[1])
+        rest: list[nn.Module] = []
+        for a, b in zip(dims[1:-1], dims[2:]):
+            rest += [nn.ReLU(inplace=True), nn.Linear(a, b)]
+        rest += [nn.ReLU(inplace=True), nn.Linear(dims[-1], 1)]
+        self.rest = nn.Sequential(*rest)
+
+    def plane_weights(self) -> torch.Tensor:
+        """``[3, C]`` fusion weights of (BEV, FV, SV), summing to 1 per channel."""
+        return torch.softmax(self.plane_logits, dim=0)
+
+    def fuse(self, planes: dict[str, torch.Tensor], qn: torch.Tensor) -> torch.Tensor:
+        """The fused feature ``[B, Q, C]`` at normalised queries ``qn [B, Q, 3]``."""
+        x, y, z = qn.unbind(-1)
+        a = self.plane_weights()
+        return (a[0] * sample_plane(planes["bev"], x, y) + a[1] * sample_plane(planes["fv"], y, z)
+                + a[2] * sample_plane(planes["sv"], x, z))
+
+    def forward(self, planes: dict[str, torch.Tensor], qn: torch.Tensor) -> torch.Tensor:
+        return self.rest(self.first(self.fuse(planes, qn)))[..., 0]
+
+    def project_planes(self, planes: dict[str, torch.Tensor], shape: tuple[int, int, int]):
+        """The first MLP layer applied to each plane, channels last, at grid resolution:
+        ``(P_bev [B, X, Y, H], P_fv [B, Y, Z, H], P_sv [B, X, Z, H])`` with ``b1`` folded into
+        ``P_bev``. The first-layer pre-activation at voxel (i, j, k) is
+        ``P_bev[:, i, j] + P_fv[:, j, k] + P_sv[:, i, k]`` (voxel centres sit on plane pixel
+        centres, where bilinear sampling is the pixel value; coarser planes are upsampled with
+        the same bilinear weights grid_sample would use)."""
+        X, Y, Z = shape
+        a = self.plane_weights()
+        W1 = self.first.weight  # [H, C]
+        out = []
+        for p, size, i in (("bev", (X, Y), 0), ("fv", (Y, Z), 1), ("sv", (X, Z), 2)):
+            t = torch.einsum("hc,bcuv->bhuv", W1 * a[i], planes[p])
+            if tuple(t.shape[-2:]) != size:
+                t = F.interpolate(t, size=size, mode="bilinear", align_corners=False)
+            out.append(t.permute(0, 2, 3, 1))
+        out[0] = out[0] + self.first.bias
+        return tuple(out)
+
+    def decode_hidden(self, h: torch.Tensor) -> torch.Tensor:
+        """First-layer pre-activations ``[..., H]`` -> logits ``[...]`` (rest of the MLP)."""
+        return self.rest(h)[..., 0]
