@@ -7,9 +7,12 @@ occupancy_node:
     checkpoint: ""                    # * model checkpoint (.pt); "" = bundled rolls_core/weights/default.pt
     device: cpu                       # * cpu | cuda | auto
     threads: 2                        # * torch intra-op threads
-    radar_to_grid:                    # radar pose in the grid frame (the LiDAR frame of the training data)
-      xyz: [0.0, 0.0, 0.0]            # metres
-      rpy: [0.0, 0.0, 0.0]            # radians, R = Rz(yaw) Ry(pitch) Rx(roll)
+    # Radar pose in the grid frame (the LiDAR frame of the training data). These values are the
+    # simulator's default rig (rolls_core/sim: radar and LiDAR on base_link); put your robot's here,
+    # or compute them from a bag: `rolls replay --extrinsic-from-bag` reads /tf_static.
+    radar_to_grid:
+      xyz: [2.521828, 0.168506, -1.098631]     # metres
+      rpy: [-0.012735, -0.046946, 0.024782]    # radians, R = Rz(yaw) Ry(pitch) Rx(roll)
     fields:                           # PointField names, comma-separated; "" = built-in alias lists
       power: ""                       #   (power, Power, rcs, RCS, intensity, snr, snr_db)
       doppler: ""                     #   (doppler, Doppler, velocity, v, v_r, v_doppler_mps)

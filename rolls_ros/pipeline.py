@@ -62,6 +62,23 @@ def rpy_to_matrix(rpy) -> np.ndarray:
     ])
 
 
+def matrix_to_rpy(rotation: np.ndarray) -> list[float]:
+    """Roll, pitch, yaw (radians) of a ``[3, 3]`` rotation, inverse of :func:`rpy_to_matrix`."""
+    r = np.asarray(rotation, dtype=np.float64)
+    pitch = -math.asin(max(-1.0, min(1.0, float(r[2, 0]))))
+    return [math.atan2(r[2, 1], r[2, 2]), pitch, math.atan2(r[1, 0], r[0, 0])]
+
+
+def quaternion_to_matrix(q) -> np.ndarray:
+    """``[3, 3]`` rotation of a quaternion ``(x, y, z, w)`` (normalised first)."""
+    x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
 def stamp_ns(stamp: Any) -> int:
     """Integer nanoseconds of a ``builtin_interfaces/Time``-like object."""
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)

@@ -1,0 +1,388 @@
+"""``rolls replay``: run the node's pipeline over a bag, offline or live over DDS.
+
+    rolls replay --bag IN --out OUT [--checkpoint CKPT] [--params YAML] [--extrinsic-from-bag]
+    rolls replay --bag IN --live [--rate 1.0] [--out OUT]
+
+Offline (default): no DDS and no rclpy. Every radar cloud of the bag goes through the same
+:class:`~rolls_ros.pipeline.OccupancyPipeline` as the live node (none is dropped), and the
+node's output topics are written into a new rosbag2 ``OUT`` (temp name, then rename), each
+message at its input cloud's stamp; then a latency summary per stage is printed.
+
+``--live`` plays the bag's radar topic over DDS at the recorded rate (like ``ros2 bag play``)
+for a running ``occupancy_node``; with ``--out`` it also records the node's outputs into a bag
+(at their header stamps, i.e. the input stamps), which is what ``scripts/demo.py`` does.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import shutil
+import struct
+import sys
+import time
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from rolls_core.errors import RollsError
+
+from .params import NodeConfig, default_params_file, load_params_file
+
+# Output topic -> message type, in the order they are written.
+OUTPUT_TYPES = {
+    "/rolls/occupancy": "nav_msgs/msg/OccupancyGrid",
+    "/rolls/height": "sensor_msgs/msg/Image",
+    "/rolls/occupancy_3d": "sensor_msgs/msg/PointCloud2",
+    "/rolls/bev_segmentation": "sensor_msgs/msg/Image",
+    "/rolls/bev_segmentation/color": "sensor_msgs/msg/Image",
+    "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--bag", required=True, type=Path, help="input bag (rosbag2 directory / .mcap, or ROS1 .bag)")
+    parser.add_argument("--out", type=Path, help="output rosbag2 with the node's topics (required offline)")
+    parser.add_argument("--checkpoint", help="model checkpoint (default: the params file's, else the bundled model)")
+    parser.add_argument("--params", type=Path, help="node parameter file (default: params/occupancy_node.yaml)")
+    parser.add_argument("--topic", help="radar topic in the bag (default: the input_topic parameter)")
+    parser.add_argument("--extrinsic-from-bag", action="store_true",
+                        help="take radar_to_grid from the bag's /tf_static instead of the params file")
+    parser.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap", help="output storage (mcap)")
+    parser.add_argument("--live", action="store_true", help="play the radar topic over DDS for a running node")
+    parser.add_argument("--rate", type=float, default=1.0, help="--live: playback speed factor (1.0 = recorded)")
+    parser.add_argument("--record-wait", type=float, default=3.0,
+                        help="--live --out: seconds to keep recording after the last cloud")
+
+
+def run(args: argparse.Namespace) -> int:
+    config = load_config(args.params, args.checkpoint)
+    topic = args.topic or config["input_topic"]
+    if args.live:
+        if not (args.rate > 0 and math.isfinite(args.rate)):
+            raise RollsError(f"--rate must be a positive number, got {args.rate}")
+        if args.extrinsic_from_bag:
+            raise RollsError("--extrinsic-from-bag is for offline replay; a live node takes radar_to_grid parameters")
+        summary = play_live(args.bag, topic, rate=args.rate, record_out=args.out, record_wait=args.record_wait)
+        print(f"played {summary['published']} radar clouds on {topic} over {summary['wall_s']:.1f} s"
+              + (f"; recorded {summary['recorded']} messages into {args.out}" if args.out else ""))
+        return 0
+    if args.out is None:
+        raise RollsError("--out is required for offline replay (or give --live)")
+    from .pipeline import load_predictor
+
+    predictor = load_predictor(config)
+    if args.extrinsic_from_bag:
+        config = with_bag_extrinsic(config, args.bag, topic, predictor.grid.frame_id)
+    summary = replay_offline(args.bag, args.out, config, topic, predictor=predictor, storage=args.storage,
+                             progress=True)
+    print(format_summary(summary))
+    return 0
+
+
+# ---- configuration ------------------------------------------------------------------------------
+def load_config(params: Path | None, checkpoint: str | None = None) -> NodeConfig:
+    """The node's parameters from ``params`` (default: the shipped params file), ``checkpoint``
+    overriding the file's."""
+    path = params or default_params_file()
+    config = load_params_file(path) if path is not None else NodeConfig()
+    return config.replace({"checkpoint": str(checkpoint)}) if checkpoint else config
+
+
+def _open_reader(bag: Path):
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    bag = Path(bag)
+    if not bag.exists():
+        raise RollsError(f"{bag}: no such bag")
+    try:
+        reader = AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_JAZZY))
+        reader.open()
+    except Exception as exc:  # noqa: BLE001 - rosbags raises many types for unreadable bags
+        raise RollsError(f"{bag}: cannot open bag ({type(exc).__name__}: {exc})") from exc
+    return reader
+
+
+def radar_messages(bag: Path, topic: str) -> Iterator[tuple[int, bytes, Any]]:
+    """``(bag timestamp ns, raw CDR bytes, rosbags PointCloud2)`` of ``topic``, in bag order."""
+    reader = _open_reader(bag)
+    try:
+        conns = [c for c in reader.connections if c.topic == topic]
+        if not conns:
+            raise RollsError(f"{bag}: no topic {topic!r} (topics: {sorted({c.topic for c in reader.connections})})")
+        if conns[0].msgtype != "sensor_msgs/msg/PointCloud2":
+            raise RollsError(f"{bag}: {topic} is {conns[0].msgtype}, expected sensor_msgs/msg/PointCloud2")
+        for conn, timestamp, raw in reader.messages(connections=conns):
+            yield timestamp, bytes(raw), reader.deserialize(raw, conn.msgtype)
+    finally:
+        reader.close()
+
+
+def _transform_matrix(t: Any) -> np.ndarray:
+    from .pipeline import quaternion_to_matrix
+
+    m = np.eye(4)
+    q = t.rotation
+    m[:3, :3] = quaternion_to_matrix((q.x, q.y, q.z, q.w))
+    m[:3, 3] = (t.translation.x, t.translation.y, t.translation.z)
+    return m
+
+
+def bag_extrinsic(bag: Path, source_frame: str, target_frame: str) -> tuple[list[float], list[float]]:
+    """Pose of ``source_frame`` in ``target_frame`` from the bag's ``/tf_static``, as
+    ``(xyz metres, rpy radians)``; the two frames must share an ancestor in the tf tree."""
+    from .pipeline import matrix_to_rpy
+
+    reader = _open_reader(bag)
+    parent: dict[str, tuple[str, np.ndarray]] = {}  # child -> (parent, T_parent_child)
+    try:
+        conns = [c for c in reader.connections if c.topic == "/tf_static"]
+        for conn, _, raw in reader.messages(connections=conns):
+            for tf in reader.deserialize(raw, conn.msgtype).transforms:
+                parent[tf.child_frame_id] = (tf.header.frame_id, _transform_matrix(tf.transform))
+    finally:
+        reader.close()
+
+    def to_root(frame: str) -> dict[str, np.ndarray]:
+        chain, m = {frame: np.eye(4)}, np.eye(4)
+        while frame in parent and len(chain) <= len(parent):
+            frame, t = parent[frame][0], parent[frame][1]
+            m = t @ m
+            chain[frame] = m
+        return chain  # ancestor -> T_ancestor_start
+
+    src, dst = to_root(source_frame), to_root(target_frame)
+    common = next((f for f in src if f in dst), None)
+    if common is None:
+        raise RollsError(f"{bag}: /tf_static does not connect {source_frame!r} and {target_frame!r} "
+                         f"(frames: {sorted(set(parent) | {p for p, _ in parent.values()})})")
+    m = np.linalg.inv(dst[common]) @ src[common]
+    return [float(v) for v in m[:3, 3]], matrix_to_rpy(m[:3, :3])
+
+
+def with_bag_extrinsic(config: NodeConfig, bag: Path, topic: str, grid_frame: str) -> NodeConfig:
+    """``config`` with ``radar_to_grid`` taken from the bag's ``/tf_static`` (radar frame: the
+    ``radar_frame`` parameter, else the first cloud's frame_id; ``grid_frame``: the model's)."""
+    radar_frame = config["radar_frame"]
+    if not radar_frame:
+        _, _, first = next(iter(radar_messages(bag, topic)))
+        radar_frame = first.header.frame_id
+    xyz, rpy = bag_extrinsic(bag, radar_frame, grid_frame)
+    return config.replace({"radar_to_grid.xyz": xyz, "radar_to_grid.rpy": rpy})
+
+
+# ---- writing bags -------------------------------------------------------------------------------
+class BagRecorder:
+    """A new rosbag2 written under a temporary name and renamed to ``out`` by :meth:`commit`
+    (:meth:`abort` removes it): never a half-written bag at ``out``."""
+
+    def __init__(self, out: Path, typestore: Any, storage: str = "mcap"):
+        from rosbags.rosbag2 import StoragePlugin, Writer
+
+        self.out = Path(out)
+        if self.out.exists():
+            raise RollsError(f"{self.out}: exists already; remove it or choose another --out")
+        self.out.parent.mkdir(parents=True, exist_ok=True)
+        self.tmp = self.out.with_name(f".{self.out.name}.tmp-{os.getpid()}")
+        shutil.rmtree(self.tmp, ignore_errors=True)
+        plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+        self.typestore = typestore
+        self.writer = Writer(self.tmp, version=9, storage_plugin=plugin)
+        self.writer.open()
+        self.connections: dict[str, Any] = {}
+        self.count = 0
+
+    def write_raw(self, topic: str, msgtype: str, timestamp_ns: int, raw: bytes) -> None:
+        conn = self.connections.get(topic)
+        if conn is None:
+            conn = self.connections[topic] = self.writer.add_connection(topic, msgtype, typestore=self.typestore)
+        self.writer.write(conn, int(timestamp_ns), raw)
+        self.count += 1
+
+    def write(self, topic: str, msg: Any, timestamp_ns: int) -> None:
+        msgtype = msg.__msgtype__
+        self.write_raw(topic, msgtype, timestamp_ns, self.typestore.serialize_cdr(msg, msgtype))
+
+    def commit(self) -> None:
+        self.writer.close()
+        os.replace(self.tmp, self.out)
+
+    def abort(self) -> None:
+        try:
+            self.writer.close()
+        except Exception:  # noqa: BLE001 - already failing; the temp dir goes either way
+            pass
+        shutil.rmtree(self.tmp, ignore_errors=True)
+
+
+# ---- offline replay -----------------------------------------------------------------------------
+def replay_offline(bag: Path, out: Path, config: NodeConfig, topic: str | None = None, predictor: Any = None,
+                   storage: str = "mcap", progress: bool = False, diagnostics_period_s: float | None = None) -> dict:
+    """Every radar cloud of ``bag`` through the pipeline; the outputs into the new bag ``out``.
+
+    Returns the latency summary: ``frames``, ``rejected`` (kind -> count), and per stage
+    (``decode``, ``transform``, ``predict``, ``build``, ``total``) ``{"p50_ms", "p99_ms"}``.
+    /diagnostics is written once per ``diagnostics_period_s`` of bag time (default: the
+    parameter) and after the last cloud.
+    """
+    from msg_adapters import rosbags_classes
+
+    from .pipeline import InputRejected, OccupancyPipeline, load_predictor, rosbags_diagnostic_classes
+
+    topic = topic or config["input_topic"]
+    classes = rosbags_classes()
+    predictor = predictor if predictor is not None else load_predictor(config)
+    pipeline = OccupancyPipeline(predictor, config, classes, rosbags_diagnostic_classes(classes.typestore))
+    period_ns = int((diagnostics_period_s or config["diagnostics_period"]) * 1e9)
+    messages = radar_messages(bag, topic)
+    recorder = BagRecorder(out, classes.typestore, storage)
+    timings: dict[str, list[float]] = {}
+    last_diag, last_stamp, frames = None, 0, 0
+    try:
+        for _, _, cloud in messages:
+            try:
+                output = pipeline.process(cloud)
+            except InputRejected as exc:
+                print(f"rolls replay: skipped a cloud ({exc.kind}): {exc}", file=sys.stderr)
+                continue
+            for topic_name, msg in output.messages.items():
+                recorder.write(topic_name, msg, output.stamp_ns)
+            for k, v in output.timings.items():
+                timings.setdefault(k, []).append(v)
+            pipeline.stats.latency(output.timings["total"], output.timings["predict"])
+            last_stamp = output.stamp_ns
+            frames += 1
+            if last_diag is None or output.stamp_ns - last_diag >= period_ns:
+                recorder.write("/diagnostics", pipeline.diagnostics(output.stamp_ns), output.stamp_ns)
+                last_diag = output.stamp_ns
+            if progress and frames % 20 == 0:
+                print(f"rolls replay: {frames} clouds", file=sys.stderr)
+        if frames == 0:
+            raise RollsError(f"{bag}: no radar cloud on {topic} could be processed")
+        recorder.write("/diagnostics", pipeline.diagnostics(last_stamp), last_stamp)
+        recorder.commit()
+    except BaseException:
+        recorder.abort()
+        raise
+    finally:
+        messages.close()
+    snap = pipeline.stats.snapshot()
+    return {"bag": str(bag), "out": str(out), "frames": frames, "model_id": str(predictor.model_id),
+            "rejected": {k.split(".", 1)[1]: v for k, v in snap.items() if k.startswith("errors.")},
+            "stages": {k: {"p50_ms": float(np.median(v)), "p99_ms": float(np.percentile(v, 99))}
+                       for k, v in timings.items()}}
+
+
+def format_summary(summary: dict) -> str:
+    lines = [f"replayed {summary['frames']} radar clouds of {summary['bag']} with model {summary['model_id']} "
+             f"-> {summary['out']}"]
+    if summary["rejected"]:
+        lines.append("rejected: " + ", ".join(f"{k} {v}" for k, v in summary["rejected"].items()))
+    lines.append("stage       p50_ms   p99_ms")
+    for k, v in summary["stages"].items():
+        lines.append(f"{k:<10} {v['p50_ms']:8.2f} {v['p99_ms']:8.2f}")
+    return "\n".join(lines)
+
+
+# ---- live playback over DDS ---------------------------------------------------------------------
+def play_live(bag: Path, topic: str, rate: float = 1.0, record_out: Path | None = None, record_wait: float = 3.0,
+              node_name: str = "rolls_replay", wait_for_subscriber: float = 10.0) -> dict:
+    """Publish the bag's radar clouds on ``topic`` at the recorded rate (x ``rate``), sensor-data
+    QoS, as raw CDR (stamps and bytes exactly as recorded). With ``record_out`` the node's
+    output topics are recorded meanwhile (and ``record_wait`` s after the last cloud)."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import PointCloud2
+
+    own_context = not rclpy.ok()
+    if own_context:
+        rclpy.init()
+    node = rclpy.create_node(node_name)
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    recorder = None
+    try:
+        if record_out is not None:
+            recorder = LiveRecorder(node, record_out)
+        pub = node.create_publisher(PointCloud2, topic, qos_profile_sensor_data)
+        deadline = time.monotonic() + wait_for_subscriber
+        while pub.get_subscription_count() == 0 and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+        if pub.get_subscription_count() == 0:
+            raise RollsError(f"no subscriber on {topic} after {wait_for_subscriber:g} s (is occupancy_node running?)")
+        if recorder is not None:
+            recorder.wait_for_publishers(timeout=wait_for_subscriber, executor=executor)
+        t_wall0, t_bag0, published = time.monotonic(), None, 0
+        for timestamp, raw, _ in radar_messages(bag, topic):
+            t_bag0 = timestamp if t_bag0 is None else t_bag0
+            due = t_wall0 + (timestamp - t_bag0) / 1e9 / rate
+            while (left := due - time.monotonic()) > 0:
+                executor.spin_once(timeout_sec=min(left, 0.02))
+            pub.publish(raw)
+            published += 1
+        wall = time.monotonic() - t_wall0
+        end = time.monotonic() + (record_wait if recorder is not None else 0.2)
+        while time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.05)
+        recorded = recorder.commit() if recorder is not None else 0
+        recorder = None
+        return {"published": published, "wall_s": wall, "recorded": recorded}
+    finally:
+        if recorder is not None:
+            recorder.abort()
+        executor.shutdown()
+        node.destroy_node()
+        if own_context:
+            rclpy.try_shutdown()
+
+
+def _rclpy_type(msgtype: str) -> type:
+    """The rclpy class of ``pkg/msg/Name`` (rosidl_runtime_py is not among the wheels)."""
+    import importlib
+
+    pkg, _, name = msgtype.split("/")
+    return getattr(importlib.import_module(f"{pkg}.msg"), name)
+
+
+class LiveRecorder:
+    """Records the node's output topics (raw CDR, no re-serialisation) into a new rosbag2,
+    each message at its header stamp (the input cloud's stamp, as offline replay writes it)."""
+
+    def __init__(self, node: Any, out: Path, topics: dict[str, str] | None = None):
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+        from rosbags.typesys import Stores, get_typestore
+
+        self.topics = dict(topics or OUTPUT_TYPES)
+        self.recorder = BagRecorder(out, get_typestore(Stores.ROS2_JAZZY))
+        self.node = node
+        self.counts = {t: 0 for t in self.topics}
+        for topic, msgtype in self.topics.items():
+            qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL if topic == "/rolls/occupancy"
+                             else DurabilityPolicy.VOLATILE)
+            node.create_subscription(_rclpy_type(msgtype), topic, self._callback(topic, msgtype), qos, raw=True)
+
+    def _callback(self, topic: str, msgtype: str):
+        def cb(raw: bytes) -> None:
+            # Bag time = header stamp (the input's; /diagnostics carries the node's clock). Every
+            # output type starts with a std_msgs/Header, so the stamp is the first 8 bytes after the
+            # 4-byte CDR encapsulation (byte 1: 1 = little endian).
+            sec, nanosec = struct.unpack_from("<iI" if raw[1] == 1 else ">iI", raw, 4)
+            self.recorder.write_raw(topic, msgtype, sec * 1_000_000_000 + nanosec, raw)
+            self.counts[topic] += 1
+        return cb
+
+    def wait_for_publishers(self, timeout: float, executor: Any) -> None:
+        deadline = time.monotonic() + timeout
+        while self.node.count_publishers("/rolls/occupancy") == 0 and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+
+    def commit(self) -> int:
+        self.recorder.commit()
+        return self.recorder.count
+
+    def abort(self) -> None:
+        self.recorder.abort()
