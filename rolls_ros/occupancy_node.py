@@ -145,8 +145,15 @@ class OccupancyNode(Node):
                     return
                 msg, arrived = self._pending
                 self._pending = None
+            published: dict[str, float] = {}
+
+            def emit(topic: str, message: Any) -> None:
+                if not self._stop:
+                    self._outputs[topic].publish(message)
+                    published[topic] = time.perf_counter()
+
             try:
-                out = self.pipeline.process(msg)
+                out = self.pipeline.process(msg, emit)
             except InputRejected as exc:
                 log.warning(f"skipped a radar cloud ({exc.kind}): {exc}", throttle_duration_sec=2.0)
                 continue
@@ -158,14 +165,9 @@ class OccupancyNode(Node):
                 log.error(f"internal error on a radar cloud: {type(exc).__name__}: {exc}",
                           throttle_duration_sec=2.0)
                 continue
-            if self._stop:
-                return
-            self._outputs[self._occupancy_topic].publish(out.messages[self._occupancy_topic])
-            latency_ms = (time.perf_counter() - arrived) * 1e3
-            for topic, message in out.messages.items():
-                if topic != self._occupancy_topic:
-                    self._outputs[topic].publish(message)
-            self.pipeline.stats.latency(latency_ms, out.timings["predict"])
+            if self._occupancy_topic in published:
+                self.pipeline.stats.latency((published[self._occupancy_topic] - arrived) * 1e3,
+                                            out.timings["predict"])
 
     def _publish_diagnostics(self) -> None:
         self._diag_pub.publish(self.pipeline.diagnostics(self.get_clock().now().nanoseconds))

@@ -17,7 +17,7 @@ import threading
 import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -236,9 +236,10 @@ class OccupancyPipeline:
         out[:, :3] = points[:, :3] @ self._rotation_t + self._translation
         return out
 
-    def process(self, cloud: Any) -> PipelineOutput:
-        """Run one cloud end to end. Raises :class:`InputRejected` for a bad cloud (counted in
-        :attr:`stats`) and :class:`RollsError` if the predictor refuses the points."""
+    def process(self, cloud: Any, emit: Callable[[str, Any], None] | None = None) -> PipelineOutput:
+        """Run one cloud end to end (``emit``: see :meth:`build_messages`). Raises
+        :class:`InputRejected` for a bad cloud (counted in :attr:`stats`) and :class:`RollsError`
+        if the predictor refuses the points."""
         t0 = time.perf_counter()
         try:
             points, stamp, dropped = self.decode(cloud)
@@ -256,28 +257,38 @@ class OccupancyPipeline:
             self.stats.error("predict", str(exc))
             raise
         t3 = time.perf_counter()
-        messages = self.build_messages(result, stamp)
+        messages = self.build_messages(result, stamp, emit)
         t4 = time.perf_counter()
         self.stats.count("clouds_processed")
         timings = {"decode": (t1 - t0) * 1e3, "transform": (t2 - t1) * 1e3, "predict": (t3 - t2) * 1e3,
                    "build": (t4 - t3) * 1e3, "total": (t4 - t0) * 1e3}
         return PipelineOutput(stamp_ns(stamp), result, messages, timings, int(points.shape[0]))
 
-    def build_messages(self, result: Any, stamp: Any) -> dict[str, Any]:
-        """The enabled output messages for one ``OccupancyResult``, all stamped ``stamp``."""
+    def build_messages(self, result: Any, stamp: Any, emit: Callable[[str, Any], None] | None = None
+                       ) -> dict[str, Any]:
+        """The enabled output messages for one ``OccupancyResult``, all stamped ``stamp``.
+        ``emit(topic, msg)`` is called as each is built, the OccupancyGrid first, so the node
+        publishes the grid before paying for the other outputs."""
         c, config, grid = self.classes, self.config, self.grid
         header = c.header(grid.frame_id, stamp)
-        out = {OCCUPANCY_TOPIC: msg_adapters.numpy_to_occupancy_grid(result.obstacle_grid, grid, header, classes=c)}
+        out: dict[str, Any] = {}
+
+        def put(topic: str, msg: Any) -> None:
+            out[topic] = msg
+            if emit is not None:
+                emit(topic, msg)
+
+        put(OCCUPANCY_TOPIC, msg_adapters.numpy_to_occupancy_grid(result.obstacle_grid, grid, header, classes=c))
         if config["publish.height"]:
-            out[HEIGHT_TOPIC] = msg_adapters.numpy_to_image(result.height_map, "32FC1", header, classes=c)
+            put(HEIGHT_TOPIC, msg_adapters.numpy_to_image(result.height_map, "32FC1", header, classes=c))
         if config["publish.occupancy_3d"]:
-            out[OCCUPANCY_3D_TOPIC] = msg_adapters.numpy_to_pointcloud2(
-                self.occupied_voxels(result.occupancy, config["occupancy_3d.threshold"]), header, classes=c)
+            put(OCCUPANCY_3D_TOPIC, msg_adapters.numpy_to_pointcloud2(
+                self.occupied_voxels(result.occupancy, config["occupancy_3d.threshold"]), header, classes=c))
         if self.predictor.has_bev_seg and getattr(result, "bev_seg", None) is not None:
             seg = np.asarray(result.bev_seg, dtype=np.uint8)
-            out[BEV_SEG_TOPIC] = msg_adapters.numpy_to_image(seg, "mono8", header, classes=c)
-            out[BEV_SEG_TOPIC + "/color"] = msg_adapters.numpy_to_image(
-                BEV_PALETTE[np.minimum(seg, len(BEV_PALETTE) - 1)], "rgb8", header, classes=c)
+            put(BEV_SEG_TOPIC, msg_adapters.numpy_to_image(seg, "mono8", header, classes=c))
+            put(BEV_SEG_TOPIC + "/color", msg_adapters.numpy_to_image(
+                BEV_PALETTE[np.minimum(seg, len(BEV_PALETTE) - 1)], "rgb8", header, classes=c))
         return out
 
     def occupied_voxels(self, occupancy: np.ndarray, threshold: float) -> np.ndarray:
