@@ -55,7 +55,14 @@ def as_byte_buffer(data: Any, where: str) -> np.ndarray:
         try:
             return np.frombuffer(memoryview(data).cast("B"), dtype=np.uint8)
         except TypeError:
-            return np.asarray(data, dtype=np.uint8).reshape(-1) if len(data) else np.zeros(0, np.uint8)
+            values = np.asarray(data)  # a sequence of ints (one copy)
+        if values.ndim != 1:
+            raise TypeError(f"expected a flat sequence of bytes, got shape {values.shape}")
+        if values.size == 0:
+            return np.zeros(0, np.uint8)
+        if values.dtype.kind not in "iu" or int(values.min()) < 0 or int(values.max()) > 255:
+            raise ValueError(f"values must be integers 0..255, got {values.dtype}")
+        return values.astype(np.uint8)
     except (TypeError, ValueError, OverflowError) as exc:
         raise AdapterError(f"{where}: data is not a byte buffer ({type(data).__name__}: {exc})") from exc
 
