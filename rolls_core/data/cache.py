@@ -151,7 +151,8 @@ def _write_bag(bag_frames: BagFrames, stem: str, shard_root: Path, cfg: LabelsCo
 def _unique_stems(bags: list[Path]) -> list[str]:
     stems, seen = [], {}
     for b in bags:
-        s = Path(b).name.split(".")[0] or "bag"
+        name = Path(b).name
+        s = (name.rsplit(".", 1)[0] if Path(name).suffix in (".bag", ".mcap", ".db3") else name) or "bag"
         seen[s] = seen.get(s, 0) + 1
         stems.append(s if seen[s] == 1 else f"{s}_{seen[s] - 1}")
     return stems
@@ -222,7 +223,7 @@ def build_cache(bags: list[str | Path], out: str | Path, cfg: LabelsConfig | Non
                         shutil.rmtree(d)
                 reason = str(exc) if isinstance(exc, RollsError) else f"{type(exc).__name__}: {exc}"
                 report.update(status="failed", error=reason, frames=0)
-                log(f"rolls labels: skipping bag {bag}: {reason}")
+                log(f"rolls labels: skipping bag: {reason if str(bag) in reason else f'{bag}: {reason}'}")
             bag_reports.append(report)
         bar.close()
         total = int(sum(s["frames"] for s in shards))

@@ -1,0 +1,220 @@
+"""Reading paired radar / LiDAR scans from rosbag2 (mcap, sqlite3) and ROS 1 ``.bag`` files.
+
+Two passes over a bag through ``rosbags.highlevel.AnyReader``:
+
+1. header stamps and frame ids of every cloud, read straight from the serialized bytes (no
+   cloud is decoded), plus ``/tf_static``; then pairing (:func:`.pairing.pair_by_stamp`) and
+   the radar -> LiDAR extrinsic (:func:`.extrinsics.resolve_extrinsic`);
+2. the clouds a pair needs, decoded with ``msg_adapters.pointcloud2_to_features`` and joined
+   as they stream by, so memory holds only the scans waiting for their partner.
+"""
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from msg_adapters import AdapterError, pointcloud2_to_features
+
+from ..errors import RollsError
+from .config import LabelsConfig
+from .extrinsics import StaticTransforms, resolve_extrinsic, transform_points
+from .pairing import pair_by_stamp
+
+TF_STATIC = "/tf_static"
+# LiDAR clouds: column 3 is the return intensity; no Doppler.
+LIDAR_ALIASES = {"power": ("intensity", "Intensity", "reflectivity", "i"), "doppler": ()}
+
+
+@dataclass
+class PairedScan:
+    """One radar scan with its LiDAR partner, both in the grid (= LiDAR) frame.
+
+    Attributes:
+        index: the radar scan's index in the bag's radar topic.
+        radar: ``[P, 5]`` float32 x y z power doppler, grid frame.
+        lidar: ``[N, 5]`` float32 x y z intensity 0, grid frame.
+        radar_ns, lidar_ns: header stamps (ns).
+        gt: ``[M, 4]`` float32 simulator ground-truth voxel centres x y z label, or None.
+    """
+
+    index: int
+    radar: np.ndarray
+    lidar: np.ndarray
+    radar_ns: int
+    lidar_ns: int
+    gt: np.ndarray | None = None
+
+
+def _open(bag: Path):
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    store = Stores.ROS1_NOETIC if bag.suffix == ".bag" else Stores.ROS2_JAZZY
+    return AnyReader([bag], default_typestore=get_typestore(store))
+
+
+def _header(raw: memoryview | bytes, ros2: bool) -> tuple[int, str]:
+    """``(stamp ns, frame_id)`` of a serialized message that starts with a std_msgs/Header.
+
+    ROS 2 CDR: 4-byte encapsulation (byte 1: 1 = little endian), int32 sec, uint32 nanosec,
+    uint32 length + frame_id with NUL. ROS 1: uint32 seq, uint32 secs, uint32 nsecs, uint32
+    length + frame_id. Reading these 16+ bytes avoids decoding multi-MB clouds for pairing.
+    """
+    if ros2:
+        endian = "<" if raw[1] == 1 else ">"
+        sec, nsec, n = struct.unpack_from(endian + "iII", raw, 4)
+        frame = bytes(raw[16:16 + max(n - 1, 0)])
+    else:
+        sec, nsec, n = struct.unpack_from("<III", raw, 4)
+        frame = bytes(raw[16:16 + n])
+    return sec * 1_000_000_000 + nsec, frame.decode("utf-8", "replace")
+
+
+def _features(reader, conn, raw, aliases=None) -> np.ndarray:
+    msg = reader.deserialize(raw, conn.msgtype)
+    try:
+        return pointcloud2_to_features(msg, aliases).features
+    except AdapterError as exc:
+        raise RollsError(f"{conn.topic}: {exc}") from exc
+
+
+def iter_paired_scans(bag: str | Path, cfg: LabelsConfig, report: dict | None = None) -> Iterator[PairedScan]:
+    """Yield the bag's radar scans that have a LiDAR partner, in the grid frame.
+
+    ``report`` (a dict) is filled with topics, counts (``radar_scans``, ``lidar_scans``,
+    ``paired``, ``unpaired_radar``, ``gt_frames``), frames and the extrinsic used. Raises
+    :class:`RollsError` for a missing topic, a missing extrinsic or an unreadable bag.
+    """
+    from rosbags.highlevel import AnyReaderError
+
+    bag = Path(bag)
+    report = {} if report is None else report
+    try:
+        reader = _open(bag)
+        reader.open()
+    except (AnyReaderError, OSError, ValueError, KeyError, struct.error) as exc:
+        raise RollsError(f"{bag}: cannot open bag, truncated or corrupt? ({type(exc).__name__}: {exc})") from exc
+    try:
+        yield from _scans(reader, bag, cfg, report)
+    except (AnyReaderError, struct.error, EOFError) as exc:
+        raise RollsError(f"{bag}: bag is truncated or corrupt ({type(exc).__name__}: {exc})") from exc
+    finally:
+        reader.close()
+
+
+def _scans(reader, bag: Path, cfg: LabelsConfig, report: dict) -> Iterator[PairedScan]:
+    d = cfg.data
+    ros2 = reader.is2
+    by_topic: dict[str, list] = {}
+    for c in reader.connections:
+        by_topic.setdefault(c.topic, []).append(c)
+    for role, topic in (("radar", d.radar_topic), ("LiDAR", d.lidar_topic)):
+        if topic not in by_topic:
+            raise RollsError(f"{bag}: no {role} topic {topic!r} (topics: {sorted(by_topic)}); "
+                             f"set data.{role.lower()}_topic or data.preset")
+    gt_topic = d.gt_topic if d.gt_topic in by_topic else None
+    cloud_topics = {"radar": d.radar_topic, "lidar": d.lidar_topic}
+    if gt_topic:
+        cloud_topics["gt"] = gt_topic
+    kind_of = {t: k for k, t in cloud_topics.items()}
+    report["topics"] = dict(cloud_topics)
+
+    # ---- pass 1: stamps, frame ids, tf_static ------------------------------------------
+    stamps: dict[str, list[int]] = {k: [] for k in cloud_topics}
+    frames: dict[str, str] = {}
+    tf = StaticTransforms()
+    conns = [c for t in list(cloud_topics.values()) + [TF_STATIC] for c in by_topic.get(t, [])]
+    for conn, _, raw in reader.messages(connections=conns):
+        if conn.topic == TF_STATIC:
+            tf.add_tf_message(reader.deserialize(raw, conn.msgtype))
+            continue
+        kind = kind_of[conn.topic]
+        ns, frame = _header(memoryview(raw), ros2)
+        stamps[kind].append(ns)
+        if frame and kind not in frames:
+            frames[kind] = frame
+    radar_ns = np.asarray(stamps["radar"], np.int64)
+    lidar_ns = np.asarray(stamps["lidar"], np.int64)
+    pairing = pair_by_stamp(radar_ns, lidar_ns, d.pair_tolerance)
+    radar_frame = frames.get("radar", d.radar_frame)
+    lidar_frame = frames.get("lidar", d.lidar_frame)
+    report.update(radar_scans=int(radar_ns.size), lidar_scans=int(lidar_ns.size),
+                  paired=int(pairing.paired.sum()), unpaired_radar=pairing.unpaired,
+                  radar_frame=radar_frame, lidar_frame=lidar_frame)
+    if radar_ns.size == 0 or lidar_ns.size == 0:
+        raise RollsError(f"{bag}: {radar_ns.size} radar and {lidar_ns.size} LiDAR scans; nothing to pair")
+    t_lidar_radar, how = resolve_extrinsic(tf, radar_frame, lidar_frame, d.radar_to_lidar, d.extrinsic_source,
+                                           where=str(bag))
+    report["extrinsic"] = {"source": how, "from": radar_frame, "to": lidar_frame,
+                           "T_lidar_radar": np.round(t_lidar_radar, 9).tolist()}
+    gt_of = np.full(radar_ns.size, -1, np.int64)
+    t_lidar_gt = None
+    if gt_topic:
+        gt_frame = frames.get("gt", lidar_frame)
+        t_lidar_gt = tf.lookup(lidar_frame, gt_frame)
+        if t_lidar_gt is None:
+            report["gt_skipped"] = f"no /tf_static from GT frame {gt_frame!r} to {lidar_frame!r}"
+        else:
+            gt_of = pair_by_stamp(radar_ns, np.asarray(stamps["gt"], np.int64), d.pair_tolerance).lidar_index
+    report["gt_frames"] = int(np.count_nonzero(gt_of[pairing.paired] >= 0)) if t_lidar_gt is not None else 0
+
+    # ---- pass 2: decode what the pairs need and join them as they stream by ------------
+    wanted = np.flatnonzero(pairing.paired)
+    if wanted.size == 0:
+        return
+    need = {"radar": {int(r): [int(r)] for r in wanted}, "lidar": {}, "gt": {}}
+    for r in wanted:
+        need["lidar"].setdefault(int(pairing.lidar_index[r]), []).append(int(r))
+        if gt_of[r] >= 0 and t_lidar_gt is not None:
+            need["gt"].setdefault(int(gt_of[r]), []).append(int(r))
+    missing = {int(r): 2 + int(gt_of[r] >= 0 and t_lidar_gt is not None) for r in wanted}
+    uses = {k: {i: len(v) for i, v in need[k].items()} for k in need}
+    store: dict[tuple[str, int], np.ndarray] = {}
+    counter = {k: -1 for k in cloud_topics}
+    conns = [c for t in cloud_topics.values() for c in by_topic[t]]
+    for conn, _, raw in reader.messages(connections=conns):
+        kind = kind_of[conn.topic]
+        counter[kind] += 1
+        i = counter[kind]
+        if i not in need[kind]:
+            continue
+        if kind == "radar":
+            store[kind, i] = transform_points(_features(reader, conn, raw), t_lidar_radar)
+        elif kind == "lidar":
+            store[kind, i] = _features(reader, conn, raw, LIDAR_ALIASES)
+        else:
+            gt = _features(reader, conn, raw, {"power": ("label",), "doppler": ()})[:, :4]
+            store[kind, i] = transform_points(gt, t_lidar_gt)
+        for r in need[kind][i]:
+            missing[r] -= 1
+            if missing[r]:
+                continue
+            li, gi = int(pairing.lidar_index[r]), int(gt_of[r]) if t_lidar_gt is not None else -1
+            yield PairedScan(r, store["radar", r], store["lidar", li], int(radar_ns[r]), int(lidar_ns[li]),
+                             store.get(("gt", gi)) if gi >= 0 else None)
+            for key in (("radar", r), ("lidar", li)) + ((("gt", gi),) if gi >= 0 else ()):
+                uses[key[0]][key[1]] -= 1
+                if uses[key[0]][key[1]] == 0:
+                    del store[key]
+
+
+def read_bag_frames(bag: str | Path, stem: str, cfg: LabelsConfig):
+    """:class:`.cache.BagFrames` of one bag: its paired scans labelled by :func:`.cache.label_frame`."""
+    from .cache import BagFrames, frame_rng, label_frame
+
+    report: dict = {"skipped_no_lidar_in_grid": 0}
+    origin = np.zeros(3)  # the grid frame is the LiDAR frame: the sensor sits at its origin
+
+    def frames():
+        for scan in iter_paired_scans(bag, cfg, report):
+            if not cfg.grid.in_bounds(scan.lidar).any():  # e.g. a blinded LiDAR: no label, skip the frame
+                report["skipped_no_lidar_in_grid"] += 1
+                continue
+            yield label_frame(scan.radar, scan.lidar, origin, cfg, frame_rng(cfg.cache.seed, stem, scan.index),
+                              f"{stem}:{scan.index}", (scan.radar_ns, scan.lidar_ns), scan.gt)
+
+    return BagFrames(frames(), report)
