@@ -1,0 +1,78 @@
+"""Training / validation frames of a run: label caches -> split -> Datasets (rolls_core.data)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from torch.utils.data import ConcatDataset, Dataset
+
+from ..data.dataset import AugmentConfig, RollsDataset, load_manifest, split_frames
+from ..errors import RollsError
+from ..grid import GridSpec
+from .config import DataConfig
+
+
+@dataclass
+class Splits:
+    """Frame indices of each cache in the training and validation sets, and their common grid."""
+
+    grid: GridSpec
+    train: list[tuple[Path, np.ndarray]]
+    val: list[tuple[Path, np.ndarray]]
+
+    @property
+    def n_train(self) -> int:
+        return int(sum(len(i) for _, i in self.train))
+
+    @property
+    def n_val(self) -> int:
+        return int(sum(len(i) for _, i in self.val))
+
+    def summary(self) -> dict:
+        """What the model was trained on, for the checkpoint's model card."""
+        def entry(cache: Path, idx: np.ndarray) -> dict:
+            manifest = load_manifest(cache)
+            return {"cache": str(cache), "frames": int(len(idx)),
+                    "bags": sorted({s["bag"] for s in manifest["shards"]}),
+                    "config_hash": manifest.get("config_hash")}
+
+        return {"train": [entry(c, i) for c, i in self.train], "val": [entry(c, i) for c, i in self.val],
+                "train_frames": self.n_train, "val_frames": self.n_val}
+
+
+def open_splits(cfg: DataConfig, seed: int) -> Splits:
+    """Read the caches' manifests and split their frames (``RollsError`` for a missing cache or
+    caches built on different grids). Without ``val_cache``, each cache holds out whole bags
+    (a contiguous tail when it has one bag) for validation (``rolls_core.data.split_frames``)."""
+    grids: dict[str, GridSpec] = {}
+    train, val = [], []
+    for c in cfg.cache:
+        path = Path(c)
+        grids[c] = GridSpec.from_dict(load_manifest(path)["grid"])
+        if cfg.val_cache:
+            tr, va = split_frames(path, 0.0)[0], None
+        else:
+            tr, va = split_frames(path, cfg.val_fraction, by="bag", seed=seed)
+        train.append((path, tr))
+        if va is not None and len(va):
+            val.append((path, va))
+    for c in cfg.val_cache:
+        path = Path(c)
+        grids[c] = GridSpec.from_dict(load_manifest(path)["grid"])
+        val.append((path, split_frames(path, 0.0)[0]))
+    first = next(iter(grids))
+    for c, g in grids.items():
+        if g != grids[first]:
+            raise RollsError(f"data: caches {first} and {c} were built on different grids "
+                             f"({grids[first].to_dict()} vs {g.to_dict()})")
+    splits = Splits(grids[first], train, val)
+    if splits.n_train == 0:
+        raise RollsError(f"data.cache: no training frames in {list(cfg.cache)}")
+    return splits
+
+
+def make_dataset(parts: list[tuple[Path, np.ndarray]], augment: AugmentConfig | None, seed: int) -> Dataset:
+    """One Dataset over the given frames of several caches (in order)."""
+    sets = [RollsDataset(cache, idx, augment=augment, seed=seed) for cache, idx in parts if len(idx)]
+    return sets[0] if len(sets) == 1 else ConcatDataset(sets)
