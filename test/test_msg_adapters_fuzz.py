@@ -172,7 +172,7 @@ MUTATIONS = {
     "offset": lambda r, m: setattr(_field(r, m), "offset",
                                    int(r.choice([-1, m.point_step - 1, m.point_step, 2**31, r.integers(0, 40)]))),
     "count": lambda r, m: setattr(_field(r, m), "count", int(r.choice([-1, 0, 2, 3, 2**20, 2**40]))),
-    "name": lambda r, m: setattr(_field(r, m), "name", [("x"), "", 123, m.fields[0].name if m.fields else "y",
+    "name": lambda r, m: setattr(_field(r, m), "name", ["x", "", 123, m.fields[0].name if m.fields else "y",
                                                         "power"][int(r.integers(5))]),
     "drop_field": lambda r, m: m.fields.pop(int(r.integers(len(m.fields)))) if m.fields else None,
     "dup_field": lambda r, m: m.fields.append(SimpleNamespace(**vars(_field(r, m)))) if m.fields else None,
