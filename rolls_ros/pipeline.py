@@ -202,8 +202,9 @@ class OccupancyPipeline:
 
     # ---- stages -----------------------------------------------------------------------------
     def decode(self, cloud: Any) -> tuple[np.ndarray, Any, int]:
-        """PointCloud2 -> (``[N, 5]`` float32 x y z power doppler in the grid frame, stamp, dropped
-        non-finite rows). Raises :class:`InputRejected` naming the problem."""
+        """PointCloud2 -> (``[N, 5]`` float32 x y z power doppler in the radar frame, stamp, dropped
+        non-finite rows, also counted in :attr:`stats`). Raises :class:`InputRejected` naming the
+        problem."""
         config = self.config
         try:
             header = cloud.header
@@ -224,6 +225,8 @@ class OccupancyPipeline:
         except AdapterError as exc:
             raise InputRejected("bad_cloud", str(exc)) from None
         points = feats.features
+        if feats.dropped_nonfinite:
+            self.stats.count("nonfinite_points_dropped", feats.dropped_nonfinite)
         if points.shape[0] == 0:
             what = f"all {feats.dropped_nonfinite} points are NaN/Inf" if feats.dropped_nonfinite else "no points"
             raise InputRejected("empty", f"radar cloud ({frame!r}) has {what}")
@@ -242,12 +245,10 @@ class OccupancyPipeline:
         if the predictor refuses the points."""
         t0 = time.perf_counter()
         try:
-            points, stamp, dropped = self.decode(cloud)
+            points, stamp, _ = self.decode(cloud)
         except InputRejected as exc:
             self.stats.error(exc.kind, str(exc))
             raise
-        if dropped:
-            self.stats.count("nonfinite_points_dropped", dropped)
         t1 = time.perf_counter()
         points = self.transform(points)
         t2 = time.perf_counter()

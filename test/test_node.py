@@ -1,0 +1,202 @@
+"""The live node over real DDS (in-process: client publisher -> OccupancyNode -> client
+subscribers), with the real Predictor: output geometry and stamps, bad input, run-time
+parameters, load."""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+
+from test_node_support import NodeHarness, grid_array, radar_points, random_checkpoint, real_predictor, rss_bytes
+
+pytest.importorskip("rclpy")
+
+
+@pytest.fixture(scope="module")
+def predictor(tmp_path_factory):
+    return real_predictor(random_checkpoint(tmp_path_factory.mktemp("ckpt") / "random.pt"))
+
+
+@pytest.fixture
+def harness(predictor):
+    h = NodeHarness(predictor)
+    yield h
+    h.close()
+
+
+def test_grid_geometry_frame_and_stamp(harness, predictor):
+    grid = predictor.grid
+    X, Y, _ = grid.shape
+    msg = harness.send_and_wait(harness.cloud(radar_points(800), stamp=(1234, 567_000_000)))
+    assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (1234, 567_000_000)
+    assert msg.header.frame_id == grid.frame_id == "lidar"
+    assert (msg.info.width, msg.info.height) == (X, Y) == (128, 128)
+    assert msg.info.resolution == pytest.approx(0.4)
+    # origin = corner of cell (0, 0): x_min, y_min of the default grid
+    assert (msg.info.origin.position.x, msg.info.origin.position.y) == pytest.approx((0.0, -25.6))
+    assert msg.info.origin.orientation.w == 1.0
+    data = np.asarray(msg.data, dtype=np.int8)
+    assert data.size == X * Y and data.min() >= -1 and data.max() <= 100
+    # The other outputs of the same cloud carry the same stamp and cells.
+    assert harness.wait(lambda: harness.heights and harness.clouds3d)
+    height = harness.heights[-1]
+    assert (height.header.stamp.sec, height.encoding, height.width, height.height) == (1234, "32FC1", X, Y)
+    assert harness.clouds3d[-1].header.stamp.sec == 1234
+    assert [f.name for f in harness.clouds3d[-1].fields] == ["x", "y", "z", "prob"]
+
+
+def test_outputs_equal_the_pipeline_on_the_same_cloud(harness):
+    """What arrives over DDS is exactly what the pipeline computes (the node adds nothing)."""
+    cloud = harness.cloud(radar_points(500, seed=3), stamp=(7, 0))
+    live = grid_array(harness.send_and_wait(cloud))
+    direct = harness.node.pipeline.predictor.predict(
+        harness.node.pipeline.transform(harness.node.pipeline.decode(cloud)[0]))
+    np.testing.assert_array_equal(live, direct.obstacle_grid)
+    probs = direct.occupancy[direct.occupancy >= 0.5]
+    assert harness.wait(lambda: any(c.header.stamp.sec == 7 for c in harness.clouds3d))
+    cloud3d = next(c for c in harness.clouds3d if c.header.stamp.sec == 7)
+    assert cloud3d.width * cloud3d.height == probs.size
+
+
+def _bad_clouds(h: NodeHarness) -> dict:
+    """One message per kind of bad input, as an rclpy PointCloud2."""
+    from sensor_msgs.msg import PointCloud2, PointField
+
+    good = radar_points(300, seed=1)
+    empty = h.cloud(good[:0], stamp=(50, 0))
+    no_z = h.cloud(good[["x", "y", "power"]], stamp=(51, 0))
+    nan = good.copy()
+    nan["x"] = np.nan
+    all_nan = h.cloud(nan, stamp=(52, 0))
+    huge = PointCloud2(header=h.classes.header("radar", (53, 0)), height=1, width=2_000_000,
+                       fields=[PointField(name=n, offset=4 * i, datatype=7, count=1) for i, n in enumerate("xyz")],
+                       is_bigendian=False, point_step=12, row_step=24_000_000, data=bytes(24_000_000), is_dense=True)
+    short_step = h.cloud(good, stamp=(54, 0))
+    short_step.point_step = 8  # fields x y z power doppler need 20 bytes
+    wrong_frame = h.cloud(good, stamp=(55, 0), frame="camera")
+    return {"empty": empty, "bad_cloud": [no_z, short_step], "empty_nan": all_nan, "too_many_points": huge,
+            "wrong_frame": wrong_frame}
+
+
+def test_bad_input_is_counted_and_the_node_keeps_serving(harness):
+    h = harness
+    h.send_and_wait(h.cloud(radar_points(300), stamp=(40, 0)))
+    bad = _bad_clouds(h)
+    sent = [bad["empty"], *bad["bad_cloud"], bad["empty_nan"], bad["too_many_points"], bad["wrong_frame"]]
+    expected = {"errors.empty": 2, "errors.bad_cloud": 2, "errors.too_many_points": 1, "errors.wrong_frame": 1}
+    stats = h.node.pipeline.stats
+    for msg in sent:  # one at a time: a bad cloud replaced by the next one would not be counted
+        before = sum(stats.errors.values())
+        for _ in range(3):  # best effort QoS: resend until the node has seen it
+            h.pub.publish(msg)
+            deadline = time.monotonic() + 5
+            while sum(stats.errors.values()) == before and time.monotonic() < deadline:
+                time.sleep(0.02)
+            if sum(stats.errors.values()) > before:
+                break
+    # A cloud with some NaN/Inf points is served, the bad points dropped and counted.
+    partly = radar_points(300, seed=2)
+    partly["z"][:10] = np.inf
+    partly["power"][10:15] = np.nan
+    grid = h.send_and_wait(h.cloud(partly, stamp=(60, 0)))
+    assert grid.header.stamp.sec == 60
+    assert all(g.header.stamp.sec not in range(50, 56) for g in h.grids)  # no grid for a bad cloud
+    diag = h.last_diagnostics(after=time.monotonic())
+    for key, n in expected.items():
+        assert int(diag[key]) >= n, (key, diag)
+    assert int(diag["errors.empty"]) + int(diag["errors.bad_cloud"]) + int(diag["errors.too_many_points"]) \
+        + int(diag["errors.wrong_frame"]) == int(diag["errors_total"])
+    assert int(diag["nonfinite_points_dropped"]) == 300 + 15
+    assert diag["level"] == b"\x01" and "bad input" in diag["message"]
+    # ... and after the storm it still answers, with diagnostics back to OK.
+    assert h.send_and_wait(h.cloud(radar_points(300, seed=4), stamp=(61, 0))).header.stamp.sec == 61
+    assert h.last_diagnostics(after=time.monotonic())["level"] == b"\x00"
+
+
+def test_runtime_parameters_take_effect_or_are_rejected_with_a_reason(harness):
+    from rclpy.parameter import Parameter
+
+    node, pipeline = harness.node, harness.node.pipeline
+    p = np.array([[10.0, 0.0, 0.0, 1.0, 0.0]], np.float32)
+    res = node.set_parameters([Parameter("radar_to_grid.xyz", value=[1.0, 2.0, 0.5]),
+                               Parameter("radar_to_grid.rpy", value=[0.0, 0.0, math.pi / 2])])
+    assert all(r.successful for r in res), [r.reason for r in res]
+    # yaw 90 deg: radar x (10 m ahead) is grid +y; then the shift (1, 2, 0.5)
+    np.testing.assert_allclose(pipeline.transform(p)[0, :3], [1.0, 12.0, 0.5], atol=1e-5)
+    assert list(node.get_parameter("radar_to_grid.xyz").value) == [1.0, 2.0, 0.5]
+
+    node.set_parameters([Parameter("publish.occupancy_3d", value=False)])
+    n3d = len(harness.clouds3d)
+    harness.send_and_wait(harness.cloud(radar_points(200), stamp=(70, 0)))
+    assert harness.wait(lambda: any(h.header.stamp.sec == 70 for h in harness.heights), 5)
+    assert len(harness.clouds3d) == n3d  # toggled off: nothing new on /rolls/occupancy_3d
+
+    rejected = {
+        "occupancy_3d.threshold": (1.5, "1.5"),
+        "radar_to_grid.rpy": ([0.0, 0.0, 4.0], "outside"),
+        "radar_to_grid.xyz": ([1.0, 2.0], "3 numbers"),
+        "threads": (4, "read-only"),
+        "device": ("cuda", "read-only"),
+        "max_points": (0, "0"),
+    }
+    for name, (value, why) in rejected.items():
+        before = node.get_parameter(name).value
+        (res,) = node.set_parameters([Parameter(name, value=value)])
+        assert not res.successful, name
+        assert why in res.reason, (name, res.reason)
+        assert np.all(np.asarray(node.get_parameter(name).value) == np.asarray(before))
+    np.testing.assert_allclose(pipeline.transform(p)[0, :3], [1.0, 12.0, 0.5], atol=1e-5)  # unchanged
+
+
+def _load_run(harness, seconds: float, rate_hz: float) -> dict:
+    """Publish fresh clouds at ``rate_hz`` for ``seconds``; counters and latency of the period."""
+    stats = harness.node.pipeline.stats
+    stats.latency_ms.clear()
+    before = stats.snapshot()
+    msgs = [harness.cloud(radar_points(1000, seed=s)) for s in range(8)]
+    t0 = time.monotonic()
+    i = 0
+    while time.monotonic() - t0 < seconds:
+        msg = msgs[i % len(msgs)]
+        msg.header.stamp.sec = 1000 + i
+        harness.pub.publish(msg)
+        i += 1
+        time.sleep(max(0.0, t0 + i / rate_hz - time.monotonic()))
+    time.sleep(1.0)
+    after = stats.snapshot()
+    lat = np.asarray(stats.latency_ms)
+    return {"sent": i, "received": after["clouds_received"] - before.get("clouds_received", 0),
+            "processed": after["clouds_processed"] - before.get("clouds_processed", 0),
+            "dropped": after.get("clouds_dropped", 0) - before.get("clouds_dropped", 0), "latency": lat}
+
+
+def _run_load(harness, seconds: float):
+    nominal = 13.0  # the simulator's radar rate (Hz)
+    base = _load_run(harness, 3.0, nominal / 2)  # unloaded reference, and the warm-up
+    warm_rss = rss_bytes()
+    loaded = _load_run(harness, seconds, 5 * nominal)
+    end_rss = rss_bytes()
+    return base, loaded, warm_rss, end_rss
+
+
+def _check_load(base, loaded, warm_rss, end_rss):
+    # Every received cloud was either processed or dropped (newest wins), never queued: the
+    # backlog at the end is at most the one cloud in the slot and the one being processed.
+    assert loaded["received"] - loaded["processed"] - loaded["dropped"] <= 2, loaded
+    assert loaded["processed"] >= 10, loaded
+    p99_base, p99_loaded = np.percentile(base["latency"], 99), np.percentile(loaded["latency"], 99)
+    # Bounded latency: a queue would grow it with time; newest-wins keeps it near one
+    # inference. 2x the unloaded p99 (the issue's bound) plus 50 ms for a shared 2-core CI box.
+    assert p99_loaded <= 2 * p99_base + 50.0, (p99_base, p99_loaded)
+    assert end_rss <= 1.10 * warm_rss, (warm_rss, end_rss)
+
+
+def test_load_5x_nominal_rate_keeps_up_by_dropping(harness):
+    _check_load(*_run_load(harness, 10.0))
+
+
+@pytest.mark.slow
+def test_load_5x_nominal_rate_30s(harness):
+    _check_load(*_run_load(harness, 30.0))

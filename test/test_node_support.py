@@ -1,0 +1,163 @@
+"""Helpers (no tests) for the node and replay tests: a predictor from a real checkpoint, and an
+in-process harness: client publisher -> OccupancyNode -> client subscribers, over real DDS in a
+private ROS domain."""
+from __future__ import annotations
+
+import random
+import threading
+import time
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_MODEL = ROOT / "rolls_core" / "weights" / "default.pt"
+RADAR_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("power", "<f4"), ("doppler", "<f4")])
+
+
+def random_checkpoint(path: Path) -> Path:
+    """A checkpoint of a randomly initialised RollsNet (default sizes, default grid) at ``path``."""
+    import torch
+
+    from rolls_core import checkpoint
+    from rolls_core.grid import GridSpec
+    from rolls_core.model import ModelConfig, RollsNet
+
+    torch.manual_seed(0)
+    return checkpoint.save(path, RollsNet(ModelConfig(), GridSpec()), stage="stage1", model_id="random-test")
+
+
+def real_predictor(path: Path | None, threads: int = 1):
+    from rolls_core.inference import Predictor
+
+    return Predictor.from_checkpoint(path, device="cpu", threads=threads)
+
+
+def require_default_model() -> None:
+    if not DEFAULT_MODEL.is_file():
+        pytest.skip(f"needs the trained default model {DEFAULT_MODEL.relative_to(ROOT)}, which does not exist yet "
+                    "(a random model cannot place occupancy on obstacles)")
+
+
+def radar_points(n: int, seed: int = 0) -> np.ndarray:
+    """``[n]`` RADAR_DTYPE points in front of the radar (x 2..40 m, |y| < 15 m, |z| < 1 m)."""
+    rng = np.random.default_rng(seed)
+    p = np.zeros(n, RADAR_DTYPE)
+    p["x"], p["y"], p["z"] = rng.uniform(2, 40, n), rng.uniform(-15, 15, n), rng.uniform(-1, 1, n)
+    p["power"], p["doppler"] = rng.uniform(10, 40, n), rng.normal(0, 1, n)
+    return p
+
+
+def rss_bytes() -> int:
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) * 1024
+    raise RuntimeError("no VmRSS")
+
+
+class NodeHarness:
+    """OccupancyNode + a client node in one process, spun by one executor thread.
+
+    ``grids``/``heights``/``clouds3d``/``diagnostics``: received messages (rclpy objects), in
+    arrival order. ``domain`` is a private ROS_DOMAIN_ID so parallel test runs cannot cross-talk.
+    """
+
+    def __init__(self, predictor: Any, parameters: dict | None = None):
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from msg_adapters import rclpy_classes
+        from nav_msgs.msg import OccupancyGrid
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.parameter import Parameter
+        from rclpy.qos import qos_profile_sensor_data
+        from sensor_msgs.msg import Image, PointCloud2
+
+        from rolls_ros.occupancy_node import GRID_QOS, OUTPUT_QOS, OccupancyNode
+
+        self.domain = random.randint(100, 200)
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=self.domain)
+        overrides = [Parameter(k, value=v) for k, v in (parameters or {}).items()]
+        self.node = OccupancyNode(predictor=predictor, context=self.context, parameter_overrides=overrides)
+        self.client = rclpy.create_node("test_client", context=self.context)
+        self.classes = rclpy_classes()
+        # Bounded: a load test receives thousands of messages, and the harness must not be what grows.
+        self.grids, self.heights, self.clouds3d, self.diagnostics = (deque(maxlen=100) for _ in range(4))
+        self._new = threading.Condition()
+
+        def keep(store):
+            def cb(msg):
+                with self._new:
+                    store.append(msg)
+                    self._new.notify_all()
+            return cb
+
+        self.client.create_subscription(OccupancyGrid, "/rolls/occupancy", keep(self.grids), GRID_QOS)
+        self.client.create_subscription(Image, "/rolls/height", keep(self.heights), OUTPUT_QOS)
+        self.client.create_subscription(PointCloud2, "/rolls/occupancy_3d", keep(self.clouds3d), OUTPUT_QOS)
+        self.client.create_subscription(DiagnosticArray, "/diagnostics", keep(self.diagnostics), 10)
+        self.pub = self.client.create_publisher(PointCloud2, "/radar/points", qos_profile_sensor_data)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.executor.add_node(self.client)
+        self._spin = threading.Thread(target=self.executor.spin, daemon=True)
+        self._spin.start()
+        deadline = time.monotonic() + 10
+        while (self.pub.get_subscription_count() == 0 or self.client.count_publishers("/rolls/occupancy") == 0) \
+                and time.monotonic() < deadline:
+            time.sleep(0.02)
+
+    def cloud(self, points: np.ndarray, stamp=(1, 0), frame: str = "radar"):
+        from msg_adapters import numpy_to_pointcloud2
+
+        return numpy_to_pointcloud2(points, self.classes.header(frame, stamp), classes=self.classes)
+
+    def wait(self, predicate, timeout: float = 20.0) -> bool:
+        deadline = time.monotonic() + timeout
+        with self._new:
+            while not predicate():
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._new.wait(left)
+        return True
+
+    def send_and_wait(self, msg, timeout: float = 20.0, retries: int = 3):
+        """Publish ``msg`` (resending: sensor QoS is best effort) until its grid arrives; the grid."""
+        key = (msg.header.stamp.sec, msg.header.stamp.nanosec)
+        for _ in range(retries):
+            self.pub.publish(msg)
+            if self.wait(lambda: any(_stamp(g) == key for g in self.grids), timeout / retries):
+                return next(g for g in self.grids if _stamp(g) == key)
+        raise AssertionError(f"no OccupancyGrid for the cloud stamped {key}")
+
+    def last_diagnostics(self, after: float | None = None) -> dict:
+        """The KeyValues of the newest /diagnostics status (waiting for one published after ``after``)."""
+        n = len(self.diagnostics)
+        if after is not None:
+            self.node._publish_diagnostics()  # the timer would do it within diagnostics_period
+            assert self.wait(lambda: len(self.diagnostics) > n, 10)
+        status = self.diagnostics[-1].status[0]
+        return {"level": status.level, "message": status.message, **{kv.key: kv.value for kv in status.values}}
+
+    def close(self) -> None:
+        import rclpy
+
+        self.executor.shutdown()
+        self.node.destroy_node()
+        self.client.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+
+def _stamp(msg) -> tuple[int, int]:
+    return msg.header.stamp.sec, msg.header.stamp.nanosec
+
+
+def grid_array(msg) -> np.ndarray:
+    from msg_adapters import occupancy_grid_to_numpy
+
+    return np.array(occupancy_grid_to_numpy(msg).grid)
