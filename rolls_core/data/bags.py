@@ -20,6 +20,7 @@ import numpy as np
 from msg_adapters import AdapterError, pointcloud2_to_features
 
 from ..errors import RollsError
+from ..labels import inside_grid
 from .config import LabelsConfig
 from .extrinsics import StaticTransforms, resolve_extrinsic, transform_points
 from .pairing import pair_by_stamp
@@ -211,7 +212,7 @@ def read_bag_frames(bag: str | Path, stem: str, cfg: LabelsConfig):
 
     def frames():
         for scan in iter_paired_scans(bag, cfg, report):
-            if not cfg.grid.in_bounds(scan.lidar).any():  # e.g. a blinded LiDAR: no label, skip the frame
+            if not inside_grid(scan.lidar, cfg.grid).any():  # e.g. a blinded LiDAR: no label, skip the frame
                 report["skipped_no_lidar_in_grid"] += 1
                 continue
             yield label_frame(scan.radar, scan.lidar, origin, cfg, frame_rng(cfg.cache.seed, stem, scan.index),

@@ -23,7 +23,7 @@ import numpy as np
 from ..config import config_hash, to_dict
 from ..errors import RollsError
 from ..grid import GridSpec
-from ..labels import height_map, occupancy_queries, radar_mask
+from ..labels import height_map, inside_grid, occupancy_queries, radar_mask
 from .config import LabelsConfig
 from .shards import write_shard
 
@@ -46,7 +46,7 @@ def occupancy_gt(gt_points: np.ndarray, grid: GridSpec) -> tuple[np.ndarray, np.
     p = np.asarray(gt_points, dtype=np.float64)
     if p.size == 0:
         return occ, bev
-    inside = grid.in_bounds(p)
+    inside = inside_grid(p, grid)
     idx = grid.point_to_index(p[inside])
     idx = np.minimum(idx, np.array([nx - 1, ny - 1, nz - 1]))
     lab = p[inside, 3].astype(np.int64)
@@ -78,16 +78,17 @@ def label_frame(radar: np.ndarray, lidar: np.ndarray, origin: np.ndarray, cfg: L
     grid = cfg.grid
     radar = np.asarray(radar, np.float32)
     lidar = np.asarray(lidar, np.float32)
-    queries, labels = occupancy_queries(lidar, origin, rng, cfg.queries, grid)
-    lidar_in = lidar[grid.in_bounds(lidar)]
+    lidar_in = lidar[inside_grid(lidar, grid)]
+    queries, labels = occupancy_queries(lidar_in, origin, rng, cfg.queries, grid)
     hmap, hvalid = height_map(lidar_in, grid)
-    radar_in = radar[grid.in_bounds(radar)]
+    radar_in = radar[inside_grid(radar, grid)]
     keep = cfg.cache.lidar_max_points
     if keep and lidar_in.shape[0] > keep:
         lidar_in = lidar_in[np.sort(rng.choice(lidar_in.shape[0], keep, replace=False))]
     if cfg.cache.lidar_dtype == "float16":
-        lidar_in = lidar_in.copy()
-        lidar_in[:, 3:] = np.clip(lidar_in[:, 3:], -FLOAT16_MAX, FLOAT16_MAX)
+        if lidar_in.size and np.abs(lidar_in[:, 3]).max() > FLOAT16_MAX:  # e.g. uint16 reflectivity
+            lidar_in = lidar_in.copy()
+            np.clip(lidar_in[:, 3], -FLOAT16_MAX, FLOAT16_MAX, out=lidar_in[:, 3])
         lidar_in = lidar_in.astype(np.float16)
     frame = {
         "frame_id": frame_id, "radar": radar_in, "lidar": lidar_in, "queries": queries,

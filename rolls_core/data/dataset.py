@@ -17,7 +17,7 @@ import torch
 
 from ..errors import RollsError
 from ..grid import GridSpec
-from ..labels import height_map, radar_mask
+from ..labels import height_map, inside_grid, radar_mask
 from .shards import ShardReader
 
 
@@ -82,9 +82,10 @@ def mirror_y(sample: dict) -> dict:
 
 def _rotate_xy(a: np.ndarray, c: np.ndarray, cos: float, sin: float) -> np.ndarray:
     out = a.copy()
-    x, y = a[:, 0] - c[0], a[:, 1] - c[1]
-    out[:, 0] = c[0] + cos * x - sin * y
-    out[:, 1] = c[1] + sin * x + cos * y
+    cx, cy = float(c[0]), float(c[1])  # Python floats keep float32 points float32 (NEP 50)
+    x, y = a[:, 0] - cx, a[:, 1] - cy
+    out[:, 0] = cx + cos * x - sin * y
+    out[:, 1] = cy + sin * x + cos * y
     return out
 
 
@@ -95,9 +96,9 @@ def rotate_yaw(sample: dict, angle: float, grid: GridSpec, rng: np.random.Genera
     out = dict(sample)
     for key in ("radar", "lidar"):
         p = _rotate_xy(sample[key], c, cos, sin)
-        out[key] = p[grid.in_bounds(p)]
+        out[key] = p[inside_grid(p, grid)]
     q = _rotate_xy(sample["queries"], c, cos, sin)
-    inside = np.flatnonzero(grid.in_bounds(q))
+    inside = np.flatnonzero(inside_grid(q, grid))
     if inside.size == 0:
         return sample  # nothing left to supervise: keep the frame unrotated
     if inside.size < q.shape[0]:  # keep Q fixed so the batch stacks

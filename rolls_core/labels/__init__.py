@@ -6,7 +6,7 @@
 UnO-style ray samples (for the ``uno_*`` baselines) belong in a sibling ``rays.py`` with the
 same signature style ``(points, origin, rng, cfg) -> arrays``; not built yet.
 """
-from .maps import height_map, radar_mask
+from .maps import height_map, inside_grid, radar_mask
 from .queries import QueryConfig, occupancy_queries
 
-__all__ = ["QueryConfig", "height_map", "occupancy_queries", "radar_mask"]
+__all__ = ["QueryConfig", "height_map", "inside_grid", "occupancy_queries", "radar_mask"]

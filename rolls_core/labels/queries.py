@@ -18,6 +18,7 @@ import numpy as np
 
 from ..errors import RollsError
 from ..grid import GridSpec
+from .maps import inside_grid
 
 
 @dataclass
@@ -59,7 +60,7 @@ class QueryConfig:
 
 def _keep_in_grid(q: np.ndarray, grid: GridSpec, n: int, rng: np.random.Generator) -> np.ndarray:
     """``n`` rows of ``q`` inside the grid (resampled with replacement); empty when none is."""
-    inside = q[grid.in_bounds(q)]
+    inside = q[inside_grid(q, grid)]
     if inside.shape[0] == 0 or n == 0:
         return inside[:0]
     if inside.shape[0] >= n:
@@ -86,37 +87,41 @@ def occupancy_queries(points: np.ndarray, origin: np.ndarray, rng: np.random.Gen
     """
     cfg = cfg or QueryConfig()
     grid = grid or GridSpec()
-    pts = np.asarray(points, dtype=np.float64)
+    pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[1] < 3:
         raise RollsError(f"occupancy_queries: points must be [N, >=3], got shape {pts.shape}")
     c = np.asarray(origin, dtype=np.float64).reshape(3)
-    p = pts[:, :3]
-    ray = p - c
-    dist = np.linalg.norm(ray, axis=1)
-    use = grid.in_bounds(p) & (dist > max(cfg.min_range, 1e-6)) & np.isfinite(dist)
-    if not np.any(use):
+    # Cheap filters on the whole scan first; rays are built only for the drawn points.
+    use = inside_grid(pts, grid)
+    d2 = np.zeros(pts.shape[0], dtype=np.float64)
+    for axis in range(3):
+        d2 += (pts[:, axis] - c[axis]) ** 2
+    use &= d2 > max(cfg.min_range, 1e-6) ** 2
+    idx = np.flatnonzero(use)
+    if idx.size == 0:
         raise RollsError("occupancy_queries: no LiDAR point inside the grid beyond min_range")
-    p, ray, dist = p[use], ray[use], dist[use]
-    u = ray / dist[:, None]
     n_occ, n_near, n_far = cfg.counts()
     # Oversample so that queries pushed out of the grid can be dropped without running short.
     over = 1.25
 
-    def draw(n: int) -> np.ndarray:
-        return rng.integers(0, p.shape[0], size=max(int(np.ceil(n * over)), 1))
+    def draw(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(p, ray, u)`` float64 of ``ceil(1.25 n)`` points drawn with replacement."""
+        p = pts[idx[rng.integers(0, idx.size, size=max(int(np.ceil(n * over)), 1))], :3].astype(np.float64)
+        ray = p - c
+        return p, ray, ray / np.linalg.norm(ray, axis=1, keepdims=True)
 
     d = cfg.surface_offset
-    i = draw(n_occ)
-    r = d * (1.0 - rng.random(i.size))  # (0, d]: r = 0 would put a query on the surface itself
-    occ = _keep_in_grid(p[i] + r[:, None] * u[i], grid, n_occ, rng)
-    i = draw(n_near)
-    r = d * (1.0 - rng.random(i.size))
-    near = _keep_in_grid(p[i] - r[:, None] * u[i], grid, n_near, rng)
-    i = draw(n_far)
-    t = rng.random(i.size)
-    far = _keep_in_grid(c + t[:, None] * ray[i], grid, n_far, rng)
-    if occ.shape[0] < n_occ:  # every R+ left the grid (points on its far faces): use near-surface points
-        occ = _keep_in_grid(p[draw(n_occ)], grid, n_occ, rng)
+    p, _, u = draw(n_occ)
+    r = d * (1.0 - rng.random(p.shape[0]))  # (0, d]: r = 0 would put a query on the surface itself
+    occ = _keep_in_grid(p + r[:, None] * u, grid, n_occ, rng)
+    p, _, u = draw(n_near)
+    r = d * (1.0 - rng.random(p.shape[0]))
+    near = _keep_in_grid(p - r[:, None] * u, grid, n_near, rng)
+    _, ray, _ = draw(n_far)
+    t = rng.random(ray.shape[0])
+    far = _keep_in_grid(c + t[:, None] * ray, grid, n_far, rng)
+    if occ.shape[0] < n_occ:  # every R+ left the grid (points on its far faces): use the surface points
+        occ = _keep_in_grid(draw(n_occ)[0], grid, n_occ, rng)
     empties = np.concatenate([near, far])
     n_empty = n_near + n_far
     if empties.shape[0] < n_empty and empties.shape[0] > 0:
