@@ -1,0 +1,123 @@
+"""Ego motion along the road and rigid transforms (world = ``odom`` frame, REP 103)."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import EgoConfig, Extrinsic
+from .world import World
+
+
+def rpy_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """``[3, 3]`` rotation ``Rz(yaw) Ry(pitch) Rx(roll)`` (radians)."""
+    cr, sr, cp, sp, cy, sy = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch), math.cos(yaw), math.sin(yaw)
+    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                     [-sp, cp * sr, cp * cr]])
+
+
+def quaternion_from_matrix(r: np.ndarray) -> tuple[float, float, float, float]:
+    """``(x, y, z, w)`` unit quaternion of rotation matrix ``r [3, 3]`` (w >= 0)."""
+    m = np.asarray(r, dtype=np.float64)
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    if tr > 0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = ((m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s)
+    else:
+        i = int(np.argmax([m[0, 0], m[1, 1], m[2, 2]]))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * math.sqrt(1.0 + m[i, i] - m[j, j] - m[k, k])
+        v = [0.0, 0.0, 0.0]
+        v[i] = 0.25 * s
+        v[j] = (m[j, i] + m[i, j]) / s
+        v[k] = (m[k, i] + m[i, k]) / s
+        q = (v[0], v[1], v[2], (m[k, j] - m[j, k]) / s)
+    q = np.asarray(q)
+    q = q / np.linalg.norm(q)
+    return tuple(float(v) for v in (q if q[3] >= 0 else -q))
+
+
+@dataclass(frozen=True)
+class Rigid:
+    """A rigid transform ``x_parent = rot @ x_child + trans``."""
+
+    rot: np.ndarray
+    trans: np.ndarray
+
+    @staticmethod
+    def from_extrinsic(e: Extrinsic) -> "Rigid":
+        return Rigid(rpy_matrix(*np.deg2rad(e.rpy_deg)), np.asarray(e.xyz, dtype=np.float64))
+
+    def __matmul__(self, other: "Rigid") -> "Rigid":
+        return Rigid(self.rot @ other.rot, self.rot @ other.trans + self.trans)
+
+    def inverse(self) -> "Rigid":
+        return Rigid(self.rot.T, -self.rot.T @ self.trans)
+
+    def apply(self, p: np.ndarray) -> np.ndarray:
+        """``p [N, 3]`` child -> parent."""
+        return np.asarray(p) @ self.rot.T + self.trans
+
+
+@dataclass
+class EgoState:
+    """Ego ``base_link`` at one time: pose in world, world-frame linear (m/s) and angular (rad/s) velocity."""
+
+    pose: Rigid
+    velocity: np.ndarray
+    omega: np.ndarray
+    speed: float
+
+    def point_velocity(self, offset_world: np.ndarray) -> np.ndarray:
+        """World velocity of a point rigidly attached at ``offset_world`` from base_link's origin."""
+        return self.velocity + np.cross(self.omega, offset_world)
+
+
+class EgoTrajectory:
+    """Speed ``v(t) = mean + amp sin(2 pi t / T + phi)`` within [min_speed, max_speed], along the
+    road at lateral ``world.ego_offset``; arc length ``s(t)`` is the closed-form integral of ``v``."""
+
+    def __init__(self, world: World, cfg: EgoConfig, rng: np.random.Generator, s0: float = 0.0):
+        self.world = world
+        self.mean = float(rng.uniform(cfg.min_speed, cfg.max_speed))
+        self.amp = float(min(self.mean - cfg.min_speed, cfg.max_speed - self.mean) * rng.uniform(0.3, 1.0))
+        self.omega_t = 2 * math.pi / cfg.speed_period_s
+        self.phase = float(rng.uniform(0, 2 * math.pi))
+        self.s0 = s0
+
+    def speed(self, t: float) -> float:
+        return self.mean + self.amp * math.sin(self.omega_t * t + self.phase)
+
+    def arc(self, t: float) -> float:
+        return self.s0 + self.mean * t - self.amp / self.omega_t * (math.cos(self.omega_t * t + self.phase) - math.cos(self.phase))
+
+    def _frame(self, s: float) -> tuple[np.ndarray, np.ndarray]:
+        road, ground = self.world.road, self.world.ground
+        xy, _ = road.place(np.array([s]), np.array([self.world.ego_offset]))
+        ahead, _ = road.place(np.array([s + 1.0]), np.array([self.world.ego_offset]))
+        behind, _ = road.place(np.array([s - 1.0]), np.array([self.world.ego_offset]))
+        tan = ahead[0] - behind[0]  # smoothed heading: the road is a polyline
+        x, y = float(xy[0, 0]), float(xy[0, 1])
+        gx, gy = ground.gradient(np.array([x]), np.array([y]))
+        up = np.array([-gx[0], -gy[0], 1.0])
+        up /= np.linalg.norm(up)
+        fwd = np.array([tan[0], tan[1], 0.0])
+        fwd -= up * (fwd @ up)
+        fwd /= np.linalg.norm(fwd)
+        rot = np.column_stack([fwd, np.cross(up, fwd), up])
+        z = float(ground.height(np.array([x]), np.array([y]))[0])
+        return np.array([x, y, z]), rot
+
+    def state(self, t: float) -> EgoState:
+        s = self.arc(t)
+        v = self.speed(t)
+        p, rot = self._frame(s)
+        dt = 0.05
+        _, r_a = self._frame(self.arc(t + dt))
+        _, r_b = self._frame(self.arc(t - dt))
+        dyaw = math.atan2(r_a[1, 0], r_a[0, 0]) - math.atan2(r_b[1, 0], r_b[0, 0])
+        dyaw = (dyaw + math.pi) % (2 * math.pi) - math.pi
+        omega = rot[:, 2] * (dyaw / (2 * dt))
+        return EgoState(Rigid(rot, p), rot[:, 0] * v, omega, v)

@@ -1,0 +1,241 @@
+"""Scenario presets, procedural from a seed, in the spirit of the paper's sequences.
+
+* ``urban``: a straight four-lane street canyon with building facades, cross streets at
+  intersections, parked cars, traffic in both directions, pedestrians, street lights, trees.
+* ``loop``: a campus loop (ellipse, ~480 m) with trees along both sides, low walls, open
+  lawns, buildings set back, a car park, pedestrians and oncoming traffic.
+* ``rural``: a winding two-lane road over rolling terrain, wire fences, scattered trees and
+  tree clumps, sparse farm buildings, utility poles, a few vehicles.
+
+The world spans the road from ``-60`` m behind the start to ``length`` m ahead (the ego's
+travel plus the LiDAR range), so long runs get long worlds.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import RollsError
+from .world import (BUILDING, FOLLOW_PATH, LINEAR, PEDESTRIAN, POLE, VEHICLE, Ground, Path, World,
+                    WorldBuilder)
+
+LANE = 3.5
+
+
+def _ground(rng: np.random.Generator, slope: float, amplitude: float, wavelength: tuple[float, float],
+            waves: int) -> Ground:
+    ang = rng.uniform(0, 2 * np.pi)
+    w = []
+    for _ in range(waves):
+        k = 2 * np.pi / rng.uniform(*wavelength)
+        th = rng.uniform(0, 2 * np.pi)
+        w.append((amplitude * rng.uniform(0.5, 1.0) / waves, k * np.cos(th), k * np.sin(th), rng.uniform(0, 2 * np.pi)))
+    return Ground(0.0, (slope * np.cos(ang), slope * np.sin(ang)), np.asarray(w, dtype=np.float64).reshape(-1, 4))
+
+
+def _spaced(rng: np.random.Generator, start: float, stop: float, gap: tuple[float, float]) -> np.ndarray:
+    """Positions from ``start`` to ``stop`` with gaps drawn from ``gap`` (m)."""
+    n = int((stop - start) / gap[0]) + 2
+    pos = start + np.cumsum(rng.uniform(*gap, n))
+    return pos[pos < stop]
+
+
+def _vehicles(rng: np.random.Generator, n: int) -> np.ndarray:
+    """``[n, 3]`` half extents of cars (70 %), vans and trucks."""
+    kind = rng.choice(3, n, p=[0.7, 0.2, 0.1])
+    half = np.array([[2.2, 0.9, 0.72], [2.6, 1.0, 1.05], [4.5, 1.25, 1.6]])[kind]
+    return half * rng.uniform(0.93, 1.07, (n, 3))
+
+
+def _pedestrians(b: WorldBuilder, rng: np.random.Generator, xy: np.ndarray, vel: np.ndarray) -> None:
+    n = len(xy)
+    b.cylinders(xy, rng.uniform(1.55, 1.9, n), rng.uniform(0.22, 0.3, n), PEDESTRIAN, motion=LINEAR,
+                lin_velocity=np.column_stack([vel, np.zeros(n)]))
+
+
+def _traffic(b: WorldBuilder, rng: np.random.Generator, s_lo: float, s_hi: float, offset: float, speed: tuple,
+             density: float, direction: int, moving: bool) -> None:
+    s0 = _spaced(rng, s_lo, s_hi, (1.0 / density * 0.5, 1.0 / density * 1.5))
+    if not s0.size:
+        return
+    n = len(s0)
+    xy, yaw = b.road.place(s0, np.full(n, offset))
+    v = rng.uniform(*speed, n) * direction if moving else np.zeros(n)
+    b.boxes(xy, _vehicles(rng, n), yaw + (np.pi if direction < 0 else 0.0), VEHICLE, lift=0.1,
+            motion=FOLLOW_PATH if moving else 0, path_s0=s0, path_speed=v, path_offset=offset)
+
+
+def _urban(rng: np.random.Generator, length: float, moving: bool) -> World:
+    # the road starts 200 m behind the ego's start: arc length s is x + 200
+    road = Path(np.array([[-200.0, 0.0], [length + 400.0, 0.0]]))
+    b = WorldBuilder(_ground(rng, rng.uniform(0.0, 0.02), 0.15, (60, 140), 2), road, -LANE / 2)
+    s_min, s_max = 200.0 - 60.0, 200.0 + length
+    crossings = _spaced(rng, s_min + 30, s_max + 60, (70.0, 110.0))
+
+    def clear_of_crossings(s, margin):
+        """Arc lengths ``s`` whose objects (half length ``margin``) keep out of the cross streets."""
+        if not crossings.size:
+            return np.ones(len(s), bool)
+        margin = np.broadcast_to(np.asarray(margin, np.float64), s.shape)
+        return np.all(np.abs(s[:, None] - crossings[None, :]) > 7.0 + margin[:, None], axis=1)
+
+    for side in (-1, 1):
+        # facades: blocks of buildings with small gaps, broken by cross streets
+        lengths = rng.uniform(8, 30, 200)
+        gaps = np.where(rng.random(200) < 0.3, rng.uniform(0.5, 4.0, 200), 0.0)
+        starts = s_min - 40 + np.cumsum(lengths + gaps) - lengths
+        keep = starts < s_max + 130
+        lengths, starts = lengths[keep], starts[keep]
+        mid = starts + lengths / 2
+        ok = clear_of_crossings(mid, lengths / 2)
+        mid, lengths = mid[ok], lengths[ok]
+        n = len(mid)
+        depth = rng.uniform(8, 20, n)
+        setback = rng.uniform(12.5, 14.0, n)
+        xy = np.column_stack([mid, side * (setback + depth / 2)])
+        b.boxes(xy, np.column_stack([lengths / 2, depth / 2, rng.uniform(3, 15, n)]), 0.0, BUILDING, sink=0.5,
+                facade=True)
+        # parked cars along the kerb
+        s = _spaced(rng, s_min, s_max + 120, (5.0, 12.0))
+        s = s[clear_of_crossings(s, 3.0) & (rng.random(len(s)) < 0.7)]
+        xy, _ = road.place(s, np.full(len(s), side * 8.3))
+        b.boxes(xy, _vehicles(rng, len(s)) * [1, 1, 1], 0.0, VEHICLE, lift=0.1)
+        # street lights and a few street trees on the sidewalk
+        s = _spaced(rng, s_min, s_max + 120, (20.0, 30.0))
+        s = s[clear_of_crossings(s, 1.0)]
+        xy, _ = road.place(s, np.full(len(s), side * 9.6))
+        b.cylinders(xy, rng.uniform(6, 9, len(s)), rng.uniform(0.1, 0.15, len(s)), POLE)
+        s = _spaced(rng, s_min, s_max + 120, (12.0, 40.0))
+        s = s[clear_of_crossings(s, 3.0)]
+        xy, _ = road.place(s, np.full(len(s), side * 11.0))
+        b.trees(xy, rng, scale=0.8)
+        # pedestrians walking along the sidewalk
+        s = _spaced(rng, s_min, s_max + 120, (6.0, 25.0))
+        xy, _ = road.place(s, side * rng.uniform(10.0, 12.0, len(s)))
+        vx = rng.choice([-1, 1], len(s)) * rng.uniform(0.9, 1.6, len(s)) * (1.0 if moving else 0.0)
+        _pedestrians(b, rng, xy, np.column_stack([vx, np.zeros(len(s))]))
+    # cross streets: buildings down each side street (facades perpendicular to the main street)
+    for c in crossings:
+        for side in (-1, 1):
+            for lateral in (-1, 1):
+                xy = np.array([[c - 200.0 + lateral * (7.0 + 6.0), side * 40.0]])
+                b.boxes(xy, [[5.0, 12.0, rng.uniform(4, 14)]], 0.0, BUILDING, sink=0.5, facade=True)
+        s = _spaced(rng, 10.0, 60.0, (8.0, 20.0))
+        sign = rng.choice([-1, 1], len(s))
+        xy = np.column_stack([np.full(len(s), c - 200.0) + rng.uniform(-4.5, 4.5, len(s)), sign * s])
+        b.boxes(xy, _vehicles(rng, len(s)), np.pi / 2, VEHICLE, lift=0.1)
+    # traffic: ego lane -1.75 m; same direction in the outer lane, oncoming in both others
+    _traffic(b, rng, s_min, s_max + 150, -1.5 * LANE, (6, 12), 1 / 35, 1, moving)
+    _traffic(b, rng, s_min, s_max + 250, 0.5 * LANE, (6, 13), 1 / 40, -1, moving)
+    _traffic(b, rng, s_min, s_max + 250, 1.5 * LANE, (6, 13), 1 / 50, -1, moving)
+    _traffic(b, rng, 225.0, s_max + 150, -0.5 * LANE, (12.5, 14), 1 / 60, 1, moving)  # ahead, faster than ego
+    return b.build("urban")
+
+
+def _loop(rng: np.random.Generator, length: float, moving: bool) -> World:
+    a, c = rng.uniform(80, 100), rng.uniform(50, 65)
+    th = np.linspace(0, 2 * np.pi, 720, endpoint=False)
+    road = Path(np.column_stack([a * np.cos(th), c * np.sin(th)]), closed=True)
+    b = WorldBuilder(_ground(rng, 0.0, 0.6, (80, 200), 3), road, -LANE / 2)
+    L = road.length
+    # trees on both sides (outside = right of counter-clockwise travel = negative offset)
+    for off, gap in ((-7.5, (7, 14)), (6.5, (9, 20))):
+        s = _spaced(rng, 0, L, gap)
+        xy, _ = road.place(s, off + rng.uniform(-1.0, 1.0, len(s)))
+        b.trees(xy, rng)
+    # low walls outside the trees, with gaps (campus boundary), and thin garden fences
+    s = _spaced(rng, 0, L, (12, 25))
+    seg = rng.uniform(6, 12, len(s))
+    keep = rng.random(len(s)) < 0.6
+    s, seg = s[keep], seg[keep]
+    xy, yaw = road.place(s, np.full(len(s), -10.5))
+    thin = rng.random(len(s)) < 0.4
+    thick = np.where(thin, 0.06, 0.3)
+    b.boxes(xy, np.column_stack([seg / 2, thick / 2, rng.uniform(0.35, 0.6, len(s))]), yaw, BUILDING, sink=0.05,
+            radar_loss_db=np.where(thin, 3.0, np.inf), lidar_pass=np.where(thin, 0.25, 0.0))
+    # buildings set back outside the loop
+    s = _spaced(rng, 0, L, (35, 70))
+    xy, yaw = road.place(s, -rng.uniform(24, 38, len(s)))
+    n = len(s)
+    b.boxes(xy, np.column_stack([rng.uniform(8, 18, n), rng.uniform(5, 9, n), rng.uniform(3, 10, n)]), yaw,
+            BUILDING, sink=0.5, facade=True)
+    # inside: open lawns with scattered trees and walking pedestrians
+    r = np.sqrt(rng.uniform(0, 1, 25))
+    ang = rng.uniform(0, 2 * np.pi, 25)
+    b.trees(np.column_stack([(a - 18) * r * np.cos(ang), (c - 18) * r * np.sin(ang)]), rng)
+    n = 30
+    s = rng.uniform(0, L, n)
+    xy, yaw = road.place(s, rng.choice([-1, 1], n) * rng.uniform(4.5, 5.5, n))
+    v = rng.uniform(0.8, 1.5, n) * rng.choice([-1, 1], n) * (1.0 if moving else 0.0)
+    _pedestrians(b, rng, xy, np.column_stack([np.cos(yaw) * v, np.sin(yaw) * v]))
+    # a car park outside, and street lights
+    s_park = rng.uniform(0, L)
+    rows = np.arange(12)
+    xy, yaw = road.place(s_park + rows * 2.8, np.full(12, -16.0))
+    park = rng.random(12) < 0.75
+    b.boxes(xy[park], _vehicles(rng, int(park.sum())), yaw[park] + np.pi / 2, VEHICLE, lift=0.1)
+    s = _spaced(rng, 0, L, (25, 35))
+    xy, _ = road.place(s, np.full(len(s), 4.8))
+    b.cylinders(xy, rng.uniform(4, 6, len(s)), 0.1, POLE)
+    # oncoming traffic, and a few vehicles ahead that are faster than the ego
+    _traffic(b, rng, 0, L, LANE / 2, (6, 11), 1 / 60, -1, moving)
+    _traffic(b, rng, 30, L * 0.5, -LANE / 2, (12.5, 13.5), 1 / 120, 1, moving)
+    return b.build("loop")
+
+
+def _rural(rng: np.random.Generator, length: float, moving: bool) -> World:
+    x = np.arange(-200.0, length + 250.0, 1.0)
+    amp, wl = rng.uniform(8, 20), rng.uniform(250, 400)
+    road = Path(np.column_stack([x, amp * np.sin(2 * np.pi * x / wl)]))
+    b = WorldBuilder(_ground(rng, rng.uniform(0.0, 0.02), 3.0, (90, 220), 3), road, -LANE / 2)
+    s_lo = 200.0 - 60.0  # the road starts 200 m behind the ego's start
+    s_hi = 200.0 + length + 130.0
+    # wire fences along both sides: thin, LiDAR-porous, radar-penetrable; wooden posts
+    for side in (-1, 1):
+        s = np.arange(s_lo, s_hi, 5.0)
+        s = s[rng.random(len(s)) < 0.85]
+        xy, yaw = road.place(s + 2.5, np.full(len(s), side * 8.0))
+        b.boxes(xy, [2.5, 0.03, 0.6], yaw, BUILDING, sink=0.0, lidar_pass=0.6, radar_loss_db=2.0)
+        xy, _ = road.place(s, np.full(len(s), side * 8.0))
+        b.cylinders(xy, 1.3, 0.06, POLE)
+    # scattered trees and clumps in the fields
+    n = int((s_hi - s_lo) / 8)
+    s = rng.uniform(s_lo, s_hi, n)
+    off = rng.choice([-1, 1], n) * rng.uniform(11, 70, n)
+    xy, _ = road.place(s, off)
+    clump = rng.random(n) < 0.3
+    extra = xy[clump].repeat(4, axis=0) + rng.normal(0, 4, (4 * int(clump.sum()), 2))
+    b.trees(np.vstack([xy, extra]), rng, scale=1.1)
+    # sparse farm buildings
+    s = _spaced(rng, s_lo, s_hi, (80, 200))
+    xy, yaw = road.place(s, rng.choice([-1, 1], len(s)) * rng.uniform(20, 50, len(s)))
+    m = len(s)
+    b.boxes(xy, np.column_stack([rng.uniform(5, 12, m), rng.uniform(4, 8, m), rng.uniform(2.5, 6, m)]),
+            yaw + rng.uniform(-0.3, 0.3, m), BUILDING, sink=0.5, facade=True)
+    # utility poles on one side
+    s = np.arange(s_lo, s_hi, 45.0) + rng.uniform(0, 45)
+    xy, _ = road.place(s, np.full(len(s), 10.5))
+    b.cylinders(xy, rng.uniform(8, 10, len(s)), 0.14, POLE)
+    # a few vehicles: oncoming, ahead (faster), parked at field gates; few pedestrians
+    _traffic(b, rng, s_lo, s_hi + 200, LANE / 2, (8, 14), 1 / 120, -1, moving)
+    _traffic(b, rng, 200 + 40, s_hi, -LANE / 2, (12.5, 14), 1 / 200, 1, moving)
+    s = _spaced(rng, s_lo, s_hi, (60, 150))
+    xy, yaw = road.place(s, rng.choice([-1, 1], len(s)) * 10.0)
+    b.boxes(xy, _vehicles(rng, len(s)), yaw, VEHICLE, lift=0.1)
+    s = _spaced(rng, s_lo, s_hi, (60, 160))
+    xy, yaw = road.place(s, np.full(len(s), 6.2))
+    v = rng.uniform(0.8, 1.4, len(s)) * (1.0 if moving else 0.0)
+    _pedestrians(b, rng, xy, np.column_stack([np.cos(yaw) * v, np.sin(yaw) * v]))
+    return b.build("rural")
+
+
+# ego start arc length along the road per scenario
+EGO_START = {"urban": 200.0, "loop": 0.0, "rural": 200.0}
+BUILDERS = {"urban": _urban, "loop": _loop, "rural": _rural}
+
+
+def make_world(scenario: str, seed: int, length: float, moving_objects: bool = True) -> World:
+    """The world of ``scenario`` for ``seed``, long enough for ``length`` m of ego travel."""
+    if scenario not in BUILDERS:
+        raise RollsError(f"scenario must be one of {sorted(BUILDERS)}, got {scenario!r}")
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 1, list(BUILDERS).index(scenario)]))
+    return BUILDERS[scenario](rng, float(length) + 130.0, moving_objects)

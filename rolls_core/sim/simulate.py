@@ -1,0 +1,182 @@
+"""The simulation loop: world + ego + sensors -> a rosbag2 (DESIGN.md section 4).
+
+Time base: LiDAR scan ``k`` at ``k / lidar.rate_hz``; radar scan ``m`` at
+``radar.time_offset + m / radar.rate_hz`` (so the two are not simultaneous); ``/odom`` at
+``ego.odom_rate_hz``; all within ``frames / lidar.rate_hz`` seconds from ``start_time_s``.
+Each scan draws from its own random stream ``(seed, sensor, index)``, so a scan does not
+depend on the others, and the same config gives byte-identical point data.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..grid import GridSpec
+from .config import SimConfig
+from .ego import EgoTrajectory, Rigid
+from .groundtruth import occupancy_labels, occupancy_points
+from .lidar import LidarScan, lidar_grid, simulate_lidar
+from .radar import GHOST, RadarScan, simulate_radar
+from .scenarios import EGO_START, make_world
+
+_EGO, _LIDAR, _RADAR = 2, 3, 4
+
+
+def _rng(seed: int, stream: int, index: int = 0) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([seed, stream, index]))
+
+
+@dataclass
+class LidarFrame:
+    stamp_ns: int
+    scan: LidarScan
+    occupancy: np.ndarray  # [X, Y, Z] uint8
+    pose: Rigid  # lidar -> world
+
+
+@dataclass
+class RadarFrame:
+    stamp_ns: int
+    scan: RadarScan
+    pose: Rigid  # radar -> world
+
+
+class Simulator:
+    """One configured world with its ego and sensors; frames are computed on demand."""
+
+    def __init__(self, cfg: SimConfig, grid: GridSpec | None = None):
+        cfg.validate()
+        self.cfg = cfg
+        self.duration = cfg.frames / cfg.lidar.rate_hz
+        self.world = make_world(cfg.scenario, cfg.seed, cfg.ego.max_speed * self.duration, cfg.moving_objects)
+        self.ego = EgoTrajectory(self.world, cfg.ego, _rng(cfg.seed, _EGO), s0=EGO_START[cfg.scenario])
+        self.base_lidar = Rigid.from_extrinsic(cfg.lidar_extrinsic)
+        self.base_radar = Rigid.from_extrinsic(cfg.radar_extrinsic)
+        self.lidar_rays = lidar_grid(cfg.lidar)
+        self.grid = grid or GridSpec()
+        self.weather = cfg.weather_params()
+        self.start_ns = int(round(cfg.start_time_s * 1e9))
+
+    def stamp(self, t: float) -> int:
+        return self.start_ns + int(round(t * 1e9))
+
+    def lidar_times(self) -> np.ndarray:
+        return np.arange(self.cfg.frames) / self.cfg.lidar.rate_hz
+
+    def radar_times(self) -> np.ndarray:
+        r = self.cfg.radar
+        n = int(np.ceil((self.duration - r.time_offset) * r.rate_hz))
+        t = r.time_offset + np.arange(max(n, 0)) / r.rate_hz
+        return t[t < self.duration]
+
+    def odom_times(self) -> np.ndarray:
+        return np.arange(int(np.ceil(self.duration * self.cfg.ego.odom_rate_hz))) / self.cfg.ego.odom_rate_hz
+
+    def lidar_frame(self, k: int, with_occupancy: bool = True) -> LidarFrame:
+        t = float(self.lidar_times()[k])
+        state = self.ego.state(t)
+        pose = state.pose @ self.base_lidar
+        scene = self.world.snapshot(t)
+        scan = simulate_lidar(scene, pose.trans, pose.rot, self.cfg.lidar, self.lidar_rays, self.weather,
+                              _rng(self.cfg.seed, _LIDAR, k))
+        occ = occupancy_labels(scene, pose.trans, pose.rot, self.grid) if with_occupancy else None
+        return LidarFrame(self.stamp(t), scan, occ, pose)
+
+    def radar_frame(self, m: int) -> RadarFrame:
+        t = float(self.radar_times()[m])
+        state = self.ego.state(t)
+        pose = state.pose @ self.base_radar
+        v_radar = state.point_velocity(pose.trans - state.pose.trans)
+        scene = self.world.snapshot(t)
+        scan = simulate_radar(scene, pose.trans, pose.rot, v_radar, self.cfg.radar, self.weather[3],
+                              _rng(self.cfg.seed, _RADAR, m))
+        return RadarFrame(self.stamp(t), scan, pose)
+
+
+def simulate_bag(cfg: SimConfig, out_path: str | Path, storage: str = "mcap", progress: bool = True,
+                 preview: str | Path | None = None) -> dict:
+    """Simulate ``cfg`` into a rosbag2 at ``out_path`` (written under a temporary name, then
+    renamed) with the topics of DESIGN.md section 4; optionally draw a BEV preview PNG of the
+    middle frame. Returns a JSON-able summary (counts, mean points per scan, timing)."""
+    from tqdm import tqdm
+
+    from .bag import BagWriter
+
+    t_start = time.perf_counter()
+    sim = Simulator(cfg)
+    events = [(t, 0, i) for i, t in enumerate(sim.odom_times())]
+    events += [(t, 1, i) for i, t in enumerate(sim.lidar_times())]
+    events += [(t, 2, i) for i, t in enumerate(sim.radar_times())]
+    events.sort()
+    writer = BagWriter(Path(out_path), storage)
+    mid = cfg.frames // 2
+    keep_preview: dict = {}
+    n_lidar, n_clean, n_radar, n_ghost, n_occ = [], [], [], 0, []
+    try:
+        writer.write("/tf_static", writer.tf_static({"lidar": sim.base_lidar, "radar": sim.base_radar},
+                                                    sim.start_ns), sim.start_ns)
+        bar = tqdm(total=cfg.frames, desc=f"simulate {cfg.scenario}/{cfg.weather}", unit="frame",
+                   disable=not progress, leave=False)
+        for t, kind, i in events:
+            if kind == 0:
+                stamp = sim.stamp(t)
+                writer.write("/odom", writer.odometry(sim.ego.state(t), stamp), stamp)
+            elif kind == 1:
+                fr = sim.lidar_frame(i)
+                gt = occupancy_points(fr.occupancy, sim.grid)
+                writer.write("/lidar/points", writer.cloud(fr.scan.weather, fr.stamp_ns, "lidar"), fr.stamp_ns)
+                writer.write("/lidar/points_clean", writer.cloud(fr.scan.clean, fr.stamp_ns, "lidar"), fr.stamp_ns)
+                writer.write("/eval/occupancy_gt", writer.cloud(gt, fr.stamp_ns, sim.grid.frame_id), fr.stamp_ns)
+                n_lidar.append(len(fr.scan.weather))
+                n_clean.append(len(fr.scan.clean))
+                n_occ.append(len(gt))
+                if i == mid:
+                    keep_preview.update(lidar=fr, gt=gt)
+                bar.update(1)
+            else:
+                fr = sim.radar_frame(i)
+                writer.write("/radar/points", writer.cloud(fr.scan.points, fr.stamp_ns, "radar"), fr.stamp_ns)
+                n_radar.append(len(fr.scan.points))
+                n_ghost += int(np.count_nonzero(fr.scan.kind == GHOST))
+                best = keep_preview.get("radar")
+                t_mid = sim.lidar_times()[mid]
+                if best is None or abs(t - t_mid) < abs(best[0] - t_mid):
+                    keep_preview["radar"] = (t, fr)
+        bar.close()
+        counts = dict(writer.counts)
+        bag = writer.commit()
+    except BaseException:
+        writer.abort()
+        raise
+    wall = time.perf_counter() - t_start
+    radar = np.asarray(n_radar) if n_radar else np.zeros(1)
+    summary = {
+        "bag": str(bag), "storage": storage, "scenario": cfg.scenario, "weather": cfg.weather, "seed": cfg.seed,
+        "frames": cfg.frames, "radar_scans": len(n_radar), "duration_s": sim.duration, "messages": counts,
+        "lidar_points_mean": float(np.mean(n_lidar)), "lidar_clean_points_mean": float(np.mean(n_clean)),
+        "radar_points_mean": float(radar.mean()), "radar_points_min": int(radar.min()),
+        "radar_points_max": int(radar.max()),
+        "radar_ghost_fraction": float(n_ghost / max(int(radar.sum()), 1)),
+        "occupied_voxels_mean": float(np.mean(n_occ)), "wall_s": wall, "frames_per_s": cfg.frames / wall,
+    }
+    if preview is not None and "radar" in keep_preview:
+        from .preview import draw_preview
+
+        lf = keep_preview["lidar"]
+        rf = keep_preview["radar"][1]
+        lidar_from_radar = lf.pose.inverse() @ rf.pose
+        radar_xyz = lidar_from_radar.apply(np.column_stack([rf.scan.points[c] for c in "xyz"]).astype(np.float64))
+        summary["preview"] = str(draw_preview(Path(preview), lf.scan.weather, radar_xyz, rf.scan.points, keep_preview["gt"],
+                                              sim.grid, f"{cfg.scenario} / {cfg.weather} / seed {cfg.seed}, "
+                                                        f"frame {mid}"))
+    return summary
+
+
+def load_sim_config(path: str | Path | None, overrides: list[str] | None = None) -> SimConfig:
+    """A :class:`SimConfig` from YAML (or defaults) plus ``key.path=value`` overrides."""
+    from ..config import load_config
+
+    return load_config(SimConfig, path, overrides)
