@@ -1,0 +1,320 @@
+"""Predictor: radar points -> OccupancyResult, the one inference path (node, replay, eval).
+
+Fast mode computes the dense occupancy over all X*Y*Z voxels without sampling: the occupancy
+head's first layer distributes over the fused plane features (see
+:mod:`rolls_core.model.heads`), so it is applied once per plane pixel (a 1x1 conv on each
+plane) and the per-voxel pre-activation is the broadcast sum
+``P_bev[x, y] + P_fv[y, z] + P_sv[x, z]``; only ReLU and the remaining (small) layers run
+per voxel, in X-slabs that stay in cache, into buffers allocated once. BatchNorm is folded
+into the convolutions. The naive mode is the straightforward reference: bilinear sampling of
+the three planes at every voxel centre and the full MLP per voxel, through the same weights.
+
+The obstacle grid (int8 0..100, -1 unknown) is the maximum occupancy probability over a band
+of z per BEV cell, -1 outside the radar's field of view and range. The band is given in
+metres either relative to the ground (``reference: ground``, default: the ground height is
+estimated per frame as the median, over visible columns, of the top face of each column's
+lowest run of voxels with p >= ``occupied``; a flat-ground assumption) or in grid-frame z
+(``reference: grid``). A voxel belongs to the band when its z interval overlaps the band.
+"""
+from __future__ import annotations
+
+import copy
+import ctypes
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from .checkpoint import Checkpoint, load
+from .config import from_dict
+from .errors import RollsError
+from .grid import GridSpec
+
+MODES = ("fast", "naive")
+
+
+@dataclass
+class FovConfig:
+    """The radar's horizontal field of view: a BEV cell is visible when its centre, seen from
+    the radar (at the radar's height), lies within +-``azimuth_half_deg`` of the radar's x
+    axis and between ``min_range_m`` and ``max_range_m`` (horizontal distance)."""
+
+    azimuth_half_deg: float = 56.0
+    max_range_m: float = 80.0
+    min_range_m: float = 0.0
+
+    def validate(self) -> None:
+        if not 0.0 < self.azimuth_half_deg <= 180.0:
+            raise RollsError(f"fov.azimuth_half_deg must be in (0, 180], got {self.azimuth_half_deg}")
+        if not 0.0 <= self.min_range_m < self.max_range_m:
+            raise RollsError(f"fov: need 0 <= min_range_m < max_range_m, got {self.min_range_m}, {self.max_range_m}")
+
+
+@dataclass
+class ObstacleConfig:
+    """Which z band of the occupancy makes the BEV obstacle grid (see the module docstring).
+
+    ``band``: (low, high) metres, above the ground (``reference: ground``) or grid-frame z
+    (``reference: grid``). ``ground_z``: grid-frame ground height used when too few columns
+    (< ``min_ground_cells``) show an occupied voxel; None means the grid floor ``z_min``.
+    ``occupied``: probability at which a voxel counts as occupied for the ground estimate."""
+
+    reference: str = "ground"
+    band: tuple[float, float] = (0.25, 2.0)
+    ground_z: float | None = None
+    occupied: float = 0.5
+    min_ground_cells: int = 20
+
+    def validate(self) -> None:
+        if self.reference not in ("ground", "grid"):
+            raise RollsError(f"obstacle.reference must be 'ground' or 'grid', got {self.reference!r}")
+        if not self.band[0] < self.band[1]:
+            raise RollsError(f"obstacle.band must be (low, high) with low < high, got {self.band!r}")
+        if not 0.0 < self.occupied < 1.0:
+            raise RollsError(f"obstacle.occupied must be in (0, 1), got {self.occupied}")
+
+
+@dataclass
+class OccupancyResult:
+    """One frame's output. All arrays are over the grid of :attr:`Predictor.grid`.
+
+    occupancy [X, Y, Z] float32: occupancy probability per voxel.
+    obstacle_grid [X, Y] int8: 0..100 obstacle probability in the z band, -1 outside ``visible``.
+    height_map [X, Y] float32: predicted surface height, metres, z in the grid frame.
+    visible [X, Y] bool: inside the radar's field of view and range.
+    bev_seg [X, Y] uint8 class ids, or None when the model has no BEV segmentation head.
+    ground_z: grid-frame ground height the obstacle band was measured from (m), or None.
+    timings: stage -> milliseconds (encode, backbone, occupancy, obstacle, total).
+    """
+
+    occupancy: np.ndarray
+    obstacle_grid: np.ndarray
+    height_map: np.ndarray
+    visible: np.ndarray
+    bev_seg: np.ndarray | None = None
+    ground_z: float | None = None
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+def rpy_to_matrix(rpy) -> np.ndarray:
+    """``[3, 3]`` rotation of fixed-axis roll, pitch, yaw (rad): ``Rz(yaw) Ry(pitch) Rx(roll)`` (REP 103)."""
+    r, p, y = (float(a) for a in rpy)
+    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                     [-sp, cp * sr, cp * cr]])
+
+
+def visible_cells(grid: GridSpec, fov: FovConfig, xyz, rpy) -> np.ndarray:
+    """``[X, Y]`` bool: BEV cells the radar at pose (``xyz`` m, ``rpy`` rad, in the grid frame) can see."""
+    X, Y, _ = grid.shape
+    cx, cy = np.meshgrid(grid.axis_centers(0), grid.axis_centers(1), indexing="ij")
+    t = np.asarray(xyz, dtype=np.float64).reshape(3)
+    p = np.stack([cx, cy, np.full_like(cx, t[2])], axis=-1) - t  # cell centres at the radar's height
+    d = p @ rpy_to_matrix(rpy)  # R^T p: into the radar frame
+    rng = np.hypot(d[..., 0], d[..., 1])
+    az = np.degrees(np.arctan2(d[..., 1], d[..., 0]))
+    return (np.abs(az) <= fov.azimuth_half_deg) & (rng <= fov.max_range_m) & (rng >= fov.min_range_m)
+
+
+def obstacle_band(grid: GridSpec, cfg: ObstacleConfig, occupancy: np.ndarray, visible: np.ndarray):
+    """``(obstacle [X, Y] int8, ground_z)`` from ``occupancy [X, Y, Z]`` probabilities (module docstring)."""
+    z_lo = grid.z_range[0] + np.arange(grid.shape[2]) * grid.voxel_size[2]  # voxel bottoms
+    z_hi = z_lo + grid.voxel_size[2]
+    ground = None
+    if cfg.reference == "ground":
+        occ = occupancy >= cfg.occupied  # [X, Y, Z]
+        has = occ.any(axis=2) & visible
+        if int(has.sum()) >= cfg.min_ground_cells:
+            # top of each column's lowest occupied run (what lies under the surface is occupied
+            # too: occupied queries sit behind the LiDAR hits)
+            first = occ[has].argmax(axis=1)  # [n] lowest occupied voxel
+            free_above = ~occ[has] & (np.arange(grid.shape[2]) > first[:, None])
+            top = np.where(free_above.any(axis=1), free_above.argmax(axis=1), grid.shape[2])
+            faces = grid.z_range[0] + np.arange(grid.shape[2] + 1) * grid.voxel_size[2]
+            ground = float(np.median(faces[top]))
+        else:
+            ground = float(grid.z_range[0] if cfg.ground_z is None else cfg.ground_z)
+        lo, hi = ground + cfg.band[0], ground + cfg.band[1]
+    else:
+        lo, hi = cfg.band
+    in_band = np.nonzero((z_hi > lo) & (z_lo < hi))[0]
+    if in_band.size:
+        peak = occupancy[:, :, in_band[0]:in_band[-1] + 1].max(axis=2)
+        out = np.rint(peak * 100.0).astype(np.int8)
+    else:  # the band lies outside the grid: nothing can be an obstacle
+        out = np.zeros(grid.bev_shape, dtype=np.int8)
+    out[~visible] = -1
+    return out, ground
+
+
+def fold_batchnorm(model: nn.Module) -> nn.Module:
+    """A copy of ``model`` (eval mode) with every Conv2d -> BatchNorm2d pair folded into one conv."""
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    model = copy.deepcopy(model).eval()
+    for mod in model.modules():
+        if isinstance(mod, nn.Sequential):
+            for i in range(len(mod) - 1):
+                if isinstance(mod[i], nn.Conv2d) and isinstance(mod[i + 1], nn.BatchNorm2d):
+                    mod[i] = fuse_conv_bn_eval(mod[i], mod[i + 1])
+                    mod[i + 1] = nn.Identity()
+    return model
+
+
+_MALLOC_TUNED = False
+
+
+def _keep_freed_memory() -> None:
+    """Ask glibc to reuse freed heap memory instead of returning large blocks to the OS: torch's
+    CPU allocator has no cache, so each multi-MB activation otherwise costs fresh page faults
+    (measured: about a third of the latency). Process-wide and harmless; skipped off glibc."""
+    global _MALLOC_TUNED
+    if _MALLOC_TUNED:
+        return
+    _MALLOC_TUNED = True
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallopt(-3, 1 << 30)  # M_MMAP_THRESHOLD: big blocks from the heap, not mmap
+        libc.mallopt(-1, 1 << 30)  # M_TRIM_THRESHOLD: don't give freed heap back
+    except (OSError, AttributeError):
+        pass
+
+
+class Predictor:
+    """Loaded model + everything per-frame inference needs. Not thread-safe: one per thread.
+
+    Build with :meth:`from_checkpoint`. ``predict(points [N, 5] float32, grid frame)`` returns an
+    :class:`OccupancyResult`.
+    """
+
+    def __init__(self, ckpt: Checkpoint, device: str = "cpu", threads: int | None = None, mode: str = "fast",
+                 fov: FovConfig | dict | None = None, obstacle: ObstacleConfig | dict | None = None,
+                 chunk_voxels: int = 8192):
+        if mode not in MODES:
+            raise RollsError(f"predictor: mode must be one of {MODES}, got {mode!r}")
+        if threads is not None:
+            if int(threads) < 1:
+                raise RollsError(f"predictor: threads must be >= 1, got {threads}")
+            torch.set_num_threads(int(threads))
+        if str(device).startswith("cpu"):
+            _keep_freed_memory()
+        self.ckpt, self.mode, self.device = ckpt, mode, torch.device(device)
+        self.grid: GridSpec = ckpt.grid
+        self.model_id: str = ckpt.model_id
+        self.has_bev_seg = False
+        inf = ckpt.inference or {}
+        self.fov = fov if isinstance(fov, FovConfig) else from_dict(FovConfig, fov if fov is not None else inf.get("fov"), "fov")
+        self.obstacle = (obstacle if isinstance(obstacle, ObstacleConfig)
+                         else from_dict(ObstacleConfig, obstacle if obstacle is not None else inf.get("obstacle"), "obstacle"))
+        model = ckpt.build_model(self.device)
+        self.model = fold_batchnorm(model) if mode == "fast" else model
+        for p in self.model.parameters():
+            p.requires_grad_(False)
+        X, Y, Z = self.grid.shape
+        head = self.model.occ_head
+        # per-voxel layers after the plane-projected first one: (weight, bias) of each Linear
+        self._layers = [(m.weight, m.bias) for m in head.rest if isinstance(m, nn.Linear)]
+        widths = [head.first.out_features] + [w.shape[0] for w, _ in self._layers]
+        # X rows per slab, so a slab's hidden features (slab * Z * H * Y floats) stay in cache
+        self._slab = max(1, min(X, chunk_voxels // (Y * Z)))
+        n = self._slab * Z
+        self._hidden = [torch.empty(n, w, Y, device=self.device) for w in widths[:-1]]
+        self._logits = torch.empty(X, Z, Y, device=self.device)
+        self._prob = torch.empty(X, Y, Z, device=self.device)
+        self._batch0 = torch.zeros(0, dtype=torch.int64, device=self.device)
+        self._centres = None  # naive mode: [1, X*Y*Z, 3] voxel centres, built on first use
+        pose = inf.get("radar_pose") or {}
+        self.set_radar_pose(pose.get("xyz", (0.0, 0.0, 0.0)), pose.get("rpy", (0.0, 0.0, 0.0)))
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path | None, device: str = "cpu", threads: int | None = None,
+                        mode: str = "fast", **kwargs) -> "Predictor":
+        """Load ``path`` (``None``: the bundled ``rolls_core/weights/default.pt``)."""
+        return cls(load(path, map_location="cpu"), device=device, threads=threads, mode=mode, **kwargs)
+
+    def set_radar_pose(self, xyz, rpy) -> None:
+        """The radar's pose in the grid frame (metres, radians roll pitch yaw); recomputes ``visible``."""
+        xyz, rpy = np.asarray(xyz, dtype=np.float64).reshape(-1), np.asarray(rpy, dtype=np.float64).reshape(-1)
+        if xyz.shape != (3,) or rpy.shape != (3,) or not (np.isfinite(xyz).all() and np.isfinite(rpy).all()):
+            raise RollsError(f"radar pose: need finite xyz (3) and rpy (3), got {xyz.tolist()}, {rpy.tolist()}")
+        self.radar_xyz, self.radar_rpy = xyz, rpy
+        self.visible = visible_cells(self.grid, self.fov, xyz, rpy)
+
+    # ---- the per-frame path --------------------------------------------------------------
+    def _points(self, points) -> torch.Tensor:
+        a = np.asarray(points)
+        if a.ndim != 2 or a.shape[1] != 5:
+            raise RollsError(f"predict: points must be [N, 5] (x y z power doppler), got shape {a.shape}")
+        if not np.issubdtype(a.dtype, np.number):
+            raise RollsError(f"predict: points must be numeric, got dtype {a.dtype}")
+        return torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32)).to(self.device)
+
+    def _dense_fast(self, planes: dict) -> torch.Tensor:
+        """Logits ``[X, Z, Y]`` by the plane-projected first layer, slab by slab over x.
+
+        Hidden features are laid out ``[x, z, h, y]``: y (the longest axis) innermost, so both
+        broadcast adds and the ReLU run over contiguous rows of Y floats (with a y-innermost
+        broadcast operand torch vectorises; with h innermost it loops over rows of only H),
+        and each later layer is one batched ``[H_out, H] @ [H, Y]`` matmul per (x, z)."""
+        pb, pf, ps = self.model.occ_head.project_planes(planes, self.grid.shape)
+        pb = pb[0].permute(0, 2, 1).contiguous()  # [X, H, Y]
+        pf = pf[0].permute(1, 2, 0).contiguous()  # [Z, H, Y]
+        ps = ps[0][..., None]  # [X, Z, H, 1]
+        X, H, Y = pb.shape
+        Z = pf.shape[0]
+        last = len(self._layers) - 1
+        for x0 in range(0, X, self._slab):
+            x1 = min(X, x0 + self._slab)
+            n = (x1 - x0) * Z
+            h = self._hidden[0][:n]  # [n, H, Y]
+            torch.add(ps[x0:x1], pf[None], out=h.view(x1 - x0, Z, H, Y))
+            h.view(x1 - x0, Z, H, Y).add_(pb[x0:x1, None])
+            for i, (w, b) in enumerate(self._layers):
+                h.relu_()
+                dst = self._logits[x0:x1].view(n, 1, Y) if i == last else self._hidden[i + 1][:n]
+                torch.matmul(w, h, out=dst)
+                if i != last:
+                    dst.add_(b[:, None])
+                h = dst
+        return self._logits.add_(self._layers[-1][1])  # the output bias, once for the whole grid
+
+    def _dense_naive(self, planes: dict) -> torch.Tensor:
+        if self._centres is None:
+            self._centres = torch.from_numpy(self.grid.voxel_centers().reshape(1, -1, 3)).to(self.device)
+        m = self.model
+        return m.occ_head(planes, m.normalize(self._centres))[0]
+
+    def predict(self, points) -> OccupancyResult:
+        """``points [N, 5]`` float32 (x y z power doppler, grid frame) -> :class:`OccupancyResult`.
+        Points outside the grid or with non-finite values are ignored; N may be 0."""
+        t0 = time.perf_counter()
+        pts = self._points(points)
+        X, Y, Z = self.grid.shape
+        m = self.model
+        with torch.inference_mode():
+            bidx = self._batch0.new_zeros(pts.shape[0]) if pts.shape[0] else self._batch0
+            enc = m.encoder(pts, bidx, 1)
+            t1 = time.perf_counter()
+            planes = {p: m.backbones[p](enc[p]) for p in enc}
+            height = m.height2(planes["bev"])[0] + float(self.grid.z_range[0])  # above floor -> grid z
+            t2 = time.perf_counter()
+            if self.mode == "fast":
+                logits = self._dense_fast(planes).permute(0, 2, 1)  # [X, Z, Y] -> [X, Y, Z]
+            else:
+                logits = self._dense_naive(planes).view(X, Y, Z)
+            torch.sigmoid(logits, out=self._prob)
+            occupancy = self._prob.cpu().numpy().copy()
+            height_map = height.cpu().numpy().astype(np.float32, copy=True)
+        t3 = time.perf_counter()
+        obstacle, ground = obstacle_band(self.grid, self.obstacle, occupancy, self.visible)
+        t4 = time.perf_counter()
+        ms = lambda a, b: (b - a) * 1e3  # noqa: E731
+        return OccupancyResult(occupancy=occupancy, obstacle_grid=obstacle, height_map=height_map,
+                               visible=self.visible.copy(), bev_seg=None, ground_z=ground,
+                               timings={"encode": ms(t0, t1), "backbone": ms(t1, t2), "occupancy": ms(t2, t3),
+                                        "obstacle": ms(t3, t4), "total": ms(t0, t4)})

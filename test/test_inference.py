@@ -1,0 +1,170 @@
+"""Predictor: fast == naive, the obstacle band on hand-made occupancy, the field of view by hand."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from rolls_core import checkpoint
+from rolls_core.errors import RollsError
+from rolls_core.grid import GridSpec
+from rolls_core.inference import (FovConfig, ObstacleConfig, OccupancyResult, Predictor, obstacle_band,
+                                  visible_cells)
+from rolls_core.model import ModelConfig, RollsNet
+
+PAPER = GridSpec()
+SMALL_GRID = GridSpec(x_range=(0.0, 8.0), y_range=(-3.2, 3.2), z_range=(-2.0, 1.2), voxel_size=0.4)  # 20 x 16 x 8
+SMALL = ModelConfig(point_channels=(16, 16), plane_channels=8, backbone_channels=(8, 16), tpv_channels=8,
+                    occ_hidden=(16,))
+
+
+def random_checkpoint(tmp_path, grid=SMALL_GRID, cfg=SMALL, name="m.pt", seed=0):
+    """A random-init model with non-trivial BatchNorm statistics and fusion weights, saved."""
+    torch.manual_seed(seed)
+    net = RollsNet(cfg, grid)
+    with torch.no_grad():
+        for m in net.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.normal_(0, 0.5)
+                m.running_var.uniform_(0.5, 2.0)
+                m.weight.uniform_(0.5, 1.5)
+                m.bias.normal_(0, 0.2)
+        net.occ_head.plane_logits.normal_()
+        for m in net.occ_head.modules():  # larger weights: probabilities spread over (0, 1)
+            if isinstance(m, torch.nn.Linear):
+                m.weight.mul_(4.0)
+    return checkpoint.save(tmp_path / name, net.eval())
+
+
+def radar_points(grid, n, seed):
+    rng = np.random.default_rng(seed)
+    xyz = rng.uniform(grid.lower, grid.upper, (n, 3))
+    return np.c_[xyz, rng.normal(10, 5, n), rng.normal(0, 2, n)].astype(np.float32)
+
+
+@pytest.mark.parametrize("cfg", [SMALL, ModelConfig(**{**SMALL.__dict__, "occ_hidden": (16, 8), "plane_stride": 2})],
+                         ids=["one-hidden", "two-hidden-stride2"])
+def test_fast_equals_naive(tmp_path, cfg):
+    path = random_checkpoint(tmp_path, cfg=cfg)
+    fast = Predictor.from_checkpoint(path, mode="fast", chunk_voxels=3 * 16 * 8)  # 3 x-rows per slab: a ragged last slab
+    naive = Predictor.from_checkpoint(path, mode="naive")
+    for n in (0, 1, 200):
+        pts = radar_points(SMALL_GRID, n, seed=n)
+        a, b = fast.predict(pts), naive.predict(pts)
+        assert np.abs(a.occupancy - b.occupancy).max() <= 1e-5
+        np.testing.assert_allclose(a.height_map, b.height_map, atol=1e-5)
+        # the comparison is not vacuous: the probabilities vary over the grid
+        assert a.occupancy.std() > 0.01
+
+
+def test_result_fields(tmp_path):
+    pred = Predictor.from_checkpoint(random_checkpoint(tmp_path))
+    assert pred.grid == SMALL_GRID and pred.model_id.startswith("stage1-") and pred.has_bev_seg is False
+    r = pred.predict(radar_points(SMALL_GRID, 50, 1))
+    assert isinstance(r, OccupancyResult)
+    assert r.occupancy.shape == (20, 16, 8) and r.occupancy.dtype == np.float32
+    assert ((r.occupancy >= 0) & (r.occupancy <= 1)).all()
+    assert r.obstacle_grid.shape == (20, 16) and r.obstacle_grid.dtype == np.int8
+    assert r.obstacle_grid.min() >= -1 and r.obstacle_grid.max() <= 100
+    assert r.height_map.shape == (20, 16) and r.height_map.dtype == np.float32
+    assert (r.height_map >= SMALL_GRID.z_range[0]).all()  # above the floor: ReLU head + z_min
+    assert r.visible.shape == (20, 16) and r.visible.dtype == bool
+    assert ((r.obstacle_grid == -1) == ~r.visible).all()
+    assert r.bev_seg is None
+    assert set(r.timings) == {"encode", "backbone", "occupancy", "obstacle", "total"}
+    # results own their arrays: the next frame does not overwrite them
+    before = r.occupancy.copy()
+    pred.predict(radar_points(SMALL_GRID, 80, 2))
+    np.testing.assert_array_equal(r.occupancy, before)
+
+
+def test_bad_inputs(tmp_path):
+    path = random_checkpoint(tmp_path)
+    with pytest.raises(RollsError, match="mode"):
+        Predictor.from_checkpoint(path, mode="turbo")
+    pred = Predictor.from_checkpoint(path)
+    with pytest.raises(RollsError, match=r"\[N, 5\].*\(10, 4\)"):
+        pred.predict(np.zeros((10, 4), np.float32))
+    with pytest.raises(RollsError, match="radar pose"):
+        pred.set_radar_pose([0, 0], [0, 0, 0])
+    with pytest.raises(RollsError, match="azimuth"):
+        Predictor.from_checkpoint(path, fov={"azimuth_half_deg": 0.0})
+    # rows with NaN are ignored like points outside the grid
+    pts = radar_points(SMALL_GRID, 30, 3)
+    with_nan = np.r_[pts, np.full((2, 5), np.nan, np.float32)]
+    np.testing.assert_array_equal(pred.predict(pts).occupancy, pred.predict(with_nan).occupancy)
+
+
+def test_missing_default_model(tmp_path, monkeypatch):
+    monkeypatch.setattr(checkpoint, "DEFAULT_CHECKPOINT", tmp_path / "default.pt")
+    with pytest.raises(RollsError, match="no bundled default model"):
+        Predictor.from_checkpoint(None)
+
+
+def test_field_of_view_by_hand():
+    fov = FovConfig(azimuth_half_deg=56.0, max_range_m=20.0)
+    vis = visible_cells(PAPER, fov, (0, 0, 0), (0, 0, 0))
+    j = lambda y: int(round((y + 25.6 - 0.2) / 0.4))  # noqa: E731  cell index of a y centre
+    i = lambda x: int(round((x - 0.2) / 0.4))  # noqa: E731
+    assert vis[i(10.2), j(15.0)]  # atan2(15.0, 10.2) = 55.8 deg
+    assert not vis[i(10.2), j(15.4)]  # 56.5 deg
+    assert vis[i(19.8), j(0.2)] and not vis[i(20.2), j(0.2)]  # range 19.80 m vs 20.20 m
+    # radar yawed 90 deg to the left, 1 m up (height does not matter in BEV)
+    vis = visible_cells(PAPER, fov, (0, 0, 1.0), (0, 0, math.pi / 2))
+    assert vis[i(0.2), j(10.2)] and not vis[i(10.2), j(0.2)] and not vis[i(0.2), j(-10.2)]
+
+
+def _scene():
+    """Paper grid, flat ground at z = -1.8 m (voxel layer k = 2 spans [-2.2, -1.8)), and a box
+    0.5 m tall standing on it at x in [10, 11.2), y in [0, 1.2): layers k = 3, 4 ([-1.8, -1.0))."""
+    X, Y, Z = PAPER.shape
+    occ = np.full((X, Y, Z), 0.02, np.float32)
+    occ[:, :, 2] = 0.9  # ground
+    occ[:, :, :2] = 0.6  # below the ground surface: unobserved, whatever the net says
+    occ[25:28, 64:67, 3:5] = 0.95  # the box
+    return occ
+
+
+def test_flat_ground_is_not_an_obstacle_but_a_half_metre_box_is():
+    occ = _scene()
+    vis = np.ones(PAPER.bev_shape, bool)
+    vis[:, :10] = False
+    grid_, ground = obstacle_band(PAPER, ObstacleConfig(), occ, vis)  # band 0.25 .. 2.0 m above ground
+    assert ground == pytest.approx(-1.8)  # top face of the lowest occupied run (layers 0..2)
+    assert (grid_[25:28, 64:67] == 95).all()
+    box = np.zeros(PAPER.bev_shape, bool)
+    box[25:28, 64:67] = True
+    assert (grid_[~box & vis] == 2).all()  # ground cells: only the free-space 0.02 shows
+    assert (grid_[~vis] == -1).all()
+    # a box lower than the band's bottom is not an obstacle: raise the band above 0.4 m
+    high, _ = obstacle_band(PAPER, ObstacleConfig(band=(0.45, 2.0)), occ, vis)
+    assert (high[25:28, 64:67] == 95).all()  # layer 4 ([-1.4, -1.0)) still overlaps [-1.35, 0.2)
+    low_box = occ.copy()
+    low_box[25:28, 64:67, 4] = 0.02  # now the box is 0.4 m tall: layer 3 only
+    high, _ = obstacle_band(PAPER, ObstacleConfig(band=(0.45, 2.0)), low_box, vis)
+    assert (high[25:28, 64:67] == 2).all()
+
+
+def test_obstacle_band_in_grid_z_and_ground_fallback():
+    occ = _scene()
+    vis = np.ones(PAPER.bev_shape, bool)
+    # absolute band [-1.5, 0.0) in grid z: layers 3..7 ([-1.8, 0.2)) overlap it
+    g, ground = obstacle_band(PAPER, ObstacleConfig(reference="grid", band=(-1.5, 0.0)), occ, vis)
+    assert ground is None and (g[25:28, 64:67] == 95).all() and g[0, 0] == 2
+    # a band that includes the ground layer marks the ground (90) everywhere
+    g, _ = obstacle_band(PAPER, ObstacleConfig(reference="grid", band=(-2.0, 0.0)), occ, vis)
+    assert g[0, 0] == 90
+    # nothing occupied: the ground falls back to ground_z
+    empty = np.zeros_like(occ)
+    g, ground = obstacle_band(PAPER, ObstacleConfig(ground_z=-1.7), empty, vis)
+    assert ground == -1.7 and (g == 0).all()
+
+
+def test_predictor_uses_the_pose_for_visible(tmp_path):
+    pred = Predictor.from_checkpoint(random_checkpoint(tmp_path), fov={"azimuth_half_deg": 30.0, "max_range_m": 100.0})
+    ahead = pred.predict(np.zeros((0, 5), np.float32)).visible
+    pred.set_radar_pose((4.0, 0.0, 0.0), (0.0, 0.0, math.pi))  # in the middle, looking back
+    back = pred.predict(np.zeros((0, 5), np.float32)).visible
+    np.testing.assert_array_equal(ahead, visible_cells(SMALL_GRID, pred.fov, (0, 0, 0), (0, 0, 0)))
+    assert ahead[15, 8] and not back[15, 8]  # x = 6.2 m, y = 0.2 m: in front of the origin, behind x = 4
+    assert back[2, 8] and ahead[2, 8]  # x = 1.0 m: both see it
