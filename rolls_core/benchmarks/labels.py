@@ -6,6 +6,8 @@
   6-14 m to either side, and boxes. Target >= 50 frames/s, goal 200.
 * its parts, and the reference: a per-point Python loop for the height map (the naive path),
   timed in the same process on a 10 000-point slice and scaled.
+* ``rolls labels`` end to end (bag reading, decoding, pairing, labelling with GT, shard
+  writing) on a bag from the simulator (its default 128-beam LiDAR), frames/s.
 * ``loader``: :class:`RollsDataset` + :func:`collate` through a DataLoader with 2 workers,
   batch 16, default grid (128 x 128) and 8192 queries, with and without augmentation.
 """
@@ -121,6 +123,20 @@ def run(quick: bool = False) -> dict:
     row("height_map naive loop (reference)", naive, in_grid.shape[0], "per-point Python, scaled from 10k points")
     speedup = naive["p50_ms"] / rows[2]["p50_ms"]
 
+    # ---- end to end on a simulated 128-beam bag: read + decode + pair + label + write -----
+    e2e_rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        from ..sim import SimConfig, simulate_bag
+
+        frames = 5 if quick else 20
+        simulate_bag(SimConfig(frames=frames), Path(tmp) / "sim", progress=False)
+        t0 = time.perf_counter()
+        man = build_cache([Path(tmp) / "sim"], Path(tmp) / "cache", cfg, progress=False, log=lambda m: None)
+        dt = time.perf_counter() - t0
+        e2e_rows.append({"stage": "rolls labels end to end (simulated bag)", "points": "",
+                         "p50_ms": 1e3 * dt / man["frames"], "frames_per_s": man["frames"] / dt,
+                         "note": f"{man['frames']} radar frames, {man['bags'][0]['lidar_scans']} LiDAR scans, GT on"})
+
     # ---- loader -------------------------------------------------------------------------
     n_frames = 32 if quick else 64
     loader_rows = []
@@ -136,11 +152,12 @@ def run(quick: bool = False) -> dict:
             loader_rows.append({"stage": f"loader, 2 workers, batch 16, {name}", "points": "",
                                 "samples_per_s": rate})
     return {
-        "table": rows + loader_rows,
+        "table": rows + e2e_rows + loader_rows,
         "notes": [f"scan: 128 beams x 1024 steps = {scan.shape[0]} points, {in_grid.shape[0]} in the grid; "
                   f"height map {speedup:.0f}x faster than the per-point loop; OMP_NUM_THREADS="
                   f"{os.environ.get('OMP_NUM_THREADS', 'unset')}"],
         "label_frames_per_s": 1e3 / full["p50_ms"],
+        "end_to_end_frames_per_s": e2e_rows[0]["frames_per_s"],
         "loader_samples_per_s": {r["stage"]: r["samples_per_s"] for r in loader_rows},
         "environment": environment(),
     }

@@ -160,7 +160,10 @@ def _scans(reader, bag: Path, cfg: LabelsConfig, report: dict) -> Iterator[Paire
         if t_lidar_gt is None:
             report["gt_skipped"] = f"no /tf_static from GT frame {gt_frame!r} to {lidar_frame!r}"
         else:
-            gt_of = pair_by_stamp(radar_ns, np.asarray(stamps["gt"], np.int64), d.pair_tolerance).lidar_index
+            # GT describes the world at the LiDAR scan's time: pair it with the radar scan's LiDAR partner
+            partner_ns = lidar_ns[np.maximum(pairing.lidar_index, 0)]
+            gt_of = pair_by_stamp(partner_ns, np.asarray(stamps["gt"], np.int64), d.pair_tolerance).lidar_index
+            gt_of[~pairing.paired] = -1
     report["gt_frames"] = int(np.count_nonzero(gt_of[pairing.paired] >= 0)) if t_lidar_gt is not None else 0
 
     # ---- pass 2: decode what the pairs need and join them as they stream by ------------
