@@ -52,11 +52,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap", help="output storage (mcap)")
     parser.add_argument("--live", action="store_true", help="play the radar topic over DDS for a running node")
     parser.add_argument("--rate", type=float, default=1.0, help="--live: playback speed factor (1.0 = recorded)")
+    parser.add_argument("--domain-id", type=int, help="--live: ROS domain (default: ROS_DOMAIN_ID)")
     parser.add_argument("--record-wait", type=float, default=3.0,
                         help="--live --out: seconds to keep recording after the last cloud")
 
 
 def run(args: argparse.Namespace) -> int:
+    if not args.bag.exists():
+        raise RollsError(f"{args.bag}: no such bag")
     config = load_config(args.params, args.checkpoint)
     topic = args.topic or config["input_topic"]
     if args.live:
@@ -64,7 +67,8 @@ def run(args: argparse.Namespace) -> int:
             raise RollsError(f"--rate must be a positive number, got {args.rate}")
         if args.extrinsic_from_bag:
             raise RollsError("--extrinsic-from-bag is for offline replay; a live node takes radar_to_grid parameters")
-        summary = play_live(args.bag, topic, rate=args.rate, record_out=args.out, record_wait=args.record_wait)
+        summary = play_live(args.bag, topic, rate=args.rate, record_out=args.out, record_wait=args.record_wait,
+                            domain_id=args.domain_id)
         print(f"played {summary['published']} radar clouds on {topic} over {summary['wall_s']:.1f} s"
               + (f"; recorded {summary['recorded']} messages into {args.out}" if args.out else ""))
         return 0
@@ -288,20 +292,22 @@ def format_summary(summary: dict) -> str:
 
 # ---- live playback over DDS ---------------------------------------------------------------------
 def play_live(bag: Path, topic: str, rate: float = 1.0, record_out: Path | None = None, record_wait: float = 3.0,
-              node_name: str = "rolls_replay", wait_for_subscriber: float = 10.0) -> dict:
+              node_name: str = "rolls_replay", wait_for_subscriber: float = 10.0, domain_id: int | None = None
+              ) -> dict:
     """Publish the bag's radar clouds on ``topic`` at the recorded rate (x ``rate``), sensor-data
     QoS, as raw CDR (stamps and bytes exactly as recorded). With ``record_out`` the node's
-    output topics are recorded meanwhile (and ``record_wait`` s after the last cloud)."""
+    output topics are recorded meanwhile (and ``record_wait`` s after the last cloud).
+    ``domain_id``: the ROS domain (default: ``ROS_DOMAIN_ID``). Returns ``published``,
+    ``wall_s``, ``recorded`` (messages written)."""
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import qos_profile_sensor_data
     from sensor_msgs.msg import PointCloud2
 
-    own_context = not rclpy.ok()
-    if own_context:
-        rclpy.init()
-    node = rclpy.create_node(node_name)
-    executor = SingleThreadedExecutor()
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=domain_id)
+    node = rclpy.create_node(node_name, context=context)
+    executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
     recorder = None
     try:
@@ -335,8 +341,7 @@ def play_live(bag: Path, topic: str, rate: float = 1.0, record_out: Path | None 
             recorder.abort()
         executor.shutdown()
         node.destroy_node()
-        if own_context:
-            rclpy.try_shutdown()
+        rclpy.try_shutdown(context=context)
 
 
 def _rclpy_type(msgtype: str) -> type:

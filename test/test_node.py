@@ -174,7 +174,10 @@ def _load_run(harness, seconds: float, rate_hz: float) -> dict:
 
 def _run_load(harness, seconds: float):
     nominal = 13.0  # the simulator's radar rate (Hz)
-    base = _load_run(harness, 3.0, nominal / 2)  # unloaded reference, and the warm-up
+    base = _load_run(harness, 3.0, nominal / 2)  # unloaded reference
+    # Warm-up at the loaded rate: the heap (glibc arenas of the DDS, executor and worker threads)
+    # grows to its working size in the first seconds (measured: flat from about 8 s on).
+    _load_run(harness, 8.0, 5 * nominal)
     warm_rss = rss_bytes()
     loaded = _load_run(harness, seconds, 5 * nominal)
     end_rss = rss_bytes()

@@ -161,3 +161,32 @@ def grid_array(msg) -> np.ndarray:
     from msg_adapters import occupancy_grid_to_numpy
 
     return np.array(occupancy_grid_to_numpy(msg).grid)
+
+
+def sim_bag(tmp_path: Path, frames: int = 6, seed: int = 0, weather: str = "clear") -> Path:
+    """A small simulated urban bag (the project's test fixture)."""
+    from simdata import make_sim_bag
+
+    return make_sim_bag(tmp_path, scenario="urban", weather=weather, frames=frames, seed=seed, small=True)
+
+
+def bag_messages(bag: Path, topic: str) -> list[tuple[int, Any]]:
+    """``(header stamp ns, rosbags message)`` of every message on ``topic``, in bag order."""
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([Path(bag)]) as reader:
+        conns = [c for c in reader.connections if c.topic == topic]
+        out = []
+        for conn, _, raw in reader.messages(connections=conns):
+            msg = reader.deserialize(raw, conn.msgtype)
+            out.append((msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec, msg))
+        return out
+
+
+def bag_raw(bag: Path, topic: str) -> list[tuple[int, bytes]]:
+    """``(bag timestamp ns, raw CDR)`` of ``topic``."""
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([Path(bag)]) as reader:
+        conns = [c for c in reader.connections if c.topic == topic]
+        return [(t, bytes(raw)) for _, t, raw in reader.messages(connections=conns)]

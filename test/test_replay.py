@@ -1,0 +1,114 @@
+"""``rolls replay``: offline through the shared pipeline into a new rosbag2, and equal to the
+live node (in-process over DDS, and ``--live`` playback with recording) on the same bag."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from test_node_support import (NodeHarness, bag_messages, bag_raw, grid_array, random_checkpoint, real_predictor,
+                               sim_bag)
+
+from rolls_core.cli import main as rolls
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory):
+    return random_checkpoint(tmp_path_factory.mktemp("ckpt") / "random.pt")
+
+
+@pytest.fixture(scope="module")
+def bag(tmp_path_factory):
+    return sim_bag(tmp_path_factory.mktemp("sim"), frames=6, seed=3)
+
+
+@pytest.fixture(scope="module")
+def replayed(ckpt, bag, tmp_path_factory):
+    out = tmp_path_factory.mktemp("replay") / "out"
+    assert rolls(["replay", "--bag", str(bag), "--out", str(out), "--checkpoint", str(ckpt)]) == 0
+    return out
+
+
+def test_offline_replay_writes_the_node_topics_at_the_input_stamps(replayed, bag, capsys):
+    from msg_adapters import image_to_numpy, occupancy_grid_to_numpy
+
+    radar = bag_messages(bag, "/radar/points")
+    assert len(radar) >= 6
+    stamps = [s for s, _ in radar]
+    grids = bag_messages(replayed, "/rolls/occupancy")
+    assert [s for s, _ in grids] == stamps  # one grid per cloud, none dropped offline, in order
+    assert [t for t, _ in bag_raw(replayed, "/rolls/occupancy")] == stamps  # bag time = input stamp
+    for _, msg in grids:
+        g = occupancy_grid_to_numpy(msg)
+        assert g.grid.shape == (128, 128) and g.frame_id == "lidar"
+        assert g.resolution == pytest.approx(0.4) and g.origin[:2] == pytest.approx((0.0, -25.6))
+    heights = bag_messages(replayed, "/rolls/height")
+    assert [s for s, _ in heights] == stamps
+    assert image_to_numpy(heights[0][1]).shape == (128, 128)
+    assert [s for s, _ in bag_messages(replayed, "/rolls/occupancy_3d")] == stamps
+    diags = bag_messages(replayed, "/diagnostics")
+    values = {kv.key: kv.value for kv in diags[-1][1].status[0].values}
+    assert int(values["clouds_processed"]) == len(stamps) and values["model_id"] == "random-test"
+    assert not (replayed.parent / f".{replayed.name}.tmp-{os.getpid()}").exists()
+
+
+def test_replay_refuses_bad_arguments_with_one_line(ckpt, bag, replayed, tmp_path, capsys):
+    assert rolls(["replay", "--bag", str(bag), "--out", str(replayed), "--checkpoint", str(ckpt)]) == 1
+    assert "exists already" in capsys.readouterr().err
+    assert rolls(["replay", "--bag", str(tmp_path / "nope"), "--out", str(tmp_path / "o")]) == 1
+    assert "no such bag" in capsys.readouterr().err
+    assert rolls(["replay", "--bag", str(bag), "--out", str(tmp_path / "o"), "--checkpoint", str(ckpt),
+                  "--topic", "/lidar/nope"]) == 1
+    err = capsys.readouterr().err
+    assert "no topic '/lidar/nope'" in err and err.count("\n") == 1
+    assert rolls(["replay", "--bag", str(bag), "--out", str(tmp_path / "o"),
+                  "--checkpoint", str(tmp_path / "missing.pt")]) == 1
+    assert "missing.pt" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []  # nothing half-written
+
+
+def test_extrinsic_from_bag_is_the_simulator_rig(bag):
+    """/tf_static holds base_link->lidar and base_link->radar; radar->lidar = inv(L) R, which is
+    what params/occupancy_node.yaml ships for the simulator's rig."""
+    from rolls_ros.params import load_params_file
+    from rolls_ros.replay import bag_extrinsic
+
+    xyz, rpy = bag_extrinsic(bag, "radar", "lidar")
+    shipped_xyz, shipped_rpy = load_params_file(Path(__file__).parents[1] / "params" / "occupancy_node.yaml").extrinsic
+    np.testing.assert_allclose(xyz, shipped_xyz, atol=1e-5)
+    np.testing.assert_allclose(rpy, shipped_rpy, atol=1e-5)
+
+
+def test_offline_replay_and_live_node_give_identical_grids(ckpt, bag, replayed):
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import PointCloud2
+
+    offline = {s: np.array(grid_array(m)) for s, m in bag_messages(replayed, "/rolls/occupancy")}
+    h = NodeHarness(real_predictor(ckpt))
+    try:
+        for _, raw in bag_raw(bag, "/radar/points"):
+            msg = h.send_and_wait(deserialize_message(raw, PointCloud2))
+            key = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            np.testing.assert_array_equal(grid_array(msg), offline[key])
+    finally:
+        h.close()
+
+
+def test_live_playback_records_what_offline_replay_writes(ckpt, bag, replayed, tmp_path):
+    from rolls_ros.replay import play_live
+
+    offline = {s: np.array(grid_array(m)) for s, m in bag_messages(replayed, "/rolls/occupancy")}
+    h = NodeHarness(real_predictor(ckpt))
+    try:
+        out = tmp_path / "live"
+        summary = play_live(bag, "/radar/points", rate=0.5, record_out=out, record_wait=2.0, domain_id=h.domain)
+    finally:
+        h.close()
+    assert summary["published"] == len(offline)
+    live = bag_messages(out, "/rolls/occupancy")
+    assert len(live) >= len(offline) // 2  # best-effort input at half speed: most clouds make it
+    for stamp, msg in live:
+        np.testing.assert_array_equal(grid_array(msg), offline[stamp])
+    assert [t for t, _ in bag_raw(out, "/rolls/occupancy")] == [s for s, _ in live]
