@@ -169,6 +169,8 @@ def test_missing_topic_is_named(tmp_path):
         list(iter_paired_scans(bag, small_cfg()))
     (scan,) = iter_paired_scans(bag, small_cfg(preset="msc_rad4r", lidar_topic="/lidar/points"))
     assert scan.radar.shape == (1, 5)
+    with pytest.raises(RollsError, match="topic '/tf_static' has type tf2_msgs/msg/TFMessage, expected"):
+        list(iter_paired_scans(bag, small_cfg(preset="msc_rad4r", lidar_topic="/tf_static")))
 
 
 # ---- ROS 1 vs ROS 2, cache ------------------------------------------------------------------

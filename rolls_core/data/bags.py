@@ -26,6 +26,7 @@ from .extrinsics import StaticTransforms, resolve_extrinsic, transform_points
 from .pairing import pair_by_stamp
 
 TF_STATIC = "/tf_static"
+POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 # LiDAR clouds: column 3 is the return intensity; no Doppler.
 LIDAR_ALIASES = {"power": ("intensity", "Intensity", "reflectivity", "i"), "doppler": ()}
 
@@ -117,6 +118,11 @@ def _scans(reader, bag: Path, cfg: LabelsConfig, report: dict) -> Iterator[Paire
         if topic not in by_topic:
             raise RollsError(f"{bag}: no {role} topic {topic!r} (topics: {sorted(by_topic)}); "
                              f"set data.{role.lower()}_topic or data.preset")
+    for topic in (d.radar_topic, d.lidar_topic):
+        types = {c.msgtype for c in by_topic[topic]}
+        if types != {POINTCLOUD2}:
+            raise RollsError(f"{bag}: topic {topic!r} has type {', '.join(sorted(types))}, expected {POINTCLOUD2} "
+                             "(e.g. record a Livox driver with PointCloud2 output)")
     gt_topic = d.gt_topic if d.gt_topic in by_topic else None
     cloud_topics = {"radar": d.radar_topic, "lidar": d.lidar_topic}
     if gt_topic:
