@@ -14,10 +14,11 @@ from __future__ import annotations
 import sys
 import threading
 import time
-from typing import Any, Callable
+from typing import Any
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
@@ -47,19 +48,22 @@ class OccupancyNode(Node):
     """The occupancy node. ``predictor`` (tests, benchmarks) skips loading the checkpoint
     parameter; otherwise a missing/foreign checkpoint raises :class:`RollsError` here."""
 
-    def __init__(self, predictor: Any = None, predictor_factory: Callable[[NodeConfig], Any] | None = None,
-                 **node_kwargs):
+    def __init__(self, predictor: Any = None, **node_kwargs):
         super().__init__(NODE_NAME, **node_kwargs)
         from msg_adapters import rclpy_classes
 
         from .pipeline import OccupancyPipeline, load_predictor, rclpy_diagnostic_classes
 
-        for spec in PARAMS:
-            self.declare_parameter(spec.name, spec.default, _descriptor(spec))
         try:
+            for spec in PARAMS:
+                try:
+                    self.declare_parameter(spec.name, spec.default, _descriptor(spec))
+                except (InvalidParameterTypeException, InvalidParameterValueException) as exc:
+                    # e.g. `-p threads:=0` or `-p threads:=two`: rclpy's own range / type check
+                    raise RollsError(f"parameter {spec.name!r}: {exc}") from None
             config = NodeConfig.from_values({s.name: self._param_value(s.name) for s in PARAMS})
             if predictor is None:
-                predictor = (predictor_factory or load_predictor)(config)
+                predictor = load_predictor(config)
             self.pipeline = OccupancyPipeline(predictor, config, rclpy_classes(), rclpy_diagnostic_classes())
         except RollsError:
             self.destroy_node()

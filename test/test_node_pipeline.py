@@ -1,0 +1,134 @@
+"""The node's plain parts without ROS: parameter table, frames, pipeline stages."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from rolls_core.errors import RollsError
+from rolls_core.grid import GridSpec
+from rolls_ros.params import PARAMS, NodeConfig, load_params_file
+from rolls_ros.pipeline import (InputRejected, OccupancyPipeline, matrix_to_rpy, quaternion_to_matrix,
+                                rosbags_diagnostic_classes, rpy_to_matrix)
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_shipped_params_file_equals_the_declared_defaults():
+    assert load_params_file(ROOT / "params" / "occupancy_node.yaml").values == NodeConfig().values
+    assert len({p.name for p in PARAMS}) == len(PARAMS)
+
+
+def test_params_file_errors_name_file_and_key(tmp_path):
+    bad = tmp_path / "p.yaml"
+    bad.write_text("occupancy_node:\n  ros__parameters:\n    threads: 0\n")
+    with pytest.raises(RollsError, match=r"p.yaml: parameter 'threads': 0 is outside 1 <= value <= 64"):
+        load_params_file(bad)
+    bad.write_text("occupancy_node:\n  ros__parameters:\n    thread: 2\n")
+    with pytest.raises(RollsError, match=r"unknown parameter\(s\) \['thread'\]"):
+        load_params_file(bad)
+    bad.write_text("other_node:\n  ros__parameters: {}\n")
+    with pytest.raises(RollsError, match="no 'occupancy_node: ros__parameters:' section"):
+        load_params_file(bad)
+    bad.write_text("/**:\n  ros__parameters:\n    device: auto\n    publish:\n      height: false\n")
+    cfg = load_params_file(bad)
+    assert cfg["device"] == "auto" and cfg["publish.height"] is False
+
+
+def test_runtime_replace_refuses_read_only_and_checks_values():
+    cfg = NodeConfig()
+    with pytest.raises(RollsError, match="'checkpoint' cannot change while the node runs"):
+        cfg.replace({"checkpoint": "x.pt"}, running=True)
+    with pytest.raises(RollsError, match="expected true/false"):
+        cfg.replace({"publish.height": 1}, running=True)
+    assert cfg.replace({"fields.power": " rcs , snr "}).aliases == {"power": ("rcs", "snr")}
+    assert cfg.aliases == {}
+
+
+def test_rotations_by_hand():
+    # yaw +90 deg turns x into y; pitch +90 deg turns x into -z; roll +90 deg turns y into z
+    np.testing.assert_allclose(rpy_to_matrix([0, 0, math.pi / 2]) @ [1, 0, 0], [0, 1, 0], atol=1e-12)
+    np.testing.assert_allclose(rpy_to_matrix([0, math.pi / 2, 0]) @ [1, 0, 0], [0, 0, -1], atol=1e-12)
+    np.testing.assert_allclose(rpy_to_matrix([math.pi / 2, 0, 0]) @ [0, 1, 0], [0, 0, 1], atol=1e-12)
+    rpy = [0.1, -0.2, 0.3]
+    np.testing.assert_allclose(matrix_to_rpy(rpy_to_matrix(rpy)), rpy, atol=1e-12)
+    # quaternion of yaw 90 deg: (0, 0, sin 45, cos 45)
+    s = math.sqrt(0.5)
+    np.testing.assert_allclose(quaternion_to_matrix([0, 0, s, s]), rpy_to_matrix([0, 0, math.pi / 2]), atol=1e-12)
+
+
+class _Fixed:
+    """A stand-in with the Predictor's interface returning fixed arrays: these tests are about
+    the pipeline's decode / transform / message layout, which must not depend on a model."""
+
+    model_id, has_bev_seg = "fixed", False
+
+    def __init__(self):
+        self.grid = GridSpec(x_range=(0, 4), y_range=(-2, 2), z_range=(0, 2), voxel_size=1.0)
+        self.pose, self.seen = None, None
+
+    def set_radar_pose(self, xyz, rpy):
+        self.pose = (list(xyz), list(rpy))
+
+    def predict(self, points):
+        self.seen = points
+        occ = np.zeros(self.grid.shape, np.float32)
+        occ[3, 0, 1] = 0.9  # centre (3.5, -1.5, 1.5)
+        occ[1, 2, 0] = 0.4  # below the 0.5 threshold
+        obstacle = np.full(self.grid.bev_shape, -1, np.int8)
+        obstacle[3, 0] = 90
+        return SimpleNamespace(occupancy=occ, obstacle_grid=obstacle, height_map=np.zeros(self.grid.bev_shape,
+                               np.float32), visible=obstacle >= 0, bev_seg=None, timings={})
+
+
+@pytest.fixture
+def pipeline():
+    from msg_adapters import rosbags_classes
+
+    c = rosbags_classes()
+    cfg = NodeConfig().replace({"radar_to_grid.xyz": [1.0, 0.0, 0.5], "radar_to_grid.rpy": [0.0, 0.0, math.pi]})
+    return OccupancyPipeline(_Fixed(), cfg, c, rosbags_diagnostic_classes(c.typestore)), c
+
+
+def _cloud(c, pts, frame="radar"):
+    from msg_adapters import numpy_to_pointcloud2
+
+    return numpy_to_pointcloud2(pts, c.header(frame, (5, 6)), classes=c)
+
+
+def test_pipeline_transforms_into_the_grid_and_builds_outputs(pipeline):
+    p, c = pipeline
+    assert p.predictor.pose == ([1.0, 0.0, 0.5], [0.0, 0.0, math.pi])
+    pts = np.zeros(2, [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("rcs", "<f4"), ("v_r", "<f4")])
+    pts["x"], pts["y"], pts["z"], pts["rcs"], pts["v_r"] = [2, 0], [0, 1], [0, 0], [7, 8], [-1, 2]
+    out = p.process(_cloud(c, pts))
+    # yaw 180 deg then +(1, 0, 0.5): (2, 0, 0) -> (-1, 0, 0.5); (0, 1, 0) -> (1, -1, 0.5). rcs and v_r
+    # are found by the default aliases and pass unchanged.
+    np.testing.assert_allclose(p.predictor.seen, [[-1, 0, 0.5, 7, -1], [1, -1, 0.5, 8, 2]], atol=1e-6)
+    assert out.stamp_ns == 5_000_000_006 and out.num_points == 2
+    grid = out.messages["/rolls/occupancy"]
+    assert (grid.info.width, grid.info.height, grid.info.resolution) == (4, 4, 1.0)
+    assert grid.data[0 * 4 + 3] == 90 and (grid.data == -1).sum() == 15  # cell (3, 0): row j=0, column i=3
+    occ3d = out.messages["/rolls/occupancy_3d"]
+    assert occ3d.width == 1
+    np.testing.assert_allclose(np.frombuffer(occ3d.data.tobytes(), np.float32), [3.5, -1.5, 1.5, 0.9], atol=1e-6)
+    assert set(out.messages) == {"/rolls/occupancy", "/rolls/height", "/rolls/occupancy_3d"}  # no BEV head
+
+
+@pytest.mark.parametrize("mutate, kind", [
+    (lambda m: setattr(m.header, "frame_id", "camera"), "wrong_frame"),
+    (lambda m: setattr(m, "width", 2_000_000), "too_many_points"),
+    (lambda m: setattr(m, "point_step", 4), "bad_cloud"),
+])
+def test_pipeline_rejects_bad_clouds_by_kind(pipeline, mutate, kind):
+    p, c = pipeline
+    pts = np.zeros(3, [("x", "<f4"), ("y", "<f4"), ("z", "<f4")])
+    msg = _cloud(c, pts)
+    mutate(msg)
+    with pytest.raises(InputRejected) as info:
+        p.process(msg)
+    assert info.value.kind == kind
+    assert p.stats.errors[kind] == 1 and p.predictor.seen is None
