@@ -9,7 +9,8 @@ import time
 import numpy as np
 import pytest
 
-from test_node_support import NodeHarness, grid_array, radar_points, random_checkpoint, real_predictor, rss_bytes
+from test_node_support import (NodeHarness, bag_messages, bag_raw, grid_array, gt_obstacle_cells, radar_points,
+                               random_checkpoint, real_predictor, require_default_model, rss_bytes, sim_bag)
 
 pytest.importorskip("rclpy")
 
@@ -58,6 +59,62 @@ def test_outputs_equal_the_pipeline_on_the_same_cloud(harness):
     assert harness.wait(lambda: any(c.header.stamp.sec == 7 for c in harness.clouds3d))
     cloud3d = next(c for c in harness.clouds3d if c.header.stamp.sec == 7)
     assert cloud3d.width * cloud3d.height == probs.size
+
+
+def _through_node(harness, bag):
+    """Every radar cloud of ``bag`` through the live node, one at a time; [(input msg, grid msg)]."""
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import PointCloud2
+
+    out = []
+    for _, raw in bag_raw(bag, "/radar/points"):
+        cloud = deserialize_message(raw, PointCloud2)
+        out.append((cloud, harness.send_and_wait(cloud)))
+    return out
+
+
+def test_simulated_bag_grids_have_the_grid_geometry_and_input_stamps(harness, predictor, tmp_path):
+    pairs = _through_node(harness, sim_bag(tmp_path, frames=4, seed=5))
+    assert len(pairs) >= 4
+    for cloud, grid in pairs:
+        assert grid.header.stamp == cloud.header.stamp and grid.header.frame_id == "lidar"
+        assert (grid.info.width, grid.info.height, grid.info.resolution) == (128, 128, pytest.approx(0.4))
+        assert (grid.info.origin.position.x, grid.info.origin.position.y) == pytest.approx((0.0, -25.6))
+        g = grid_array(grid)
+        assert (g == -1).any() and (g >= 0).any()  # cells outside the radar's field of view are unknown
+        assert not (g[:, :][predictor.visible] == -1).any()  # ... and only those
+
+
+def test_occupied_cells_fall_on_the_simulators_obstacles(tmp_path):
+    """Hit rate: of the cells the node marks occupied (>= 50), the share within one cell of a
+    ground-truth object column of the simulator; chance level is the share of visible cells near
+    an object (about 0.1-0.2 in the urban scene; rasterised raw radar points score 0.75-0.95)."""
+    require_default_model()
+    from scipy.ndimage import binary_dilation
+
+    h = NodeHarness(real_predictor(None, threads=2))
+    try:
+        bag = sim_bag(tmp_path, frames=10, seed=11)
+        pairs = _through_node(h, bag)
+    finally:
+        h.close()
+    gts = bag_messages(bag, "/eval/occupancy_gt")
+    gt_stamps = np.array([s for s, _ in gts])
+    grid = h.node.pipeline.grid
+    hits = occupied = near_visible = visible = 0
+    for cloud, msg in pairs:
+        stamp = cloud.header.stamp.sec * 1_000_000_000 + cloud.header.stamp.nanosec
+        gt = gts[int(np.argmin(np.abs(gt_stamps - stamp)))][1]  # the LiDAR scan nearest the radar scan
+        near = binary_dilation(gt_obstacle_cells(gt, grid), np.ones((3, 3), bool))
+        g = grid_array(msg)
+        occ, vis = g >= 50, g >= 0
+        hits += int((near & occ).sum())
+        occupied += int(occ.sum())
+        near_visible += int((near & vis).sum())
+        visible += int(vis.sum())
+    hit_rate, chance, frames = hits / max(occupied, 1), near_visible / max(visible, 1), len(pairs)
+    assert occupied >= 20 * frames, f"only {occupied} occupied cells in {frames} grids"
+    assert hit_rate >= 0.5 and hit_rate >= 3 * chance, (hit_rate, chance)
 
 
 def _bad_clouds(h: NodeHarness) -> dict:

@@ -190,3 +190,17 @@ def bag_raw(bag: Path, topic: str) -> list[tuple[int, bytes]]:
     with AnyReader([Path(bag)]) as reader:
         conns = [c for c in reader.connections if c.topic == topic]
         return [(t, bytes(raw)) for _, t, raw in reader.messages(connections=conns)]
+
+
+def gt_obstacle_cells(gt_msg: Any, grid: Any) -> np.ndarray:
+    """``[X, Y]`` bool: BEV cells holding a simulator ground-truth voxel of an object
+    (/eval/occupancy_gt labels >= 2: building, vehicle, pedestrian, vegetation, pole; not ground)."""
+    from msg_adapters import read_points
+
+    gt = read_points(gt_msg)
+    xyz = np.stack([gt["x"], gt["y"], gt["z"]], axis=1).astype(np.float64)
+    keep = (gt["label"] >= 2) & grid.in_bounds(xyz)
+    cells = grid.point_to_cell(xyz[keep])
+    out = np.zeros(grid.bev_shape, bool)
+    out[cells[:, 0], cells[:, 1]] = True
+    return out
