@@ -135,16 +135,12 @@ class _Lattice:
         return base, ws
 
     def interpolate(self, base, ws) -> np.ndarray:
-        f = self.flat
-        c = [f[base + off] for off in self.corners]  # c[4*dx + 2*dy + dz]
-        wx, wy, wz = ws
-        c00 = c[0] + (c[1] - c[0]) * wz
-        c01 = c[2] + (c[3] - c[2]) * wz
-        c10 = c[4] + (c[5] - c[4]) * wz
-        c11 = c[6] + (c[7] - c[6]) * wz
-        c0 = c00 + (c01 - c00) * wy
-        c1 = c10 + (c11 - c10) * wy
-        return c0 + (c1 - c0) * wx
+        """Trilinear value in the cells ``base`` at offsets ``ws`` (from :meth:`cell_and_weights`)."""
+        return _blend([self.flat[base + off] for off in self.corners], ws)
+
+    def corner_values(self, cells: np.ndarray) -> np.ndarray:
+        """``[8, len(cells)]`` float32 corner values of dual cells, rows ordered ``4 dx + 2 dy + dz``."""
+        return self.flat[np.asarray(self.corners)[:, None] + cells[None, :]]
 
     def trilinear(self, x, y, z) -> np.ndarray:
         """Occupancy at points given as coordinate arrays (module docstring convention)."""
@@ -163,6 +159,18 @@ class _Lattice:
         # Cell c has corners c..c+1: a 2x2x2 maximum anchored at c (the last slab is unused).
         cell = ndimage.maximum_filter(above, size=2, origin=-1, mode="nearest")
         return ndimage.distance_transform_cdt(~cell, metric="chessboard").astype(np.int32).ravel()
+
+
+def _blend(c, ws) -> np.ndarray:
+    """Trilinear blend of the 8 corner values ``c[4 dx + 2 dy + dz]`` at offsets ``(wx, wy, wz)``."""
+    wx, wy, wz = ws
+    c00 = c[0] + (c[1] - c[0]) * wz
+    c01 = c[2] + (c[3] - c[2]) * wz
+    c10 = c[4] + (c[5] - c[4]) * wz
+    c11 = c[6] + (c[7] - c[6]) * wz
+    c0 = c00 + (c01 - c00) * wy
+    c1 = c10 + (c11 - c10) * wy
+    return c0 + (c1 - c0) * wx
 
 
 def trilinear(occupancy, grid: GridSpec, points) -> np.ndarray:
@@ -218,11 +226,20 @@ def _march(lat: _Lattice, dist: np.ndarray | None, vmin: float, threshold: float
     exit_u = [u.astype(np.float32) for u in lat.to_units(*(origin[a] + t_end * dirs[:, a] for a in range(3)))]
     state = [ids, last_n, *start_u, *inc_u, *exit_u]
     n = np.zeros(R, dtype=np.int32)
+    live = np.ones(R, dtype=bool)
     if dist is not None:
         # Samples to jump from a cell at chessboard distance D: the skipped ones lie closer than
         # (D - 1) voxels, less a 0.2 mm float margin (see module docstring); index 0 is unused.
         x = (np.arange(int(dist.max()) + 1) - 1) * (vmin / step) - 1e-3
         jump = np.maximum(np.ceil(x), 1).astype(np.int32)
+        # Corner values of the candidate cells, gathered in one go per sample.
+        cand_cells = np.flatnonzero(dist == 0)
+        # The last slab of each axis is never a point's cell (its corners would lie outside).
+        idx = np.unravel_index(cand_cells, lat.padded_shape)
+        cand_cells = cand_cells[np.all([i < s - 1 for i, s in zip(idx, lat.padded_shape)], axis=0)]
+        cand_row = np.full(dist.shape, -1, dtype=np.int32)
+        cand_row[cand_cells] = np.arange(cand_cells.size, dtype=np.int32)
+        cand_corners = lat.corner_values(cand_cells)
     while n.size:
         ids, last_n, sx, sy, sz, ix, iy, iz, ex, ey, ez = state
         nf = n.astype(np.float32)
@@ -240,26 +257,33 @@ def _march(lat: _Lattice, dist: np.ndarray | None, vmin: float, threshold: float
             cand = np.flatnonzero(D == 0)
             above = np.zeros(n.size, dtype=bool)
             if cand.size:
-                above[cand] = lat.interpolate(base[cand], [w[cand] for w in ws]) >= threshold
+                corners = cand_corners[:, cand_row[base[cand]]]
+                above[cand] = _blend(corners, [w[cand] for w in ws]) >= threshold
             advance = jump[D]
+        above &= live
         if above.any():
             rays = ids[above]
             depth[rays] = np.minimum(t_start[rays] + n[above] * step, t_end[rays])
             hit[rays] = True
             hit_n[rays] = n[above]
-        keep = ~above & ~at_exit
+        live &= ~above & ~at_exit
         n = np.minimum(n + advance, last_n)
-        if not keep.all():
-            n = n[keep]
-            state = [c[keep] for c in state]
+        # Compact only once a fifth of the rays finished: copying the state costs about as
+        # much as one more sample of the finished rays.
+        n_live = int(np.count_nonzero(live))
+        if n_live < 0.8 * live.size:
+            n = n[live]
+            state = [c[live] for c in state]
+            live = np.ones(n_live, dtype=bool)
     # Bisection between the previous lattice sample (below the threshold, or provably so) and
     # the first one at or above it; a hit at the first sample (n = 0) is exact.
     ref = np.flatnonzero(hit & (hit_n > 0))
     hi = depth[ref]
     lo = t_start[ref] + (hit_n[ref] - 1) * step
+    d_ref = [dirs[ref, a] for a in range(3)]
     for _ in range(BISECT_ITERS):
         mid = 0.5 * (lo + hi)
-        up = lat.trilinear(*(origin[a] + mid * dirs[ref, a] for a in range(3))) >= threshold
+        up = lat.trilinear(*(origin[a] + mid * d_ref[a] for a in range(3))) >= threshold
         hi = np.where(up, mid, hi)
         lo = np.where(up, lo, mid)
     depth[ref] = 0.5 * (lo + hi)
