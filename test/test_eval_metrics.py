@@ -6,7 +6,7 @@ import pytest
 
 from rolls_core.errors import RollsError
 from rolls_core.eval.metrics import (FrameMetrics, NearField, average_sequences, chamfer_distance, depth_errors,
-                                     frame_metrics, mean_iou, near_field_chamfer_distance, occupancy_iou,
+                                     evaluate_frame, frame_metrics, mean_iou, near_field_chamfer_distance, occupancy_iou,
                                      per_class_iou)
 from rolls_core.eval.render import render_depth
 from rolls_core.grid import GridSpec
@@ -39,6 +39,12 @@ def test_rendered_wall_at_11m_against_measured_wall_at_10m():
     assert m["CD"] == pytest.approx(1.005, abs=1e-3)
     assert m["NFCD"] == pytest.approx(1.005, abs=1e-3)  # all in the near field
     assert m["rays"] == 2 and m["hit_fraction"] == 1.0
+    # The same through evaluate_frame, with an IoU against a ground-truth wall at x >= 10 m
+    # (slabs 25..127); predicted slabs 27..127 (0.5 counts at threshold 0.5): IoU = 101 / 103.
+    gt = np.zeros(grid.shape, np.uint8)
+    gt[25:] = 2
+    e = evaluate_frame(occ, grid, [0, 0, 0], measured, occupancy_gt=gt)
+    assert e["CD"] == pytest.approx(m["CD"]) and e["IoU"] == pytest.approx((128 - 27) / (128 - 25))
 
 
 def test_nfcd_crops_each_cloud_separately():

@@ -120,6 +120,29 @@ def frame_metrics(rays, near_field: NearField = NearField()) -> dict:
     }
 
 
+def evaluate_frame(occupancy, grid, lidar_origin, lidar_points, occupancy_gt=None,
+                   near_field: NearField = NearField(), threshold: float = 0.5) -> dict:
+    """Everything the protocol measures on one frame.
+
+    Args:
+        occupancy: ``[X, Y, Z]`` predicted occupancy probabilities on ``grid``.
+        grid: the :class:`~rolls_core.grid.GridSpec`.
+        lidar_origin: ``[3]`` LiDAR position in the grid frame (m).
+        lidar_points: ``[N, >=3]`` evaluation LiDAR scan in the grid frame (the clean scan in
+            simulated bags).
+        occupancy_gt: optional ``[X, Y, Z]`` ground-truth voxels (0 free, else class id).
+    Returns:
+        :func:`frame_metrics` plus ``"IoU"`` (:func:`occupancy_iou` at ``threshold``) when
+        ``occupancy_gt`` is given.
+    """
+    from .render import render_depth
+
+    out = frame_metrics(render_depth(occupancy, grid, lidar_origin, lidar_points, threshold=threshold), near_field)
+    if occupancy_gt is not None:
+        out["IoU"] = occupancy_iou(occupancy, occupancy_gt, threshold)
+    return out
+
+
 # ---- occupancy ----------------------------------------------------------------------------
 
 def _same_shape(pred: np.ndarray, gt: np.ndarray, mask, name: str):
