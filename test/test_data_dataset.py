@@ -159,3 +159,32 @@ def test_cache_is_reused_then_rebuilt_when_the_config_changes(cache, tmp_path):
     assert not rebuilt["reused"] and calls == ["a.mcap", "b.mcap"] and rebuilt["frames"] == 3
     assert len(RollsDataset(path)) == 3
     assert not list(tmp_path.glob(".cache.*"))  # no temp or old directory left behind
+
+
+def test_occupancy_gt_rule_by_hand():
+    from rolls_core.data import occupancy_gt
+
+    grid = GridSpec(x_range=(0, 2), y_range=(-1, 1), z_range=(0, 2), voxel_size=0.5)  # 4 x 4 x 4
+    pts = np.array([[0.25, -0.75, 0.25, 1],   # column (0, 0): ground only -> 1
+                    [1.25, 0.25, 0.25, 1],    # column (2, 2): ground, vehicle at k=1, pole at k=3 -> pole
+                    [1.25, 0.25, 0.75, 3],
+                    [1.25, 0.25, 1.75, 6],
+                    [1.75, 0.75, 0.75, 0],    # occupied but unlabeled -> 255 in occ_gt and BEV
+                    [9.0, 0.0, 0.0, 2]])      # outside the grid
+    occ, bev = occupancy_gt(pts, grid)
+    assert occ.shape == (4, 4, 4) and bev.shape == (4, 4)
+    assert occ[0, 0, 0] == 1 and occ[2, 2, 1] == 3 and occ[2, 2, 3] == 6 and occ[3, 3, 1] == 255
+    assert np.count_nonzero(occ) == 5
+    expected = np.zeros((4, 4), np.uint8)
+    expected[0, 0], expected[2, 2], expected[3, 3] = 1, 6, 255
+    np.testing.assert_array_equal(bev, expected)
+
+
+def test_rank_indices_split_evenly():
+    from rolls_core.data import rank_indices
+
+    idx = np.arange(10)
+    shares = [rank_indices(idx, r, 3) for r in range(3)]
+    assert [s.tolist() for s in shares] == [[0, 3, 6], [1, 4, 7], [2, 5, 8]]
+    with pytest.raises(RollsError):
+        rank_indices(idx, 3, 3)
