@@ -171,7 +171,7 @@ def build_cache(bags: list[str | Path], out: str | Path, cfg: LabelsConfig | Non
     from tqdm import tqdm
 
     cfg = cfg or LabelsConfig()
-    log = log or (lambda msg: print(msg, file=sys.stderr))
+    log = log or (lambda msg: tqdm.write(msg, file=sys.stderr))  # keeps the progress bar on its own line
     bags = [Path(b) for b in bags]
     if not bags:
         raise RollsError("rolls labels: no --bag given")
