@@ -69,8 +69,9 @@ class RadarConfig:
 
     The sensor is sampled with a grid of rays (``azimuth_step_deg`` x ``elevation_step_deg``,
     jittered each scan) over the field of view. Each surface hit has
-    ``power = snr_ref_db + rcs_db(class) + incidence_exponent * 10 log10(cos) - 40 log10(r)
-    - penetration losses - weather`` (dB) and is detected with probability
+    ``power = snr_ref_db + sigma0_db(class) + incidence_exponent * 10 log10(cos) - 20 log10(r)
+    - penetration losses - weather`` (dB; an extended target filling the ray's footprint, so
+    ``snr_ref_db`` holds the ray's solid angle at the default steps) and is detected with probability
     ``sigmoid((power - detection_threshold_db) / detection_slope_db)``. Measurement noise is
     Gaussian in range, azimuth, elevation, Doppler and power. Ghosts are mirror images across
     large flat surfaces (building facades, else the ground); clutter is uniform in the field
@@ -88,8 +89,8 @@ class RadarConfig:
     elevation_noise_deg: float = 1.5
     doppler_noise: float = 0.1
     power_noise_db: float = 1.0
-    snr_ref_db: float = 80.0
-    incidence_exponent: float = 2.0
+    snr_ref_db: float = 53.0
+    incidence_exponent: float = 1.5
     detection_threshold_db: float = 12.0
     detection_slope_db: float = 2.0
     ghost_rate: float = 0.03

@@ -57,6 +57,7 @@ class LidarScan:
         weather: ``[M]`` LIDAR_DTYPE points with the configured weather (== clean for ``clear``).
         clean_prim: ``[N]`` int64 primitive hit by each clean point (-1 ground).
         clean_range_true: ``[N]`` float64 noise-free range (m).
+        clean_margin_db: ``[N]`` clear-weather detection margin of each clean point (dB).
         clean_margin_weather_db: ``[N]`` detection margin of each clean point under the weather.
         weather_backscatter: ``[M]`` bool, the point is aerosol backscatter (label 0).
     """
@@ -65,6 +66,7 @@ class LidarScan:
     weather: np.ndarray
     clean_prim: np.ndarray
     clean_range_true: np.ndarray
+    clean_margin_db: np.ndarray
     clean_margin_weather_db: np.ndarray
     weather_backscatter: np.ndarray
 
@@ -96,31 +98,35 @@ def simulate_lidar(scene: Scene, origin: np.ndarray, rot: np.ndarray, cfg: Lidar
     u = rng.random(len(hits.t))
     lost = rng.random(len(hits.t)) < cfg.dropout
     r = hits.t + rng.normal(0.0, cfg.range_noise, len(hits.t))
-    bs_u = rng.random(n_rays)
-    bs_r = rng.gamma(2.0, 1.0, n_rays)
-    bs_i = rng.uniform(1.0, 6.0, n_rays)
-
-    keep = (u < detection_probability(lidar_margin_db(hits.t, refl, cos_inc, 0.0, cfg), cfg.detection_slope_db)) \
+    margin_clear = lidar_margin_db(hits.t, refl, cos_inc, 0.0, cfg)
+    keep = (u < detection_probability(margin_clear, cfg.detection_slope_db)) \
         & ~lost & (r >= cfg.min_range) & (r <= cfg.max_range)
     intensity = np.minimum(255.0 * refl * cos_inc, 255.0)
     clean = _points(d_s[keep], r[keep], intensity[keep], ring[keep], label[keep])
 
     visibility, bs_prob, bs_scale, _ = weather
     alpha = extinction(visibility)
-    margin_w = lidar_margin_db(hits.t, refl, cos_inc, alpha, cfg)
+    margin_w = margin_clear - 20.0 / math.log(10) * alpha * hits.t
     keep_w = keep & (u < detection_probability(margin_w, cfg.detection_slope_db))
     # aerosol backscatter: the first return of the beam when it comes before the surface return
+    bs_rays = np.zeros(0, np.int64)
+    if bs_prob > 0:
+        bs_rays = np.flatnonzero(rng.random(n_rays) < bs_prob)
+    bs_range = cfg.min_range + rng.gamma(2.0, bs_scale, bs_rays.size)
+    bs_int = rng.uniform(1.0, 6.0, bs_rays.size)
     surface_r = np.full(n_rays, np.inf)
     surface_r[hits.ray[keep_w]] = r[keep_w]
-    bs_range = cfg.min_range + bs_r * bs_scale
-    bs = (bs_u < bs_prob) & (bs_range < surface_r)
-    keep_w &= ~bs[hits.ray]
-    bs_rays = np.flatnonzero(bs)
+    first = bs_range < surface_r[bs_rays]
+    bs_rays, bs_range, bs_int = bs_rays[first], bs_range[first], bs_int[first]
+    replaced = np.zeros(n_rays, bool)
+    replaced[bs_rays] = True
+    keep_w &= ~replaced[hits.ray]
     weather_pts = np.concatenate([
         _points(d_s[keep_w], r[keep_w], (intensity * np.exp(-2 * alpha * r))[keep_w], ring[keep_w], label[keep_w]),
-        _points(grid.directions[bs_rays], bs_range[bs_rays], bs_i[bs_rays],
-                (bs_rays // grid.shape[1]).astype(np.uint16), np.zeros(bs_rays.size, np.uint8)),
+        _points(grid.directions[bs_rays], bs_range, bs_int, (bs_rays // grid.shape[1]).astype(np.uint16),
+                np.zeros(bs_rays.size, np.uint8)),
     ])
     flag = np.concatenate([np.zeros(int(keep_w.sum()), bool), np.ones(bs_rays.size, bool)])
     order = np.argsort(np.concatenate([hits.ray[keep_w], bs_rays]), kind="stable")  # scan order
-    return LidarScan(clean, weather_pts[order], hits.prim[keep], hits.t[keep], margin_w[keep], flag[order])
+    return LidarScan(clean, weather_pts[order], hits.prim[keep], hits.t[keep], margin_clear[keep], margin_w[keep],
+                     flag[order])

@@ -5,8 +5,9 @@ Per scan:
 1. A jittered grid of rays over the field of view (+-56 deg azimuth, +-15 deg elevation) is
    cast with *all* hits per ray. Vegetation and thin structures are penetrable: a hit behind
    them is still seen, with their penetration loss; the first opaque hit ends the ray.
-2. Each hit's power (dB) follows the radar equation: ``snr_ref_db + rcs_db(class)
-   + n 10 log10(cos incidence) - 40 log10(r) - losses``; it is detected with probability
+2. Each hit's power (dB) follows the radar equation for an extended target sampled by one
+   ray (footprint area ~ r^2 dOmega): ``snr_ref_db + sigma0_db(class) + n 10 log10(cos
+   incidence) - 20 log10(r) - losses``; it is detected with probability
    ``sigmoid((power - threshold) / slope)``, so detection depends on range, incidence angle
    and class RCS.
 3. Doppler is the radial velocity of the point relative to the moving radar,
@@ -131,7 +132,8 @@ def simulate_radar(scene: Scene, origin: np.ndarray, rot: np.ndarray, v_radar: n
     p_w = origin + t[:, None] * d_w
     cos_inc = np.clip(np.abs(np.einsum("ij,ij->i", normals(scene, prim, p_w), d_w)), 1e-3, 1.0)
     rcs = np.where(prim == GROUND_ID, RADAR_RCS_DB[GROUND], scene.rcs_db[np.maximum(prim, 0)])
-    power_true = (cfg.snr_ref_db + rcs + cfg.incidence_exponent * 10 * np.log10(cos_inc) - 40 * np.log10(t)
+    # extended targets fill the ray's footprint (area ~ r^2 dOmega), so power falls as r^-2, not r^-4
+    power_true = (cfg.snr_ref_db + rcs + cfg.incidence_exponent * 10 * np.log10(cos_inc) - 20 * np.log10(t)
                   - loss_before - 2e-3 * attenuation_db_per_km * t)
     u_det = rng.random(len(t))
     power = power_true + rng.normal(0, cfg.power_noise_db, len(t))

@@ -160,18 +160,23 @@ def intersect(scene: Scene, prim: np.ndarray, origin: np.ndarray, d: np.ndarray,
 
 
 def _boxes(scene: Scene, li: np.ndarray, o: np.ndarray, d: np.ndarray, t_min: float) -> np.ndarray:
-    c, s = np.cos(scene.box_yaw[li]), np.sin(scene.box_yaw[li])
-    q = o - scene.box_center[li]
-    qx, qy = c * q[:, 0] + s * q[:, 1], -s * q[:, 0] + c * q[:, 1]
-    dx, dy = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
+    # the ray origin in each box's frame once per box, then per-pair work is the slab test
+    cos_all, sin_all = np.cos(scene.box_yaw), np.sin(scene.box_yaw)
+    q = o - scene.box_center
+    q_local = np.column_stack([cos_all * q[:, 0] + sin_all * q[:, 1], -sin_all * q[:, 0] + cos_all * q[:, 1],
+                               q[:, 2]])
+    c, s = cos_all[li], sin_all[li]
+    ql = q_local[li]
     h = scene.box_half[li]
-    tn = np.full(len(li), -np.inf)
-    tf = np.full(len(li), np.inf)
-    for qa, da, ha in ((qx, dx, h[:, 0]), (qy, dy, h[:, 1]), (q[:, 2], d[:, 2], h[:, 2])):
-        inv = 1.0 / da
-        t1, t2 = (-ha - qa) * inv, (ha - qa) * inv
-        tn = np.maximum(tn, np.minimum(t1, t2))
-        tf = np.minimum(tf, np.maximum(t1, t2))
+    dl = (c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2])
+    tn = tf = None
+    for ax in range(3):
+        inv = 1.0 / dl[ax]
+        t1 = (-h[:, ax] - ql[:, ax]) * inv
+        t2 = (h[:, ax] - ql[:, ax]) * inv
+        lo, hi = np.minimum(t1, t2), np.maximum(t1, t2)
+        tn = lo if tn is None else np.maximum(tn, lo)
+        tf = hi if tf is None else np.minimum(tf, hi)
     return np.where((tn <= tf) & (tn > t_min), tn, np.inf)
 
 
@@ -207,69 +212,71 @@ def _ellipsoids(scene: Scene, li: np.ndarray, o: np.ndarray, d: np.ndarray, t_mi
 
 
 def intersect_ground(ground: Ground, origin: np.ndarray, d: np.ndarray, t_min: float,
-                     t_max: np.ndarray, samples: int = 10, refine: int = 5) -> np.ndarray:
+                     t_max: np.ndarray, samples: int = 4, refine: int = 8) -> np.ndarray:
     """First crossing ``[N]`` of rays ``origin + t d [N, 3]`` with the ground in ``(t_min, t_max]``
     (``t_max [N]`` or scalar); ``inf`` where none.
 
-    Rays steeper downwards than the ground's maximum slope cross it exactly once, so Newton's
-    method from the crossing with the flat plane under the sensor finds it in a few steps. The
-    others (near-horizontal or upward, e.g. towards a hill) sample the bracket the ground's
-    height bounds allow, take the first sign change and refine it with regula falsi.
+    Relative to the ground's plane a ray has height ``z'(t) = z'0 + t dz'``, and the waves stay
+    within ``+-A`` of the plane with slope at most ``G``, so a crossing lies where ``|z'| <= A``.
+    Rays with ``dz' < -G |d_xy|`` cross exactly once there: that bracket is refined directly.
+    Others (near-horizontal, e.g. towards a hill) sample the bracket every 1/12 of the shortest
+    wavelength and keep the first sign change. Brackets are refined with the Illinois variant of regula falsi (superlinear).
     """
     n = len(d)
     t_max = np.broadcast_to(np.asarray(t_max, np.float64), (n,))
     out = np.full(n, np.inf)
     ox, oy, oz = (float(v) for v in origin)
-    zmin, zmax = ground.bounds_near(ox, oy, float(np.max(t_max, initial=1.0)))
-    slope = ground.max_slope()
-    dz = d[:, 2]
-    dxy = np.hypot(d[:, 0], d[:, 1])
-
-    def h(idx, t):  # height of the ray above the ground at distance t (rays idx)
-        return oz + t * dz[idx] - ground.height(ox + t * d[idx, 0], oy + t * d[idx, 1])
-
-    steep = np.flatnonzero(dz < -1.05 * slope * dxy)
-    if steep.size:
-        g0 = float(ground.height(np.array([ox]), np.array([oy]))[0])
-        t = (oz - g0) / -dz[steep]
-        for _ in range(6):
-            x, y = ox + t * d[steep, 0], oy + t * d[steep, 1]
-            gx, gy = ground.gradient(x, y)
-            hv = oz + t * dz[steep] - ground.height(x, y)
-            t = t - hv / (dz[steep] - gx * d[steep, 0] - gy * d[steep, 1])
-        ok = (t > t_min) & (t <= t_max[steep])
-        out[steep[ok]] = t[ok]
-
+    amp, slope = ground.wave_bounds()
+    amp = max(amp, 1e-6)  # a flat ground still needs a (tiny) bracket
+    z0 = oz - float(ground.plane(ox, oy))  # height above the plane
+    dz = d[:, 2] - ground.slope[0] * d[:, 0] - ground.slope[1] * d[:, 1]
     with np.errstate(divide="ignore", invalid="ignore"):
-        t_enter = np.where(dz < 0, (oz - zmax) / -dz, np.where(oz <= zmax, 0.0, np.inf))
-        t_leave = np.where(dz < 0, (oz - zmin) / -dz, np.where(dz > 0, (zmax - oz) / dz, np.inf))
+        t_enter = np.where(dz < 0, (z0 - amp) / -dz, np.where(z0 <= amp, 0.0, np.inf))
+        t_leave = np.where(dz < 0, (z0 + amp) / -dz, np.where(dz > 0, (amp - z0) / dz, np.inf))
     lo = np.maximum(t_enter, t_min)
     hi = np.minimum(t_leave, t_max)
-    flat = np.ones(n, bool)
-    flat[steep] = False
-    cand = np.flatnonzero(flat & (lo < hi))
+    cand = np.flatnonzero(lo < hi)
     if cand.size == 0:
         return out
     lo, hi = lo[cand], hi[cand]
-    frac = np.linspace(0.0, 1.0, samples)
-    ts = lo[:, None] + (hi - lo)[:, None] * frac[None, :]
-    hs = h(cand[:, None], ts)
+
+    def h(idx, t):  # height of the ray above the ground at distance t (rays idx)
+        return oz + t * d[idx, 2] - ground.height(ox + t * d[idx, 0], oy + t * d[idx, 1])
+
+    steep = dz[cand] < -1.05 * slope * np.hypot(d[cand, 0], d[cand, 1])
+    idx_s, idx_f = cand[steep], cand[~steep]
+    a_t, b_t = lo[steep], hi[steep]
+    a_h, b_h = h(idx_s, a_t), h(idx_s, b_t)
+    # samples every 1/12 of the shortest wavelength: a crest slipping between two samples is at
+    # most A (1 - cos(pi / 12)) ~ 3.4 % of its amplitude above the ray
+    if (~steep).any() and len(ground.waves):
+        wavelength = 2 * np.pi / float(np.max(np.hypot(ground.waves[:, 1], ground.waves[:, 2])))
+        span = float(np.max(hi[~steep] - lo[~steep]))
+        samples = int(np.clip(np.ceil(span / (wavelength / 12)) + 1, samples, 64))
+    ts = lo[~steep, None] + (hi - lo)[~steep, None] * np.linspace(0.0, 1.0, samples)[None, :]
+    hs = h(idx_f[:, None], ts)
     below = hs <= 0
     first = np.argmax(below, axis=1)
-    found = below[np.arange(len(first)), first] & (first > 0)
-    rows = np.flatnonzero(found)
-    if rows.size == 0:
-        return out
-    f, idx = first[rows], cand[rows]
-    a_t, b_t = ts[rows, f - 1], ts[rows, f]
-    a_h, b_h = hs[rows, f - 1], hs[rows, f]
-    for _ in range(refine):  # regula falsi: h is smooth and nearly linear on the bracket
+    rows = np.arange(len(first))
+    found = below[rows, first] & (first > 0)
+    f = first[found]
+    idx = np.concatenate([idx_s, idx_f[found]])
+    a_t = np.concatenate([a_t, ts[found, f - 1]])
+    b_t = np.concatenate([b_t, ts[found, f]])
+    a_h = np.concatenate([a_h, hs[found, f - 1]])
+    b_h = np.concatenate([b_h, hs[found, f]])
+    ok = (a_h > 0) & (b_h <= 0)  # the ray starts above the ground and is below it by the bracket end
+    idx, a_t, b_t, a_h, b_h = idx[ok], a_t[ok], b_t[ok], a_h[ok], b_h[ok]
+    for _ in range(refine):
         m_t = b_t - b_h * (b_t - a_t) / (b_h - a_h)
         m_h = h(idx, m_t)
-        pos = m_h > 0
-        a_t, a_h = np.where(pos, m_t, a_t), np.where(pos, m_h, a_h)
-        b_t, b_h = np.where(pos, b_t, m_t), np.where(pos, b_h, m_h)
-    out[idx] = b_t - b_h * (b_t - a_t) / (b_h - a_h)
+        flip = m_h * b_h < 0  # the root lies between b and m: b becomes the other end
+        a_t, a_h = np.where(flip, b_t, a_t), np.where(flip, b_h, 0.5 * a_h)
+        b_t, b_h = m_t, m_h
+        done = b_h == 0
+        if done.all():
+            break
+    out[idx] = np.where(b_h == 0, b_t, b_t - b_h * (b_t - a_t) / (b_h - a_h))
     return out
 
 

@@ -194,7 +194,7 @@ def _rural(rng: np.random.Generator, length: float, moving: bool) -> World:
         s = np.arange(s_lo, s_hi, 5.0)
         s = s[rng.random(len(s)) < 0.85]
         xy, yaw = road.place(s + 2.5, np.full(len(s), side * 8.0))
-        b.boxes(xy, [2.5, 0.03, 0.6], yaw, BUILDING, sink=0.0, lidar_pass=0.6, radar_loss_db=2.0)
+        b.boxes(xy, [2.5, 0.03, 0.6], yaw, BUILDING, sink=0.0, lidar_pass=0.6, radar_loss_db=2.0, rcs_db=-22.0)
         xy, _ = road.place(s, np.full(len(s), side * 8.0))
         b.cylinders(xy, 1.3, 0.06, POLE)
     # scattered trees and clumps in the fields

@@ -21,9 +21,11 @@ UNLABELED, GROUND, BUILDING, VEHICLE, PEDESTRIAN, VEGETATION, POLE = range(7)
 LABEL_NAMES = ("unlabeled", "ground", "building", "vehicle", "pedestrian", "vegetation", "pole")
 BOX, CYLINDER, ELLIPSOID = 0, 1, 2
 
-# Per-class LiDAR reflectivity (905 nm, Lambertian albedo) and radar RCS per resolved scatterer (dBsm).
+# Per-class LiDAR reflectivity (905 nm, Lambertian albedo) and radar cross-section per unit
+# area sigma0 (dB m^2/m^2, 77 GHz, at normal incidence): metal (vehicles, poles) strongest,
+# asphalt weakest (and at grazing incidence on top of that).
 LIDAR_REFLECTIVITY = np.array([0.10, 0.12, 0.25, 0.45, 0.30, 0.35, 0.30], dtype=np.float64)
-RADAR_RCS_DB = np.array([-10.0, -22.0, 2.0, 12.0, -4.0, -10.0, 6.0], dtype=np.float64)
+RADAR_RCS_DB = np.array([-20.0, -24.0, -5.0, -3.0, -8.0, -12.0, 0.0], dtype=np.float64)
 
 STATIC, FOLLOW_PATH, LINEAR = 0, 1, 2
 
@@ -51,10 +53,16 @@ class Ground:
             gy = gy + ky * c
         return gx, gy
 
-    def max_slope(self) -> float:
-        """An upper bound of ``|grad g|`` anywhere."""
-        return float(np.hypot(*self.slope) + np.sum(np.abs(self.waves[:, 0]) * np.hypot(self.waves[:, 1],
-                                                                                          self.waves[:, 2])))
+    def plane(self, x, y):
+        """The planar part ``z0 + sx x + sy y`` of the ground."""
+        return self.z0 + self.slope[0] * x + self.slope[1] * y
+
+    def wave_bounds(self) -> tuple[float, float]:
+        """``(A, G)``: bounds on ``|g - plane|`` and on ``|grad (g - plane)|`` anywhere."""
+        if not len(self.waves):
+            return 0.0, 0.0
+        return (float(np.sum(np.abs(self.waves[:, 0]))),
+                float(np.sum(np.abs(self.waves[:, 0]) * np.hypot(self.waves[:, 1], self.waves[:, 2]))))
 
     def bounds_near(self, x: float, y: float, radius: float) -> tuple[float, float]:
         """``(zmin, zmax)`` of the ground within ``radius`` of ``(x, y)`` (a safe bound)."""
@@ -237,12 +245,13 @@ class WorldBuilder:
         self._parts: dict[int, list[dict]] = {BOX: [], CYLINDER: [], ELLIPSOID: []}
 
     def _common(self, n, label, lidar_pass, radar_loss_db, facade, motion, path_s0, path_speed, path_offset,
-                lin_velocity) -> dict:
+                lin_velocity, rcs_db=None) -> dict:
         label = np.broadcast_to(np.asarray(label, dtype=np.uint8), (n,)).copy()
         return {
             "label": label,
             "reflectivity": LIDAR_REFLECTIVITY[label],
-            "rcs_db": RADAR_RCS_DB[label],
+            "rcs_db": RADAR_RCS_DB[label] if rcs_db is None else np.broadcast_to(np.asarray(rcs_db, np.float64),
+                                                                               (n,)).copy(),
             "lidar_pass": np.broadcast_to(np.asarray(lidar_pass, np.float64), (n,)).copy(),
             "radar_loss_db": np.broadcast_to(np.asarray(radar_loss_db, np.float64), (n,)).copy(),
             "facade": np.broadcast_to(np.asarray(facade, bool), (n,)).copy(),
@@ -255,8 +264,9 @@ class WorldBuilder:
 
     def boxes(self, xy, half, yaw, label, *, sink=0.0, lift=0.0, lidar_pass=0.0, radar_loss_db=np.inf,
               facade=False, motion=STATIC, path_s0=0.0, path_speed=0.0, path_offset=0.0,
-              lin_velocity=(0.0, 0.0, 0.0)) -> None:
-        """Boxes standing on the ground at ``xy [N, 2]``: bottom at ``g(xy) - sink + lift``."""
+              lin_velocity=(0.0, 0.0, 0.0), rcs_db=None) -> None:
+        """Boxes standing on the ground at ``xy [N, 2]``: bottom at ``g(xy) - sink + lift``;
+        ``rcs_db`` overrides the class sigma0 (e.g. a wire fence)."""
         xy = np.atleast_2d(np.asarray(xy, np.float64))
         n = len(xy)
         if n == 0:
@@ -266,7 +276,7 @@ class WorldBuilder:
         part = {"center": np.column_stack([xy, z]), "half": half,
                 "yaw": np.broadcast_to(np.asarray(yaw, np.float64), (n,)).copy()}
         part.update(self._common(n, label, lidar_pass, radar_loss_db, facade, motion, path_s0, path_speed,
-                                 path_offset, lin_velocity))
+                                 path_offset, lin_velocity, rcs_db))
         self._parts[BOX].append(part)
 
     def cylinders(self, xy, height, radius, label, *, z_bottom=None, lidar_pass=0.0, radar_loss_db=np.inf,
