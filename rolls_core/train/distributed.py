@@ -90,13 +90,30 @@ def teardown(dist: Dist) -> None:
         td.destroy_process_group()
 
 
+class _AllReduceSum(torch.autograd.Function):
+    """Differentiable sum over processes: the gradient of a sum shared by all is the sum of
+    every process's gradient."""
+
+    @staticmethod
+    def forward(ctx, t: torch.Tensor) -> torch.Tensor:
+        t = t.clone()
+        td.all_reduce(t, op=td.ReduceOp.SUM)
+        return t
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        grad = grad.clone()
+        td.all_reduce(grad, op=td.ReduceOp.SUM)
+        return grad
+
+
 class GlobalBatchNorm(nn.modules.batchnorm._BatchNorm):
     """BatchNorm whose training statistics are taken over the global batch of all processes.
 
     torch's ``SyncBatchNorm`` refuses CPU tensors, and per-process statistics would make a
     2-process run differ from a single process on the same global batch. The per-channel sums
-    are all-reduced with the differentiable ``all_reduce`` (its backward sums the gradients of
-    every process), in float64 so the one-pass variance ``E[x^2] - E[x]^2`` matches the
+    are all-reduced with a differentiable sum (its backward sums the gradients of every
+    process), in float64 so the one-pass variance ``E[x^2] - E[x]^2`` matches the
     single-process BatchNorm to float32 rounding. Same parameters and buffers as
     ``nn.BatchNorm*d``, so state dicts load either way. In eval mode it is plain BatchNorm.
     """
@@ -108,13 +125,11 @@ class GlobalBatchNorm(nn.modules.batchnorm._BatchNorm):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not self.training or not td.is_initialized() or td.get_world_size() == 1:
             return super().forward(x)
-        from torch.distributed.nn.functional import all_reduce
-
         C = x.shape[1]
         dims = [0] + list(range(2, x.dim()))
         x64 = x.to(torch.float64)
         count = x64.new_full((1,), x.numel() // C)
-        stats = all_reduce(torch.cat([x64.sum(dims), (x64 * x64).sum(dims), count]))
+        stats = _AllReduceSum.apply(torch.cat([x64.sum(dims), (x64 * x64).sum(dims), count]))
         n = stats[-1]
         mean = stats[:C] / n
         var = (stats[C:2 * C] / n - mean * mean).clamp_min(0.0)

@@ -191,6 +191,8 @@ def _train(cfg: TrainConfig, out: Path, resume: bool, dist: distributed.Dist) ->
     seed_all(cfg.seed)  # identical initial weights on every process
     objective = OBJECTIVES[cfg.objective](cfg, splits.grid, dist)
     model = objective.build_model().to(device)
+    if dist.world > 1:  # before the optimizer: the conversion makes new BatchNorm parameters
+        model = distributed.sync_batchnorm(model, device)
     if cfg.init_from and state is None:
         init_weights(model, cfg.init_from, splits.grid)
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.optim.lr, betas=tuple(cfg.optim.betas),
@@ -203,7 +205,6 @@ def _train(cfg: TrainConfig, out: Path, resume: bool, dist: distributed.Dist) ->
         history = state["history"]
     train_model = model
     if dist.world > 1:
-        model = distributed.sync_batchnorm(model, device)
         train_model = nn.parallel.DistributedDataParallel(
             model, device_ids=[device.index] if device.type == "cuda" else None)
     log = RunLog(out, history, enabled=dist.is_main)
