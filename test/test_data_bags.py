@@ -142,6 +142,8 @@ def test_bag_with_tf_static_chain_puts_the_radar_point_on_the_wall(tmp_path):
     assert np.all(scans[0].lidar[:, 4] == 0) and scans[0].lidar[:, 3].max() > 1  # intensity column
     assert report["extrinsic"]["source"] == "tf_static" and report["paired"] == 2
     assert (scans[0].radar_ns, scans[0].lidar_ns) == (100 * MS, 110 * MS)
+    (bare,) = bag.glob("*.mcap")  # the storage file alone, without metadata.yaml, reads the same
+    np.testing.assert_array_equal(next(iter_paired_scans(bare, small_cfg())).radar, scans[0].radar)
 
 
 def test_bag_without_tf_uses_the_config_or_fails_naming_both_frames(tmp_path):
