@@ -149,6 +149,7 @@ class OccupancyNode(Node):
                     return
                 msg, arrived = self._pending
                 self._pending = None
+            taken = time.perf_counter()
             published: dict[str, float] = {}
 
             def emit(topic: str, message: Any) -> None:
@@ -171,7 +172,7 @@ class OccupancyNode(Node):
                 continue
             if self._occupancy_topic in published:
                 self.pipeline.stats.latency((published[self._occupancy_topic] - arrived) * 1e3,
-                                            out.timings["predict"])
+                                            out.timings["predict"], (taken - arrived) * 1e3)
 
     def _publish_diagnostics(self) -> None:
         self._diag_pub.publish(self.pipeline.diagnostics(self.get_clock().now().nanoseconds))

@@ -117,6 +117,7 @@ class PipelineStats:
         self.latency_ms: deque = deque(maxlen=self.window)  # end-to-end, set by the caller
         self.predict_ms: deque = deque(maxlen=self.window)
         self.outside_ms: deque = deque(maxlen=self.window)
+        self.wait_ms: deque = deque(maxlen=self.window)  # arrival -> the worker takes the cloud
         self.arrivals: deque = deque(maxlen=self.window)  # monotonic seconds of received clouds
 
     def count(self, name: str, n: int = 1) -> None:
@@ -133,8 +134,11 @@ class PipelineStats:
             self.counters["clouds_received"] += 1
             self.arrivals.append(t)
 
-    def latency(self, total_ms: float, predict_ms: float) -> None:
+    def latency(self, total_ms: float, predict_ms: float, wait_ms: float = 0.0) -> None:
+        """One published cloud: end-to-end ms, of which ``predict_ms`` in the Predictor and
+        ``wait_ms`` waiting for the worker (busy with the previous cloud)."""
         with self._lock:
+            self.wait_ms.append(wait_ms)
             self.latency_ms.append(total_ms)
             self.predict_ms.append(predict_ms)
             self.outside_ms.append(total_ms - predict_ms)
@@ -142,8 +146,8 @@ class PipelineStats:
     def snapshot(self, now: float | None = None) -> dict:
         """Plain numbers: latency p50/p99 (ms), input rate (Hz over the last 5 s), counters."""
         with self._lock:
-            lat, pred, out = (np.asarray(d, dtype=np.float64) for d in (self.latency_ms, self.predict_ms,
-                                                                         self.outside_ms))
+            lat, pred, out, wait = (np.asarray(d, dtype=np.float64) for d in (self.latency_ms, self.predict_ms,
+                                                                               self.outside_ms, self.wait_ms))
             now = time.monotonic() if now is None else now
             recent = [t for t in self.arrivals if now - t <= 5.0]
             rate = (len(recent) - 1) / (recent[-1] - recent[0]) if len(recent) > 1 and recent[-1] > recent[0] \
@@ -153,6 +157,7 @@ class PipelineStats:
                 "latency_p99_ms": float(np.percentile(lat, 99)) if lat.size else float("nan"),
                 "predict_p50_ms": float(np.median(pred)) if pred.size else float("nan"),
                 "outside_predictor_p50_ms": float(np.median(out)) if out.size else float("nan"),
+                "queue_wait_p50_ms": float(np.median(wait)) if wait.size else float("nan"),
                 "input_rate_hz": float(rate),
                 "errors_total": int(sum(self.errors.values())),
                 "last_error": self.last_error,
