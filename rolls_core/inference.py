@@ -225,7 +225,6 @@ class Predictor:
         n = self._slab * Z
         self._hidden = [torch.empty(n, w, Y, device=self.device) for w in widths[:-1]]
         self._logits = torch.empty(X, Z, Y, device=self.device)
-        self._prob = torch.empty(X, Y, Z, device=self.device)
         self._batch0 = torch.zeros(0, dtype=torch.int64, device=self.device)
         self._centres = None  # naive mode: [1, X*Y*Z, 3] voxel centres, built on first use
         pose = inf.get("radar_pose") or {}
@@ -261,10 +260,10 @@ class Predictor:
         broadcast adds and the ReLU run over contiguous rows of Y floats (with a y-innermost
         broadcast operand torch vectorises; with h innermost it loops over rows of only H),
         and each later layer is one batched ``[H_out, H] @ [H, Y]`` matmul per (x, z)."""
-        pb, pf, ps = self.model.occ_head.project_planes(planes, self.grid.shape)
-        pb = pb[0].permute(0, 2, 1).contiguous()  # [X, H, Y]
-        pf = pf[0].permute(1, 2, 0).contiguous()  # [Z, H, Y]
-        ps = ps[0][..., None]  # [X, Z, H, 1]
+        head = self.model.occ_head
+        pb, pf, ps = head.project_planes(planes, self.grid.shape)
+        pb, pf = pb[0], pf[0]  # [X, H, Y], [Z, H, Y]
+        ps = (ps[0] + head.first.bias)[..., None]  # [X, Z, H, 1], with the first layer's bias
         X, H, Y = pb.shape
         Z = pf.shape[0]
         last = len(self._layers) - 1
@@ -304,11 +303,10 @@ class Predictor:
             height = m.height2(planes["bev"])[0] + float(self.grid.z_range[0])  # above floor -> grid z
             t2 = time.perf_counter()
             if self.mode == "fast":
-                logits = self._dense_fast(planes).permute(0, 2, 1)  # [X, Z, Y] -> [X, Y, Z]
+                prob = self._dense_fast(planes).sigmoid_().permute(0, 2, 1)  # [X, Z, Y] -> [X, Y, Z] view
             else:
-                logits = self._dense_naive(planes).view(X, Y, Z)
-            torch.sigmoid(logits, out=self._prob)
-            occupancy = self._prob.cpu().numpy().copy()
+                prob = self._dense_naive(planes).view(X, Y, Z).sigmoid()
+            occupancy = np.ascontiguousarray(prob.cpu().numpy())  # a fresh array the caller owns
             height_map = height.cpu().numpy().astype(np.float32, copy=True)
         t3 = time.perf_counter()
         obstacle, ground = obstacle_band(self.grid, self.obstacle, occupancy, self.visible)

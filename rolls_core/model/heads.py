@@ -73,23 +73,26 @@ class OccupancyHead(nn.Module):
         return self.rest(self.first(self.fuse(planes, qn)))[..., 0]
 
     def project_planes(self, planes: dict[str, torch.Tensor], shape: tuple[int, int, int]):
-        """The first MLP layer applied to each plane, channels last, at grid resolution:
-        ``(P_bev [B, X, Y, H], P_fv [B, Y, Z, H], P_sv [B, X, Z, H])`` with ``b1`` folded into
-        ``P_bev``. The first-layer pre-activation at voxel (i, j, k) is
-        ``P_bev[:, i, j] + P_fv[:, j, k] + P_sv[:, i, k]`` (voxel centres sit on plane pixel
-        centres, where bilinear sampling is the pixel value; coarser planes are upsampled with
-        the same bilinear weights grid_sample would use)."""
+        """The first MLP layer applied to each plane, at grid resolution, in the layouts the
+        dense path wants (y innermost): ``(P_bev [B, X, H, Y], P_fv [B, Z, H, Y], P_sv [B, X, Z, H])``,
+        bias not included. The first-layer pre-activation at voxel (i, j, k) is
+        ``P_bev[:, i, :, j] + P_fv[:, k, :, j] + P_sv[:, i, k] + first.bias``: voxel centres sit on
+        plane pixel centres, where bilinear sampling is the pixel value. Coarser planes are first
+        upsampled with the bilinear weights grid_sample would use (border clamping included),
+        which commutes with the (linear) projection."""
         X, Y, Z = shape
         a = self.plane_weights()
-        W1 = self.first.weight  # [H, C]
-        out = []
-        for p, size, i in (("bev", (X, Y), 0), ("fv", (Y, Z), 1), ("sv", (X, Z), 2)):
-            t = torch.einsum("hc,bcuv->bhuv", W1 * a[i], planes[p])
+        W = self.first.weight[None] * a[:, None, :]  # [3, H, C]: per-plane first layer
+        grid_planes = {}
+        for p, size in (("bev", (X, Y)), ("fv", (Y, Z)), ("sv", (X, Z))):
+            t = planes[p]
             if tuple(t.shape[-2:]) != size:
                 t = F.interpolate(t, size=size, mode="bilinear", align_corners=False)
-            out.append(t.permute(0, 2, 3, 1))
-        out[0] = out[0] + self.first.bias
-        return tuple(out)
+            grid_planes[p] = t
+        pb = torch.matmul(W[0], grid_planes["bev"].transpose(1, 2))  # [B, C, X, Y] -> [B, X, H, Y]
+        pf = torch.matmul(W[1], grid_planes["fv"].permute(0, 3, 1, 2))  # [B, C, Y, Z] -> [B, Z, H, Y]
+        ps = torch.matmul(grid_planes["sv"].permute(0, 2, 3, 1), W[2].t())  # [B, C, X, Z] -> [B, X, Z, H]
+        return pb, pf, ps
 
     def decode_hidden(self, h: torch.Tensor) -> torch.Tensor:
         """First-layer pre-activations ``[..., H]`` -> logits ``[...]`` (rest of the MLP)."""

@@ -74,6 +74,6 @@ class RollsNet(nn.Module):
     def dense_logits(self, planes: dict[str, torch.Tensor]) -> torch.Tensor:
         """Occupancy logits at every voxel centre ``[B, X, Y, Z]`` via the plane-projected first
         layer (exact; see :mod:`rolls_core.model.heads`)."""
-        pb, pf, ps = self.occ_head.project_planes(planes, self.grid.shape)
-        h = pb[:, :, :, None] + pf[:, None] + ps[:, :, None]
-        return self.occ_head.decode_hidden(h)
+        pb, pf, ps = self.occ_head.project_planes(planes, self.grid.shape)  # [B,X,H,Y], [B,Z,H,Y], [B,X,Z,H]
+        h = pb[:, :, None] + pf[:, None] + (ps + self.occ_head.first.bias)[..., None]  # [B, X, Z, H, Y]
+        return self.occ_head.decode_hidden(h.permute(0, 1, 4, 2, 3))  # [B, X, Y, Z, H] -> [B, X, Y, Z]

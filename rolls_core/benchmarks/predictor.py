@@ -1,0 +1,107 @@
+"""``rolls bench --suite predictor`` (the default suite): Predictor latency, fast vs naive.
+
+Cases: 300, 1,000, 3,000 and 20,000 radar points, at the paper grid (128 x 128 x 15) and at
+256 x 256 x 15 (the same 0.4 m voxels over twice the extent), each in fast and naive mode in
+the same process. The model is the bundled default when it exists (its config at 256 x 256),
+else a random-init model of the default ModelConfig: latency does not depend on the weights.
+Threads: ``ROLLS_BENCH_THREADS`` (default 2, the target machine's core count).
+
+Top-level keys are the 1,000-point paper-grid case: ``p50_ms``, ``p99_ms``, ``naive_p50_ms``;
+``cases`` holds every row; ``targets`` says which of the project's targets are met.
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+POINTS = (300, 1000, 3000, 20000)
+TARGETS = {"p50_ms": 25.0, "p99_ms": 40.0, "speedup": 3.0, "delta_20000_ms": 5.0}
+
+
+def _grids():
+    from ..grid import GridSpec
+
+    return {"128x128x15": GridSpec(),
+            "256x256x15": GridSpec(x_range=(0.0, 102.4), y_range=(-51.2, 51.2), z_range=(-3.0, 3.0), voxel_size=0.4)}
+
+
+def radar_like_points(grid, n: int, seed: int = 0) -> np.ndarray:
+    """``[n, 5]`` float32 points spread like a forward radar's: uniform azimuth in +-56 deg,
+    range uniform over the grid's x extent, z around the sensor height, power and doppler."""
+    rng = np.random.default_rng(seed)
+    az = np.radians(rng.uniform(-56.0, 56.0, n))
+    r = rng.uniform(1.0, grid.x_range[1], n)
+    z = rng.normal(-1.0, 1.0, n).clip(grid.z_range[0], grid.z_range[1] - 1e-3)
+    return np.c_[r * np.cos(az), r * np.sin(az), z, rng.normal(12.0, 6.0, n), rng.normal(0.0, 3.0, n)].astype(np.float32)
+
+
+def _checkpoints(tmp: Path) -> dict:
+    """grid name -> (checkpoint path, what it is)."""
+    import torch
+
+    from ..checkpoint import DEFAULT_CHECKPOINT, load, save
+    from ..model import ModelConfig, RollsNet
+
+    out, cfg = {}, ModelConfig()
+    if DEFAULT_CHECKPOINT.exists():
+        default = load(DEFAULT_CHECKPOINT)
+        cfg = default.model_config
+    for name, grid in _grids().items():
+        if DEFAULT_CHECKPOINT.exists() and default.grid == grid:
+            out[name] = (DEFAULT_CHECKPOINT, default.model_id)
+            continue
+        torch.manual_seed(0)
+        path = save(tmp / f"{name}.pt", RollsNet(cfg, grid).eval(), stage="bench", model_id=f"random-init-{name}")
+        out[name] = (path, f"random-init-{name}")
+    return out
+
+
+def run(quick: bool) -> dict:
+    from . import measure
+    from ..inference import Predictor
+
+    threads = int(os.environ.get("ROLLS_BENCH_THREADS", "2"))
+    runs, naive_runs = (8, 3) if quick else (200, 25)
+    rows, notes = [], []
+    with tempfile.TemporaryDirectory(prefix="rolls-bench-") as tmp:
+        ckpts = _checkpoints(Path(tmp))
+        for gname, (path, model) in ckpts.items():
+            preds = {m: Predictor.from_checkpoint(path, threads=threads, mode=m) for m in ("fast", "naive")}
+            for n in POINTS:
+                pts = radar_like_points(preds["fast"].grid, n, seed=n)
+                for mode, pred in preds.items():
+                    stages: list[dict] = []
+                    res = measure(lambda: stages.append(pred.predict(pts).timings),
+                                  runs=runs if mode == "fast" else naive_runs, warmup=3 if quick else 10,
+                                  max_seconds=5.0 if quick else (40.0 if mode == "fast" else 15.0))
+                    med = {k: float(np.median([s[k] for s in stages[-res["runs"]:]])) for k in stages[0]}
+                    rows.append({"grid": gname, "points": n, "mode": mode, "p50_ms": res["p50_ms"],
+                                 "p99_ms": res["p99_ms"], "encode_ms": med["encode"], "backbone_ms": med["backbone"],
+                                 "occupancy_ms": med["occupancy"], "obstacle_ms": med["obstacle"], "runs": res["runs"],
+                                 "model": model})
+
+    def pick(grid, n, mode):
+        return next(r for r in rows if r["grid"] == grid and r["points"] == n and r["mode"] == mode)
+
+    head, head_naive = pick("128x128x15", 1000, "fast"), pick("128x128x15", 1000, "naive")
+    for g in ckpts:
+        f, nv = pick(g, 1000, "fast"), pick(g, 1000, "naive")
+        notes.append(f"{g}: fast {f['p50_ms']:.1f} ms vs naive {nv['p50_ms']:.1f} ms at 1000 points "
+                     f"({nv['p50_ms'] / f['p50_ms']:.1f}x); 20000 points +{pick(g, 20000, 'fast')['p50_ms'] - f['p50_ms']:.1f} ms")
+    result = {
+        "p50_ms": head["p50_ms"], "p99_ms": head["p99_ms"], "naive_p50_ms": head_naive["p50_ms"],
+        "naive_p99_ms": head_naive["p99_ms"], "speedup": head_naive["p50_ms"] / head["p50_ms"],
+        "delta_20000_ms": pick("128x128x15", 20000, "fast")["p50_ms"] - head["p50_ms"],
+        "threads": threads, "quick": quick, "model": head["model"], "cases": rows,
+        "load_average": [round(v, 2) for v in os.getloadavg()],  # other work on the machine skews the figures
+    }
+    result["targets"] = {"p50_ms<=25": result["p50_ms"] <= TARGETS["p50_ms"],
+                         "p99_ms<=40": result["p99_ms"] <= TARGETS["p99_ms"],
+                         "fast>=3x_naive": result["speedup"] >= TARGETS["speedup"],
+                         "20000pts<=+5ms": result["delta_20000_ms"] <= TARGETS["delta_20000_ms"]}
+    result["table"] = [{k: v for k, v in r.items() if k != "model"} for r in rows]
+    result["notes"] = notes + [f"targets: {result['targets']}"]
+    return result
