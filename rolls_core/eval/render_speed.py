@@ -1,8 +1,9 @@
 """Measure :func:`rolls_core.eval.render.render_depth` on 100k LiDAR-like rays per frame.
 
-``python -m rolls_core.eval.render_speed [--rays N] [--runs R]`` prints one row per scene with
-the median and p99 time of the skipping renderer and of the dense reference (every sample
-evaluated, ``skip_empty=False``) timed in the same process, and their ratio. Scenes on the paper
+``python -m rolls_core.eval.render_speed [--rays N] [--runs R] [--json]`` prints one row per
+scene with the median and p99 wall time and the median CPU time of the skipping renderer, and
+of the dense reference (every sample evaluated, ``skip_empty=False``) in the same process, and
+the CPU-time ratio. Scenes on the paper
 grid: ``street`` (soft ground, two walls, 30 boxes), ``clutter`` (a ground layer plus 1 % random
 occupied voxels, the worst case for skipping), ``empty`` (one occupied voxel). The evaluation
 points lie on the scene's own surfaces, as a real evaluation scan's do.
@@ -11,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import time
 
 import numpy as np
 
@@ -46,6 +48,17 @@ def lidar_like_points(occ: np.ndarray, grid: GridSpec, n: int, rng: np.random.Ge
     return r.rendered_points() * 0.999  # just in front of the surface, inside the grid
 
 
+def cpu_ms(fn, runs: int) -> float:
+    """Median process CPU time (ms) of ``fn()``: unlike wall time, it does not grow while other
+    processes hold the cores, so it is the steadier figure on a shared machine."""
+    times = []
+    for _ in range(runs):
+        t0 = time.process_time()
+        fn()
+        times.append((time.process_time() - t0) * 1e3)
+    return float(np.median(times))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--rays", type=int, default=100_000)
@@ -58,21 +71,28 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for name, occ in scenes(grid, rng).items():
         pts = lidar_like_points(occ, grid, args.rays, rng)
-        fast = measure(lambda: render_depth(occ, grid, origin, pts), runs=args.runs, warmup=1)
-        dense = measure(lambda: render_depth(occ, grid, origin, pts, skip_empty=False), runs=args.runs, warmup=1)
-        hit = render_depth(occ, grid, origin, pts).hit.mean()
-        rows.append({"scene": name, "rays": len(pts), "hit_fraction": round(float(hit), 3),
+        def fast_fn():
+            return render_depth(occ, grid, origin, pts)
+
+        def dense_fn():
+            return render_depth(occ, grid, origin, pts, skip_empty=False)
+
+        fast, dense = measure(fast_fn, runs=args.runs, warmup=1), measure(dense_fn, runs=args.runs, warmup=1)
+        fast_cpu, dense_cpu = cpu_ms(fast_fn, args.runs), cpu_ms(dense_fn, args.runs)
+        rows.append({"scene": name, "rays": len(pts), "hit_fraction": round(float(fast_fn().hit.mean()), 3),
                      "p50_ms": round(fast["p50_ms"], 1), "p99_ms": round(fast["p99_ms"], 1),
-                     "dense_p50_ms": round(dense["p50_ms"], 1), "speedup": round(dense["p50_ms"] / fast["p50_ms"], 2)})
+                     "cpu_ms": round(fast_cpu, 1), "dense_p50_ms": round(dense["p50_ms"], 1),
+                     "dense_cpu_ms": round(dense_cpu, 1), "speedup_cpu": round(dense_cpu / fast_cpu, 2)})
     result = {"table": rows, "environment": environment()}
     if args.json:
         print(json.dumps(result))
     else:
         print(f"render_depth, {grid.shape} grid, numpy (single thread); {result['environment']}")
-        print(f"{'scene':8s} {'rays':>7s} {'hit':>5s} {'p50 ms':>7s} {'p99 ms':>7s} {'dense p50':>9s} {'speedup':>7s}")
+        print(f"{'scene':8s} {'rays':>7s} {'hit':>5s} {'p50 ms':>7s} {'p99 ms':>7s} {'cpu ms':>7s} "
+              f"{'dense p50':>9s} {'dense cpu':>9s} {'speedup':>7s}")
         for r in rows:
             print(f"{r['scene']:8s} {r['rays']:7d} {r['hit_fraction']:5.2f} {r['p50_ms']:7.1f} {r['p99_ms']:7.1f} "
-                  f"{r['dense_p50_ms']:9.1f} {r['speedup']:7.2f}")
+                  f"{r['cpu_ms']:7.1f} {r['dense_p50_ms']:9.1f} {r['dense_cpu_ms']:9.1f} {r['speedup_cpu']:7.2f}")
     return 0
 
 
