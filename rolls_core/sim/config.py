@@ -89,7 +89,7 @@ class RadarConfig:
     elevation_noise_deg: float = 1.5
     doppler_noise: float = 0.1
     power_noise_db: float = 1.0
-    snr_ref_db: float = 53.0
+    snr_ref_db: float = 50.0
     incidence_exponent: float = 1.5
     detection_threshold_db: float = 12.0
     detection_slope_db: float = 2.0

@@ -17,7 +17,7 @@ import numpy as np
 
 from .config import LidarConfig
 from .raycast import GROUND_ID, RayGrid, cast, labels_of, normals
-from .world import LIDAR_REFLECTIVITY, GROUND, Scene
+from .world import Scene
 
 LIDAR_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"), ("ring", "<u2"),
                         ("label", "u1")])
@@ -92,7 +92,7 @@ def simulate_lidar(scene: Scene, origin: np.ndarray, rot: np.ndarray, cfg: Lidar
     d_w = d_s @ rot.T
     p_w = origin + hits.t[:, None] * d_w
     cos_inc = np.clip(np.abs(np.einsum("ij,ij->i", normals(scene, hits.prim, p_w), d_w)), 1e-3, 1.0)
-    refl = np.where(hits.prim == GROUND_ID, LIDAR_REFLECTIVITY[GROUND], scene.reflectivity[np.maximum(hits.prim, 0)])
+    refl = np.where(hits.prim == GROUND_ID, scene.ground.reflectivity, scene.reflectivity[np.maximum(hits.prim, 0)])
     label = labels_of(scene, hits.prim)
     ring = (hits.ray // grid.shape[1]).astype(np.uint16)
     u = rng.random(len(hits.t))

@@ -26,7 +26,7 @@ import numpy as np
 
 from .config import RadarConfig
 from .raycast import GROUND_ID, RayGrid, cast, labels_of, normals
-from .world import GROUND, RADAR_RCS_DB, Scene
+from .world import GROUND, Scene
 
 RADAR_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("power", "<f4"), ("doppler", "<f4")])
 TARGET, GHOST, CLUTTER = 0, 1, 2
@@ -131,7 +131,7 @@ def simulate_radar(scene: Scene, origin: np.ndarray, rot: np.ndarray, v_radar: n
     d_w = d_s @ rot.T
     p_w = origin + t[:, None] * d_w
     cos_inc = np.clip(np.abs(np.einsum("ij,ij->i", normals(scene, prim, p_w), d_w)), 1e-3, 1.0)
-    rcs = np.where(prim == GROUND_ID, RADAR_RCS_DB[GROUND], scene.rcs_db[np.maximum(prim, 0)])
+    rcs = np.where(prim == GROUND_ID, scene.ground.rcs_db, scene.rcs_db[np.maximum(prim, 0)])
     # extended targets fill the ray's footprint (area ~ r^2 dOmega), so power falls as r^-2, not r^-4
     power_true = (cfg.snr_ref_db + rcs + cfg.incidence_exponent * 10 * np.log10(cos_inc) - 20 * np.log10(t)
                   - loss_before - 2e-3 * attenuation_db_per_km * t)

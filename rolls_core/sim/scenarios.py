@@ -22,14 +22,15 @@ LANE = 3.5
 
 
 def _ground(rng: np.random.Generator, slope: float, amplitude: float, wavelength: tuple[float, float],
-            waves: int) -> Ground:
+            waves: int, reflectivity: float, rcs_db: float) -> Ground:
     ang = rng.uniform(0, 2 * np.pi)
     w = []
     for _ in range(waves):
         k = 2 * np.pi / rng.uniform(*wavelength)
         th = rng.uniform(0, 2 * np.pi)
         w.append((amplitude * rng.uniform(0.5, 1.0) / waves, k * np.cos(th), k * np.sin(th), rng.uniform(0, 2 * np.pi)))
-    return Ground(0.0, (slope * np.cos(ang), slope * np.sin(ang)), np.asarray(w, dtype=np.float64).reshape(-1, 4))
+    return Ground(0.0, (slope * np.cos(ang), slope * np.sin(ang)), np.asarray(w, dtype=np.float64).reshape(-1, 4),
+                  reflectivity, rcs_db)
 
 
 def _spaced(rng: np.random.Generator, start: float, stop: float, gap: tuple[float, float]) -> np.ndarray:
@@ -67,7 +68,7 @@ def _traffic(b: WorldBuilder, rng: np.random.Generator, s_lo: float, s_hi: float
 def _urban(rng: np.random.Generator, length: float, moving: bool) -> World:
     # the road starts 200 m behind the ego's start: arc length s is x + 200
     road = Path(np.array([[-200.0, 0.0], [length + 400.0, 0.0]]))
-    b = WorldBuilder(_ground(rng, rng.uniform(0.0, 0.02), 0.15, (60, 140), 2), road, -LANE / 2)
+    b = WorldBuilder(_ground(rng, rng.uniform(0.0, 0.02), 0.15, (60, 140), 2, 0.12, -24.0), road, -LANE / 2)
     s_min, s_max = 200.0 - 60.0, 200.0 + length
     crossings = _spaced(rng, s_min + 30, s_max + 60, (70.0, 110.0))
 
@@ -91,12 +92,12 @@ def _urban(rng: np.random.Generator, length: float, moving: bool) -> World:
         n = len(mid)
         depth = rng.uniform(8, 20, n)
         setback = rng.uniform(12.5, 14.0, n)
-        xy = np.column_stack([mid, side * (setback + depth / 2)])
+        xy, _ = road.place(mid, side * (setback + depth / 2))
         b.boxes(xy, np.column_stack([lengths / 2, depth / 2, rng.uniform(3, 15, n)]), 0.0, BUILDING, sink=0.5,
                 facade=True)
         # parked cars along the kerb
         s = _spaced(rng, s_min, s_max + 120, (5.0, 12.0))
-        s = s[clear_of_crossings(s, 3.0) & (rng.random(len(s)) < 0.7)]
+        s = s[clear_of_crossings(s, 3.0) & (rng.random(len(s)) < 0.5)]
         xy, _ = road.place(s, np.full(len(s), side * 8.3))
         b.boxes(xy, _vehicles(rng, len(s)) * [1, 1, 1], 0.0, VEHICLE, lift=0.1)
         # street lights and a few street trees on the sidewalk
@@ -135,7 +136,7 @@ def _loop(rng: np.random.Generator, length: float, moving: bool) -> World:
     a, c = rng.uniform(80, 100), rng.uniform(50, 65)
     th = np.linspace(0, 2 * np.pi, 720, endpoint=False)
     road = Path(np.column_stack([a * np.cos(th), c * np.sin(th)]), closed=True)
-    b = WorldBuilder(_ground(rng, 0.0, 0.6, (80, 200), 3), road, -LANE / 2)
+    b = WorldBuilder(_ground(rng, 0.0, 0.6, (80, 200), 3, 0.18, -21.0), road, -LANE / 2)
     L = road.length
     # trees on both sides (outside = right of counter-clockwise travel = negative offset)
     for off, gap in ((-7.5, (7, 14)), (6.5, (9, 20))):
@@ -186,7 +187,7 @@ def _rural(rng: np.random.Generator, length: float, moving: bool) -> World:
     x = np.arange(-200.0, length + 250.0, 1.0)
     amp, wl = rng.uniform(8, 20), rng.uniform(250, 400)
     road = Path(np.column_stack([x, amp * np.sin(2 * np.pi * x / wl)]))
-    b = WorldBuilder(_ground(rng, rng.uniform(0.0, 0.02), 3.0, (90, 220), 3), road, -LANE / 2)
+    b = WorldBuilder(_ground(rng, rng.uniform(0.0, 0.02), 3.0, (90, 220), 3, 0.25, -22.0), road, -LANE / 2)
     s_lo = 200.0 - 60.0  # the road starts 200 m behind the ego's start
     s_hi = 200.0 + length + 130.0
     # wire fences along both sides: thin, LiDAR-porous, radar-penetrable; wooden posts
@@ -194,7 +195,7 @@ def _rural(rng: np.random.Generator, length: float, moving: bool) -> World:
         s = np.arange(s_lo, s_hi, 5.0)
         s = s[rng.random(len(s)) < 0.85]
         xy, yaw = road.place(s + 2.5, np.full(len(s), side * 8.0))
-        b.boxes(xy, [2.5, 0.03, 0.6], yaw, BUILDING, sink=0.0, lidar_pass=0.6, radar_loss_db=2.0, rcs_db=-22.0)
+        b.boxes(xy, [2.5, 0.03, 0.6], yaw, BUILDING, sink=0.0, lidar_pass=0.6, radar_loss_db=2.0, rcs_db=-15.0)
         xy, _ = road.place(s, np.full(len(s), side * 8.0))
         b.cylinders(xy, 1.3, 0.06, POLE)
     # scattered trees and clumps in the fields

@@ -25,18 +25,21 @@ BOX, CYLINDER, ELLIPSOID = 0, 1, 2
 # area sigma0 (dB m^2/m^2, 77 GHz, at normal incidence): metal (vehicles, poles) strongest,
 # asphalt weakest (and at grazing incidence on top of that).
 LIDAR_REFLECTIVITY = np.array([0.10, 0.12, 0.25, 0.45, 0.30, 0.35, 0.30], dtype=np.float64)
-RADAR_RCS_DB = np.array([-20.0, -24.0, -5.0, -3.0, -8.0, -12.0, 0.0], dtype=np.float64)
+RADAR_RCS_DB = np.array([-20.0, -24.0, -8.0, -3.0, -8.0, -12.0, 0.0], dtype=np.float64)
 
 STATIC, FOLLOW_PATH, LINEAR = 0, 1, 2
 
 
 @dataclass
 class Ground:
-    """Height field ``g(x, y) = z0 + sx x + sy y + sum_k A_k sin(kx_k x + ky_k y + phi_k)`` (m)."""
+    """Height field ``g(x, y) = z0 + sx x + sy y + sum_k A_k sin(kx_k x + ky_k y + phi_k)`` (m),
+    with its surface material (label 1)."""
 
     z0: float = 0.0
     slope: tuple[float, float] = (0.0, 0.0)
     waves: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))  # [W, 4] (A, kx, ky, phi)
+    reflectivity: float = 0.12  # LiDAR albedo (asphalt ~0.1, grass ~0.25)
+    rcs_db: float = -24.0  # radar sigma0 (smooth asphalt ~ -24 dB, grass ~ -19 dB)
 
     def height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         z = self.z0 + self.slope[0] * x + self.slope[1] * y
