@@ -140,3 +140,29 @@ def test_accepts_torch_and_rejects_bad_input():
         render_depth(wall_x(25), GRID, [0, 0], pts)
     with pytest.raises(RollsError, match="points"):
         render_depth(wall_x(25), GRID, [0, 0, 0], np.zeros((3, 2)))
+
+
+def test_matches_brute_force_sampling_with_the_public_trilinear():
+    # An independent renderer: evaluate trilinear() at every lattice sample of every ray.
+    grid = GridSpec(x_range=(0, 12.0), y_range=(-4.0, 4.0), z_range=(-2.0, 2.0), voxel_size=0.4)
+    g = np.random.default_rng(3)
+    occ = (g.random(grid.shape) < 0.1).astype(np.float32) * g.uniform(0.4, 1.0, grid.shape).astype(np.float32)
+    origin = np.array([-1.0, 0.5, 0.3])  # outside the grid
+    pts = np.column_stack([g.uniform(0, 12, 300), g.uniform(-4, 4, 300), g.uniform(-2, 2, 300)])
+    r = render_depth(occ, grid, origin, pts)
+    step = 0.2
+    for i in range(len(r)):
+        t0, t1 = r.entry_depth[i], r.exit_depth[i]
+        ts = np.append(t0 + step * np.arange(int(np.ceil((t1 - t0) / step))), t1)
+        vals = trilinear(occ, grid, origin + ts[:, None] * r.directions[i])
+        above = np.flatnonzero(vals >= 0.5)
+        if above.size == 0:
+            assert not r.hit[i] and r.rendered_depth[i] == t1
+            continue
+        k = above[0]
+        assert r.hit[i]
+        lo = ts[k - 1] if k else ts[0]
+        assert lo - 1e-6 <= r.rendered_depth[i] <= ts[k] + 1e-6
+        # The refined depth sits on the 0.5 crossing.
+        assert trilinear(occ, grid, origin + (r.rendered_depth[i] + 2 * TOL) * r.directions[i][None])[0] >= 0.5 - 1e-3
+    assert 0.2 < r.hit.mean() < 1.0
