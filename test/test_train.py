@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 
+from rolls_core import checkpoint
 from rolls_core.config import from_dict
 from rolls_core.data import LabelsConfig, build_cache
 from rolls_core.data.cache import BagFrames, frame_rng, label_frame
@@ -76,10 +77,10 @@ def state(model) -> dict:
 
 def test_tiny_run_overfits_a_few_frames(tmp_path):
     cache = make_cache(tmp_path, {"few.mcap": 4})
-    cfg = config(cache, "data.val_fraction=0.0", "batch_size=4", "epochs=60", "optim.lr=0.01")
+    cfg = config(cache, "data.val_fraction=0.0", "batch_size=2", "epochs=20", "optim.lr=0.01")
     res = train(cfg, tmp_path / "run")
     rows = [r for r in res.history if r["kind"] == "train"]
-    assert len(rows) == 60  # 4 frames / batch 4 = 1 step per epoch
+    assert len(rows) == 40  # 4 frames / batch 2 = 2 steps per epoch
     first = rows[0]
     last = np.mean([r["occ"] for r in rows[-5:]])
     assert last <= 0.5 * first["occ"], (first["occ"], last)
@@ -140,9 +141,16 @@ def test_outputs_metrics_plot_checkpoint(cache, tmp_path):
     assert val == res.val
     png = (run / "loss_curves.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
-    ckpt = torch.load(run / "last.pt", weights_only=True)
-    assert ckpt["metrics"] == val and ckpt["step"] == 8 and ckpt["grid"]["x_range"] == [0.0, 6.4]
-    assert ckpt["data"]["train_frames"] == 8 and ckpt["data"]["val_frames"] == 2
+    ckpt = checkpoint.load(run / "last.pt")
+    assert ckpt.metrics == val and ckpt.training["step"] == 8 and ckpt.grid.x_range == (0.0, 6.4)
+    assert ckpt.stage == "stage1" and ckpt.training["epochs"] == 2
+    assert ckpt.training["data"]["train_frames"] == 8 and ckpt.training["data"]["val_frames"] == 2
+    assert ckpt.training["data"]["train"][0]["bags"] == ["seq"]
+    assert set(ckpt.extra) >= {"optimizer", "rng", "history", "train_config"}
+    # the Predictor's loader rebuilds the trained network from it
+    net = ckpt.build_model()
+    for k, v in res.model.state_dict().items():
+        assert torch.equal(net.state_dict()[k], v), k
     assert (run / "epoch_001.pt").exists() and (run / "epoch_002.pt").exists()
     assert not list(run.glob(".*tmp*"))  # nothing half-written left behind
 

@@ -67,7 +67,7 @@ def test_two_processes_match_one(cache, tmp_path):
     for k, v in single.val.items():
         assert r0["val"][k] == pytest.approx(v, rel=1e-5, abs=1e-7), k
     # only rank 0 wrote the run directory, and its checkpoint holds the shared weights
-    saved = torch.load(tmp_path / "ddp" / "last.pt", weights_only=True)["model"]
+    saved = torch.load(tmp_path / "ddp" / "last.pt", weights_only=True)["state_dict"]
     for k, v in saved.items():
         assert torch.equal(v, r0["state"][k]), k
 
@@ -87,5 +87,5 @@ def test_torchrun_cli(cache, tmp_path):
     assert "2 process(es)" in two.stderr
     a = torch.load(tmp_path / "one" / "last.pt", weights_only=True)
     b = torch.load(tmp_path / "two" / "last.pt", weights_only=True)
-    for k, v in a["model"].items():
-        torch.testing.assert_close(b["model"][k], v, atol=1e-6, rtol=1e-5, msg=k)
+    for k, v in a["state_dict"].items():
+        torch.testing.assert_close(b["state_dict"][k], v, atol=1e-6, rtol=1e-5, msg=k)

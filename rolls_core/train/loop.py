@@ -194,7 +194,10 @@ def _train(cfg: TrainConfig, out: Path, resume: bool, dist: distributed.Dist) ->
     if dist.world > 1:  # before the optimizer: the conversion makes new BatchNorm parameters
         model = distributed.sync_batchnorm(model, device)
     if cfg.init_from and state is None:
-        init_weights(model, cfg.init_from, splits.grid)
+        missing, unused = init_weights(model, cfg.init_from, splits.grid)
+        if dist.is_main:
+            print(f"rolls train: initialised from {cfg.init_from}; new: {len(missing)} tensors {missing[:4]}, "
+                  f"unused: {len(unused)} {unused[:4]}", file=sys.stderr)
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.optim.lr, betas=tuple(cfg.optim.betas),
                                   eps=cfg.optim.eps, weight_decay=cfg.optim.weight_decay)
     step, epoch, batch_in_epoch, history = 0, 0, 0, []
@@ -271,13 +274,12 @@ def _train(cfg: TrainConfig, out: Path, resume: bool, dist: distributed.Dist) ->
                   + ", ".join(f"{k} {v:.4f}" for k, v in sums.items() if n_steps) + " (train mean)"
                   + (", val " + ", ".join(f"{k} {v:.4f}" for k, v in val.items()) if val else ""),
                   file=sys.stderr)
-            ckpt_path = save_training_state(
-                out / CHECKPOINT, model=model, cfg=cfg, grid=splits.grid, data=splits.summary(), metrics=val,
-                optimizer=optimizer.state_dict(), step=step, epoch=epoch, batch_in_epoch=batch_in_epoch,
-                rng=rng, history=log.history)
+            common = dict(model=model, cfg=cfg, data=splits.summary(), metrics=val, step=step, epoch=epoch,
+                          world=dist.world)
+            ckpt_path = save_training_state(out / CHECKPOINT, **common, optimizer=optimizer.state_dict(),
+                                            batch_in_epoch=batch_in_epoch, rng=rng, history=log.history)
             if batch_in_epoch == 0:  # keep each finished epoch's model
-                save_training_state(out / f"epoch_{epoch:03d}.pt", model=model, cfg=cfg, grid=splits.grid,
-                                    data=splits.summary(), metrics=val, step=step, epoch=epoch)
+                save_training_state(out / f"epoch_{epoch:03d}.pt", **common)
             log.plot()
         dist.barrier()  # no process starts the next epoch before the checkpoint exists
     return TrainResult(model=model, step=step, epochs_done=epoch, history=log.history, val=val,
