@@ -8,8 +8,6 @@ folder and renamed, so a report never holds a half-written PNG.
 """
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,6 +19,7 @@ import numpy as np  # noqa: E402
 
 from ..errors import RollsError  # noqa: E402
 from ..grid import GridSpec  # noqa: E402
+from .atomic import atomic_file  # noqa: E402
 
 OCC_CMAP = "viridis"
 
@@ -123,22 +122,12 @@ class PanelRow:
 
 def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
     """Save ``fig`` as PNG to ``path`` through a temporary file and an atomic rename; closes it."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        with os.fdopen(fd, "wb") as f:
+        with atomic_file(path, "wb") as f:
             fig.savefig(f, format="png", dpi=dpi)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file the usual mode
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     finally:
         plt.close(fig)
-    return path
+    return Path(path)
 
 
 def panel_figure(path: str | Path, rows: list[PanelRow], grid: GridSpec, z_band=None, y_band=(-2.0, 2.0),
