@@ -89,13 +89,17 @@ def test_tiny_run_overfits_a_few_frames(tmp_path):
     assert np.mean([r["loss"] for r in rows[-5:]]) <= 0.5 * first["loss"]
 
 
-def test_resume_continues_bit_for_bit(cache, tmp_path):
+AUGMENT = "data.augment={mirror_y_prob: 0.5, yaw_max_deg: 5.0, radar_dropout: 0.2}"
+
+
+@pytest.mark.parametrize("extra", [(), (AUGMENT, "num_workers=2")], ids=["plain", "augment+workers"])
+def test_resume_continues_bit_for_bit(cache, tmp_path, extra):
     # 10 frames, val_fraction 0.25 -> 8 train frames (contiguous tail held out), batch 2: 4 steps/epoch
-    straight = train(config(cache, "epochs=2"), tmp_path / "straight")
+    straight = train(config(cache, "epochs=2", *extra), tmp_path / "straight")
     assert straight.step == 8 and straight.epochs_done == 2
-    first = train(config(cache, "epochs=1"), tmp_path / "resumed")
+    first = train(config(cache, "epochs=1", *extra), tmp_path / "resumed")
     assert first.step == 4
-    resumed = train(config(cache, "epochs=2"), tmp_path / "resumed", resume=True)
+    resumed = train(config(cache, "epochs=2", *extra), tmp_path / "resumed", resume=True)
     assert resumed.step == 8
     a, b = state(straight.model), state(resumed.model)
     assert a.keys() == b.keys()
@@ -174,6 +178,30 @@ def test_validation_figures_by_hand(cache, tmp_path):
     assert math.isclose(res.val["occ_iou"], iou.item(), rel_tol=1e-6)
     mae = (out["height2"] - batch["height_map"])[m].abs().mean().item()
     assert math.isclose(res.val["height_mae"], mae, rel_tol=1e-5)
+
+
+def test_augmentation_changes_the_run(cache, tmp_path):
+    """The augmented runs above are not trivially equal: augmentation does change the weights."""
+    a = train(config(cache, "epochs=1"), tmp_path / "a")
+    b = train(config(cache, "epochs=1", AUGMENT), tmp_path / "b")
+    assert not torch.equal(state(a.model)["height1.conv.weight"], state(b.model)["height1.conv.weight"])
+
+
+def test_init_from_copies_matching_weights(cache, tmp_path):
+    src = train(config(cache, "epochs=1"), tmp_path / "src")
+    # a model with another occupancy MLP width: everything but the occupancy head is copied
+    cfg = config(cache, "epochs=1", f"init_from={tmp_path / 'src' / 'last.pt'}", "model.occ_hidden=[12]",
+                 "optim.lr=1e-12", "optim.weight_decay=0")
+    dst = train(cfg, tmp_path / "dst")
+    a, b = state(src.model), state(dst.model)
+    copied = [k for k in a if not k.startswith("occ_head.") and a[k].is_floating_point()
+              and not k.endswith(("running_mean", "running_var"))]
+    assert len(copied) > 20
+    for k in copied:  # lr 1e-12: the weights are still the initial ones, i.e. the source's
+        torch.testing.assert_close(b[k], a[k], atol=1e-9, rtol=0, msg=k)
+    assert b["occ_head.first.weight"].shape != a["occ_head.first.weight"].shape
+    with pytest.raises(RollsError, match="does not exist"):
+        config(cache, f"init_from={tmp_path / 'missing.pt'}")
 
 
 def test_lr_schedules():
