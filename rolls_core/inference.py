@@ -172,7 +172,7 @@ _MALLOC_TUNED = False
 def _keep_freed_memory() -> None:
     """Ask glibc to reuse freed heap memory instead of returning large blocks to the OS: torch's
     CPU allocator has no cache, so each multi-MB activation otherwise costs fresh page faults
-    (measured: about a third of the latency). Process-wide and harmless; skipped off glibc."""
+    (measured: about 10% of the CPU time of a predict). Process-wide and harmless; skipped off glibc."""
     global _MALLOC_TUNED
     if _MALLOC_TUNED:
         return

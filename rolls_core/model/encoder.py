@@ -63,7 +63,7 @@ class TPVEncoder(nn.Module):
         # points within 1e-7 of a voxel face into the wrong voxel)
         self.register_buffer("lower", torch.tensor(grid.lower, dtype=torch.float64), persistent=False)
         self.register_buffer("voxel", torch.tensor(grid.voxel, dtype=torch.float64), persistent=False)
-        self.register_buffer("shape_t", torch.tensor(grid.shape, dtype=torch.int64), persistent=False)
+        self.register_buffer("norm_scale", 2.0 / torch.tensor(grid.shape, dtype=torch.float32), persistent=False)
         self.register_buffer("feature_scale", torch.tensor(cfg.feature_scale, dtype=torch.float32), persistent=False)
 
     def point_features(self, points: torch.Tensor, batch_idx: torch.Tensor):
@@ -72,12 +72,17 @@ class TPVEncoder(nn.Module):
         batch_idx = batch_idx.to(self.lower.device, torch.int64)
         u64 = (points[:, :3].double() - self.lower) / self.voxel  # position in voxel units
         idx = torch.floor(u64)
-        keep = torch.isfinite(points).all(dim=1) & (idx >= 0).all(dim=1) & (idx < self.shape_t).all(dim=1)
+        # column-wise compares: a reduction over a dim of 3 costs more than the six compares;
+        # NaN / inf in xyz fail them, in power / doppler the finite check on their sum
+        X, Y, Z = self.grid.shape
+        ix, iy, iz = idx.unbind(1)
+        keep = ((ix >= 0) & (ix < X) & (iy >= 0) & (iy < Y) & (iz >= 0) & (iz < Z)
+                & torch.isfinite(points[:, 3] + points[:, 4]))
         if not bool(keep.all()):
-            points, u64, idx, batch_idx = points[keep], u64[keep], idx[keep], batch_idx[keep]
-        rel = (2.0 * (u64 - idx) - 1.0).float()
-        norm = (2.0 * u64 / self.shape_t - 1.0).float()
-        feats = torch.cat([norm, rel, points[:, 3:5] / self.feature_scale], dim=1)
+            sel = keep.nonzero()[:, 0]
+            points, u64, idx, batch_idx = (t.index_select(0, sel) for t in (points, u64, idx, batch_idx))
+        u, fidx = u64.float(), idx.float()  # float32 is exact enough once the index is known
+        feats = torch.cat([u * self.norm_scale - 1.0, 2.0 * (u - fidx) - 1.0, points[:, 3:5] / self.feature_scale], dim=1)
         return feats, idx.to(torch.int64), batch_idx
 
     def forward(self, points: torch.Tensor, batch_idx: torch.Tensor, batch_size: int) -> dict[str, torch.Tensor]:
@@ -108,7 +113,8 @@ class TPVEncoder(nn.Module):
             pooled.scatter_reduce_(0, row[:, None].expand(-1, C), f, reduce="amax", include_self=True)
             lin = self.compress[p]
             values = torch.relu(lin(pooled.view(-1, G * C)))  # [M, plane_channels]
-            empty = torch.relu(lin.bias).expand(batch_size * H * W, -1)
-            plane = empty.index_copy(0, occupied, values)  # [B*H*W, plane_channels]
-            out[p] = plane.view(batch_size, H, W, -1).permute(0, 3, 1, 2).contiguous()
+            # channels first, [C', B*H*W]: for B = 1 (inference) already the [B, C', H, W] layout
+            empty = torch.relu(lin.bias)[:, None].expand(-1, batch_size * H * W)
+            plane = empty.index_copy(1, occupied, values.t())
+            out[p] = plane.view(-1, batch_size, H, W).transpose(0, 1).contiguous()
         return out
