@@ -78,14 +78,21 @@ class RunLog:
         ax.legend(fontsize=7)
         ax.set_title("loss terms")
         figures = [k for k in (epochs[-1]["val"] if epochs else {}) if k not in terms]
+        ax3 = ax2.twinx()  # errors in metres on the right, ratios (accuracy, IoU) on the left
         for i, k in enumerate(figures):
-            ax2.plot([r["step"] for r in epochs], [r["val"].get(k, float("nan")) for r in epochs], "o-",
-                     color=f"C{i}", ms=4, label=k)
+            a = ax3 if k.endswith("_mae") else ax2
+            a.plot([r["step"] for r in epochs], [r["val"].get(k, float("nan")) for r in epochs],
+                   "s--" if a is ax3 else "o-", color=f"C{i}", ms=4, label=k)
         ax2.set_xlabel("optimizer step")
+        ax2.set_ylabel("ratio")
+        ax2.set_ylim(0.0, 1.0)
+        ax3.set_ylabel("error (m)")
         ax2.set_title("validation (held-out frames)")
         ax2.grid(alpha=0.3)
         if figures:
-            ax2.legend(fontsize=7)
+            h2, l2 = ax2.get_legend_handles_labels()
+            h3, l3 = ax3.get_legend_handles_labels()
+            ax2.legend(h2 + h3, l2 + l3, fontsize=7)
         fig.tight_layout()
         path = self.out / PLOT
         _replace(path, lambda p: fig.savefig(p, format="png"))
