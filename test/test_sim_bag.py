@@ -126,6 +126,19 @@ def test_same_seed_same_bytes_other_seed_differs(tmp_path):
         assert [m.data.tobytes() for _, m in ma[topic]] != [m.data.tobytes() for _, m in mc[topic]]
 
 
+def test_worker_processes_write_the_same_bytes(tmp_path):
+    cfg = small_config(frames=3, seed=11)
+    a = simulate_bag(cfg, tmp_path / "one", progress=False)
+    b = simulate_bag(cfg, tmp_path / "two", progress=False, workers=2)
+    _, ma = read_rosbags(a["bag"])
+    _, mb = read_rosbags(b["bag"])
+    assert ma.keys() == mb.keys()
+    for topic in ma:
+        assert [s for s, _ in ma[topic]] == [s for s, _ in mb[topic]]
+        if topic not in ("/odom", "/tf_static"):
+            assert [m.data.tobytes() for _, m in ma[topic]] == [m.data.tobytes() for _, m in mb[topic]]
+
+
 def test_failed_run_leaves_nothing_behind(tmp_path, monkeypatch):
     from rolls_core.sim import simulate as simmod
 

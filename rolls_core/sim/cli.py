@@ -19,6 +19,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", default=None, metavar="YAML", help="SimConfig YAML (sensor models, extrinsics)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a SimConfig value, e.g. --set radar.ghost_rate=0.05 (repeatable)")
+    parser.add_argument("--workers", type=int, default=1, help="processes computing frames (default: 1)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -28,7 +29,12 @@ def run(args: argparse.Namespace) -> int:
     # flags given on the command line win over --config, which wins over the SimConfig defaults
     overrides = [f"{k}={getattr(args, k)}" for k in ("scenario", "weather", "frames", "seed")
                  if getattr(args, k) is not None] + list(args.overrides)
+    from ..errors import RollsError
+
+    if args.workers < 1:
+        raise RollsError(f"--workers must be >= 1, got {args.workers}")
     cfg = load_sim_config(args.config, overrides)
-    summary = simulate_bag(cfg, args.out, storage=args.storage, progress=not args.quiet, preview=args.preview)
+    summary = simulate_bag(cfg, args.out, storage=args.storage, progress=not args.quiet, preview=args.preview,
+                           workers=args.workers)
     print(json.dumps(summary))
     return 0

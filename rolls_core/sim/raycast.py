@@ -245,26 +245,30 @@ def intersect_ground(ground: Ground, origin: np.ndarray, d: np.ndarray, t_min: f
 
     steep = dz[cand] < -1.05 * slope * np.hypot(d[cand, 0], d[cand, 1])
     idx_s, idx_f = cand[steep], cand[~steep]
-    a_t, b_t = lo[steep], hi[steep]
-    a_h, b_h = h(idx_s, a_t), h(idx_s, b_t)
-    # samples every 1/12 of the shortest wavelength: a crest slipping between two samples is at
-    # most A (1 - cos(pi / 12)) ~ 3.4 % of its amplitude above the ray
-    if (~steep).any() and len(ground.waves):
-        wavelength = 2 * np.pi / float(np.max(np.hypot(ground.waves[:, 1], ground.waves[:, 2])))
-        span = float(np.max(hi[~steep] - lo[~steep]))
-        samples = int(np.clip(np.ceil(span / (wavelength / 12)) + 1, samples, 64))
-    ts = lo[~steep, None] + (hi - lo)[~steep, None] * np.linspace(0.0, 1.0, samples)[None, :]
-    hs = h(idx_f[:, None], ts)
-    below = hs <= 0
-    first = np.argmax(below, axis=1)
-    rows = np.arange(len(first))
-    found = below[rows, first] & (first > 0)
-    f = first[found]
-    idx = np.concatenate([idx_s, idx_f[found]])
-    a_t = np.concatenate([a_t, ts[found, f - 1]])
-    b_t = np.concatenate([b_t, ts[found, f]])
-    a_h = np.concatenate([a_h, hs[found, f - 1]])
-    b_h = np.concatenate([b_h, hs[found, f]])
+    parts_idx, parts = [idx_s], [(lo[steep], hi[steep], h(idx_s, lo[steep]), h(idx_s, hi[steep]))]
+    if idx_f.size:
+        # samples every 1/12 of the shortest wavelength: a crest slipping between two samples is
+        # at most A (1 - cos(pi / 12)) ~ 3.4 % of its amplitude above the ray. Rays are grouped by
+        # how many samples their bracket needs, so short brackets stay cheap.
+        lo_f, hi_f = lo[~steep], hi[~steep]
+        if len(ground.waves):
+            wavelength = 2 * np.pi / float(np.max(np.hypot(ground.waves[:, 1], ground.waves[:, 2])))
+            need = np.ceil((hi_f - lo_f) / (wavelength / 12)) + 1
+        else:
+            need = np.full(len(lo_f), 2.0)
+        n_s = np.clip(2 ** np.ceil(np.log2(np.maximum(need, samples))), samples, 64).astype(np.int64)
+        for ns in np.unique(n_s):
+            g = np.flatnonzero(n_s == ns)
+            ts = lo_f[g, None] + (hi_f - lo_f)[g, None] * np.linspace(0.0, 1.0, int(ns))[None, :]
+            hs = h(idx_f[g, None], ts)
+            below = hs <= 0
+            first = np.argmax(below, axis=1)
+            found = below[np.arange(len(g)), first] & (first > 0)
+            f = first[found]
+            parts_idx.append(idx_f[g[found]])
+            parts.append((ts[found, f - 1], ts[found, f], hs[found, f - 1], hs[found, f]))
+    idx = np.concatenate(parts_idx)
+    a_t, b_t, a_h, b_h = (np.concatenate([p[i] for p in parts]) for i in range(4))
     ok = (a_h > 0) & (b_h <= 0)  # the ray starts above the ground and is below it by the bracket end
     idx, a_t, b_t, a_h, b_h = idx[ok], a_t[ok], b_t[ok], a_h[ok], b_h[ok]
     for _ in range(refine):
@@ -273,8 +277,7 @@ def intersect_ground(ground: Ground, origin: np.ndarray, d: np.ndarray, t_min: f
         flip = m_h * b_h < 0  # the root lies between b and m: b becomes the other end
         a_t, a_h = np.where(flip, b_t, a_t), np.where(flip, b_h, 0.5 * a_h)
         b_t, b_h = m_t, m_h
-        done = b_h == 0
-        if done.all():
+        if not len(b_h) or np.max(np.abs(b_h)) < 1e-9:  # converged to well below a micrometre
             break
     out[idx] = np.where(b_h == 0, b_t, b_t - b_h * (b_t - a_t) / (b_h - a_h))
     return out

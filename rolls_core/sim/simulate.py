@@ -96,11 +96,60 @@ class Simulator:
         return RadarFrame(self.stamp(t), scan, pose)
 
 
+_WORKER_SIM: Simulator | None = None
+
+
+def _worker_init(cfg: SimConfig) -> None:
+    global _WORKER_SIM
+    _WORKER_SIM = Simulator(cfg)
+
+
+def _frame(sim: Simulator, kind: int, i: int):
+    """One sensor frame as plain arrays (cheap to send between processes)."""
+    if kind == 1:
+        fr = sim.lidar_frame(i)
+        return fr.stamp_ns, fr.scan, occupancy_points(fr.occupancy, sim.grid), fr.pose
+    fr = sim.radar_frame(i)
+    return fr.stamp_ns, fr.scan, None, fr.pose
+
+
+def _worker_frame(kind: int, i: int):
+    return _frame(_WORKER_SIM, kind, i)
+
+
+def _frames(sim: Simulator, tasks: list[tuple[int, int]], workers: int):
+    """Yield ``_frame`` results in task order, computed in ``workers`` processes (frames are
+    independent: each has its own random stream), at most ``2 * workers`` frames ahead."""
+    if workers <= 1:
+        for kind, i in tasks:
+            yield _frame(sim, kind, i)
+        return
+    import multiprocessing as mp
+    from collections import deque
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
+                             initargs=(sim.cfg,)) as pool:
+        pending: deque = deque()
+        it = iter(tasks)
+        for task in it:
+            pending.append(pool.submit(_worker_frame, *task))
+            if len(pending) >= 2 * workers:
+                break
+        while pending:
+            result = pending.popleft().result()
+            nxt = next(it, None)
+            if nxt is not None:
+                pending.append(pool.submit(_worker_frame, *nxt))
+            yield result
+
+
 def simulate_bag(cfg: SimConfig, out_path: str | Path, storage: str = "mcap", progress: bool = True,
-                 preview: str | Path | None = None) -> dict:
+                 preview: str | Path | None = None, workers: int = 1) -> dict:
     """Simulate ``cfg`` into a rosbag2 at ``out_path`` (written under a temporary name, then
     renamed) with the topics of DESIGN.md section 4; optionally draw a BEV preview PNG of the
-    middle frame. Returns a JSON-able summary (counts, mean points per scan, timing)."""
+    middle frame. ``workers > 1`` computes frames in that many processes (same bytes as one).
+    Returns a JSON-able summary (counts, mean points per scan, timing)."""
     from tqdm import tqdm
 
     from .bag import BagWriter
@@ -113,6 +162,7 @@ def simulate_bag(cfg: SimConfig, out_path: str | Path, storage: str = "mcap", pr
     events.sort()
     writer = BagWriter(Path(out_path), storage)
     mid = cfg.frames // 2
+    t_mid = float(sim.lidar_times()[mid])
     keep_preview: dict = {}
     n_lidar, n_clean, n_radar, n_ghost, n_occ = [], [], [], 0, []
     try:
@@ -120,31 +170,30 @@ def simulate_bag(cfg: SimConfig, out_path: str | Path, storage: str = "mcap", pr
                                                     sim.start_ns), sim.start_ns)
         bar = tqdm(total=cfg.frames, desc=f"simulate {cfg.scenario}/{cfg.weather}", unit="frame",
                    disable=not progress, leave=False)
+        frames = _frames(sim, [(k, i) for _, k, i in events if k != 0], workers)
         for t, kind, i in events:
             if kind == 0:
                 stamp = sim.stamp(t)
                 writer.write("/odom", writer.odometry(sim.ego.state(t), stamp), stamp)
-            elif kind == 1:
-                fr = sim.lidar_frame(i)
-                gt = occupancy_points(fr.occupancy, sim.grid)
-                writer.write("/lidar/points", writer.cloud(fr.scan.weather, fr.stamp_ns, "lidar"), fr.stamp_ns)
-                writer.write("/lidar/points_clean", writer.cloud(fr.scan.clean, fr.stamp_ns, "lidar"), fr.stamp_ns)
-                writer.write("/eval/occupancy_gt", writer.cloud(gt, fr.stamp_ns, sim.grid.frame_id), fr.stamp_ns)
-                n_lidar.append(len(fr.scan.weather))
-                n_clean.append(len(fr.scan.clean))
+                continue
+            stamp, scan, gt, pose = next(frames)
+            if kind == 1:
+                writer.write("/lidar/points", writer.cloud(scan.weather, stamp, "lidar"), stamp)
+                writer.write("/lidar/points_clean", writer.cloud(scan.clean, stamp, "lidar"), stamp)
+                writer.write("/eval/occupancy_gt", writer.cloud(gt, stamp, sim.grid.frame_id), stamp)
+                n_lidar.append(len(scan.weather))
+                n_clean.append(len(scan.clean))
                 n_occ.append(len(gt))
                 if i == mid:
-                    keep_preview.update(lidar=fr, gt=gt)
+                    keep_preview.update(lidar=(scan, pose), gt=gt)
                 bar.update(1)
             else:
-                fr = sim.radar_frame(i)
-                writer.write("/radar/points", writer.cloud(fr.scan.points, fr.stamp_ns, "radar"), fr.stamp_ns)
-                n_radar.append(len(fr.scan.points))
-                n_ghost += int(np.count_nonzero(fr.scan.kind == GHOST))
+                writer.write("/radar/points", writer.cloud(scan.points, stamp, "radar"), stamp)
+                n_radar.append(len(scan.points))
+                n_ghost += int(np.count_nonzero(scan.kind == GHOST))
                 best = keep_preview.get("radar")
-                t_mid = sim.lidar_times()[mid]
                 if best is None or abs(t - t_mid) < abs(best[0] - t_mid):
-                    keep_preview["radar"] = (t, fr)
+                    keep_preview["radar"] = (t, scan, pose)
         bar.close()
         counts = dict(writer.counts)
         bag = writer.commit()
@@ -161,17 +210,18 @@ def simulate_bag(cfg: SimConfig, out_path: str | Path, storage: str = "mcap", pr
         "radar_points_max": int(radar.max()),
         "radar_ghost_fraction": float(n_ghost / max(int(radar.sum()), 1)),
         "occupied_voxels_mean": float(np.mean(n_occ)), "wall_s": wall, "frames_per_s": cfg.frames / wall,
+        "workers": workers,
     }
     if preview is not None and "radar" in keep_preview:
         from .preview import draw_preview
 
-        lf = keep_preview["lidar"]
-        rf = keep_preview["radar"][1]
-        lidar_from_radar = lf.pose.inverse() @ rf.pose
-        radar_xyz = lidar_from_radar.apply(np.column_stack([rf.scan.points[c] for c in "xyz"]).astype(np.float64))
-        summary["preview"] = str(draw_preview(Path(preview), lf.scan.weather, radar_xyz, rf.scan.points, keep_preview["gt"],
-                                              sim.grid, f"{cfg.scenario} / {cfg.weather} / seed {cfg.seed}, "
-                                                        f"frame {mid}"))
+        lidar_scan, lidar_pose = keep_preview["lidar"]
+        _, radar_scan, radar_pose = keep_preview["radar"]
+        lidar_from_radar = lidar_pose.inverse() @ radar_pose  # the ego moved between the two stamps
+        radar_xyz = lidar_from_radar.apply(np.column_stack([radar_scan.points[c] for c in "xyz"]).astype(np.float64))
+        title = f"{cfg.scenario} / {cfg.weather} / seed {cfg.seed}, frame {mid}"
+        summary["preview"] = str(draw_preview(Path(preview), lidar_scan.weather, radar_xyz, radar_scan.points,
+                                              keep_preview["gt"], sim.grid, title))
     return summary
 
 
