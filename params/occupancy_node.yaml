@@ -6,7 +6,7 @@ occupancy_node:
     radar_frame: radar                # frame_id the clouds must carry; "" accepts any
     checkpoint: ""                    # * model checkpoint (.pt); "" = bundled rolls_core/weights/default.pt
     device: cpu                       # * cpu | cuda | auto
-    threads: 2                        # * torch intra-op threads
+    threads: 1                        # * torch intra-op threads (see docs/readme/node.md)
     # Radar pose in the grid frame (the LiDAR frame of the training data). These values are the
     # simulator's default rig (rolls_core/sim: radar and LiDAR on base_link); put your robot's here,
     # or compute them from a bag: `rolls replay --extrinsic-from-bag` reads /tf_static.

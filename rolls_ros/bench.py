@@ -1,9 +1,9 @@
 """``rolls bench --suite node``: end-to-end latency of the live node through DDS, in one process.
 
 One process holds the real :class:`~rolls_ros.occupancy_node.OccupancyNode` (default model,
-default parameters) and a client node that publishes a 1,000-point radar cloud
-(sensor-data QoS) and waits for the OccupancyGrid before sending the next (closed loop: no
-cloud is dropped, so every sample is one cloud's latency). Reported, p50 / p99 over the runs
+default parameters) and a client node that publishes a 1,000-point radar cloud (sensor-data
+QoS) at the radar's nominal 13 Hz and waits for its OccupancyGrid before the next is due (so no
+cloud is dropped and every sample is one cloud's latency). Reported, p50 / p99 over the runs
 after warm-up:
 
 * ``node: arrival -> OccupancyGrid publish``: from the subscription callback receiving the
@@ -28,6 +28,7 @@ import numpy as np
 from rolls_core.benchmarks import environment, measure
 
 POINTS = 1000
+RATE_HZ = 13.0  # the radar's nominal rate (the simulator's): clouds arrive as on a robot
 TARGETS = {"p50_ms": 30.0, "p99_ms": 45.0, "outside_p50_ms": 3.0}
 
 
@@ -88,7 +89,11 @@ def run(quick: bool = False, predictor: Any = None) -> dict:
                 and time.monotonic() < deadline:
             time.sleep(0.05)
         round_trip = []
+        period = 1.0 / RATE_HZ
+        next_due = time.perf_counter()
         for i in range(warmup + runs):
+            time.sleep(max(0.0, next_due - time.perf_counter()))
+            next_due += period
             got.clear()
             cloud.header.stamp.sec = 1 + i
             t0 = time.perf_counter()
@@ -97,11 +102,11 @@ def run(quick: bool = False, predictor: Any = None) -> dict:
                 continue
             if i >= warmup:
                 round_trip.append((received[-1] - t0) * 1e3)
-            time.sleep(0.005)
         stats = node.pipeline.stats
         lat = np.asarray(stats.latency_ms)[warmup:]
         outside = np.asarray(stats.outside_ms)[warmup:]
         predict_in_node = np.asarray(stats.predict_ms)[warmup:]
+        wait = np.asarray(stats.wait_ms)[warmup:]
         snap = stats.snapshot()
     finally:
         executor.shutdown()
@@ -109,9 +114,15 @@ def run(quick: bool = False, predictor: Any = None) -> dict:
         client.destroy_node()
         rclpy.try_shutdown(context=context)
 
-    # The reference path: the same cloud, already in the grid frame, straight into predict().
+    # The reference path: the same cloud, already in the grid frame, straight into predict(), on a
+    # fresh thread like the node's worker (the main thread's torch/OpenMP state differs).
     points = node.pipeline.transform(pointcloud2_to_features(cloud).features)
-    direct = measure(lambda: predictor.predict(points), runs=max(20, runs // 3), warmup=5)
+    box: dict = {}
+    ref = threading.Thread(target=lambda: box.update(
+        direct=measure(lambda: predictor.predict(points), runs=max(20, runs // 3), warmup=5)))
+    ref.start()
+    ref.join()
+    direct = box["direct"]
 
     def row(name: str, a: np.ndarray) -> dict:
         return {"path": name, "p50_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99)),
@@ -119,6 +130,7 @@ def run(quick: bool = False, predictor: Any = None) -> dict:
 
     table = [row("node: arrival -> OccupancyGrid publish", lat),
              row("node: outside predictor", outside),
+             row("node: queue wait (arrival -> worker)", wait),
              row("node: predictor.predict inside node", predict_in_node),
              row("client round trip (pub -> grid received)", np.asarray(round_trip)),
              {"path": "predictor.predict direct (reference)", "p50_ms": direct["p50_ms"],

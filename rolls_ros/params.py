@@ -48,7 +48,8 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("checkpoint", "", "str", "model checkpoint (.pt); empty = the bundled default model",
               runtime=False),
     ParamSpec("device", "cpu", "str", "inference device", choices=DEVICES, runtime=False),
-    ParamSpec("threads", 2, "int", "torch intra-op threads for inference", low=1, high=64, runtime=False),
+    ParamSpec("threads", 1, "int", "torch intra-op threads for inference (1 was fastest and steadiest on a "
+              "shared 2-core machine)", low=1, high=64, runtime=False),
     ParamSpec("radar_to_grid.xyz", [2.521828, 0.168506, -1.098631], "float3",
               "radar origin in the grid frame, metres (x y z)", low=-100.0, high=100.0),
     ParamSpec("radar_to_grid.rpy", [-0.012735, -0.046946, 0.024782], "float3",
