@@ -8,6 +8,8 @@ Occluded voxels are included: this is the world, not what a sensor saw.
 """
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 from ..grid import GridSpec
@@ -21,6 +23,12 @@ _LABEL_OF_RANK = np.zeros(7, np.uint8)
 _LABEL_OF_RANK[_RANK] = np.arange(7)
 
 
+@lru_cache(maxsize=4)
+def _grid_tables(grid: GridSpec) -> tuple[np.ndarray, np.ndarray]:
+    """``[V, 3]`` float64 voxel centres (grid frame) and ``[X, Y, Z]`` flat voxel ids."""
+    return grid.voxel_centers().reshape(-1, 3).astype(np.float64), np.arange(grid.num_voxels).reshape(grid.shape)
+
+
 def occupancy_labels(scene: Scene, origin: np.ndarray, rot: np.ndarray, grid: GridSpec) -> np.ndarray:
     """``[X, Y, Z]`` uint8 semantic occupancy (0 free) of ``grid`` placed at the pose
     ``(origin [3], rot [3, 3])`` of its frame in the world."""
@@ -28,29 +36,24 @@ def occupancy_labels(scene: Scene, origin: np.ndarray, rot: np.ndarray, grid: Gr
     vox, lower = grid.voxel, grid.lower
     half_v = 0.5 * float(vox.max())
     rank = np.zeros(grid.num_voxels, np.int64)
+    centres_local, ids = _grid_tables(grid)
+    centres = (rot @ centres_local.T).T + origin  # [V, 3] world (BLAS path, see ego.rotate)
 
-    k = scene.num_primitives
-    if k:
+    if scene.num_primitives:
         local = (scene.corners() - origin) @ rot  # [K, 8, 3] grid frame
-        lo = np.floor((local.min(axis=1) - half_v - lower) / vox).astype(np.int64)
-        hi = np.floor((local.max(axis=1) + half_v - lower) / vox).astype(np.int64)
-        lo = np.maximum(lo, 0)
-        hi = np.minimum(hi, shape - 1)
-        ext = np.maximum(hi - lo + 1, 0)
-        count = ext.prod(axis=1)
-        total = int(count.sum())
-        if total:
-            owner = np.repeat(np.arange(k), count)
-            off = np.arange(total, dtype=np.int64) - (np.cumsum(count) - count)[owner]
-            e = ext[owner]
-            idx = lo[owner] + np.column_stack([off // (e[:, 1] * e[:, 2]), (off // e[:, 2]) % e[:, 1], off % e[:, 2]])
-            centre_w = grid.index_to_center(idx) @ rot.T + origin
-            inside = _inside(scene, owner, centre_w, half_v)
-            flat = np.ravel_multi_index(idx[inside].T, grid.shape)
-            np.maximum.at(rank, flat, _RANK[scene.label[owner[inside]]])
+        lo = np.maximum(np.floor((local.min(axis=1) - half_v - lower) / vox).astype(np.int64), 0)
+        hi = np.minimum(np.floor((local.max(axis=1) + half_v - lower) / vox).astype(np.int64), shape - 1)
+        touching = np.flatnonzero(np.all(hi >= lo, axis=1))
+        if touching.size:
+            # a few dozen primitives touch the grid: slice each one's voxel block of ids
+            blocks = [ids[lo[p, 0]:hi[p, 0] + 1, lo[p, 1]:hi[p, 1] + 1, lo[p, 2]:hi[p, 2] + 1].ravel()
+                      for p in touching]
+            owner = np.repeat(touching, [len(b) for b in blocks])
+            flat = np.concatenate(blocks)
+            inside = _inside(scene, owner, centres[flat], half_v)
+            np.maximum.at(rank, flat[inside], _RANK[scene.label[owner[inside]]])
 
     # ground surface layer, only for voxels within the ground's height bounds
-    centres = grid.voxel_centers().reshape(-1, 3).astype(np.float64) @ rot.T + origin
     radius = float(np.linalg.norm(grid.upper - grid.lower))
     zmin, zmax = scene.ground.bounds_near(origin[0], origin[1], radius)
     band = np.flatnonzero((centres[:, 2] > zmin - half_v) & (centres[:, 2] < zmax + half_v))
@@ -58,8 +61,7 @@ def occupancy_labels(scene: Scene, origin: np.ndarray, rot: np.ndarray, grid: Gr
     gz = scene.ground.height(c[:, 0], c[:, 1])
     gx, gy = scene.ground.gradient(c[:, 0], c[:, 1])
     tol = half_v * (1.0 + np.abs(gx) + np.abs(gy))  # a sloped surface crosses more of a voxel column
-    on = np.abs(c[:, 2] - gz) <= tol
-    sel = band[on]
+    sel = band[np.abs(c[:, 2] - gz) <= tol]
     rank[sel] = np.maximum(rank[sel], _RANK[GROUND])
     return _LABEL_OF_RANK[rank].reshape(grid.shape)
 

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import RadarConfig
+from .ego import rotate
 from .raycast import GROUND_ID, RayGrid, cast, labels_of, normals
 from .world import GROUND, Scene
 
@@ -128,7 +129,7 @@ def simulate_radar(scene: Scene, origin: np.ndarray, rot: np.ndarray, v_radar: n
     ray, t, prim, loss_before = hits.ray[seen], hits.t[seen], hits.prim[seen], loss_before[seen]
 
     d_s = grid.directions[ray]
-    d_w = d_s @ rot.T
+    d_w = rotate(d_s, rot)
     p_w = origin + t[:, None] * d_w
     cos_inc = np.clip(np.abs(np.einsum("ij,ij->i", normals(scene, prim, p_w), d_w)), 1e-3, 1.0)
     rcs = np.where(prim == GROUND_ID, scene.ground.rcs_db, scene.rcs_db[np.maximum(prim, 0)])
@@ -197,7 +198,7 @@ def _ghosts(scene: Scene, origin: np.ndarray, rot: np.ndarray, p_true: np.ndarra
     if count == 0 or len(p_true) == 0:
         return np.zeros((0, 3)), np.zeros(0, np.int64)
     cand = order[label[order] != GROUND]
-    p_w = p_true[cand] @ rot.T + origin
+    p_w = rotate(p_true[cand], rot) + origin
     mirrored = np.full((len(cand), 3), np.nan)
     planes = facade_planes(scene, origin, cfg.max_range)
     if planes is not None:
@@ -218,7 +219,7 @@ def _ghosts(scene: Scene, origin: np.ndarray, rot: np.ndarray, p_true: np.ndarra
     use_ground = np.isnan(mirrored[:, 0]) & (above > 0.3)
     mirrored[use_ground] = np.column_stack([p_w[use_ground, :2], 2 * g[use_ground] - p_w[use_ground, 2]])
     ok = ~np.isnan(mirrored[:, 0])
-    local = (mirrored - origin) @ rot
+    local = rotate(mirrored - origin, rot.T)
     ok &= np.where(ok, _in_fov(np.nan_to_num(local), cfg), False)
     sel = np.flatnonzero(ok)[:count]
     return local[sel], cand[sel]

@@ -293,7 +293,7 @@ def cast(scene: Scene, origin: np.ndarray, rot: np.ndarray, grid: RayGrid, t_min
     surface. ``all_hits=True``: every primitive entry and the ground crossing, sorted by ray and
     range (for radar penetration).
     """
-    d_world = grid.directions @ rot.T
+    d_world = (rot @ grid.directions.T).T  # BLAS path (see ego.rotate)
     prim, ray = candidate_pairs(scene, origin, rot, grid, t_max)
     t = intersect(scene, prim, origin, d_world[ray], t_min)
     ok = t <= t_max
