@@ -149,7 +149,9 @@ def test_outputs_metrics_plot_checkpoint(cache, tmp_path):
     assert ckpt.metrics == val and ckpt.training["step"] == 8 and ckpt.grid.x_range == (0.0, 6.4)
     assert ckpt.stage == "stage1" and ckpt.training["epochs"] == 2
     assert ckpt.training["data"]["train_frames"] == 8 and ckpt.training["data"]["val_frames"] == 2
-    assert ckpt.training["data"]["train"][0]["bags"] == ["seq"]
+    entry = ckpt.training["data"]["caches"][str(cache)]
+    assert entry["train_frames"] == 8 and entry["val_frames"] == 2
+    assert [Path(b).name for b in entry["bags"]] == ["seq.mcap"]
     assert set(ckpt.extra) >= {"optimizer", "rng", "history", "train_config"}
     # the Predictor's loader rebuilds the trained network from it
     net = ckpt.build_model()
@@ -226,6 +228,8 @@ def test_bad_configs_raise_rolls_error(cache, tmp_path):
         train(config(tmp_path / "nowhere"), tmp_path / "run")
     with pytest.raises(RollsError, match="fewer than batch_size 64"):
         train(config(cache, "batch_size=64"), tmp_path / "run")
+    with pytest.raises(RollsError, match="holds no last.pt"):
+        train(config(cache, "epochs=1"), tmp_path / "run", resume=True)
     train(config(cache, "epochs=1"), tmp_path / "run")
     with pytest.raises(RollsError, match="already holds a run"):
         train(config(cache, "epochs=1"), tmp_path / "run")

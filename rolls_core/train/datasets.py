@@ -30,15 +30,19 @@ class Splits:
         return int(sum(len(i) for _, i in self.val))
 
     def summary(self) -> dict:
-        """What the model was trained on, for the checkpoint's model card."""
-        def entry(cache: Path, idx: np.ndarray) -> dict:
-            manifest = load_manifest(cache)
-            return {"cache": str(cache), "frames": int(len(idx)),
-                    "bags": sorted({s["bag"] for s in manifest["shards"]}),
-                    "config_hash": manifest.get("config_hash")}
-
-        return {"train": [entry(c, i) for c, i in self.train], "val": [entry(c, i) for c, i in self.val],
-                "train_frames": self.n_train, "val_frames": self.n_val}
+        """What the model was trained on, for the checkpoint's model card:
+        ``{"train_frames", "val_frames", "caches": {cache: {"train_frames", "val_frames", "bags", "config_hash"}}}``."""
+        caches: dict[str, dict] = {}
+        for role, parts in (("train_frames", self.train), ("val_frames", self.val)):
+            for cache, idx in parts:
+                entry = caches.get(str(cache))
+                if entry is None:
+                    manifest = load_manifest(cache)
+                    entry = caches[str(cache)] = {
+                        "train_frames": 0, "val_frames": 0, "config_hash": manifest.get("config_hash"),
+                        "bags": [b.get("path", b.get("stem")) for b in manifest.get("bags", []) if b.get("status") == "ok"]}
+                entry[role] += int(len(idx))
+        return {"train_frames": self.n_train, "val_frames": self.n_val, "caches": caches}
 
 
 def open_splits(cfg: DataConfig, seed: int) -> Splits:

@@ -154,6 +154,8 @@ def _train(cfg: TrainConfig, out: Path, resume: bool, dist: distributed.Dist) ->
     # ---- run directory: fresh, or the state of the last checkpoint ---------------------------
     state = None
     if resume:
+        if not (out / CHECKPOINT).is_file():
+            raise RollsError(f"--resume: {out} holds no {CHECKPOINT} to continue from")
         state = load_training_state(out / CHECKPOINT)
         check_resumable(state["train_config"], to_dict(cfg), out / CHECKPOINT)
     elif (out / CHECKPOINT).exists():
@@ -220,6 +222,9 @@ def _train(cfg: TrainConfig, out: Path, resume: bool, dist: distributed.Dist) ->
     # ---- the loop -----------------------------------------------------------------------------
     val: dict = {}
     ckpt_path = None
+    if step >= total_steps and dist.is_main:
+        print(f"rolls train: {out} already reached step {step} of {total_steps}; raise epochs or max_steps "
+              "to train further", file=sys.stderr)
     while step < total_steps:
         if batch_in_epoch == 0:
             seed_all(epoch_seed(cfg.seed, epoch, dist.rank))
