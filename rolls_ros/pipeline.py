@@ -190,20 +190,30 @@ class OccupancyPipeline:
         self.stats = PipelineStats()
         self._config_lock = threading.Lock()
         self.config = config
+        self._errors_at_last_diag = 0
         self.apply_config(config)
+        self._sync_predictor()
 
     # ---- configuration ----------------------------------------------------------------------
     def apply_config(self, config: NodeConfig) -> None:
-        """Take new parameter values (run-time changes included); thread-safe."""
+        """Take new parameter values (run-time changes included; called from the executor thread
+        while the worker may be mid-cloud). The frame transform is swapped as one tuple; the
+        Predictor, which is not thread-safe, gets the new radar pose from the worker before its
+        next cloud (:meth:`process`)."""
         xyz, rpy = config.extrinsic
         rotation = rpy_to_matrix(rpy).astype(np.float32)
-        translation = np.asarray(xyz, dtype=np.float32)
         with self._config_lock:
             self.config = config
-            self._rotation_t = np.ascontiguousarray(rotation.T)  # points are rows: p' = p R^T + t
-            self._translation = translation
+            # points are rows: p' = p R^T + t
+            self._transform = (np.ascontiguousarray(rotation.T), np.asarray(xyz, dtype=np.float32))
             self._aliases = config.aliases
-            self.predictor.set_radar_pose(xyz, rpy)
+            self._pending_pose = (list(xyz), list(rpy))
+
+    def _sync_predictor(self) -> None:
+        with self._config_lock:
+            pose, self._pending_pose = self._pending_pose, None
+        if pose is not None:
+            self.predictor.set_radar_pose(*pose)
 
     # ---- stages -----------------------------------------------------------------------------
     def decode(self, cloud: Any) -> tuple[np.ndarray, Any, int]:
@@ -240,8 +250,9 @@ class OccupancyPipeline:
     def transform(self, points: np.ndarray) -> np.ndarray:
         """``[N, 5]`` radar-frame features -> grid frame (xyz rotated + shifted; power and Doppler,
         a radial speed, are frame-independent scalars)."""
+        rotation_t, translation = self._transform
         out = points.copy()
-        out[:, :3] = points[:, :3] @ self._rotation_t + self._translation
+        out[:, :3] = points[:, :3] @ rotation_t + translation
         return out
 
     def process(self, cloud: Any, emit: Callable[[str, Any], None] | None = None) -> PipelineOutput:
@@ -255,6 +266,7 @@ class OccupancyPipeline:
             self.stats.error(exc.kind, str(exc))
             raise
         t1 = time.perf_counter()
+        self._sync_predictor()
         points = self.transform(points)
         t2 = time.perf_counter()
         try:
@@ -313,7 +325,7 @@ class OccupancyPipeline:
         snap = self.stats.snapshot()
         snap.update(extra or {})
         errors = snap["errors_total"]
-        new_errors = errors - getattr(self, "_errors_at_last_diag", 0)
+        new_errors = errors - self._errors_at_last_diag
         self._errors_at_last_diag = errors
         if level is None:
             level = 1 if new_errors else 0
@@ -365,8 +377,21 @@ def load_predictor(config: NodeConfig) -> Any:
     """The Predictor named by the ``checkpoint``/``device``/``threads`` parameters (empty checkpoint:
     the bundled default). Raises :class:`RollsError` for a missing or foreign checkpoint."""
     try:
+        import torch
+
         from rolls_core.inference import Predictor
     except ImportError as exc:  # a broken install: say so in one line rather than a traceback
         raise RollsError(f"the inference module cannot be imported ({exc})") from exc
-    return Predictor.from_checkpoint(config["checkpoint"] or None, device=config["device"],
+    return Predictor.from_checkpoint(config["checkpoint"] or None, device=resolve_device(config["device"], torch),
                                      threads=config["threads"])
+
+
+def resolve_device(device: str, torch: Any) -> str:
+    """``auto`` -> ``cuda`` when a GPU is usable, else ``cpu``; ``cuda`` without one is an error."""
+    has_cuda = bool(torch.cuda.is_available())
+    if device == "auto":
+        return "cuda" if has_cuda else "cpu"
+    if device == "cuda" and not has_cuda:
+        raise RollsError("parameter 'device': cuda requested but torch sees no CUDA device "
+                         f"(torch {torch.__version__}); use cpu or auto")
+    return device

@@ -177,6 +177,8 @@ def test_runtime_parameters_take_effect_or_are_rejected_with_a_reason(harness):
 
     node, pipeline = harness.node, harness.node.pipeline
     p = np.array([[10.0, 0.0, 0.0, 1.0, 0.0]], np.float32)
+    ahead = (100, 64)  # cell at x 40.2 m, y 0.2 m: straight ahead of the radar as shipped
+    assert grid_array(harness.send_and_wait(harness.cloud(radar_points(200), stamp=(69, 0))))[ahead] >= 0
     res = node.set_parameters([Parameter("radar_to_grid.xyz", value=[1.0, 2.0, 0.5]),
                                Parameter("radar_to_grid.rpy", value=[0.0, 0.0, math.pi / 2])])
     assert all(r.successful for r in res), [r.reason for r in res]
@@ -186,7 +188,9 @@ def test_runtime_parameters_take_effect_or_are_rejected_with_a_reason(harness):
 
     node.set_parameters([Parameter("publish.occupancy_3d", value=False)])
     n3d = len(harness.clouds3d)
-    harness.send_and_wait(harness.cloud(radar_points(200), stamp=(70, 0)))
+    turned = grid_array(harness.send_and_wait(harness.cloud(radar_points(200), stamp=(70, 0))))
+    # The radar now looks along +y: 40 m ahead of the robot is 87 deg off its axis, unknown.
+    assert turned[ahead] == -1 and turned[3, 120] >= 0  # (1.4, 22.2) m: 20 m along its new axis
     assert harness.wait(lambda: any(h.header.stamp.sec == 70 for h in harness.heights), 5)
     assert len(harness.clouds3d) == n3d  # toggled off: nothing new on /rolls/occupancy_3d
 

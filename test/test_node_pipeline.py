@@ -132,3 +132,14 @@ def test_pipeline_rejects_bad_clouds_by_kind(pipeline, mutate, kind):
         p.process(msg)
     assert info.value.kind == kind
     assert p.stats.errors[kind] == 1 and p.predictor.seen is None
+
+
+def test_device_auto_falls_back_to_cpu_and_cuda_without_a_gpu_is_refused():
+    from rolls_ros.pipeline import resolve_device
+
+    no_gpu = SimpleNamespace(cuda=SimpleNamespace(is_available=lambda: False), __version__="x")
+    gpu = SimpleNamespace(cuda=SimpleNamespace(is_available=lambda: True), __version__="x")
+    assert resolve_device("auto", no_gpu) == "cpu" and resolve_device("auto", gpu) == "cuda"
+    assert resolve_device("cuda", gpu) == "cuda" and resolve_device("cpu", gpu) == "cpu"
+    with pytest.raises(RollsError, match="cuda requested but torch sees no CUDA device"):
+        resolve_device("cuda", no_gpu)
