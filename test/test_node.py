@@ -186,13 +186,13 @@ def test_runtime_parameters_take_effect_or_are_rejected_with_a_reason(harness):
     np.testing.assert_allclose(pipeline.transform(p)[0, :3], [1.0, 12.0, 0.5], atol=1e-5)
     assert list(node.get_parameter("radar_to_grid.xyz").value) == [1.0, 2.0, 0.5]
 
+    assert harness.wait(lambda: any(c.header.stamp.sec == 69 for c in harness.clouds3d), 5)  # on before
     node.set_parameters([Parameter("publish.occupancy_3d", value=False)])
-    n3d = len(harness.clouds3d)
     turned = grid_array(harness.send_and_wait(harness.cloud(radar_points(200), stamp=(70, 0))))
     # The radar now looks along +y: 40 m ahead of the robot is 87 deg off its axis, unknown.
     assert turned[ahead] == -1 and turned[3, 120] >= 0  # (1.4, 22.2) m: 20 m along its new axis
     assert harness.wait(lambda: any(h.header.stamp.sec == 70 for h in harness.heights), 5)
-    assert len(harness.clouds3d) == n3d  # toggled off: nothing new on /rolls/occupancy_3d
+    assert not any(c.header.stamp.sec == 70 for c in harness.clouds3d)  # toggled off
 
     rejected = {
         "occupancy_3d.threshold": (1.5, "1.5"),
