@@ -271,13 +271,13 @@ def _train(cfg: TrainConfig, out: Path, resume: bool, dist: distributed.Dist) ->
         # ---- validate, checkpoint, plot -------------------------------------------------------
         if val_set is not None:
             val = validate(objective, model, val_set, per_rank, cfg, dist)
+        means = {k: v / max(n_steps, 1) for k, v in sums.items()}
         log.add({"kind": "epoch", "step": step, "epoch": epoch + batch_in_epoch / steps_per_epoch,
-                 "train": {k: v / max(n_steps, 1) for k, v in sums.items()}, "val": val,
-                 "seconds": time.perf_counter() - t0})
+                 "train": means, "val": val, "seconds": time.perf_counter() - t0})
         if dist.is_main:
-            print(f"rolls train: step {step}, epoch {epoch + batch_in_epoch / steps_per_epoch:.2f}: "
-                  + ", ".join(f"{k} {v:.4f}" for k, v in sums.items() if n_steps) + " (train mean)"
-                  + (", val " + ", ".join(f"{k} {v:.4f}" for k, v in val.items()) if val else ""),
+            print(f"rolls train: step {step}, epoch {epoch + batch_in_epoch / steps_per_epoch:.2f}: train "
+                  + ", ".join(f"{k} {v:.4f}" for k, v in means.items())
+                  + ("; val " + ", ".join(f"{k} {v:.4f}" for k, v in val.items()) if val else ""),
                   file=sys.stderr)
             common = dict(model=model, cfg=cfg, data=splits.summary(), metrics=val, step=step, epoch=epoch,
                           world=dist.world)
