@@ -28,6 +28,7 @@ def run(quick: bool) -> dict:
     from ..sim.raycast import cast
 
     runs, warm = (3, 1) if quick else (30, 3)
+    load_start = os.getloadavg()  # a shared machine: the load says how much the timings mean
     sim = Simulator(SimConfig(scenario="urban", weather="fog", frames=50, seed=1))
     k = 10
     t = float(sim.lidar_times()[k])
@@ -94,6 +95,13 @@ def run(quick: bool) -> dict:
                              progress=False)
         rows.append({"name": "simulate_bag urban fog 50 frames", "p50_ms": s["wall_s"] * 1e3 / 50,
                      "frames_per_s": s["frames_per_s"], "runs": 1})
+    if not quick:
+        with tempfile.TemporaryDirectory() as tmp:
+            s = simulate_bag(SimConfig(scenario="urban", weather="fog", frames=50, seed=1), os.path.join(tmp, "b"),
+                             progress=False, workers=2)
+        rows.append({"name": "simulate_bag urban fog 50 frames, 2 workers", "p50_ms": s["wall_s"] * 1e3 / 50,
+                     "frames_per_s": s["frames_per_s"], "runs": 1})
     notes.append("target >= 5 frames/s, goal 20 (radar + 128x1024 LiDAR, urban); numpy is single-threaded, "
                  "embree uses all cores")
-    return {"table": rows, "notes": notes}
+    notes.append("load average (1, 5, 15 min) at the end: " + ", ".join(f"{v:.2f}" for v in os.getloadavg()))
+    return {"table": rows, "notes": notes, "load_avg_start": load_start}

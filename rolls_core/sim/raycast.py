@@ -332,21 +332,26 @@ def labels_of(scene: Scene, prim: np.ndarray) -> np.ndarray:
 def normals(scene: Scene, prim: np.ndarray, p: np.ndarray) -> np.ndarray:
     """``[H, 3]`` outward unit surface normals (world) at surface points ``p [H, 3]`` of ``prim [H]``."""
     nb, nc, _ = scene.counts
-    out = np.zeros((len(prim), 3))
-    g = prim == GROUND_ID
-    if g.any():
-        gx, gy = scene.ground.gradient(p[g, 0], p[g, 1])
-        out[g] = np.column_stack([-gx, -gy, np.ones_like(gx)])
+    out = np.empty((len(prim), 3))
+    sel = np.flatnonzero(prim == GROUND_ID)
+    if sel.size:
+        gx, gy = scene.ground.gradient(p[sel, 0], p[sel, 1])
+        inv = 1.0 / np.sqrt(1.0 + gx * gx + gy * gy)
+        out[sel, 0], out[sel, 1], out[sel, 2] = -gx * inv, -gy * inv, inv
     sel = np.flatnonzero((prim >= 0) & (prim < nb))
     if sel.size:
         li = prim[sel]
-        c, s = np.cos(scene.box_yaw[li]), np.sin(scene.box_yaw[li])
+        c, s = np.cos(scene.box_yaw)[li], np.sin(scene.box_yaw)[li]
         q = p[sel] - scene.box_center[li]
-        ql = np.column_stack([c * q[:, 0] + s * q[:, 1], -s * q[:, 0] + c * q[:, 1], q[:, 2]])
-        axis = np.argmax(np.abs(ql) / scene.box_half[li], axis=1)
-        nl = np.zeros_like(ql)
-        nl[np.arange(len(li)), axis] = np.sign(ql[np.arange(len(li)), axis])
-        out[sel] = np.column_stack([c * nl[:, 0] - s * nl[:, 1], s * nl[:, 0] + c * nl[:, 1], nl[:, 2]])
+        qx, qy, qz = c * q[:, 0] + s * q[:, 1], -s * q[:, 0] + c * q[:, 1], q[:, 2]
+        h = scene.box_half[li]
+        rx, ry, rz = np.abs(qx) / h[:, 0], np.abs(qy) / h[:, 1], np.abs(qz) / h[:, 2]
+        on_x = (rx >= ry) & (rx >= rz)  # the face the point is on: the largest normalized coordinate
+        on_y = ~on_x & (ry >= rz)
+        nx = np.where(on_x, np.sign(qx), 0.0)
+        ny = np.where(on_y, np.sign(qy), 0.0)
+        out[sel, 0], out[sel, 1] = c * nx - s * ny, s * nx + c * ny
+        out[sel, 2] = np.where(on_x | on_y, 0.0, np.sign(qz))
     sel = np.flatnonzero((prim >= nb) & (prim < nb + nc))
     if sel.size:
         li = prim[sel] - nb
@@ -362,5 +367,6 @@ def normals(scene: Scene, prim: np.ndarray, p: np.ndarray) -> np.ndarray:
     sel = np.flatnonzero(prim >= nb + nc)
     if sel.size:
         li = prim[sel] - nb - nc
-        out[sel] = (p[sel] - scene.ell_center[li]) / scene.ell_axes[li] ** 2
-    return out / np.linalg.norm(out, axis=1, keepdims=True)
+        n = (p[sel] - scene.ell_center[li]) / scene.ell_axes[li] ** 2
+        out[sel] = n / np.linalg.norm(n, axis=1, keepdims=True)
+    return out
