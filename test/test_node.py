@@ -192,6 +192,7 @@ def test_runtime_parameters_take_effect_or_are_rejected_with_a_reason(harness):
     # The radar now looks along +y: 40 m ahead of the robot is 87 deg off its axis, unknown.
     assert turned[ahead] == -1 and turned[3, 120] >= 0  # (1.4, 22.2) m: 20 m along its new axis
     assert harness.wait(lambda: any(h.header.stamp.sec == 70 for h in harness.heights), 5)
+    time.sleep(0.5)  # /rolls/occupancy_3d would follow the height image within milliseconds
     assert not any(c.header.stamp.sec == 70 for c in harness.clouds3d)  # toggled off
 
     rejected = {
