@@ -206,6 +206,28 @@ def test_init_from_copies_matching_weights(cache, tmp_path):
         config(cache, f"init_from={tmp_path / 'missing.pt'}")
 
 
+def test_several_caches_and_a_validation_cache(cache, tmp_path):
+    from rolls_core.train.datasets import open_splits
+
+    (tmp_path / "b").mkdir()
+    other = make_cache(tmp_path / "b", {"x.mcap": 3, "y.mcap": 3})
+    cfg = config(cache, f"data.cache=[{cache}, {other}]", "data.val_fraction=0.5")
+    s = open_splits(cfg.data, cfg.seed)
+    # seq: one bag of 10 -> last 5 held out; x/y: two bags -> one whole bag (3 frames) held out
+    assert (s.n_train, s.n_val) == (5 + 3, 5 + 3)
+    cfg = config(cache, f"data.val_cache=[{other}]")
+    s = open_splits(cfg.data, cfg.seed)
+    assert (s.n_train, s.n_val) == (10, 6)
+    res = train(config(cache, f"data.val_cache=[{other}]", "epochs=1"), tmp_path / "run")
+    assert res.step == 5 and 0.0 <= res.val["query_acc"] <= 1.0
+    # a cache labelled on another grid cannot be mixed in
+    man = json.loads((other / "manifest.json").read_text())
+    man["grid"]["voxel_size"] = [0.2, 0.2, 0.2]
+    (other / "manifest.json").write_text(json.dumps(man))
+    with pytest.raises(RollsError, match="built on different grids"):
+        open_splits(config(cache, f"data.val_cache=[{other}]").data, 0)
+
+
 def test_lr_schedules():
     cfg = load_train_config(TEST_CONFIG, ["data.cache=[x]", "optim.lr=1.0", "schedule.name=cosine",
                                           "schedule.warmup_steps=2", "schedule.min_lr_ratio=0.1"])
