@@ -151,8 +151,9 @@ class Extrinsic:
 
 @dataclass
 class EgoConfig:
-    """Ego motion along the road: speed ``v(t) = mean + amplitude sin(2 pi t / period + phase)``,
-    clipped to [min_speed, max_speed] in validation of the parameters (m/s)."""
+    """Ego motion along the road: speed ``v(t) = mean + amplitude sin(2 pi t / period + phase)``
+    with mean, amplitude and phase drawn from the seed so that ``v`` stays in
+    [min_speed, max_speed] (m/s); ``/odom`` at ``odom_rate_hz``."""
 
     min_speed: float = 5.0
     max_speed: float = 12.0
