@@ -177,9 +177,8 @@ def _loop(rng: np.random.Generator, length: float, moving: bool) -> World:
     s = _spaced(rng, 0, L, (25, 35))
     xy, _ = road.place(s, np.full(len(s), 4.8))
     b.cylinders(xy, rng.uniform(4, 6, len(s)), 0.1, POLE)
-    # oncoming traffic, and a few vehicles ahead that are faster than the ego
+    # oncoming traffic only: on a closed loop, cars in the ego's lane would lap it
     _traffic(b, rng, 0, L, LANE / 2, (6, 11), 1 / 60, -1, moving)
-    _traffic(b, rng, 30, L * 0.5, -LANE / 2, (12.5, 13.5), 1 / 120, 1, moving)
     return b.build("loop")
 
 
