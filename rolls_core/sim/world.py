@@ -109,8 +109,9 @@ class Path:
 class Scene:
     """The world at one instant, as flat arrays (world frame).
 
-    Global primitive index ``p`` runs over boxes, then cylinders, then ellipsoids. Per-primitive
-    arrays have length ``K``; ``kind[p]`` / ``local[p]`` locate its geometry.
+    Global primitive index ``p`` runs over boxes, then cylinders, then ellipsoids
+    (``Kb + Kc + Ke = K``): box ``p`` is ``box_*[p]``, cylinder ``p`` is ``cyl_*[p - Kb]``,
+    ellipsoid ``p`` is ``ell_*[p - Kb - Kc]``. Per-primitive arrays have length ``K``.
 
     Attributes:
         box_center [Kb, 3], box_half [Kb, 3] half extents (m), box_yaw [Kb] (rad)
@@ -145,10 +146,6 @@ class Scene:
     @property
     def num_primitives(self) -> int:
         return int(sum(self.counts))
-
-    def kind(self) -> np.ndarray:
-        nb, nc, ne = self.counts
-        return np.repeat(np.array([BOX, CYLINDER, ELLIPSOID], dtype=np.int8), [nb, nc, ne])
 
     def corners(self) -> np.ndarray:
         """``[K, 8, 3]`` corners of a box bounding each primitive (oriented for boxes)."""
