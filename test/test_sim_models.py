@@ -311,3 +311,52 @@ def test_config_loading_and_validation():
         from_dict(SimConfig, {"lidar": {"beamz": 3}})
     with pytest.raises(RollsError, match="max_range"):
         from_dict(SimConfig, {"lidar": {"min_range": 5.0, "max_range": 1.0}})
+
+
+# ---- ground truth --------------------------------------------------------------------------
+def test_occupancy_ground_truth_by_hand():
+    from rolls_core.grid import GridSpec
+    from rolls_core.sim.groundtruth import occupancy_labels, occupancy_points
+
+    b = WorldBuilder(Ground(), Path(np.array([[-50.0, 0.0], [100.0, 0.0]])), 0.0)
+    b.boxes([[20.3, 0.0]], [0.2, 1.9, 1.0], 0.0, BUILDING)  # x 20.1..20.5, |y| <= 1.9, z 0..2
+    b.cylinders([[10.0, 5.0]], 6.0, 0.15, POLE)
+    scene = b.build("gt").snapshot(0.0)
+    grid = GridSpec()
+    # grid frame 1.7 m above flat ground: voxel centres at world z = -1.1 + 0.4 k
+    occ = occupancy_labels(scene, np.array([0.0, 0.0, 1.7]), np.eye(3), grid)
+    assert occ.shape == grid.shape
+    ground = np.argwhere(occ == GROUND)
+    assert set(ground[:, 2]) == {3}  # the one layer whose centre (z = 0.1) is within 0.2 m of z = 0
+    wall = np.argwhere(occ == BUILDING)
+    # centres within the wall grown by 0.2 m: x in {20.2, 20.6}, |y| <= 2.1 -> -1.8 .. 1.8, z 0.1 .. 2.1
+    xs = grid.index_to_center(wall)
+    assert set(np.round(xs[:, 0], 3)) == {20.2, 20.6}
+    assert set(np.round(xs[:, 1], 3)) == set(np.round(np.arange(-1.8, 1.81, 0.4), 3))
+    assert len(wall) == 2 * 10 * 6
+    assert set(np.round(xs[:, 2] + 1.7, 3)) == {0.1, 0.5, 0.9, 1.3, 1.7, 2.1}
+    pole = grid.index_to_center(np.argwhere(occ == POLE))
+    # pole (10, 5) r 0.15 grown to 0.35: centres (9.8, 5.0) and (10.2, 5.0), up to the grid top
+    assert set(map(tuple, np.round(pole[:, :2], 3))) == {(9.8, 5.0), (10.2, 5.0)}
+    assert len(pole) == 2 * 12  # z from 0.1 (the ground layer goes to the pole: rarer class wins) to 4.5
+    pts = occupancy_points(occ, grid)
+    assert len(pts) == np.count_nonzero(occ) and set(np.unique(pts["label"])) == {GROUND, BUILDING, POLE}
+
+
+def test_radar_power_follows_the_radar_equation():
+    # the tiny world's wall face at x = 20 m, seen at normal incidence from (0, 0, 0.8):
+    # power = 50 + sigma0(building) - 8 dB + 1.5 * 10 log10(cos ~1) - 20 log10(20) = 15.98 dB
+    scene = tiny_world().snapshot(0)
+    cfg = RadarConfig(ghost_rate=0.0, clutter_per_scan=0.0, power_noise_db=0.5)
+    p, r = [], []
+    for seed in range(4):
+        s = simulate_radar(scene, np.array([0.0, 0.0, 0.8]), np.eye(3), np.zeros(3), cfg, 0.0,
+                           np.random.default_rng(seed))
+        t = s.true_xyz
+        face = (np.abs(t[:, 0] - 20.0) < 1e-6) & (np.abs(t[:, 1]) < 1.0) & (np.abs(t[:, 2]) < 1.0)
+        p.append(s.points["power"][face])
+        r.append(np.linalg.norm(t[face], axis=1))
+    p, r = np.concatenate(p), np.concatenate(r)
+    assert len(p) > 20
+    expected = 50.0 - 8.0 - 20 * np.log10(r)  # cos within 3 deg of normal: < 0.01 dB
+    assert np.mean(p - expected) == pytest.approx(0.0, abs=0.3)
