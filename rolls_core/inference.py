@@ -125,18 +125,22 @@ def obstacle_band(grid: GridSpec, cfg: ObstacleConfig, occupancy: np.ndarray, vi
     """``(obstacle [X, Y] int8, ground_z)`` from ``occupancy [X, Y, Z]`` probabilities (module docstring)."""
     z_lo = grid.z_range[0] + np.arange(grid.shape[2]) * grid.voxel_size[2]  # voxel bottoms
     z_hi = z_lo + grid.voxel_size[2]
+    Z = grid.shape[2]
     ground = None
     if cfg.reference == "ground":
-        occ = occupancy >= cfg.occupied  # [X, Y, Z]
-        has = occ.any(axis=2) & visible
+        # top of each column's lowest occupied run (what lies under the surface is occupied too:
+        # occupied queries sit behind the LiDAR hits); layer by layer, [X, Y] at a time
+        occ = occupancy >= cfg.occupied
+        started = np.zeros(grid.bev_shape, dtype=bool)
+        top = np.full(grid.bev_shape, Z)  # index of the first free voxel above the run
+        for k in range(Z):
+            layer = occ[:, :, k]
+            top[started & ~layer & (top == Z)] = k
+            started |= layer
+        has = started & visible
         if int(has.sum()) >= cfg.min_ground_cells:
-            # top of each column's lowest occupied run (what lies under the surface is occupied
-            # too: occupied queries sit behind the LiDAR hits)
-            first = occ[has].argmax(axis=1)  # [n] lowest occupied voxel
-            free_above = ~occ[has] & (np.arange(grid.shape[2]) > first[:, None])
-            top = np.where(free_above.any(axis=1), free_above.argmax(axis=1), grid.shape[2])
-            faces = grid.z_range[0] + np.arange(grid.shape[2] + 1) * grid.voxel_size[2]
-            ground = float(np.median(faces[top]))
+            faces = grid.z_range[0] + np.arange(Z + 1) * grid.voxel_size[2]
+            ground = float(np.median(faces[top[has]]))
         else:
             ground = float(grid.z_range[0] if cfg.ground_z is None else cfg.ground_z)
         lo, hi = ground + cfg.band[0], ground + cfg.band[1]
@@ -144,7 +148,9 @@ def obstacle_band(grid: GridSpec, cfg: ObstacleConfig, occupancy: np.ndarray, vi
         lo, hi = cfg.band
     in_band = np.nonzero((z_hi > lo) & (z_lo < hi))[0]
     if in_band.size:
-        peak = occupancy[:, :, in_band[0]:in_band[-1] + 1].max(axis=2)
+        peak = occupancy[:, :, in_band[0]].copy()
+        for k in in_band[1:]:  # layer by layer: a max over a short strided last axis is 15x slower
+            np.maximum(peak, occupancy[:, :, k], out=peak)
         out = np.rint(peak * 100.0).astype(np.int8)
     else:  # the band lies outside the grid: nothing can be an obstacle
         out = np.zeros(grid.bev_shape, dtype=np.int8)
