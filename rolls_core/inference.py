@@ -312,7 +312,7 @@ class Predictor:
                 prob = self._dense_fast(planes).sigmoid_().permute(0, 2, 1)  # [X, Z, Y] -> [X, Y, Z] view
             else:
                 prob = self._dense_naive(planes).view(X, Y, Z).sigmoid()
-            occupancy = np.ascontiguousarray(prob.cpu().numpy())  # a fresh array the caller owns
+            occupancy = prob.cpu().numpy().copy(order="C")  # always a fresh array: buffers are reused
             height_map = height.cpu().numpy().astype(np.float32, copy=True)
         t3 = time.perf_counter()
         obstacle, ground = obstacle_band(self.grid, self.obstacle, occupancy, self.visible)
