@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.rolls-setup-stamp
 
-.PHONY: setup test test-all bench bench-adapters clean
+.PHONY: setup test test-all test-train bench bench-all bench-adapters demo train-default benchmark-paper clean
 
 setup: $(STAMP)
 
@@ -30,5 +30,23 @@ bench: setup
 bench-adapters: setup
 	$(VENV)/bin/rolls bench --suite adapters
 
+bench-all: setup
+	$(VENV)/bin/rolls bench --suite all
+
+test-train: setup
+	$(PY) -m pytest -q test/test_train.py test/test_train_ddp.py
+
+# The main job: simulated radar -> the real node over DDS -> PNGs + latency summary in demo_out/.
+demo: setup
+	$(PY) scripts/demo.py --out demo_out
+
+# The bundled default model (rolls_core/weights/default.pt), from simulator bags; ~1 h on 2 cores.
+train-default: setup
+	$(PY) scripts/train_default.py threads=2 num_workers=1
+
+# The paper's table on the standard simulated benchmark (see README: run time).
+benchmark-paper: setup
+	$(PY) scripts/benchmark_paper.py
+
 clean:
-	rm -rf $(VENV) build install log *.egg-info
+	rm -rf $(VENV) build install log *.egg-info demo_out

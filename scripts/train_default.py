@@ -1,0 +1,78 @@
+"""Train the bundled default model: ``make train-default``.
+
+1. simulate the training bags (urban / loop / rural, clear and fog) and held-out validation
+   bags (other seeds), skipping bags that already exist;
+2. ``rolls labels`` them into two caches;
+3. ``rolls train --config params/train_default.yaml`` (stage 1, paper optimiser defaults);
+4. score the result on the held-out frames against the simulator's true occupancy, beside the
+   raw radar points rasterized into the grid (the geometric-costmap reference), and write
+   ``rolls_core/weights/default.pt`` (weights only) and its model card ``default.md``.
+
+Everything lands under ``--work`` (default ``runs/default``); re-running reuses finished steps.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+TRAIN_BAGS = [(s, w, 100 + i) for i, (s, w) in enumerate(
+    [(s, w) for s in ("urban", "loop", "rural") for w in ("clear", "fog")])]
+VAL_BAGS = [("urban", "clear", 200), ("loop", "clear", 201), ("rural", "clear", 202), ("urban", "fog", 203)]
+
+
+def sh(*cmd: str) -> None:
+    print("+", " ".join(cmd), flush=True)
+    subprocess.run(cmd, check=True)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--work", type=Path, default=ROOT / "runs" / "default")
+    ap.add_argument("--frames", type=int, default=80, help="LiDAR frames per training bag")
+    ap.add_argument("--val-frames", type=int, default=20, help="LiDAR frames per validation bag")
+    ap.add_argument("--config", type=Path, default=ROOT / "params" / "train_stage1.yaml")
+    ap.add_argument("--weights", type=Path, default=ROOT / "rolls_core" / "weights" / "default.pt")
+    ap.add_argument("overrides", nargs="*", help="rolls train overrides, e.g. epochs=1")
+    args = ap.parse_args()
+    bindir = Path(sys.executable).parent
+    rolls = str(bindir / "rolls")
+    work: Path = args.work
+    (work / "bags").mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+
+    def bags(spec, frames):
+        out = []
+        for scenario, weather, seed in spec:
+            bag = work / "bags" / f"{scenario}_{weather}_{seed}"
+            if not bag.exists():
+                sh(rolls, "simulate", "--scenario", scenario, "--weather", weather, "--frames", str(frames),
+                   "--seed", str(seed), "--out", str(bag), "--workers", "2", "--quiet")
+            out.append(bag)
+        return out
+
+    train_bags, val_bags = bags(TRAIN_BAGS, args.frames), bags(VAL_BAGS, args.val_frames)
+    for name, group in (("train", train_bags), ("val", val_bags)):
+        cmd = [rolls, "labels", "--out", str(work / "cache" / name), "--no-progress", "--strict"]
+        for b in group:
+            cmd += ["--bag", str(b)]
+        sh(*cmd)
+    t_data = time.time() - t0
+    run = work / "stage1"
+    resume = ["--resume"] if (run / "last.pt").exists() else []
+    sh(rolls, "train", "--config", str(args.config), "--out", str(run), *resume,
+       f"data.cache=[{work / 'cache' / 'train'}]", f"data.val_cache=[{work / 'cache' / 'val'}]", *args.overrides)
+    t_train = time.time() - t0 - t_data
+    sh(str(bindir / "python"), str(ROOT / "scripts" / "score_default.py"), "--checkpoint", str(run / "last.pt"),
+       "--val-cache", str(work / "cache" / "val"), "--out", str(args.weights),
+       "--timing", json.dumps({"data_s": round(t_data), "train_s": round(t_train)}))
+    print(f"default model written to {args.weights} in {(time.time() - t0) / 60:.1f} min")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
