@@ -17,6 +17,9 @@ and can never run code. Layout (format version 1)::
     metrics         validation figures (name -> number or mapping)
     inference       defaults for the Predictor (fov, radar_pose, obstacle band)
     state_dict      the RollsNet weights
+    heads           optional: downstream heads, task -> DownstreamConfig as a dict (e.g.
+                    {"bev_seg": {...}}); with heads the model is a RollsDownstreamNet
+                    (rolls_core.model.downstream) whose head weights are ``heads.<task>.*``
     extra           anything else the trainer needs (optimizer state, RNG states, ...)
 
 Saving is atomic (temp file in the same folder, then ``os.replace``); every way a file can
@@ -99,6 +102,7 @@ class Checkpoint:
     metrics: dict = field(default_factory=dict)
     inference: dict = field(default_factory=dict)
     extra: dict = field(default_factory=dict)
+    heads: dict = field(default_factory=dict)  # task -> DownstreamConfig
 
     @property
     def num_parameters(self) -> int:
@@ -110,11 +114,12 @@ class Checkpoint:
         return self.path.stat().st_size if self.path is not None and self.path.exists() else None
 
     def build_model(self, device: str = "cpu"):
-        """The :class:`~rolls_core.model.RollsNet` of this checkpoint with its weights, eval mode."""
+        """The :class:`~rolls_core.model.RollsNet` of this checkpoint with its weights, eval mode
+        (a :class:`~rolls_core.model.downstream.RollsDownstreamNet` when it has heads)."""
         from .errors import RollsError
-        from .model import RollsNet
+        from .model.downstream import build_net
 
-        model = RollsNet(self.model_config, self.grid)
+        model = build_net(self.model_config, self.grid, self.heads)
         try:
             model.load_state_dict(self.state_dict, strict=True)
         except RuntimeError as exc:
@@ -130,6 +135,7 @@ class Checkpoint:
                 "format_version": self.format_version, "created": self.created, "rolls_version": self.rolls_version,
                 "grid": self.grid.to_dict(), "grid_shape": list(self.grid.shape), "model_config": to_dict(self.model_config),
                 "feature_order": list(self.feature_order), "num_parameters": self.num_parameters,
+                "heads": {t: to_dict(c) for t, c in self.heads.items()},
                 "size_bytes": self.size_bytes, "training": _jsonable(self.training), "metrics": _jsonable(self.metrics),
                 "inference": _jsonable(self.inference)}
 
@@ -168,8 +174,9 @@ def save(path: str | Path, model, *, stage: str = "stage1", training: dict | Non
         "rolls_version": __version__, "grid": net.grid.to_dict(), "model_config": to_dict(net.cfg),
         "feature_order": list(FEATURE_NAMES), "training": dict(training or {}), "metrics": dict(metrics or {}),
         "inference": dict(inference or {}), "state_dict": state, "extra": dict(extra or {}),
+        "heads": {t: to_dict(c) for t, c in getattr(net, "head_configs", dict)().items()},
     }
-    for key in ("training", "metrics", "inference", "extra", "grid", "model_config"):
+    for key in ("training", "metrics", "inference", "extra", "grid", "model_config", "heads"):
         _check_plain(payload[key], key)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -243,6 +250,12 @@ def load(path: str | Path | None, expected_grid=None, map_location: str = "cpu")
     if expected_grid is not None and grid != expected_grid:
         raise RollsError(f"{path}: the model was trained for grid {grid.to_dict()} (shape {grid.shape}) "
                          f"but grid {expected_grid.to_dict()} (shape {expected_grid.shape}) is configured")
+    from .model.downstream import TASKS, DownstreamConfig
+
+    heads = payload.get("heads") or {}
+    if not isinstance(heads, dict) or set(heads) - set(TASKS):
+        raise RollsError(f"{path}: heads must map tasks {list(TASKS)} to configs, got {heads!r}")
+    heads = {t: from_dict(DownstreamConfig, c, f"{path}: heads.{t}") for t, c in heads.items()}
     state = payload["state_dict"]
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise RollsError(f"{path}: state_dict is not a mapping of tensors")
@@ -251,7 +264,7 @@ def load(path: str | Path | None, expected_grid=None, map_location: str = "cpu")
                       rolls_version=str(payload.get("rolls_version", "")), grid=grid, model_config=model_config,
                       feature_order=tuple(payload["feature_order"]), state_dict=state,
                       training=payload.get("training") or {}, metrics=payload.get("metrics") or {},
-                      inference=payload.get("inference") or {}, extra=payload.get("extra") or {})
+                      inference=payload.get("inference") or {}, extra=payload.get("extra") or {}, heads=heads)
 
 
 # ---- the model card ---------------------------------------------------------------------------
@@ -287,7 +300,9 @@ def model_card_markdown(ckpt: Checkpoint) -> str:
              f"- stage: {ckpt.stage}", f"- format version: {ckpt.format_version}",
              f"- created: {ckpt.created} (rolls {ckpt.rolls_version})",
              f"- parameters: {ckpt.num_parameters:,}" + (f"; file {size / 1e6:.2f} MB" if size else ""),
-             f"- input: {ckpt.model_config.input_key} points, features {', '.join(ckpt.feature_order)}", "",
+             f"- input: {ckpt.model_config.input_key} points, features {', '.join(ckpt.feature_order)}",
+             "- heads: occupancy, height" + "".join(f", {t} ({c.num_classes} classes)" for t, c in ckpt.heads.items()),
+             "",
              "## Grid", "",
              f"- frame: {g.frame_id}",
              f"- x {_fmt(list(g.x_range))} m, y {_fmt(list(g.y_range))} m, z {_fmt(list(g.z_range))} m, "
