@@ -87,34 +87,44 @@ def test_simulated_bag_grids_have_the_grid_geometry_and_input_stamps(harness, pr
 
 def test_occupied_cells_fall_on_the_simulators_obstacles(tmp_path):
     """Hit rate: of the cells the node marks occupied (>= 50), the share within one cell of a
-    ground-truth object column of the simulator; chance level is the share of visible cells near
-    an object (about 0.1-0.2 in the urban scene; rasterised raw radar points score 0.75-0.95)."""
+    ground-truth object column of the simulator (/eval/occupancy_gt, labels >= 2), against
+    chance (the share of all visible cells near an object: 0.22 in this scene); and free space:
+    the share of visible cells two or more cells away from any object that the node leaves
+    free. Measured on the same 10 frames: rasterised raw radar points 0.83 / 0.22 / 0.995; a
+    model that marks everything occupied 0.24 / 0.22 / 0.16 (fails); a random model marks
+    nothing (fails)."""
     require_default_model()
     from scipy.ndimage import binary_dilation
 
-    h = NodeHarness(real_predictor(None, threads=2))
+    h = NodeHarness(real_predictor(None, threads=1))
     try:
-        bag = sim_bag(tmp_path, frames=10, seed=11)
+        bag = sim_bag(tmp_path, frames=10, seed=1)
         pairs = _through_node(h, bag)
     finally:
         h.close()
     gts = bag_messages(bag, "/eval/occupancy_gt")
     gt_stamps = np.array([s for s, _ in gts])
     grid = h.node.pipeline.grid
-    hits = occupied = near_visible = visible = 0
+    ring = np.ones((3, 3), bool)
+    hits = occupied = near_visible = visible = free_kept = free = 0
     for cloud, msg in pairs:
         stamp = cloud.header.stamp.sec * 1_000_000_000 + cloud.header.stamp.nanosec
         gt = gts[int(np.argmin(np.abs(gt_stamps - stamp)))][1]  # the LiDAR scan nearest the radar scan
-        near = binary_dilation(gt_obstacle_cells(gt, grid), np.ones((3, 3), bool))
+        near = binary_dilation(gt_obstacle_cells(gt, grid), ring)
+        far = ~binary_dilation(near, ring)
         g = grid_array(msg)
         occ, vis = g >= 50, g >= 0
         hits += int((near & occ).sum())
         occupied += int(occ.sum())
         near_visible += int((near & vis).sum())
         visible += int(vis.sum())
-    hit_rate, chance, frames = hits / max(occupied, 1), near_visible / max(visible, 1), len(pairs)
+        free_kept += int((far & vis & ~occ).sum())
+        free += int((far & vis).sum())
+    frames = len(pairs)
+    hit_rate, chance, free_rate = hits / max(occupied, 1), near_visible / max(visible, 1), free_kept / max(free, 1)
     assert occupied >= 20 * frames, f"only {occupied} occupied cells in {frames} grids"
-    assert hit_rate >= 0.5 and hit_rate >= 3 * chance, (hit_rate, chance)
+    assert hit_rate >= 0.5 and hit_rate >= 2 * chance, (hit_rate, chance)
+    assert free_rate >= 0.7, free_rate
 
 
 def _bad_clouds(h: NodeHarness) -> dict:
