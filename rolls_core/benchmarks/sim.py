@@ -39,24 +39,39 @@ def run(quick: bool) -> dict:
     n_rays = grid.num_rays
     rows, notes = [], []
 
+    def timed(fn):
+        """``measure`` plus ``cpu_ms``: mean process CPU time per call, all threads (less
+        sensitive than wall time to other jobs on a shared machine)."""
+        cpu = []
+
+        def call():
+            c0 = time.process_time()
+            fn()
+            cpu.append(time.process_time() - c0)
+
+        r = measure(call, runs, warm)
+        r["cpu_ms"] = float(np.mean(cpu[warm:]) * 1e3)
+        return r
+
     def rate(row, items, unit):
         row[unit] = items / (row["p50_ms"] / 1e3)
+        row[unit.replace("_per_s", "_per_cpu_s")] = items / (row["cpu_ms"] / 1e3)
         return row
 
     np_hits = cast(scene, pose.trans, pose.rot, grid, lcfg.min_range, lcfg.max_range)
-    r = measure(lambda: cast(scene, pose.trans, pose.rot, grid, lcfg.min_range, lcfg.max_range), runs, warm)
+    r = timed(lambda: cast(scene, pose.trans, pose.rot, grid, lcfg.min_range, lcfg.max_range))
     rows.append(rate({"name": "raycast numpy (analytic, culled)", **r}, n_rays, "rays_per_s"))
     try:
         from ..sim.embree_caster import EmbreeCaster
 
         caster = EmbreeCaster(scene, pose.trans, lcfg.max_range)
         em_hits = caster.cast(pose.trans, pose.rot, grid, lcfg.min_range, lcfg.max_range)
-        r = measure(lambda: caster.cast(pose.trans, pose.rot, grid, lcfg.min_range, lcfg.max_range), runs, warm)
+        r = timed(lambda: caster.cast(pose.trans, pose.rot, grid, lcfg.min_range, lcfg.max_range))
         rows.append(rate({"name": "raycast embree (cast only)", **r}, n_rays, "rays_per_s"))
-        r = measure(lambda: EmbreeCaster(scene, pose.trans, lcfg.max_range), runs, warm)
+        r = timed(lambda: EmbreeCaster(scene, pose.trans, lcfg.max_range))
         rows.append({"name": f"embree scene build ({len(caster.triangles)} triangles)", **r})
-        r = measure(lambda: EmbreeCaster(scene, pose.trans, lcfg.max_range).cast(
-            pose.trans, pose.rot, grid, lcfg.min_range, lcfg.max_range), runs, warm)
+        r = timed(lambda: EmbreeCaster(scene, pose.trans, lcfg.max_range).cast(
+            pose.trans, pose.rot, grid, lcfg.min_range, lcfg.max_range))
         rows.append(rate({"name": "raycast embree (build + cast)", **r}, n_rays, "rays_per_s"))
         a = np.full(n_rays, np.inf)
         b = np.full(n_rays, np.inf)
@@ -70,21 +85,19 @@ def run(quick: bool) -> dict:
 
     weather = sim.weather
     rng = np.random.default_rng(0)
-    r = measure(lambda: simulate_lidar(scene, pose.trans, pose.rot, lcfg, grid, weather, rng), runs, warm)
+    r = timed(lambda: simulate_lidar(scene, pose.trans, pose.rot, lcfg, grid, weather, rng))
     rows.append(rate({"name": "lidar scan 128x1024 (fog)", **r}, 1, "frames_per_s"))
-    r = measure(lambda: sim.radar_frame(k), runs, warm)
+    r = timed(lambda: sim.radar_frame(k))
     rows.append(rate({"name": "radar scan", **r}, 1, "frames_per_s"))
-    r = measure(lambda: occupancy_labels(scene, pose.trans, pose.rot, sim.grid), runs, warm)
+    r = timed(lambda: occupancy_labels(scene, pose.trans, pose.rot, sim.grid))
     rows.append(rate({"name": "occupancy gt (128x128x15)", **r}, 1, "frames_per_s"))
 
     def frame():
         sim.lidar_frame(k)
         sim.radar_frame(k)
 
-    cpu0 = time.process_time()
-    r = measure(frame, runs, warm)
-    cpu_ms = (time.process_time() - cpu0) * 1e3 / (r["runs"] + warm)
-    rows.append(rate({"name": "frame: lidar + radar + gt", **r, "cpu_ms": cpu_ms}, 1, "frames_per_s"))
+    r = timed(frame)
+    rows.append(rate({"name": "frame: lidar + radar + gt", **r}, 1, "frames_per_s"))
     if not quick:
         import tempfile
 
