@@ -124,3 +124,7 @@ OBJECTIVES: dict[str, type[Objective]] = {
     "stage1": Stage1,
 }
 
+# issue 7: teacher, stage 2 and the ALSO / UnO baselines (rolls_core/train/objectives_occupancy.py)
+from .objectives_occupancy import Also, Stage2, Teacher, Uno  # noqa: E402  (they subclass Stage1 above)
+
+OBJECTIVES.update(teacher=Teacher, stage2=Stage2, also=Also, uno=Uno)

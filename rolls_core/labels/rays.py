@@ -1,0 +1,105 @@
+"""UnO-style ray samples from one LiDAR scan (the ``uno_l`` / ``uno_r`` baselines).
+
+UnO (Agro et al., CVPR 2024) supervises an occupancy field with points sampled along LiDAR
+rays: space between the sensor and a return is free, a thin layer just behind the return is
+occupied. For a LiDAR point p seen from the sensor at c, with d = |p - c| and u = (p - c) / d:
+
+* free samples     c + t u,  t ~ U(min_range, d - free_margin),  label 0 (uniform on the ray
+  up to a margin before the return: UnO's negatives);
+* occupied samples c + t u,  t ~ d + U(0, 1] * occupied_depth,  label 1 (within
+  ``occupied_depth`` behind the return: UnO's positives).
+
+Unlike the ALSO-style occupancy queries (:mod:`.queries`: a symmetric +-0.1 m shell around
+the surface plus far-empty samples), the free samples cover the whole ray evenly and the
+occupied layer is thicker. All in the grid frame, metres; a pure function of its arguments.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import RollsError
+from ..grid import GridSpec
+from .maps import inside_grid
+from .queries import _keep_in_grid
+
+
+@dataclass
+class RayConfig:
+    """How many ray samples per frame, and where.
+
+    Attributes:
+        num_samples: S, samples per frame (both kinds together; fixed so batches stack).
+        occupied_fraction: share of occupied samples (0.5 balances the BCE).
+        occupied_depth: eps (m): occupied samples lie in (d, d + eps] behind the return.
+        free_margin: free samples end this far (m) before the return (range noise).
+        min_range: rays of points closer than this (m) are not used (ego returns); free
+            samples start here.
+    """
+
+    num_samples: int = 8192
+    occupied_fraction: float = 0.5
+    occupied_depth: float = 0.3
+    free_margin: float = 0.1
+    min_range: float = 0.5
+
+    def validate(self) -> None:
+        if self.num_samples < 1:
+            raise RollsError(f"rays.num_samples must be >= 1, got {self.num_samples}")
+        if not 0.0 <= self.occupied_fraction <= 1.0:
+            raise RollsError(f"rays.occupied_fraction must be in [0, 1], got {self.occupied_fraction}")
+        if not self.occupied_depth > 0 or self.free_margin < 0 or self.min_range < 0:
+            raise RollsError("rays: occupied_depth must be > 0 m, free_margin and min_range >= 0 m")
+
+
+def ray_samples(points: np.ndarray, origin: np.ndarray, rng: np.random.Generator,
+                cfg: RayConfig | None = None, grid: GridSpec | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Free and occupied samples along the rays of one LiDAR scan (module docstring).
+
+    Args:
+        points: ``[N, >=3]`` LiDAR returns, grid frame (m); those inside ``grid`` and beyond
+            ``min_range + free_margin`` from the origin are used.
+        origin: ``[3]`` LiDAR position c, grid frame (m).
+        rng: the only source of randomness.
+        cfg: counts and distances (default :class:`RayConfig`).
+        grid: samples outside it are redrawn (default :class:`GridSpec`).
+
+    Returns:
+        ``samples [S, 3]`` float32 and ``labels [S]`` float32 (1 occupied, 0 free), occupied
+        first. ``RollsError`` when no usable return exists.
+    """
+    cfg = cfg or RayConfig()
+    grid = grid or GridSpec()
+    pts = np.asarray(points)
+    if pts.ndim != 2 or pts.shape[1] < 3:
+        raise RollsError(f"ray_samples: points must be [N, >=3], got shape {pts.shape}")
+    c = np.asarray(origin, dtype=np.float64).reshape(3)
+    p = pts[inside_grid(pts, grid), :3].astype(np.float64)
+    d = np.linalg.norm(p - c, axis=1)
+    keep = d > cfg.min_range + cfg.free_margin
+    p, d = p[keep], d[keep]
+    if p.shape[0] == 0:
+        raise RollsError("ray_samples: no LiDAR return inside the grid beyond min_range")
+    n_occ = int(round(cfg.num_samples * cfg.occupied_fraction))
+    n_free = cfg.num_samples - n_occ
+    over = 1.25  # samples pushed out of the grid are dropped and redrawn from the rest
+
+    def rays(n: int) -> tuple[np.ndarray, np.ndarray]:
+        i = rng.integers(0, p.shape[0], size=max(int(np.ceil(n * over)), 1))
+        return (p[i] - c) / d[i, None], d[i]
+
+    u, di = rays(n_occ)
+    t = di + cfg.occupied_depth * (1.0 - rng.random(di.shape[0]))  # (d, d + eps]
+    occ = _keep_in_grid(c + t[:, None] * u, grid, n_occ, rng)
+    if occ.shape[0] < n_occ:  # every layer left the grid (returns on its far faces): use the returns
+        occ = _keep_in_grid(c + di[:, None] * u, grid, n_occ, rng)
+    u, di = rays(n_free)
+    t = cfg.min_range + rng.random(di.shape[0]) * (di - cfg.free_margin - cfg.min_range)  # [min_range, d - margin)
+    free = _keep_in_grid(c + t[:, None] * u, grid, n_free, rng)
+    samples = np.concatenate([occ, free]).astype(np.float32)
+    if samples.shape[0] != cfg.num_samples:
+        raise RollsError(f"ray_samples: could only place {samples.shape[0]} of {cfg.num_samples} samples "
+                         "inside the grid (is the sensor origin far outside it?)")
+    labels = np.concatenate([np.ones(occ.shape[0], np.float32), np.zeros(free.shape[0], np.float32)])
+    return samples, labels
