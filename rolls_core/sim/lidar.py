@@ -16,7 +16,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import LidarConfig
-from .ego import rotate
 from .raycast import GROUND_ID, RayGrid, cast, labels_of, normals
 from .world import Scene
 
@@ -90,7 +89,7 @@ def simulate_lidar(scene: Scene, origin: np.ndarray, rot: np.ndarray, cfg: Lidar
     hits = cast(scene, origin, rot, grid, cfg.min_range, cfg.max_range, rng=rng)
     n_rays = grid.num_rays
     d_s = grid.directions[hits.ray]
-    d_w = rotate(d_s, rot)
+    d_w = hits.d_world
     p_w = origin + hits.t[:, None] * d_w
     cos_inc = np.clip(np.abs(np.einsum("ij,ij->i", normals(scene, hits.prim, p_w), d_w)), 1e-3, 1.0)
     refl = np.where(hits.prim == GROUND_ID, scene.ground.reflectivity, scene.reflectivity[np.maximum(hits.prim, 0)])

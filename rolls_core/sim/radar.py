@@ -129,7 +129,7 @@ def simulate_radar(scene: Scene, origin: np.ndarray, rot: np.ndarray, v_radar: n
     ray, t, prim, loss_before = hits.ray[seen], hits.t[seen], hits.prim[seen], loss_before[seen]
 
     d_s = grid.directions[ray]
-    d_w = rotate(d_s, rot)
+    d_w = hits.d_world[seen]
     p_w = origin + t[:, None] * d_w
     cos_inc = np.clip(np.abs(np.einsum("ij,ij->i", normals(scene, prim, p_w), d_w)), 1e-3, 1.0)
     rcs = np.where(prim == GROUND_ID, scene.ground.rcs_db, scene.rcs_db[np.maximum(prim, 0)])

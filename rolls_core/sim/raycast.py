@@ -65,11 +65,13 @@ class Hits:
         ray: ``[H]`` int64 flat ray index.
         t: ``[H]`` float64 distance from the sensor origin along the unit ray (m).
         prim: ``[H]`` int64 global primitive index, :data:`GROUND_ID` for the ground.
+        d_world: ``[H, 3]`` unit ray direction in the world frame (or None).
     """
 
     ray: np.ndarray
     t: np.ndarray
     prim: np.ndarray
+    d_world: np.ndarray | None = None
 
 
 def _wrap(a: np.ndarray) -> np.ndarray:
@@ -310,7 +312,7 @@ def cast(scene: Scene, origin: np.ndarray, rot: np.ndarray, grid: RayGrid, t_min
         t = np.concatenate([t, tg[g]])
         prim = np.concatenate([prim, np.full(g.size, GROUND_ID, np.int64)])
         order = np.lexsort((t, ray))
-        return Hits(ray[order], t[order], prim[order])
+        return Hits(ray[order], t[order], prim[order], d_world[ray[order]])
     best = np.full(n, np.inf)
     np.minimum.at(best, ray, t)
     best_prim = np.full(n, GROUND_ID, np.int64)
@@ -321,7 +323,7 @@ def cast(scene: Scene, origin: np.ndarray, rot: np.ndarray, grid: RayGrid, t_min
     best = np.where(ground_first, tg, best)
     best_prim[ground_first] = GROUND_ID
     rays = np.flatnonzero(np.isfinite(best))
-    return Hits(rays, best[rays], best_prim[rays])
+    return Hits(rays, best[rays], best_prim[rays], d_world[rays])
 
 
 def labels_of(scene: Scene, prim: np.ndarray) -> np.ndarray:
