@@ -360,3 +360,13 @@ def test_radar_power_follows_the_radar_equation():
     assert len(p) > 20
     expected = 50.0 - 8.0 - 20 * np.log10(r)  # cos within 3 deg of normal: < 0.01 dB
     assert np.mean(p - expected) == pytest.approx(0.0, abs=0.3)
+
+
+@pytest.mark.parametrize("scenario", ["urban", "rural"])
+def test_longer_run_same_seed_same_start(scenario):
+    short = Simulator(SimConfig(scenario=scenario, frames=4, seed=8, lidar=SMALL_LIDAR))
+    long = Simulator(SimConfig(scenario=scenario, frames=400, seed=8, lidar=SMALL_LIDAR))
+    assert long.world.base.num_primitives > short.world.base.num_primitives  # more road ...
+    a, b = short.lidar_frame(2), long.lidar_frame(2)  # ... but the same world where they overlap
+    assert np.array_equal(a.scan.weather, b.scan.weather) and np.array_equal(a.occupancy, b.occupancy)
+    assert np.array_equal(short.radar_frame(1).scan.points, long.radar_frame(1).scan.points)

@@ -7,8 +7,9 @@
 * ``rural``: a winding two-lane road over rolling terrain, wire fences, scattered trees and
   tree clumps, sparse farm buildings, utility poles, a few vehicles.
 
-The world spans the road from ``-60`` m behind the start to ``length`` m ahead (the ego's
-travel plus the LiDAR range), so long runs get long worlds.
+The world spans the road from 100 m behind the start to well beyond the ego's travel (so
+oncoming traffic keeps coming), in 200 m stretches each drawn from its own random stream: a longer
+run with the same seed has the same world plus more road.
 """
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ from .world import (BUILDING, FOLLOW_PATH, LINEAR, PEDESTRIAN, POLE, VEHICLE, Gr
                     WorldBuilder)
 
 LANE = 3.5
+CHUNK = 200.0  # m of road generated from one random stream
 
 
 def _ground(rng: np.random.Generator, slope: float, amplitude: float, wavelength: tuple[float, float],
@@ -65,12 +67,36 @@ def _traffic(b: WorldBuilder, rng: np.random.Generator, s_lo: float, s_hi: float
             motion=FOLLOW_PATH if moving else 0, path_s0=s0, path_speed=v, path_offset=offset)
 
 
-def _urban(rng: np.random.Generator, length: float, moving: bool) -> World:
+def _stable_spaced(rng: np.random.Generator, start: float, stop: float, gap: tuple[float, float]) -> np.ndarray:
+    """Like :func:`_spaced`, drawing gaps in fixed blocks so that a later ``stop`` only appends."""
+    out, cur = [], start
+    while cur < stop:
+        block = cur + np.cumsum(rng.uniform(*gap, 16))
+        out.append(block)
+        cur = block[-1]
+    pos = np.concatenate(out) if out else np.zeros(0)
+    return pos[pos < stop]
+
+
+def _chunks(lo: float, hi: float) -> list[tuple[int, float, float]]:
+    """``(index, start, stop)`` of the CHUNK-long pieces of arc length covering ``[lo, hi)``."""
+    n = int(np.ceil((hi - lo) / CHUNK))
+    return [(c, lo + c * CHUNK, lo + (c + 1) * CHUNK) for c in range(n)]
+
+
+def _world_end(length: float) -> float:
+    """Arc length where an open road's world ends. ``length`` is the ego's longest possible
+    travel (max speed x duration, from 200 m); oncoming cars (<= 14 m/s) cover up to 14/12 of
+    it in the run; plus the sensor range: oncoming traffic keeps coming until the last frame."""
+    return 200.0 + length * (1.0 + 14.0 / 12.0) + 250.0
+
+
+def _urban(rng: np.random.Generator, chunk_rng, length: float, moving: bool) -> World:
     # the road starts 200 m behind the ego's start: arc length s is x + 200
-    road = Path(np.array([[-200.0, 0.0], [length + 400.0, 0.0]]))
+    s_min, s_max = 200.0 - 100.0, _world_end(length)
+    road = Path(np.array([[-200.0, 0.0], [s_max + 200.0, 0.0]]))
     b = WorldBuilder(_ground(rng, rng.uniform(0.0, 0.02), 0.15, (60, 140), 2, 0.12, -24.0), road, -LANE / 2)
-    s_min, s_max = 200.0 - 60.0, 200.0 + length
-    crossings = _spaced(rng, s_min + 30, s_max + 60, (70.0, 110.0))
+    crossings = _stable_spaced(rng, s_min + 70, s_max, (70.0, 110.0))
 
     def clear_of_crossings(s, margin):
         """Arc lengths ``s`` whose objects (half length ``margin``) keep out of the cross streets."""
@@ -79,60 +105,64 @@ def _urban(rng: np.random.Generator, length: float, moving: bool) -> World:
         margin = np.broadcast_to(np.asarray(margin, np.float64), s.shape)
         return np.all(np.abs(s[:, None] - crossings[None, :]) > 7.0 + margin[:, None], axis=1)
 
-    for side in (-1, 1):
-        # facades: blocks of buildings with small gaps, broken by cross streets
-        lengths = rng.uniform(8, 30, 200)
-        gaps = np.where(rng.random(200) < 0.3, rng.uniform(0.5, 4.0, 200), 0.0)
-        starts = s_min - 40 + np.cumsum(lengths + gaps) - lengths
-        keep = starts < s_max + 130
-        lengths, starts = lengths[keep], starts[keep]
-        mid = starts + lengths / 2
-        ok = clear_of_crossings(mid, lengths / 2)
-        mid, lengths = mid[ok], lengths[ok]
-        n = len(mid)
-        depth = rng.uniform(8, 20, n)
-        setback = rng.uniform(12.5, 14.0, n)
-        xy, _ = road.place(mid, side * (setback + depth / 2))
-        b.boxes(xy, np.column_stack([lengths / 2, depth / 2, rng.uniform(3, 15, n)]), 0.0, BUILDING, sink=0.5,
-                facade=True)
-        # parked cars along the kerb
-        s = _spaced(rng, s_min, s_max + 120, (5.0, 12.0))
-        s = s[clear_of_crossings(s, 3.0) & (rng.random(len(s)) < 0.5)]
-        xy, _ = road.place(s, np.full(len(s), side * 8.3))
-        b.boxes(xy, _vehicles(rng, len(s)) * [1, 1, 1], 0.0, VEHICLE, lift=0.1)
-        # street lights and a few street trees on the sidewalk
-        s = _spaced(rng, s_min, s_max + 120, (20.0, 30.0))
-        s = s[clear_of_crossings(s, 1.0)]
-        xy, _ = road.place(s, np.full(len(s), side * 9.6))
-        b.cylinders(xy, rng.uniform(6, 9, len(s)), rng.uniform(0.1, 0.15, len(s)), POLE)
-        s = _spaced(rng, s_min, s_max + 120, (12.0, 40.0))
-        s = s[clear_of_crossings(s, 3.0)]
-        xy, _ = road.place(s, np.full(len(s), side * 11.0))
-        b.trees(xy, rng, scale=0.8)
-        # pedestrians walking along the sidewalk
-        s = _spaced(rng, s_min, s_max + 120, (6.0, 25.0))
-        xy, _ = road.place(s, side * rng.uniform(10.0, 12.0, len(s)))
-        vx = rng.choice([-1, 1], len(s)) * rng.uniform(0.9, 1.6, len(s)) * (1.0 if moving else 0.0)
-        _pedestrians(b, rng, xy, np.column_stack([vx, np.zeros(len(s))]))
-    # cross streets: buildings down each side street (facades perpendicular to the main street)
-    for c in crossings:
+    for c, lo, hi in _chunks(s_min, s_max):
+        rng = chunk_rng(c)  # each stretch of street from its own stream: longer runs only append
         for side in (-1, 1):
-            for lateral in (-1, 1):
-                xy = np.array([[c - 200.0 + lateral * (7.0 + 6.0), side * 40.0]])
-                b.boxes(xy, [[5.0, 12.0, rng.uniform(4, 14)]], 0.0, BUILDING, sink=0.5, facade=True)
-        s = _spaced(rng, 10.0, 60.0, (8.0, 20.0))
-        sign = rng.choice([-1, 1], len(s))
-        xy = np.column_stack([np.full(len(s), c - 200.0) + rng.uniform(-4.5, 4.5, len(s)), sign * s])
-        b.boxes(xy, _vehicles(rng, len(s)), np.pi / 2, VEHICLE, lift=0.1)
-    # traffic: ego lane -1.75 m; same direction in the outer lane, oncoming in both others
-    _traffic(b, rng, s_min, s_max + 150, -1.5 * LANE, (6, 12), 1 / 35, 1, moving)
-    _traffic(b, rng, s_min, s_max + 250, 0.5 * LANE, (6, 13), 1 / 40, -1, moving)
-    _traffic(b, rng, s_min, s_max + 250, 1.5 * LANE, (6, 13), 1 / 50, -1, moving)
-    _traffic(b, rng, 225.0, s_max + 150, -0.5 * LANE, (12.5, 14), 1 / 60, 1, moving)  # ahead, faster than ego
+            # facades: blocks of buildings with small gaps, broken by cross streets, cut at the chunk end
+            lengths = rng.uniform(8, 30, 40)
+            gaps = np.where(rng.random(40) < 0.3, rng.uniform(0.5, 4.0, 40), 0.0)
+            starts = lo + np.cumsum(lengths + gaps) - lengths
+            lengths = np.minimum(lengths, hi - starts)
+            keep = lengths > 4.0
+            lengths, starts = lengths[keep], starts[keep]
+            mid = starts + lengths / 2
+            ok = clear_of_crossings(mid, lengths / 2)
+            mid, lengths = mid[ok], lengths[ok]
+            n = len(mid)
+            depth = rng.uniform(8, 20, n)
+            setback = rng.uniform(12.5, 14.0, n)
+            xy, _ = road.place(mid, side * (setback + depth / 2))
+            b.boxes(xy, np.column_stack([lengths / 2, depth / 2, rng.uniform(3, 15, n)]), 0.0, BUILDING, sink=0.5,
+                    facade=True)
+            # parked cars along the kerb
+            s = _spaced(rng, lo, hi, (5.0, 12.0))
+            s = s[clear_of_crossings(s, 3.0) & (rng.random(len(s)) < 0.5)]
+            xy, _ = road.place(s, np.full(len(s), side * 8.3))
+            b.boxes(xy, _vehicles(rng, len(s)), 0.0, VEHICLE, lift=0.1)
+            # street lights and a few street trees on the sidewalk
+            s = _spaced(rng, lo, hi, (20.0, 30.0))
+            s = s[clear_of_crossings(s, 1.0)]
+            xy, _ = road.place(s, np.full(len(s), side * 9.6))
+            b.cylinders(xy, rng.uniform(6, 9, len(s)), rng.uniform(0.1, 0.15, len(s)), POLE)
+            s = _spaced(rng, lo, hi, (12.0, 40.0))
+            s = s[clear_of_crossings(s, 3.0)]
+            xy, _ = road.place(s, np.full(len(s), side * 11.0))
+            b.trees(xy, rng, scale=0.8)
+            # pedestrians walking along the sidewalk
+            s = _spaced(rng, lo, hi, (6.0, 25.0))
+            xy, _ = road.place(s, side * rng.uniform(10.0, 12.0, len(s)))
+            vx = rng.choice([-1, 1], len(s)) * rng.uniform(0.9, 1.6, len(s)) * (1.0 if moving else 0.0)
+            _pedestrians(b, rng, xy, np.column_stack([vx, np.zeros(len(s))]))
+        # cross streets of this chunk: buildings down each side street, parked cars in it
+        for x_c in crossings[(crossings >= lo) & (crossings < hi)] - 200.0:
+            for side in (-1, 1):
+                for lateral in (-1, 1):
+                    xy = np.array([[x_c + lateral * (7.0 + 6.0), side * 40.0]])
+                    b.boxes(xy, [[5.0, 12.0, rng.uniform(4, 14)]], 0.0, BUILDING, sink=0.5, facade=True)
+            s = _spaced(rng, 10.0, 60.0, (8.0, 20.0))
+            sign = rng.choice([-1, 1], len(s))
+            xy = np.column_stack([np.full(len(s), x_c) + rng.uniform(-4.5, 4.5, len(s)), sign * s])
+            b.boxes(xy, _vehicles(rng, len(s)), np.pi / 2, VEHICLE, lift=0.1)
+        # traffic: ego lane -1.75 m; same direction in the outer lane, oncoming in both others;
+        # in the ego lane only cars faster than the ego, starting ahead of it
+        _traffic(b, rng, lo, hi, -1.5 * LANE, (6, 12), 1 / 35, 1, moving)
+        _traffic(b, rng, lo, hi, 0.5 * LANE, (6, 13), 1 / 40, -1, moving)
+        _traffic(b, rng, lo, hi, 1.5 * LANE, (6, 13), 1 / 50, -1, moving)
+        _traffic(b, rng, max(lo, 225.0), hi, -0.5 * LANE, (12.5, 14), 1 / 60, 1, moving)
     return b.build("urban")
 
 
-def _loop(rng: np.random.Generator, length: float, moving: bool) -> World:
+def _loop(rng: np.random.Generator, chunk_rng, length: float, moving: bool) -> World:
     a, c = rng.uniform(80, 100), rng.uniform(50, 65)
     th = np.linspace(0, 2 * np.pi, 720, endpoint=False)
     road = Path(np.column_stack([a * np.cos(th), c * np.sin(th)]), closed=True)
@@ -182,49 +212,50 @@ def _loop(rng: np.random.Generator, length: float, moving: bool) -> World:
     return b.build("loop")
 
 
-def _rural(rng: np.random.Generator, length: float, moving: bool) -> World:
-    x = np.arange(-200.0, length + 250.0, 1.0)
+def _rural(rng: np.random.Generator, chunk_rng, length: float, moving: bool) -> World:
+    x = np.arange(-200.0, _world_end(length) + 200.0, 1.0)
     amp, wl = rng.uniform(8, 20), rng.uniform(250, 400)
     road = Path(np.column_stack([x, amp * np.sin(2 * np.pi * x / wl)]))
     b = WorldBuilder(_ground(rng, rng.uniform(0.0, 0.02), 3.0, (90, 220), 3, 0.25, -22.0), road, -LANE / 2)
-    s_lo = 200.0 - 60.0  # the road starts 200 m behind the ego's start
-    s_hi = 200.0 + length + 130.0
-    # wire fences along both sides: thin, LiDAR-porous, radar-penetrable; wooden posts
-    for side in (-1, 1):
-        s = np.arange(s_lo, s_hi, 5.0)
-        s = s[rng.random(len(s)) < 0.85]
-        xy, yaw = road.place(s + 2.5, np.full(len(s), side * 8.0))
-        b.boxes(xy, [2.5, 0.03, 0.6], yaw, BUILDING, sink=0.0, lidar_pass=0.6, radar_loss_db=2.0, rcs_db=-15.0)
-        xy, _ = road.place(s, np.full(len(s), side * 8.0))
-        b.cylinders(xy, 1.3, 0.06, POLE)
-    # scattered trees and clumps in the fields
-    n = int((s_hi - s_lo) / 8)
-    s = rng.uniform(s_lo, s_hi, n)
-    off = rng.choice([-1, 1], n) * rng.uniform(11, 70, n)
-    xy, _ = road.place(s, off)
-    clump = rng.random(n) < 0.3
-    extra = xy[clump].repeat(4, axis=0) + rng.normal(0, 4, (4 * int(clump.sum()), 2))
-    b.trees(np.vstack([xy, extra]), rng, scale=1.1)
-    # sparse farm buildings
-    s = _spaced(rng, s_lo, s_hi, (80, 200))
-    xy, yaw = road.place(s, rng.choice([-1, 1], len(s)) * rng.uniform(20, 50, len(s)))
-    m = len(s)
-    b.boxes(xy, np.column_stack([rng.uniform(5, 12, m), rng.uniform(4, 8, m), rng.uniform(2.5, 6, m)]),
-            yaw + rng.uniform(-0.3, 0.3, m), BUILDING, sink=0.5, facade=True)
-    # utility poles on one side
-    s = np.arange(s_lo, s_hi, 45.0) + rng.uniform(0, 45)
-    xy, _ = road.place(s, np.full(len(s), 10.5))
-    b.cylinders(xy, rng.uniform(8, 10, len(s)), 0.14, POLE)
-    # a few vehicles: oncoming, ahead (faster), parked at field gates; few pedestrians
-    _traffic(b, rng, s_lo, s_hi + 200, LANE / 2, (8, 14), 1 / 120, -1, moving)
-    _traffic(b, rng, 200 + 40, s_hi, -LANE / 2, (12.5, 14), 1 / 200, 1, moving)
-    s = _spaced(rng, s_lo, s_hi, (60, 150))
-    xy, yaw = road.place(s, rng.choice([-1, 1], len(s)) * 10.0)
-    b.boxes(xy, _vehicles(rng, len(s)), yaw, VEHICLE, lift=0.1)
-    s = _spaced(rng, s_lo, s_hi, (60, 160))
-    xy, yaw = road.place(s, np.full(len(s), 6.2))
-    v = rng.uniform(0.8, 1.4, len(s)) * (1.0 if moving else 0.0)
-    _pedestrians(b, rng, xy, np.column_stack([np.cos(yaw) * v, np.sin(yaw) * v]))
+    # the road starts 200 m behind the ego's start
+    for c, lo, hi in _chunks(200.0 - 100.0, _world_end(length)):
+        rng = chunk_rng(c)  # each stretch of road from its own stream: longer runs only append
+        # wire fences along both sides: thin, LiDAR-porous, radar-penetrable; wooden posts
+        for side in (-1, 1):
+            s = np.arange(lo, hi, 5.0)
+            s = s[rng.random(len(s)) < 0.85]
+            xy, yaw = road.place(s + 2.5, np.full(len(s), side * 8.0))
+            b.boxes(xy, [2.5, 0.03, 0.6], yaw, BUILDING, sink=0.0, lidar_pass=0.6, radar_loss_db=2.0, rcs_db=-15.0)
+            xy, _ = road.place(s, np.full(len(s), side * 8.0))
+            b.cylinders(xy, 1.3, 0.06, POLE)
+        # scattered trees and clumps in the fields
+        n = int(CHUNK / 8)
+        s = rng.uniform(lo, hi, n)
+        off = rng.choice([-1, 1], n) * rng.uniform(11, 70, n)
+        xy, _ = road.place(s, off)
+        clump = rng.random(n) < 0.3
+        extra = xy[clump].repeat(4, axis=0) + rng.normal(0, 4, (4 * int(clump.sum()), 2))
+        b.trees(np.vstack([xy, extra]), rng, scale=1.1)
+        # sparse farm buildings
+        s = _spaced(rng, lo, hi, (80, 200))
+        xy, yaw = road.place(s, rng.choice([-1, 1], len(s)) * rng.uniform(20, 50, len(s)))
+        m = len(s)
+        b.boxes(xy, np.column_stack([rng.uniform(5, 12, m), rng.uniform(4, 8, m), rng.uniform(2.5, 6, m)]),
+                yaw + rng.uniform(-0.3, 0.3, m), BUILDING, sink=0.5, facade=True)
+        # utility poles on one side, every 40 m
+        s = np.arange(lo, hi, 40.0) + rng.uniform(0, 40)
+        xy, _ = road.place(s, np.full(len(s), 10.5))
+        b.cylinders(xy, rng.uniform(8, 10, len(s)), 0.14, POLE)
+        # a few vehicles: oncoming, ahead (faster than the ego), parked at field gates; few walkers
+        _traffic(b, rng, lo, hi, LANE / 2, (8, 14), 1 / 120, -1, moving)
+        _traffic(b, rng, max(lo, 240.0), hi, -LANE / 2, (12.5, 14), 1 / 200, 1, moving)
+        s = _spaced(rng, lo, hi, (60, 150))
+        xy, yaw = road.place(s, rng.choice([-1, 1], len(s)) * 10.0)
+        b.boxes(xy, _vehicles(rng, len(s)), yaw, VEHICLE, lift=0.1)
+        s = _spaced(rng, lo, hi, (60, 160))
+        xy, yaw = road.place(s, np.full(len(s), 6.2))
+        v = rng.uniform(0.8, 1.4, len(s)) * (1.0 if moving else 0.0)
+        _pedestrians(b, rng, xy, np.column_stack([np.cos(yaw) * v, np.sin(yaw) * v]))
     return b.build("rural")
 
 
@@ -234,8 +265,17 @@ BUILDERS = {"urban": _urban, "loop": _loop, "rural": _rural}
 
 
 def make_world(scenario: str, seed: int, length: float, moving_objects: bool = True) -> World:
-    """The world of ``scenario`` for ``seed``, long enough for ``length`` m of ego travel."""
+    """The world of ``scenario`` for ``seed``, long enough for ``length`` m of ego travel.
+
+    Along-road content comes in CHUNK-long stretches, each from its own random stream, so a
+    longer run sees the same world as a shorter one with the same seed, plus more road.
+    """
     if scenario not in BUILDERS:
         raise RollsError(f"scenario must be one of {sorted(BUILDERS)}, got {scenario!r}")
-    rng = np.random.default_rng(np.random.SeedSequence([seed, 1, list(BUILDERS).index(scenario)]))
-    return BUILDERS[scenario](rng, float(length) + 130.0, moving_objects)
+    key = [seed, 1, list(BUILDERS).index(scenario)]
+    rng = np.random.default_rng(np.random.SeedSequence(key))
+
+    def chunk_rng(c: int) -> np.random.Generator:
+        return np.random.default_rng(np.random.SeedSequence(key + [2, c]))
+
+    return BUILDERS[scenario](rng, chunk_rng, float(length), moving_objects)
