@@ -128,3 +128,8 @@ OBJECTIVES: dict[str, type[Objective]] = {
 from .objectives_occupancy import Also, Stage2, Teacher, Uno  # noqa: E402  (they subclass Stage1 above)
 
 OBJECTIVES.update(teacher=Teacher, stage2=Stage2, also=Also, uno=Uno)
+
+# issue 8: downstream heads (rolls_core/train/objectives_downstream.py)
+from .objectives_downstream import BevSeg, OccPred  # noqa: E402  (they subclass Objective above)
+
+OBJECTIVES.update(bev_seg=BevSeg, occ_pred=OccPred)

@@ -1,0 +1,106 @@
+"""Downstream metrics: per-class IoU and mIoU of BEV segmentation and semantic occupancy.
+
+Labels are the ids of :data:`rolls_core.model.downstream.CLASS_NAMES` (0 empty / free, 1 ground,
+2 building, 3 vehicle, 4 pedestrian, 5 vegetation, 6 pole); ground truth 255 (occupied but
+unlabeled) is not scored. Scoring:
+
+* ``iou_<class>``: ``TP / (TP + FP + FN)`` over all scored cells / voxels of all frames
+  (pooled, not averaged per frame); NaN when the class is absent from both prediction and truth.
+* ``miou``: mean of the finite IoUs of the semantic classes 1..K-1 (without empty / free, as
+  SSC benchmarks do); ``vehicle_iou`` is ``iou_vehicle`` again, reported on its own.
+* ``occ_pred`` also gets ``geometry_iou``: occupied (any class, 255 included) vs free.
+
+One confusion matrix per task carries everything, so training validation
+(:mod:`rolls_core.train.objectives_downstream`) and ``rolls eval`` score the same way.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..errors import RollsError
+from .metrics import confusion_matrix, mean_iou
+
+IGNORE_INDEX = 255
+TARGET_KEYS = {"bev_seg": "bev_labels", "occ_pred": "occ_gt"}
+VEHICLE = 3
+
+
+def class_names(num_classes: int) -> tuple[str, ...]:
+    from ..model.downstream import CLASS_NAMES
+
+    return tuple(CLASS_NAMES[:num_classes]) + tuple(f"class{i}" for i in range(len(CLASS_NAMES), num_classes))
+
+
+def iou_from_confusion(cm) -> np.ndarray:
+    """``[K]`` IoU per class of a ``[K, K]`` confusion matrix (rows truth, columns prediction)."""
+    cm = np.asarray(cm, dtype=np.float64)
+    tp = np.diag(cm)
+    union = cm.sum(0) + cm.sum(1) - tp
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(union > 0, tp / union, np.nan)
+
+
+def downstream_metrics(cm, geometry: tuple[float, float, float] | None = None) -> dict[str, float]:
+    """Figures of one task from its confusion matrix ``[K, K]`` (module docstring); ``geometry``:
+    optional ``(tp, fp, fn)`` of occupied-vs-free voxels."""
+    cm = np.asarray(cm, dtype=np.float64)
+    K = cm.shape[0]
+    iou = iou_from_confusion(cm)
+    out = {f"iou_{n}": float(v) for n, v in zip(class_names(K), iou)}
+    out["miou"] = mean_iou(iou, range(1, K))
+    out["vehicle_iou"] = float(iou[VEHICLE]) if K > VEHICLE else math.nan
+    total = cm.sum()
+    out["accuracy"] = float(np.trace(cm) / total) if total else math.nan
+    if geometry is not None:
+        tp, fp, fn = geometry
+        out["geometry_iou"] = tp / (tp + fp + fn) if tp + fp + fn else math.nan
+    return out
+
+
+def geometry_counts(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """``[3]`` (tp, fp, fn) of occupied voxels: predicted class > 0 vs truth > 0 (255 included)."""
+    p, g = np.asarray(pred) > 0, np.asarray(gt) > 0
+    return np.array([(p & g).sum(), (p & ~g).sum(), (~p & g).sum()], dtype=np.int64)
+
+
+def evaluate_downstream(model, batches, device: str = "cpu") -> dict[str, dict]:
+    """Score every head of ``model`` (a :class:`~rolls_core.model.downstream.RollsDownstreamNet`)
+    on ``batches`` (training batch dicts of docs/contracts.md with ``bev_labels`` / ``occ_gt``).
+
+    Returns ``{task: {"miou", "vehicle_iou", "iou_<class>", "accuracy", ["geometry_iou"],
+    "frames", "confusion": [[...]]}}``. ``RollsError`` when the model has no head or a batch lacks
+    the task's ground truth.
+    """
+    import torch
+
+    heads = getattr(model, "heads", None)
+    if not heads:
+        raise RollsError("evaluate_downstream: the model has no downstream head (bev_seg / occ_pred)")
+    cms = {t: np.zeros((h.cfg.num_classes,) * 2, np.int64) for t, h in heads.items()}
+    geo = {t: np.zeros(3, np.int64) for t in heads}
+    frames = 0
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.inference_mode():
+            for batch in batches:
+                missing = [TARGET_KEYS[t] for t in heads if TARGET_KEYS[t] not in batch]
+                if missing:
+                    raise RollsError(f"evaluate_downstream: batch {batch.get('frame_ids', ['?'])[:1]} has no "
+                                     f"{missing} (ground truth comes from simulated bags or labelled LiDAR)")
+                key = model.cfg.input_key
+                B = int(batch[TARGET_KEYS[next(iter(heads))]].shape[0])
+                out = model(batch[f"{key}_points"].to(device), batch[f"{key}_batch_idx"].to(device), B)
+                frames += B
+                for t, h in heads.items():
+                    pred = out[f"{t}_logits"].argmax(1).cpu().numpy()
+                    gt = batch[TARGET_KEYS[t]].cpu().numpy()
+                    cms[t] += confusion_matrix(pred, gt, h.cfg.num_classes, ignore_index=IGNORE_INDEX)
+                    if t == "occ_pred":
+                        geo[t] += geometry_counts(pred, gt)
+    finally:
+        model.train(was_training)
+    return {t: {**downstream_metrics(cms[t], tuple(map(float, geo[t])) if t == "occ_pred" else None),
+                "frames": frames, "confusion": cms[t].tolist()} for t in heads}
