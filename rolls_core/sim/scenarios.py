@@ -96,7 +96,9 @@ def _urban(rng: np.random.Generator, chunk_rng, length: float, moving: bool) -> 
     s_min, s_max = 200.0 - 100.0, _world_end(length)
     road = Path(np.array([[-200.0, 0.0], [s_max + 200.0, 0.0]]))
     b = WorldBuilder(_ground(rng, rng.uniform(0.0, 0.02), 0.15, (60, 140), 2, 0.12, -24.0), road, -LANE / 2)
-    crossings = _stable_spaced(rng, s_min + 70, s_max, (70.0, 110.0))
+    chunks = _chunks(s_min, s_max)
+    # every chunk must see all crossings near it, whatever the run length: draw past the last one
+    crossings = _stable_spaced(rng, s_min + 70, chunks[-1][2] + 100.0, (70.0, 110.0))
 
     def clear_of_crossings(s, margin):
         """Arc lengths ``s`` whose objects (half length ``margin``) keep out of the cross streets."""
@@ -105,7 +107,7 @@ def _urban(rng: np.random.Generator, chunk_rng, length: float, moving: bool) -> 
         margin = np.broadcast_to(np.asarray(margin, np.float64), s.shape)
         return np.all(np.abs(s[:, None] - crossings[None, :]) > 7.0 + margin[:, None], axis=1)
 
-    for c, lo, hi in _chunks(s_min, s_max):
+    for c, lo, hi in chunks:
         rng = chunk_rng(c)  # each stretch of street from its own stream: longer runs only append
         for side in (-1, 1):
             # facades: blocks of buildings with small gaps, broken by cross streets, cut at the chunk end
