@@ -112,12 +112,15 @@ class PanelRow:
         radar_points: ``[N, >=3]`` radar input, grid frame (m).
         lidar_points: ``[M, >=3]`` LiDAR ground truth (the clean scan), grid frame (m).
         occupancy: ``[X, Y, Z]`` predicted occupancy probabilities.
+        input_label: title of the first column (e.g. ``"LiDAR input (fog)"`` when
+            ``radar_points`` holds a LiDAR-input method's scan instead).
     """
 
     title: str
     radar_points: np.ndarray
     lidar_points: np.ndarray
     occupancy: np.ndarray
+    input_label: str = "radar input"
 
 
 def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
@@ -149,7 +152,8 @@ def panel_figure(path: str | Path, rows: list[PanelRow], grid: GridSpec, z_band=
         lidar = np.asarray(row.lidar_points)
         occ = _check_grid_array(row.occupancy, grid)
         ax = axes[r]
-        plot_bev(ax[0], None, grid, radar, f"{row.title}\nradar input ({len(radar)} pts)", "w", 3.0)
+        plot_bev(ax[0], None, grid, radar, f"{row.title}\n{row.input_label} ({len(radar)} pts)", "w",
+                 3.0 if len(radar) < 20000 else 0.3)
         plot_bev(ax[1], None, grid, lidar, f"LiDAR ground truth ({len(lidar)} pts)", "w", 0.3)
         plot_bev(ax[2], bev_image(occ, grid, z_band), grid, lidar, "predicted occupancy (BEV max)", "r", 0.1)
         in_band = lidar[(lidar[:, 1] >= y_band[0]) & (lidar[:, 1] < y_band[1])] if len(lidar) else lidar

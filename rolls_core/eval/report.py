@@ -4,7 +4,8 @@ Results are ``{"sequences": {seq: {method: {"CD", "NFCD", "AR", "L2", ...}}}, "m
 {...}}}``: a sequence's numbers are :meth:`~rolls_core.eval.metrics.FrameMetrics.summary`
 (frame means), the mean is over sequences (each weighs one). The table has methods as rows
 (the paper's labels and order), sequences x metrics as columns, and the best (lowest) value of
-each column in bold; NaN prints as ``-``.
+each column in bold (the highest for :data:`HIGHER_IS_BETTER` metrics such as IoU); NaN
+prints as ``-``.
 """
 from __future__ import annotations
 
@@ -16,6 +17,9 @@ from ..errors import RollsError
 from .atomic import atomic_file
 from .baselines import METHODS
 from .metrics import DEPTH_METRICS, average_sequences
+
+# Metrics where the best value is the highest (bold = max); all others bold the lowest.
+HIGHER_IS_BETTER = ("IoU", "mIoU")
 
 
 def build_results(per_sequence: dict[str, dict[str, dict]], metrics=DEPTH_METRICS) -> dict:
@@ -52,7 +56,8 @@ def markdown_table(results: dict, metrics=DEPTH_METRICS, digits: int = 3) -> str
     best = []
     for c in range(len(columns)):
         finite = [values[m][c] for m in methods if math.isfinite(values[m][c])]
-        best.append(min(finite) if finite else None)
+        pick = max if columns[c][1] in HIGHER_IS_BETTER else min
+        best.append(pick(finite) if finite else None)
     lines = ["| Method | " + " | ".join(f"{g} {k}" for g, k in columns) + " |",
              "|---|" + "---|" * len(columns)]
     for m in methods:

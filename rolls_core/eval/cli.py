@@ -1,0 +1,356 @@
+"""``rolls eval --checkpoint CKPT [--checkpoint ...] --bag BAG [--bag ...] --out REPORT``.
+
+The UnO / 4D-Occ protocol of DESIGN.md section 6 over bags, for every method given:
+
+* each radar scan paired with a LiDAR scan (``rolls_core.data.bags.iter_paired_scans``, the
+  training reader: same topics, pairing and extrinsics) is one frame;
+* evaluation rays: the scan of ``--eval-topic`` (default ``/lidar/points_clean`` when the
+  bag has it, as simulated bags do, else the LiDAR topic itself), from the LiDAR origin (the
+  grid frame is the LiDAR frame, so the origin is 0);
+* radar-input methods get the frame's radar scan (in the grid frame); LiDAR-input methods get
+  the LiDAR topic's scan (``/lidar/points``: in simulated fog or smoke, the degraded one);
+* ``raw_radar`` is always included; occupancy IoU against ``/eval/occupancy_gt`` when present.
+
+Metrics per frame (:func:`rolls_core.eval.metrics.evaluate_frame`), averaged per sequence
+(= bag) and over sequences. Writes ``REPORT/metrics.json`` (``{"sequences": {seq: {method:
+{...}}}, "mean": {method: {...}}, "methods": {...}}``), ``REPORT/report.md`` (the paper's table
+layout) and ``REPORT/figures/<method>.png`` (one row per sequence: input, LiDAR ground truth,
+predicted BEV, side slice) plus ``figures/stage2_vs_stage1.png`` when both stages are given.
+The report is built in a temporary folder beside REPORT and renamed into place.
+
+A checkpoint's method name comes from its stage and input (``stage1`` -> ``rolls_stage1``,
+``also`` + LiDAR -> ``also_l``, ...); ``--checkpoint NAME=PATH`` names it explicitly.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import shutil
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+CLEAN_TOPIC = "/lidar/points_clean"
+STAGE_METHODS = {"stage1": "rolls_stage1", "stage2": "rolls_stage2", "teacher": "rolls_teacher"}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", action="append", default=[], metavar="[NAME=]CKPT",
+                        help="a trained method's checkpoint (repeatable); NAME defaults from its stage and input")
+    parser.add_argument("--bag", action="append", required=True, metavar="BAG",
+                        help="evaluation bag, one sequence each (repeatable)")
+    parser.add_argument("--out", required=True, metavar="REPORT", help="report folder: metrics.json, report.md, figures/")
+    parser.add_argument("--methods", nargs="+", default=None, metavar="NAME",
+                        help="evaluate only these methods (default: every checkpoint given, and raw_radar)")
+    parser.add_argument("--preset", default="simulator", help="topic preset of the bags (rolls labels presets)")
+    parser.add_argument("--eval-topic", default=None,
+                        help=f"LiDAR topic of the evaluation rays (default: {CLEAN_TOPIC} if present, else the LiDAR topic)")
+    parser.add_argument("--stride", type=int, default=1, help="evaluate every STRIDE-th radar scan (default 1)")
+    parser.add_argument("--max-frames", type=int, default=0, help="at most this many frames per bag (0: all)")
+    parser.add_argument("--device", default="cpu", help="torch device of the models (default cpu)")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    parser.add_argument("--no-figures", action="store_true", help="skip the figures")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+@dataclass
+class Method:
+    """One evaluated method: its name, input sensor and ``occupancy(points [N, 5]) -> [X, Y, Z]``."""
+
+    name: str
+    input: str  # "radar" | "lidar"
+    occupancy: Callable
+    info: dict
+    grid: object = None  # the checkpoint's GridSpec (None for raw_radar)
+
+
+def method_name(stage: str, input_key: str) -> str:
+    """Report name of a checkpoint's method (``also`` + ``lidar`` -> ``also_l``)."""
+    from ..model.baselines import BASELINE_STAGES
+
+    if stage in BASELINE_STAGES:
+        return f"{stage}_{'l' if input_key == 'lidar' else 'r'}"
+    return STAGE_METHODS.get(stage, stage)
+
+
+def load_method(spec: str, device: str, grid=None) -> Method:
+    """``[NAME=]PATH`` -> :class:`Method` (``RollsError`` for a bad file or another grid)."""
+    from ..checkpoint import load
+    from ..model.baselines import BASELINE_STAGES, load_baseline, occupancy_grid
+
+    name, sep, path = spec.partition("=")
+    if not sep or "/" in name or not name:
+        name, path = "", spec
+    ckpt = load(path, expected_grid=grid)
+    input_key = ckpt.model_config.input_key
+    info = {"checkpoint": str(path), "model_id": ckpt.model_id, "stage": ckpt.stage, "input": input_key,
+            "grid": ckpt.grid.to_dict()}
+    if ckpt.stage in BASELINE_STAGES:
+        model = load_baseline(ckpt, device)
+        fn = lambda pts: occupancy_grid(model, pts)  # noqa: E731
+    else:
+        from ..inference import Predictor
+
+        predictor = Predictor(ckpt, device=device, mode="fast")
+        fn = lambda pts: predictor.predict(pts).occupancy  # noqa: E731
+    return Method(name or method_name(ckpt.stage, input_key), input_key, fn, info, ckpt.grid)
+
+
+def raw_radar_method(grid) -> Method:
+    from .baselines import METHODS
+
+    m = METHODS["raw_radar"]
+    return Method("raw_radar", "radar", lambda pts: m.occupancy(pts, grid), {"stage": "raw_radar", "input": "radar"})
+
+
+def bag_topics(bag: Path) -> set[str]:
+    """Topic names of a bag (``RollsError`` when it cannot be opened)."""
+    from ..data.bags import _open
+    from ..errors import RollsError
+
+    try:
+        reader = _open(bag)
+        reader.open()
+    except Exception as exc:  # rosbags raises several types for a bad file
+        raise RollsError(f"{bag}: cannot open bag ({type(exc).__name__}: {exc})") from exc
+    try:
+        return {c.topic for c in reader.connections}
+    finally:
+        reader.close()
+
+
+def _sequence_names(bags: list[Path]) -> list[str]:
+    names: list[str] = []
+    for b in bags:
+        stem = b.name[: -len(b.suffix)] if b.suffix in (".mcap", ".db3", ".bag") else b.name
+        name, k = stem, 2
+        while name in names:
+            name, k = f"{stem}_{k}", k + 1
+        names.append(name)
+    return names
+
+
+def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, stride: int, max_frames: int,
+                 progress: bool, keep_figure_frame: bool) -> tuple[dict, dict | None, int]:
+    """Evaluate ``methods`` on one bag. Returns ``({method: FrameMetrics}, figure frame or None,
+    frames)``; the figure frame is the middle evaluated frame: ``{"radar", "lidar", "eval",
+    "occupancy": {method: [X, Y, Z]}, "index"}``."""
+    import copy
+
+    import numpy as np
+    from tqdm import tqdm
+
+    from ..data.bags import iter_paired_scans
+    from ..data.cache import occupancy_gt
+    from ..errors import RollsError
+    from ..labels import inside_grid
+    from .metrics import FrameMetrics, evaluate_frame
+
+    grid = cfg.grid
+    topics = bag_topics(bag)
+    topic = eval_topic or (CLEAN_TOPIC if CLEAN_TOPIC in topics else cfg.data.lidar_topic)
+    if topic not in topics:
+        raise RollsError(f"{bag}: no evaluation LiDAR topic {topic!r} (topics: {sorted(topics)})")
+    # pass 1: the evaluation scans (in-grid points only: only their rays count)
+    ecfg = copy.deepcopy(cfg)
+    ecfg.data.lidar_topic, ecfg.data.gt_topic = topic, None
+    evals = {}
+    for scan in iter_paired_scans(bag, ecfg):
+        if scan.index % stride == 0:
+            evals[scan.index] = scan.lidar[inside_grid(scan.lidar, grid), :3].copy()
+    chosen = sorted(i for i, e in evals.items() if len(e))
+    if max_frames:
+        chosen = chosen[:: max(1, math.ceil(len(chosen) / max_frames))][:max_frames]
+    if not chosen:
+        raise RollsError(f"{bag}: no paired frame with evaluation LiDAR points in the grid")
+    chosen_set = set(chosen)
+    figure_index = chosen[len(chosen) // 2] if keep_figure_frame else None
+    sums = {m.name: FrameMetrics() for m in methods}
+    figure = None
+    origin = np.zeros(3)  # grid frame = LiDAR frame (as the training reader): the sensor sits at 0
+    bar = tqdm(total=len(chosen), desc=bag.name, disable=not progress, file=sys.stderr, dynamic_ncols=True)
+    # pass 2: radar, the LiDAR topic's scan (LiDAR-input methods) and ground truth
+    for scan in iter_paired_scans(bag, cfg):
+        if scan.index not in chosen_set:
+            continue
+        eval_pts = evals.pop(scan.index)
+        gt = occupancy_gt(scan.gt, grid)[0] if scan.gt is not None else None
+        lidar_in = scan.lidar[inside_grid(scan.lidar, grid)]
+        occs = {}
+        for m in methods:
+            occ = m.occupancy(scan.radar if m.input == "radar" else lidar_in)
+            sums[m.name].add(evaluate_frame(occ, grid, origin, eval_pts, gt))
+            if scan.index == figure_index:
+                occs[m.name] = occ
+        if scan.index == figure_index:
+            figure = {"index": scan.index, "radar": scan.radar, "lidar": lidar_in, "eval": eval_pts, "occupancy": occs}
+        bar.update(1)
+    bar.close()
+    return sums, figure, len(chosen)
+
+
+def write_figures(folder: Path, figures: dict[str, dict], methods: list[Method], grid) -> list[Path]:
+    """``<method>.png`` (one row per sequence) and ``stage2_vs_stage1.png`` into ``folder``."""
+    from .figures import PanelRow, panel_figure
+
+    out = []
+    for m in methods:
+        rows = []
+        for seq, fig in figures.items():
+            if fig is None or m.name not in fig["occupancy"]:
+                continue
+            lidar_input = m.input == "lidar"
+            rows.append(PanelRow(f"{m.name} / {seq} (scan {fig['index']})",
+                                 fig["lidar"] if lidar_input else fig["radar"], fig["eval"], fig["occupancy"][m.name],
+                                 input_label="LiDAR input" if lidar_input else "radar input"))
+        if rows:
+            out.append(panel_figure(folder / f"{m.name}.png", rows, grid))
+    names = {m.name for m in methods}
+    if {"rolls_stage1", "rolls_stage2"} <= names:
+        out.append(stage2_figure(folder / "stage2_vs_stage1.png", figures, grid))
+    return out
+
+
+def stage2_figure(path: Path, figures: dict[str, dict], grid, threshold: float = 0.5) -> Path:
+    """Per sequence: stage-1 BEV, stage-2 BEV, and the change (red: occupied in stage 1 only,
+    i.e. what stage 2 removed; blue: added by stage 2), over the LiDAR ground truth."""
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from .figures import bev_image, plot_bev, save_figure
+
+    seqs = [s for s, f in figures.items() if f is not None and "rolls_stage1" in f["occupancy"]]
+    fig, axes = plt.subplots(len(seqs), 3, figsize=(12, 4.2 * len(seqs)), squeeze=False)
+    for r, seq in enumerate(seqs):
+        f = figures[seq]
+        s1, s2 = f["occupancy"]["rolls_stage1"] >= threshold, f["occupancy"]["rolls_stage2"] >= threshold
+        ax = axes[r]
+        plot_bev(ax[0], bev_image(s1.astype(np.float32), grid), grid, f["eval"], f"{seq}: stage 1 (>= {threshold:g})", "r", 0.1)
+        plot_bev(ax[1], bev_image(s2.astype(np.float32), grid), grid, f["eval"], f"{seq}: stage 2 (>= {threshold:g})", "r", 0.1)
+        removed = (s1 & ~s2).any(axis=2)
+        added = (s2 & ~s1).any(axis=2)
+        change = np.zeros((*grid.bev_shape, 3), np.float32)
+        change[removed] = (1.0, 0.2, 0.2)
+        change[added] = (0.3, 0.5, 1.0)
+        (x0, x1), (y0, y1) = grid.x_range, grid.y_range
+        ax[2].imshow(change, origin="lower", extent=(y0, y1, x0, x1), interpolation="nearest", aspect="equal")
+        e = f["eval"]
+        ax[2].scatter(e[:, 1], e[:, 0], s=0.05, c="w", linewidths=0)
+        ax[2].set_xlim(y1, y0)
+        ax[2].set_ylim(x0, x1)
+        ax[2].set_title(f"removed by stage 2 (red, {int((s1 & ~s2).sum())} voxels), "
+                        f"added (blue, {int((s2 & ~s1).sum())})", fontsize=9)
+        ax[2].set_xlabel("y (m)")
+        ax[2].set_ylabel("x (m)")
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def report_markdown(results: dict, methods: list[Method], frames: dict[str, int], has_iou: bool) -> str:
+    from .baselines import METHODS
+    from .metrics import DEPTH_METRICS
+    from .report import markdown_table
+
+    lines = ["# rolls eval report", "",
+             "UnO / 4D-Occ protocol (DESIGN.md section 6): rendered depth along the evaluation LiDAR rays "
+             "from the LiDAR origin, occupancy >= 0.5; CD and NFCD in m^2, L2 in m, AR unitless; lower is "
+             "better. Columns: sequence x metric, last group the mean over sequences; best in bold.", "",
+             markdown_table(results, DEPTH_METRICS)]
+    if has_iou:
+        lines += ["Occupancy IoU (voxels >= 0.5 vs `/eval/occupancy_gt`; higher is better):", "",
+                  markdown_table(results, ("IoU",))]
+    lines += ["Frames per sequence: " + ", ".join(f"{s} {n}" for s, n in frames.items()), "", "Methods:", ""]
+    for m in methods:
+        desc = METHODS[m.name].description if m.name in METHODS else m.info.get("stage", "")
+        src = f" (`{m.info['checkpoint']}`, {m.info['model_id']})" if "checkpoint" in m.info else ""
+        lines.append(f"- `{m.name}`: {desc}; {m.input} input{src}")
+    return "\n".join(lines) + "\n"
+
+
+def _replace_dir(tmp: Path, out: Path) -> None:
+    """Move the finished report ``tmp`` to ``out``, replacing an earlier report there."""
+    old = None
+    if out.exists():
+        old = out.with_name(f".{out.name}.old-{os.getpid()}")
+        os.replace(out, old)
+    os.replace(tmp, out)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, methods: list[str] | None = None,
+             preset: str = "simulator", eval_topic: str | None = None, stride: int = 1, max_frames: int = 0,
+             device: str = "cpu", figures: bool = True, progress: bool = True) -> dict:
+    """Everything ``rolls eval`` does; returns the results dict written to ``metrics.json``."""
+    from ..config import from_dict
+    from ..data import LabelsConfig
+    from ..errors import RollsError
+    from ..grid import GridSpec
+    from .metrics import DEPTH_METRICS
+    from .report import build_results, write_atomic, write_metrics_json
+
+    if stride < 1 or max_frames < 0:
+        raise RollsError(f"--stride must be >= 1 and --max-frames >= 0, got {stride}, {max_frames}")
+    out = Path(out)
+    if out.exists() and not (out.is_dir() and ((out / "metrics.json").is_file() or not any(out.iterdir()))):
+        raise RollsError(f"--out {out}: exists and is not an earlier rolls eval report; choose another folder")
+    bag_paths = [Path(b) for b in bags]
+    for b in bag_paths:
+        if not b.exists():
+            raise RollsError(f"--bag {b}: not found")
+    loaded: list[Method] = []
+    grid = None
+    for spec in checkpoints:
+        m = load_method(spec, device, grid)
+        grid = grid or m.grid
+        if any(x.name == m.name for x in loaded):
+            raise RollsError(f"--checkpoint {spec}: a second {m.name!r} method; name them NAME=PATH")
+        loaded.append(m)
+    grid = grid or GridSpec()
+    all_methods = loaded + [raw_radar_method(grid)]
+    if methods:
+        unknown = sorted(set(methods) - {m.name for m in all_methods})
+        if unknown:
+            raise RollsError(f"--methods: {unknown} not given (have {[m.name for m in all_methods]})")
+        all_methods = [m for m in all_methods if m.name in methods or m.name == "raw_radar"]
+    cfg = from_dict(LabelsConfig, {"data": {"preset": preset}, "grid": grid.to_dict()}, "eval")
+    per_sequence, figs, frames = {}, {}, {}
+    has_iou = False
+    for seq, bag in zip(_sequence_names(bag_paths), bag_paths):
+        sums, fig, n = evaluate_bag(bag, all_methods, cfg, eval_topic, stride, max_frames, progress, figures)
+        per_sequence[seq] = {name: fm.summary() for name, fm in sums.items()}
+        has_iou |= any("IoU" in s for s in per_sequence[seq].values())
+        figs[seq], frames[seq] = fig, n
+    metrics = DEPTH_METRICS + (("IoU",) if has_iou else ())
+    results = build_results(per_sequence, metrics)
+    results["methods"] = {m.name: m.info for m in all_methods}
+    results["frames"] = frames
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        tmp.mkdir()
+        write_metrics_json(tmp / "metrics.json", results)
+        write_atomic(tmp / "report.md", report_markdown(results, all_methods, frames, has_iou))
+        if figures:
+            write_figures(tmp / "figures", figs, all_methods, grid)
+        _replace_dir(tmp, out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return results
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    results = evaluate(args.checkpoint, args.bag, args.out, args.methods, args.preset, args.eval_topic, args.stride,
+                       args.max_frames, args.device, not args.no_figures, not args.quiet)
+    for name, m in results["mean"].items():
+        print(f"rolls eval: {name}: " + ", ".join(f"{k} {m[k]:.4f}" for k in ("CD", "NFCD", "AR", "L2")
+                                                  if isinstance(m.get(k), float) and math.isfinite(m[k])))
+    print(f"rolls eval: report {args.out}/report.md")
+    return 0
