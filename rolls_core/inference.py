@@ -88,7 +88,8 @@ class OccupancyResult:
     visible [X, Y] bool: inside the radar's field of view and range.
     bev_seg [X, Y] uint8 class ids, or None when the model has no BEV segmentation head.
     ground_z: grid-frame ground height the obstacle band was measured from (m), or None.
-    timings: stage -> milliseconds (encode, backbone, occupancy, obstacle, total).
+    timings: stage -> milliseconds (encode, backbone, occupancy, obstacle, total; bev_seg: the
+        segmentation U-Net, when the model has that head).
     """
 
     occupancy: np.ndarray
@@ -212,7 +213,6 @@ class Predictor:
         self.ckpt, self.mode, self.device = ckpt, mode, torch.device(device)
         self.grid: GridSpec = ckpt.grid
         self.model_id: str = ckpt.model_id
-        self.has_bev_seg = False
         inf = ckpt.inference or {}
         self.fov = fov if isinstance(fov, FovConfig) else from_dict(FovConfig, fov if fov is not None else inf.get("fov"), "fov")
         self.obstacle = (obstacle if isinstance(obstacle, ObstacleConfig)
@@ -233,6 +233,12 @@ class Predictor:
         self._logits = torch.empty(X, Z, Y, device=self.device)
         self._batch0 = torch.zeros(0, dtype=torch.int64, device=self.device)
         self._centres = None  # naive mode: [1, X*Y*Z, 3] voxel centres, built on first use
+        # BEV segmentation head (rolls_core.model.downstream): its z-attention pooling runs on each
+        # slab's occupancy features (the first hidden layer, after ReLU) inside the fast loop
+        heads = getattr(self.model, "heads", None)
+        self._seg = heads["bev_seg"] if heads is not None and "bev_seg" in heads else None
+        self.has_bev_seg = self._seg is not None
+        self._bev_feat = torch.empty(X, widths[0], Y, device=self.device) if self.has_bev_seg else None
         pose = inf.get("radar_pose") or {}
         self.set_radar_pose(pose.get("xyz", (0.0, 0.0, 0.0)), pose.get("rpy", (0.0, 0.0, 0.0)))
 
@@ -286,6 +292,8 @@ class Predictor:
                 if i != last:
                     dst.add_(b[:, None])
                 h = dst
+            if self._seg is not None:  # hidden[0] still holds this slab's occupancy features
+                self._bev_feat[x0:x1] = self._seg.pool(self._hidden[0][:n].view(x1 - x0, Z, H, Y))[0]
         return self._logits.add_(self._layers[-1][1])  # the output bias, once for the whole grid
 
     def _dense_naive(self, planes: dict) -> torch.Tensor:
@@ -293,6 +301,20 @@ class Predictor:
             self._centres = torch.from_numpy(self.grid.voxel_centers().reshape(1, -1, 3)).to(self.device)
         m = self.model
         return m.occ_head(planes, m.normalize(self._centres))[0]
+
+    def _bev_seg(self, planes: dict) -> np.ndarray:
+        """``[X, Y]`` uint8 class ids of the BEV segmentation head. Fast mode reads the features
+        pooled in :meth:`_dense_fast`; naive mode samples the occupancy features at every voxel
+        centre (the reference) and pools them."""
+        X, Y, Z = self.grid.shape
+        if self.mode == "fast":
+            bev = self._bev_feat.permute(1, 0, 2)[None]  # [X, H, Y] -> [1, H, X, Y]
+        else:
+            head = self.model.occ_head
+            feats = torch.relu(head.first(head.fuse(planes, self.model.normalize(self._centres))))  # [1, XYZ, H]
+            feats = feats.view(1, X, Y, Z, -1).permute(0, 1, 3, 4, 2)  # [1, X, Z, H, Y]
+            bev = self._seg.pool(feats)[0].permute(0, 2, 1, 3)
+        return self._seg.bev_logits(bev)[0].argmax(0).to(torch.uint8).cpu().numpy()
 
     def predict(self, points) -> OccupancyResult:
         """``points [N, 5]`` float32 (x y z power doppler, grid frame) -> :class:`OccupancyResult`.
@@ -314,11 +336,15 @@ class Predictor:
                 prob = self._dense_naive(planes).view(X, Y, Z).sigmoid()
             occupancy = prob.cpu().numpy().copy(order="C")  # always a fresh array: buffers are reused
             height_map = height.cpu().numpy().astype(np.float32, copy=True)
-        t3 = time.perf_counter()
+            t3 = time.perf_counter()
+            bev_seg = self._bev_seg(planes) if self.has_bev_seg else None
+        t3s = time.perf_counter()
         obstacle, ground = obstacle_band(self.grid, self.obstacle, occupancy, self.visible)
         t4 = time.perf_counter()
         ms = lambda a, b: (b - a) * 1e3  # noqa: E731
+        timings = {"encode": ms(t0, t1), "backbone": ms(t1, t2), "occupancy": ms(t2, t3),
+                   "obstacle": ms(t3s, t4), "total": ms(t0, t4)}
+        if self.has_bev_seg:
+            timings["bev_seg"] = ms(t3, t3s)  # the U-Net; fast mode pools inside "occupancy"
         return OccupancyResult(occupancy=occupancy, obstacle_grid=obstacle, height_map=height_map,
-                               visible=self.visible.copy(), bev_seg=None, ground_z=ground,
-                               timings={"encode": ms(t0, t1), "backbone": ms(t1, t2), "occupancy": ms(t2, t3),
-                                        "obstacle": ms(t3, t4), "total": ms(t0, t4)})
+                               visible=self.visible.copy(), bev_seg=bev_seg, ground_z=ground, timings=timings)
