@@ -9,8 +9,9 @@ import time
 import numpy as np
 import pytest
 
-from test_node_support import (NodeHarness, bag_messages, bag_raw, grid_array, gt_obstacle_cells, radar_points,
-                               random_checkpoint, real_predictor, require_default_model, rss_bytes, sim_bag)
+from test_node_support import (NodeHarness, bag_messages, bag_raw, grid_array, gt_obstacle_cells, lidar_ground_cells,
+                               radar_points, random_checkpoint, real_predictor, require_default_model, rss_bytes,
+                               sim_bag)
 
 pytest.importorskip("rclpy")
 
@@ -88,11 +89,12 @@ def test_simulated_bag_grids_have_the_grid_geometry_and_input_stamps(harness, pr
 def test_occupied_cells_fall_on_the_simulators_obstacles(tmp_path):
     """Hit rate: of the cells the node marks occupied (>= 50), the share within one cell of a
     ground-truth object column of the simulator (/eval/occupancy_gt, labels >= 2), against
-    chance (the share of all visible cells near an object: 0.22 in this scene); and free space:
-    the share of visible cells two or more cells away from any object that the node leaves
-    free. Measured on the same 10 frames: rasterised raw radar points 0.83 / 0.22 / 0.995; a
-    model that marks everything occupied 0.24 / 0.22 / 0.16 (fails); a random model marks
-    nothing (fails)."""
+    chance (the share of all visible cells near an object, about 0.35 in this scene); and free
+    space: of the visible cells where the clean LiDAR scan hit the ground and no object is within
+    two cells, the share the node leaves free. Measured on the same 10 frames (hit / chance /
+    free): rasterised raw radar points 0.89 / 0.35 / 0.93 (passes); a stage-1 model trained 60
+    epochs on two 40-frame bags, which marks 54% of all cells occupied, 0.42 / 0.35 / 0.77
+    (fails); a random model marks nothing (fails)."""
     require_default_model()
     from scipy.ndimage import binary_dilation
 
@@ -103,15 +105,16 @@ def test_occupied_cells_fall_on_the_simulators_obstacles(tmp_path):
     finally:
         h.close()
     gts = bag_messages(bag, "/eval/occupancy_gt")
+    lidar = dict(bag_messages(bag, "/lidar/points_clean"))  # same stamps as the ground truth
     gt_stamps = np.array([s for s, _ in gts])
     grid = h.node.pipeline.grid
     ring = np.ones((3, 3), bool)
     hits = occupied = near_visible = visible = free_kept = free = 0
     for cloud, msg in pairs:
         stamp = cloud.header.stamp.sec * 1_000_000_000 + cloud.header.stamp.nanosec
-        gt = gts[int(np.argmin(np.abs(gt_stamps - stamp)))][1]  # the LiDAR scan nearest the radar scan
+        gt_stamp, gt = gts[int(np.argmin(np.abs(gt_stamps - stamp)))]  # the LiDAR scan nearest the radar's
         near = binary_dilation(gt_obstacle_cells(gt, grid), ring)
-        far = ~binary_dilation(near, ring)
+        far = ~binary_dilation(near, ring) & lidar_ground_cells(lidar[gt_stamp], grid)
         g = grid_array(msg)
         occ, vis = g >= 50, g >= 0
         hits += int((near & occ).sum())
@@ -123,8 +126,9 @@ def test_occupied_cells_fall_on_the_simulators_obstacles(tmp_path):
     frames = len(pairs)
     hit_rate, chance, free_rate = hits / max(occupied, 1), near_visible / max(visible, 1), free_kept / max(free, 1)
     assert occupied >= 20 * frames, f"only {occupied} occupied cells in {frames} grids"
-    assert hit_rate >= 0.5 and hit_rate >= 2 * chance, (hit_rate, chance)
-    assert free_rate >= 0.7, free_rate
+    figures = f"hit rate {hit_rate:.3f}, chance {chance:.3f}, free space kept {free_rate:.3f}"
+    assert hit_rate >= 0.5 and hit_rate >= 2 * chance, figures
+    assert free_rate >= 0.7, figures
 
 
 def _bad_clouds(h: NodeHarness) -> dict:

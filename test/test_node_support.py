@@ -204,3 +204,17 @@ def gt_obstacle_cells(gt_msg: Any, grid: Any) -> np.ndarray:
     out = np.zeros(grid.bev_shape, bool)
     out[cells[:, 0], cells[:, 1]] = True
     return out
+
+
+def lidar_ground_cells(lidar_msg: Any, grid: Any) -> np.ndarray:
+    """``[X, Y]`` bool: BEV cells where the LiDAR scan has a ground return (label 1), i.e. where
+    the LiDAR saw that nothing stands between it and the ground (LiDAR frame = grid frame)."""
+    from msg_adapters import read_points
+
+    pts = read_points(lidar_msg)
+    xyz = np.stack([pts["x"], pts["y"], pts["z"]], axis=1).astype(np.float64)
+    keep = (pts["label"] == 1) & grid.in_bounds(xyz)
+    cells = grid.point_to_cell(xyz[keep])
+    out = np.zeros(grid.bev_shape, bool)
+    out[cells[:, 0], cells[:, 1]] = True
+    return out
