@@ -112,3 +112,24 @@ def test_live_playback_records_what_offline_replay_writes(ckpt, bag, replayed, t
     for stamp, msg in live:
         np.testing.assert_array_equal(grid_array(msg), offline[stamp])
     assert [t for t, _ in bag_raw(out, "/rolls/occupancy")] == [s for s, _ in live]
+
+
+def test_extrinsic_from_bag_replays_like_the_shipped_params(ckpt, bag, replayed, tmp_path, capsys):
+    out = tmp_path / "from_tf"
+    assert rolls(["replay", "--bag", str(bag), "--out", str(out), "--checkpoint", str(ckpt),
+                  "--extrinsic-from-bag"]) == 0
+    assert "replayed" in capsys.readouterr().out
+    a = [grid_array(m) for _, m in bag_messages(replayed, "/rolls/occupancy")]
+    b = [grid_array(m) for _, m in bag_messages(out, "/rolls/occupancy")]
+    # The shipped values are the bag's rounded to 1e-6 (m, rad): a point within a micrometre of a
+    # voxel face may land in the neighbour, so nearly all, not all, cells must agree.
+    assert len(a) == len(b) and np.mean([np.mean(x == y) for x, y in zip(a, b)]) >= 0.99
+
+
+def test_live_arguments_are_checked(bag, capsys):
+    assert rolls(["replay", "--bag", str(bag), "--live", "--rate", "0"]) == 1
+    assert "--rate must be a positive number" in capsys.readouterr().err
+    assert rolls(["replay", "--bag", str(bag), "--live", "--extrinsic-from-bag"]) == 1
+    assert "--extrinsic-from-bag is for offline replay" in capsys.readouterr().err
+    assert rolls(["replay", "--bag", str(bag)]) == 1
+    assert "--out is required" in capsys.readouterr().err
