@@ -267,3 +267,28 @@ def test_stage1_weight_keeps_the_occupancy_loss(gt_cache, tmp_path):
     res = train(cfg, tmp_path / "run")
     row = next(r for r in res.history if r["kind"] == "train")
     assert row["loss"] == pytest.approx(row["ce"] + 0.5 * row["stage1"], rel=1e-5)
+
+
+def test_downstream_scores_frame_by_frame_by_hand():
+    """A head whose U-Net always says 'vehicle': IoU of vehicle = |GT vehicle| / |scored cells|."""
+    torch.manual_seed(0)
+    net = build_net(SMALL, GRID, {"bev_seg": {"unet_channels": [8]}}).eval()
+    with torch.no_grad():
+        out = net.heads["bev_seg"].unet.out
+        out.weight.zero_(), out.bias.zero_()
+        out.bias[3] = 5.0
+    from rolls_core.eval.downstream import DownstreamScores
+
+    scores = DownstreamScores(net)
+    bev = np.zeros(GRID.bev_shape, np.uint8)
+    bev[:4] = 3  # 64 vehicle cells
+    bev[4:6] = 255  # 32 unlabeled: not scored
+    bev[6:8] = 9  # 32 with an id >= K: not scored
+    scores.add_frame(np.zeros((0, 5), np.float32), bev_labels=bev)
+    s = scores.summary()["bev_seg"]
+    scored = 256 - 64
+    assert s["frames"] == 1 and s["iou_vehicle"] == pytest.approx(64 / scored)
+    assert s["iou_empty"] == 0.0 and math.isnan(s["iou_ground"])
+    assert s["miou"] == pytest.approx(64 / scored)  # vehicle is the only semantic class present
+    with pytest.raises(RollsError, match="occ_gt|bev_labels"):
+        scores.add_frame(np.zeros((0, 5), np.float32))

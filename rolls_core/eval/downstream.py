@@ -65,42 +65,73 @@ def geometry_counts(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
     return np.array([(p & g).sum(), (p & ~g).sum(), (~p & g).sum()], dtype=np.int64)
 
 
-def evaluate_downstream(model, batches, device: str = "cpu") -> dict[str, dict]:
-    """Score every head of ``model`` (a :class:`~rolls_core.model.downstream.RollsDownstreamNet`)
-    on ``batches`` (training batch dicts of docs/contracts.md with ``bev_labels`` / ``occ_gt``).
+class DownstreamScores:
+    """Accumulates, frame by frame, the confusion matrices of every head of ``model`` (a
+    :class:`~rolls_core.model.downstream.RollsDownstreamNet`) against the ground truth.
 
-    Returns ``{task: {"miou", "vehicle_iou", "iou_<class>", "accuracy", ["geometry_iou"],
-    "frames", "confusion": [[...]]}}``. ``RollsError`` when the model has no head or a batch lacks
-    the task's ground truth.
+    ``add_batch(batch)`` takes a training batch (docs/contracts.md, with ``bev_labels`` /
+    ``occ_gt``); ``add_frame(points, occ_gt, bev_labels)`` one frame of the model's input points
+    ``[N, 5]`` (grid frame) with ``occ_gt [X, Y, Z]`` / ``bev_labels [X, Y]`` uint8 (from
+    :func:`rolls_core.data.cache.occupancy_gt`), as ``rolls eval`` reads them from bags.
+    ``summary()`` -> ``{task: {"miou", "vehicle_iou", "iou_<class>", "accuracy",
+    ["geometry_iou"], "frames", "confusion"}}``.
     """
-    import torch
 
-    heads = getattr(model, "heads", None)
-    if not heads:
-        raise RollsError("evaluate_downstream: the model has no downstream head (bev_seg / occ_pred)")
-    cms = {t: np.zeros((h.cfg.num_classes,) * 2, np.int64) for t, h in heads.items()}
-    geo = {t: np.zeros(3, np.int64) for t in heads}
-    frames = 0
-    was_training = model.training
-    model.eval()
-    try:
+    def __init__(self, model, device: str = "cpu"):
+        heads = getattr(model, "heads", None)
+        if not heads:
+            raise RollsError("downstream scores: the model has no downstream head (bev_seg / occ_pred)")
+        self.model, self.device, self.heads = model.eval(), device, dict(heads.items())
+        self.cms = {t: np.zeros((h.cfg.num_classes,) * 2, np.int64) for t, h in self.heads.items()}
+        self.geo = np.zeros(3, np.int64)
+        self.frames = 0
+
+    def _score(self, out: dict, targets: dict) -> None:
+        for t, h in self.heads.items():
+            pred = out[f"{t}_logits"].argmax(1).cpu().numpy()
+            gt = np.asarray(targets[TARGET_KEYS[t]])
+            scored = np.where(gt < h.cfg.num_classes, gt, IGNORE_INDEX)  # ids >= K: not scored (as in training)
+            self.cms[t] += confusion_matrix(pred, scored, h.cfg.num_classes, ignore_index=IGNORE_INDEX)
+            if t == "occ_pred":
+                self.geo += geometry_counts(pred, gt)
+
+    def add_batch(self, batch: dict) -> None:
+        import torch
+
+        missing = [TARGET_KEYS[t] for t in self.heads if TARGET_KEYS[t] not in batch]
+        if missing:
+            raise RollsError(f"downstream scores: batch {batch.get('frame_ids', ['?'])[:1]} has no {missing} "
+                             "(ground truth comes from simulated bags or labelled LiDAR)")
+        key = self.model.cfg.input_key
+        B = int(batch[TARGET_KEYS[next(iter(self.heads))]].shape[0])
         with torch.inference_mode():
-            for batch in batches:
-                missing = [TARGET_KEYS[t] for t in heads if TARGET_KEYS[t] not in batch]
-                if missing:
-                    raise RollsError(f"evaluate_downstream: batch {batch.get('frame_ids', ['?'])[:1]} has no "
-                                     f"{missing} (ground truth comes from simulated bags or labelled LiDAR)")
-                key = model.cfg.input_key
-                B = int(batch[TARGET_KEYS[next(iter(heads))]].shape[0])
-                out = model(batch[f"{key}_points"].to(device), batch[f"{key}_batch_idx"].to(device), B)
-                frames += B
-                for t, h in heads.items():
-                    pred = out[f"{t}_logits"].argmax(1).cpu().numpy()
-                    gt = batch[TARGET_KEYS[t]].cpu().numpy()
-                    cms[t] += confusion_matrix(pred, gt, h.cfg.num_classes, ignore_index=IGNORE_INDEX)
-                    if t == "occ_pred":
-                        geo[t] += geometry_counts(pred, gt)
+            out = self.model(batch[f"{key}_points"].to(self.device), batch[f"{key}_batch_idx"].to(self.device), B)
+        self._score(out, {k: batch[k].cpu().numpy() for k in TARGET_KEYS.values() if k in batch})
+        self.frames += B
+
+    def add_frame(self, points, occ_gt=None, bev_labels=None) -> None:
+        import torch
+
+        pts = torch.from_numpy(np.ascontiguousarray(points, dtype=np.float32))
+        batch = {f"{self.model.cfg.input_key}_points": pts,
+                 f"{self.model.cfg.input_key}_batch_idx": torch.zeros(len(pts), dtype=torch.int64)}
+        for key, gt in (("occ_gt", occ_gt), ("bev_labels", bev_labels)):
+            if gt is not None:
+                batch[key] = torch.from_numpy(np.asarray(gt, dtype=np.uint8)[None])
+        self.add_batch(batch)
+
+    def summary(self) -> dict[str, dict]:
+        return {t: {**downstream_metrics(self.cms[t], tuple(map(float, self.geo)) if t == "occ_pred" else None),
+                    "frames": self.frames, "confusion": self.cms[t].tolist()} for t in self.heads}
+
+
+def evaluate_downstream(model, batches, device: str = "cpu") -> dict[str, dict]:
+    """Score every head of ``model`` on ``batches`` (training batch dicts); see :class:`DownstreamScores`."""
+    scores = DownstreamScores(model, device)
+    was_training = model.training
+    try:
+        for batch in batches:
+            scores.add_batch(batch)
     finally:
         model.train(was_training)
-    return {t: {**downstream_metrics(cms[t], tuple(map(float, geo[t])) if t == "occ_pred" else None),
-                "frames": frames, "confusion": cms[t].tolist()} for t in heads}
+    return scores.summary()
