@@ -187,6 +187,7 @@ class OccupancyPipeline:
                              f"cells, voxel size is {vx:g} x {vy:g} m")
         self.classes = classes
         self.diag_classes = diag_classes
+        self._centres = self.grid.voxel_centers()  # [X, Y, Z, 3] float32, for /rolls/occupancy_3d
         self.stats = PipelineStats()
         self._config_lock = threading.Lock()
         self.config = config
@@ -311,11 +312,11 @@ class OccupancyPipeline:
 
     def occupied_voxels(self, occupancy: np.ndarray, threshold: float) -> np.ndarray:
         """``[M]`` OCC3D_DTYPE: centres (grid frame, m) and probability of voxels with p >= threshold."""
-        idx = np.argwhere(occupancy >= threshold)
-        pts = np.empty(idx.shape[0], dtype=OCC3D_DTYPE)
-        centres = self.grid.index_to_center(idx)
+        mask = occupancy >= threshold
+        pts = np.empty(int(np.count_nonzero(mask)), dtype=OCC3D_DTYPE)
+        centres = self._centres[mask]  # one boolean gather from the precomputed [X, Y, Z, 3] centres
         pts["x"], pts["y"], pts["z"] = centres[:, 0], centres[:, 1], centres[:, 2]
-        pts["prob"] = occupancy[idx[:, 0], idx[:, 1], idx[:, 2]]
+        pts["prob"] = occupancy[mask]
         return pts
 
     # ---- diagnostics -----------------------------------------------------------------------

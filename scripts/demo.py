@@ -158,7 +158,7 @@ def figures(input_bag: Path, outputs: Path, out: Path) -> list[Path]:
     if avail["/eval/occupancy_gt"]:
         gt = read_points(_nearest(avail["/eval/occupancy_gt"], stamp))
         obj = gt["label"] >= 2
-        ax.scatter(gt["y"][obj], gt["x"][obj], s=1.0, c="tab:red", alpha=0.35, label="ground-truth objects")
+        ax.scatter(gt["y"][obj], gt["x"][obj], s=0.4, c="tab:red", alpha=0.25, label="ground-truth objects")
     if avail["/lidar/points_clean"]:
         lid = read_points(_nearest(avail["/lidar/points_clean"], stamp))
         keep = (lid["x"] >= extent[0]) & (lid["x"] < extent[1]) & (np.abs(lid["y"]) < extent[3])
