@@ -64,3 +64,15 @@ def test_tie_goes_to_the_smaller_class_and_bad_shapes():
     assert lidar_label_gt_points(np.zeros((0, 3)), np.zeros(0), GRID).shape == (0, 4)
     with pytest.raises(RollsError, match="classes"):
         lidar_label_gt_points(pts, np.array([1]), GRID)
+
+
+def test_palette_by_hand():
+    from rolls_core.eval.palette import colorize
+
+    rgb = colorize(np.array([[0, 3], [255, 42]], dtype=np.uint8))
+    assert rgb.shape == (2, 2, 3) and rgb.dtype == np.uint8
+    assert rgb[0, 0].tolist() == [0, 0, 0] and rgb[0, 1].tolist() == [0, 0, 142]  # empty black, vehicle blue
+    assert rgb[1, 0].tolist() == [255, 255, 255] and rgb[1, 1].tolist() == [255, 0, 255]  # unlabeled, foreign id
+    assert colorize(np.array([4, 6])).tolist() == [[220, 20, 60], [153, 153, 153]]  # int64 input
+    with pytest.raises(RollsError, match="0..255"):
+        colorize(np.array([300]))
