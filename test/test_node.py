@@ -279,3 +279,43 @@ def test_load_5x_nominal_rate_keeps_up_by_dropping(harness):
 @pytest.mark.slow
 def test_load_5x_nominal_rate_30s(harness):
     _check_load(*_run_load(harness, 30.0))
+
+
+def test_bev_segmentation_is_published_only_by_a_model_with_that_head(tmp_path, predictor):
+    from msg_adapters import image_to_numpy
+    from sensor_msgs.msg import Image
+
+    from rolls_ros.occupancy_node import OUTPUT_QOS
+    from test_node_support import random_bev_seg_checkpoint
+
+    assert predictor.has_bev_seg is False  # the plain model: the node advertises no BEV topic
+    h = NodeHarness(predictor)
+    try:
+        assert h.node.count_publishers("/rolls/bev_segmentation") == 0
+    finally:
+        h.close()
+    seg_predictor = real_predictor(random_bev_seg_checkpoint(tmp_path / "seg.pt"))
+    assert seg_predictor.has_bev_seg
+    h = NodeHarness(seg_predictor)
+    try:
+        seg, color = [], []
+        h.client.create_subscription(Image, "/rolls/bev_segmentation", seg.append, OUTPUT_QOS)
+        h.client.create_subscription(Image, "/rolls/bev_segmentation/color", color.append, OUTPUT_QOS)
+        time.sleep(0.5)
+        cloud = h.cloud(radar_points(400, seed=8), stamp=(90, 0))
+        h.send_and_wait(cloud)
+        deadline = time.monotonic() + 10
+        while not (seg and color) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert seg and color
+        pipeline = h.node.pipeline
+        expected = seg_predictor.predict(pipeline.transform(pipeline.decode(cloud)[0])).bev_seg
+        assert seg[-1].encoding == "mono8" and seg[-1].header.stamp.sec == 90
+        np.testing.assert_array_equal(image_to_numpy(seg[-1]), expected)
+        rgb = image_to_numpy(color[-1])
+        assert color[-1].encoding == "rgb8" and rgb.shape == (128, 128, 3)
+        from rolls_ros.pipeline import BEV_PALETTE
+
+        np.testing.assert_array_equal(rgb, BEV_PALETTE[expected])
+    finally:
+        h.close()

@@ -30,6 +30,20 @@ def random_checkpoint(path: Path) -> Path:
     return checkpoint.save(path, RollsNet(ModelConfig(), GridSpec()), stage="stage1", model_id="random-test")
 
 
+def random_bev_seg_checkpoint(path: Path) -> Path:
+    """A checkpoint of a randomly initialised network with a BEV segmentation head."""
+    import torch
+
+    from rolls_core import checkpoint
+    from rolls_core.grid import GridSpec
+    from rolls_core.model import ModelConfig
+    from rolls_core.model.downstream import build_net
+
+    torch.manual_seed(0)
+    return checkpoint.save(path, build_net(ModelConfig(), GridSpec(), {"bev_seg": {}}), stage="bev_seg",
+                           model_id="random-bev-seg")
+
+
 def real_predictor(path: Path | None, threads: int = 1):
     from rolls_core.inference import Predictor
 
