@@ -43,12 +43,15 @@ PROFILES = {
                             ("urban", "clear", 4)],
         "train_frames": 40,
         "eval_frames": 20,
-        "eval_max_frames": 8,
+        "eval_max_frames": 5,
         "lidar": {},  # the simulator's OS1-128-like default
         "queries": 8192,
-        "steps": {"stage1": 150, "teacher": 100, "stage2": 100, "also_l": 100, "also_r": 100, "uno_l": 100, "uno_r": 100},
+        # ~15 s per batch-16 step on the shared machine (load ~8): about 45 min of training in all
+        "steps": {"stage1": 60, "teacher": 40, "stage2": 40, "also_l": 30, "also_r": 30, "uno_l": 30, "uno_r": 30},
         "overrides": {},
-        "baseline_overrides": [],
+        # a short budget: lr 1e-3 instead of the paper's 4e-4 (stage 2 keeps its 1e-4)
+        "rolls_overrides": ["optim.lr=1e-3"],
+        "baseline_overrides": ["optim.lr=1e-3"],
     },
     "ci": {
         "train_sequences": [("urban", "clear", 1), ("loop", "clear", 2)],
@@ -109,7 +112,7 @@ def train_all(profile: dict, cache: Path, work: Path) -> dict[str, Path]:
         over = [f"data.cache=[{cache}]", "data.val_fraction=0.0", f"max_steps={steps}", "epochs=100000",
                 "num_workers=0", "threads=0", "progress=false", "device=cpu"]
         if method in ("stage1", "teacher", "stage2"):
-            over += profile.get("rolls_overrides", [])
+            over += [o for o in profile.get("rolls_overrides", []) if method != "stage2" or not o.startswith("optim.")]
         else:
             over += profile.get("baseline_overrides", [])
         if method == "stage2":
