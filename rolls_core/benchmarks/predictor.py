@@ -4,7 +4,9 @@ Cases: 300, 1,000, 3,000 and 20,000 radar points, at the paper grid (128 x 128 x
 256 x 256 x 15 (the same 0.4 m voxels over twice the extent), each in fast and naive mode in
 the same process. The model is the bundled default when it exists (its config at 256 x 256),
 else a random-init model of the default ModelConfig: latency does not depend on the weights.
-Threads: ``ROLLS_BENCH_THREADS`` (default 2, the target machine's core count).
+Threads: ``ROLLS_BENCH_THREADS`` (default 2, the target machine's core count). Each row also
+has ``cpu_p50_ms``, the process CPU time per call (all threads): on a shared, loaded machine the
+wall-clock figures include waiting for a core, the CPU time does not.
 
 Top-level keys are the 1,000-point paper-grid case: ``p50_ms``, ``p99_ms``, ``naive_p50_ms``;
 ``cases`` holds every row; ``targets`` says which of the project's targets are met.
@@ -12,10 +14,19 @@ Top-level keys are the 1,000-point paper-grid case: ``p50_ms``, ``p99_ms``, ``na
 from __future__ import annotations
 
 import os
+import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
+
+# On a loaded CPU (a shared machine, a robot running other nodes) libgomp's default spin-waiting
+# makes every parallel region of a predict wait for a descheduled peer thread:
+# measured p50 390 ms vs 35 ms with passive waiting at load 8 on 2 cores. libgomp reads this once,
+# when torch loads, so it only takes effect if torch is not imported yet.
+_TORCH_FIRST = "torch" in sys.modules
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 POINTS = (300, 1000, 3000, 20000)
 TARGETS = {"p50_ms": 25.0, "p99_ms": 40.0, "speedup": 3.0, "delta_20000_ms": 5.0}
@@ -74,12 +85,19 @@ def run(quick: bool) -> dict:
                 pts = radar_like_points(preds["fast"].grid, n, seed=n)
                 for mode, pred in preds.items():
                     stages: list[dict] = []
-                    res = measure(lambda: stages.append(pred.predict(pts).timings),
+                    cpu: list[float] = []
+
+                    def call(pred=pred, pts=pts, stages=stages, cpu=cpu):
+                        c0 = time.process_time()  # CPU time of this process: the work, not the waiting
+                        stages.append(pred.predict(pts).timings)
+                        cpu.append((time.process_time() - c0) * 1e3)
+
+                    res = measure(call,
                                   runs=runs if mode == "fast" else naive_runs, warmup=3 if quick else 10,
                                   max_seconds=5.0 if quick else (40.0 if mode == "fast" else 15.0))
                     med = {k: float(np.median([s[k] for s in stages[-res["runs"]:]])) for k in stages[0]}
                     rows.append({"grid": gname, "points": n, "mode": mode, "p50_ms": res["p50_ms"],
-                                 "p99_ms": res["p99_ms"], "encode_ms": med["encode"], "backbone_ms": med["backbone"],
+                                 "p99_ms": res["p99_ms"], "cpu_p50_ms": float(np.median(cpu[-res["runs"]:])), "encode_ms": med["encode"], "backbone_ms": med["backbone"],
                                  "occupancy_ms": med["occupancy"], "obstacle_ms": med["obstacle"], "runs": res["runs"],
                                  "model": model})
 
@@ -96,7 +114,8 @@ def run(quick: bool) -> dict:
         "naive_p99_ms": head_naive["p99_ms"], "speedup": head_naive["p50_ms"] / head["p50_ms"],
         "delta_20000_ms": pick("128x128x15", 20000, "fast")["p50_ms"] - head["p50_ms"],
         "threads": threads, "quick": quick, "model": head["model"], "cases": rows,
-        "load_average": [round(v, 2) for v in os.getloadavg()],  # other work on the machine skews the figures
+        "load_average": [round(v, 2) for v in os.getloadavg()],
+        "omp_wait_policy": "default (torch loaded before this suite)" if _TORCH_FIRST else os.environ["OMP_WAIT_POLICY"],  # other work on the machine skews the figures
     }
     result["targets"] = {"p50_ms<=25": result["p50_ms"] <= TARGETS["p50_ms"],
                          "p99_ms<=40": result["p99_ms"] <= TARGETS["p99_ms"],
