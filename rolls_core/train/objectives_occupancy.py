@@ -129,7 +129,10 @@ class Stage2(Stage1):
         super().__init__(cfg, grid, dist)
         from ..checkpoint import load
 
-        ckpt = load(self.options.teacher, expected_grid=grid)
+        try:
+            ckpt = load(self.options.teacher, expected_grid=grid)
+        except RollsError as exc:
+            raise RollsError(f"objective_options.teacher: {exc}") from exc
         if ckpt.model_config.input_key != "lidar":
             raise RollsError(f"objective_options.teacher: {self.options.teacher} is a "
                              f"{ckpt.model_config.input_key}-input model (stage {ckpt.stage!r}); stage 2 needs "
