@@ -1,6 +1,5 @@
 """The LiDAR teacher and stage 2: the teacher reads no radar, stage 2 starts from the stage-1
 weights, agrees with the teacher more as it trains, and refuses a radar "teacher"."""
-import json
 
 import numpy as np
 import pytest
