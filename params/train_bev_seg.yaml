@@ -11,10 +11,11 @@ objective_options:
   freeze_backbone: true      # head only: the model's occupancy output stays the init_from model's
   class_weights: [1, 1, 4, 3, 10, 3, 10]   # ~ inverse sqrt of the simulated class frequencies, capped at 10
   stage1_weight: 0.0         # > 0 (with freeze_backbone: false) keeps the stage-1 loss while fine-tuning
-  head:
+  head:                      # sized for the live node's budget (+<= 10 ms p50); docs/readme/downstream.md
     num_classes: 7
-    score_hidden: [8]        # the z-scoring MLP: H -> 8 -> 1 per voxel (+ a learned per-layer bias)
-    unet_channels: [16, 32, 64]
+    score_hidden: []         # the z-scoring MLP: one linear layer H -> 1 per voxel (+ a learned per-layer bias)
+    unet_channels: [8, 16, 32]
+    bev_stride: 2            # pool every 2nd column in x and y, U-Net at 64 x 64, repeat over 2 x 2 cells
 init_from: runs/stage1/last.pt
 data:
   cache: [cache/train]

@@ -15,6 +15,7 @@ objective_options:
     num_classes: 7
     score_hidden: [8]        # the z-scoring MLP: H -> 8 -> 1 per voxel (+ a learned per-layer bias)
     unet_channels: [16, 32, 64]
+    bev_stride: 1            # offline task: full resolution
 init_from: runs/stage1/last.pt
 data:
   cache: [cache/train]

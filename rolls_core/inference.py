@@ -238,7 +238,10 @@ class Predictor:
         heads = getattr(self.model, "heads", None)
         self._seg = heads["bev_seg"] if heads is not None and "bev_seg" in heads else None
         self.has_bev_seg = self._seg is not None
-        self._bev_feat = torch.empty(X, widths[0], Y, device=self.device) if self.has_bev_seg else None
+        self._bev_feat = None
+        if self.has_bev_seg:  # pooled features of the head's columns (every bev_stride-th in x and y)
+            st = self._seg.stride
+            self._bev_feat = torch.empty(-(-X // st), widths[0], -(-Y // st), device=self.device)
         pose = inf.get("radar_pose") or {}
         self.set_radar_pose(pose.get("xyz", (0.0, 0.0, 0.0)), pose.get("rpy", (0.0, 0.0, 0.0)))
 
@@ -293,7 +296,12 @@ class Predictor:
                     dst.add_(b[:, None])
                 h = dst
             if self._seg is not None:  # hidden[0] still holds this slab's occupancy features
-                self._bev_feat[x0:x1] = self._seg.pool(self._hidden[0][:n].view(x1 - x0, Z, H, Y))[0]
+                st = self._seg.stride
+                first = -x0 % st  # the slab's first row whose x index is a multiple of the stride
+                if first < x1 - x0:
+                    rows = self._hidden[0][:n].view(x1 - x0, Z, H, Y)[first::st, :, :, ::st]
+                    i0 = (x0 + first) // st
+                    self._bev_feat[i0:i0 + rows.shape[0]] = self._seg.pool(rows)[0]
         return self._logits.add_(self._layers[-1][1])  # the output bias, once for the whole grid
 
     def _dense_naive(self, planes: dict) -> torch.Tensor:
@@ -313,7 +321,8 @@ class Predictor:
             head = self.model.occ_head
             feats = torch.relu(head.first(head.fuse(planes, self.model.normalize(self._centres))))  # [1, XYZ, H]
             feats = feats.view(1, X, Y, Z, -1).permute(0, 1, 3, 4, 2)  # [1, X, Z, H, Y]
-            bev = self._seg.pool(feats)[0].permute(0, 2, 1, 3)
+            st = self._seg.stride
+            bev = self._seg.pool(feats[:, ::st, :, :, ::st])[0].permute(0, 2, 1, 3)
         return self._seg.bev_logits(bev)[0].argmax(0).to(torch.uint8).cpu().numpy()
 
     def predict(self, points) -> OccupancyResult:

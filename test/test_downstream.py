@@ -150,6 +150,23 @@ def test_output_shapes_and_frozen_backbone():
     assert net.heads["bev_seg"].unet.out.weight.grad is not None
 
 
+def test_bev_stride_pools_every_sth_column_and_repeats_over_blocks():
+    torch.manual_seed(0)
+    net = build_net(SMALL, GRID, {"bev_seg": {"unet_channels": [8], "bev_stride": 3},
+                                  "occ_pred": {"unet_channels": [8], "bev_stride": 3}}).eval()
+    pts = torch.from_numpy(scene(0, np.random.default_rng(0))[1])
+    with torch.no_grad():
+        out = net(pts, torch.zeros(len(pts), dtype=torch.int64), 1)
+        seg, occ = out["bev_seg_logits"][0], out["occ_pred_logits"][0]
+        assert seg.shape == (7, 16, 16) and occ.shape == (7, 16, 16, 8)
+        # 16 cells at stride 3: blocks 0..2, 3..5, ..., 15 (the last one cropped to one cell)
+        assert torch.equal(seg[:, 3:6, 12:15], seg[:, 3:4, 12:13].expand(7, 3, 3))
+        assert torch.equal(seg[:, 15, 15], net.heads["bev_seg"].unet(
+            net.heads["bev_seg"].pool(net.occupancy_features(net.encode(
+                pts, torch.zeros(len(pts), dtype=torch.int64), 1)["planes"])[:, ::3, :, :, ::3])[0].permute(0, 2, 1, 3))[0, :, 5, 5])
+        assert not torch.equal(seg[:, 0, 0], seg[:, 3, 0])
+
+
 def test_unknown_task_and_bad_head_config():
     with pytest.raises(RollsError, match="unknown task"):
         build_net(SMALL, GRID, {"lane_seg": {}})

@@ -15,10 +15,10 @@ SMALL = ModelConfig(point_channels=(16,), plane_channels=8, backbone_channels=(8
                     occ_hidden=(16,))
 
 
-def seg_net(seed=0, heads=None, cfg=SMALL):
+def seg_net(seed=0, heads=None, cfg=SMALL, stride=1):
     """A random-init model with a bev_seg head and non-trivial BatchNorm statistics."""
     torch.manual_seed(seed)
-    net = build_net(cfg, GRID, heads if heads is not None else {"bev_seg": {"unet_channels": [8, 16]}})
+    net = build_net(cfg, GRID, heads if heads is not None else {"bev_seg": {"unet_channels": [8, 16], "bev_stride": stride}})
     with torch.no_grad():
         for m in net.modules():
             if isinstance(m, torch.nn.BatchNorm2d):
@@ -35,12 +35,16 @@ def radar_points(n, seed):
     return np.c_[xyz, rng.normal(10, 5, n), rng.normal(0, 2, n)].astype(np.float32)
 
 
-@pytest.mark.parametrize("cfg", [SMALL, ModelConfig(**{**SMALL.__dict__, "occ_hidden": (16, 8), "plane_stride": 2})],
-                         ids=["one-hidden", "two-hidden-stride2"])
-def test_bev_seg_fast_equals_naive_equals_training_forward(tmp_path, cfg):
-    net = seg_net(cfg=cfg)
+@pytest.mark.parametrize("cfg,stride,chunk", [
+    (SMALL, 1, 8192),
+    (ModelConfig(**{**SMALL.__dict__, "occ_hidden": (16, 8), "plane_stride": 2}), 1, 8192),
+    (SMALL, 2, 3 * 16 * 8),  # slabs of 3 x rows: the stride's rows fall at varying offsets in a slab
+    (SMALL, 3, 4 * 16 * 8),  # 20 x 16 cells -> a 7 x 6 map, the last block cropped
+], ids=["one-hidden", "two-hidden-plane-stride2", "bev-stride2", "bev-stride3"])
+def test_bev_seg_fast_equals_naive_equals_training_forward(tmp_path, cfg, stride, chunk):
+    net = seg_net(cfg=cfg, stride=stride)
     path = checkpoint.save(tmp_path / "seg.pt", net, stage="bev_seg")
-    fast = Predictor.from_checkpoint(path, mode="fast")
+    fast = Predictor.from_checkpoint(path, mode="fast", chunk_voxels=chunk)
     naive = Predictor.from_checkpoint(path, mode="naive")
     assert fast.has_bev_seg and naive.has_bev_seg
     for seed, n in ((0, 300), (1, 0)):
@@ -50,8 +54,9 @@ def test_bev_seg_fast_equals_naive_equals_training_forward(tmp_path, cfg):
         with torch.no_grad():
             t = torch.from_numpy(pts)
             out = net.encode(t, torch.zeros(n, dtype=torch.int64), 1)
-            pooled, _ = net.heads["bev_seg"].pool(net.occupancy_features(out["planes"]))  # [1, X, H, Y]
-            ref = net.heads["bev_seg"](net.occupancy_features(out["planes"]))[0].argmax(0).numpy()
+            feats = net.occupancy_features(out["planes"])  # [1, X, Z, H, Y]
+            pooled, _ = net.heads["bev_seg"].pool(feats[:, ::stride, :, :, ::stride])  # [1, X', H, Y']
+            ref = net.heads["bev_seg"](feats)[0].argmax(0).numpy()
         # the fast loop's pooled BEV features are the training path's, cell by cell
         assert torch.allclose(fast._bev_feat, pooled[0], atol=1e-5)
         assert pooled.std() > 0.01  # not a constant map: the check has teeth

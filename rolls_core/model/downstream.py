@@ -53,11 +53,16 @@ class DownstreamConfig:
             empty: a linear score. A learned per-layer bias is added to each score so the
             weighting can prefer heights.
         unet_channels: widths of the U-Net (``PlaneUNet``) at strides 1, 2, 4, ...
+        bev_stride: the BEV feature map is pooled from every ``bev_stride``-th voxel column in x
+            and y (columns ``(s i, s j)``) and the U-Net runs at that resolution; its output is
+            repeated over each ``s x s`` block of cells (nearest upsampling). 2 makes the head
+            about 4x cheaper (the latency budget of the live node); 1 is full resolution.
     """
 
     num_classes: int = len(CLASS_NAMES)
     score_hidden: tuple[int, ...] = (8,)
     unet_channels: tuple[int, ...] = (16, 32, 64)
+    bev_stride: int = 1
 
     def __post_init__(self) -> None:
         self.score_hidden = tuple(self.score_hidden)
@@ -72,6 +77,8 @@ class DownstreamConfig:
         if not self.unet_channels or any(int(c) < 1 for c in self.unet_channels):
             raise RollsError(f"head.unet_channels must be a non-empty list of positive widths, "
                              f"got {list(self.unet_channels)}")
+        if int(self.bev_stride) < 1:
+            raise RollsError(f"head.bev_stride must be >= 1, got {self.bev_stride}")
 
 
 def _channel_matmul(layer: nn.Linear, x: torch.Tensor) -> torch.Tensor:
@@ -111,7 +118,8 @@ class DownstreamHead(nn.Module):
     """Z-attention pooling + U-Net for one task (module docstring).
 
     ``forward(features [B, X, Z, H, Y])`` returns logits ``[B, K, X, Y]`` (``bev_seg``) or
-    ``[B, K, X, Y, Z]`` (``occ_pred``).
+    ``[B, K, X, Y, Z]`` (``occ_pred``). With ``bev_stride`` s > 1 only the columns ``(s i, s j)``
+    are pooled, into a ``[B, H, ceil(X / s), ceil(Y / s)]`` map.
     """
 
     def __init__(self, task: str, cfg: DownstreamConfig, feature_channels: int, grid: GridSpec):
@@ -119,19 +127,26 @@ class DownstreamHead(nn.Module):
         if task not in TASKS:
             raise RollsError(f"downstream head: task must be one of {TASKS}, got {task!r}")
         self.task, self.cfg = task, cfg
-        _, _, Z = grid.shape
+        X, Y, Z = grid.shape
+        self.bev_shape, self.stride = (X, Y), int(cfg.bev_stride)
         K = int(cfg.num_classes)
         self.pool = ZAttentionPool(feature_channels, Z, cfg.score_hidden)
         self.unet = PlaneUNet(feature_channels, cfg.unet_channels, K if task == "bev_seg" else K * Z)
         self.voxel = nn.Linear(feature_channels, K) if task == "occ_pred" else None
 
     def bev_logits(self, bev: torch.Tensor) -> torch.Tensor:
-        """U-Net on the pooled BEV feature map ``[B, H, X, Y]`` -> ``[B, K or K*Z, X, Y]``."""
-        return self.unet(bev)
+        """U-Net on the pooled BEV feature map ``[B, H, X', Y']`` -> ``[B, K or K*Z, X, Y]``
+        (each output repeated over its ``s x s`` block of cells when ``bev_stride`` s > 1)."""
+        out = self.unet(bev)
+        if self.stride > 1:
+            X, Y = self.bev_shape
+            out = out.repeat_interleave(self.stride, dim=-2).repeat_interleave(self.stride, dim=-1)[..., :X, :Y]
+        return out
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         B, X, Z, H, Y = features.shape
-        bev, _ = self.pool(features)  # [B, X, H, Y]
+        s = self.stride
+        bev, _ = self.pool(features[:, ::s, :, :, ::s] if s > 1 else features)  # [B, X', H, Y']
         out = self.bev_logits(bev.permute(0, 2, 1, 3))
         if self.task == "bev_seg":
             return out
