@@ -64,6 +64,7 @@ class Method:
     occupancy: Callable
     info: dict
     grid: object = None  # the checkpoint's GridSpec (None for raw_radar)
+    downstream: object = None  # rolls_core.eval.downstream.DownstreamScores when the model has heads
 
 
 def method_name(stage: str, input_key: str) -> str:
@@ -95,7 +96,12 @@ def load_method(spec: str, device: str, grid=None) -> Method:
 
         predictor = Predictor(ckpt, device=device, mode="fast")
         fn = lambda pts: predictor.predict(pts).occupancy  # noqa: E731
-    return Method(name or method_name(ckpt.stage, input_key), input_key, fn, info, ckpt.grid)
+    scores = None
+    if ckpt.heads:  # bev_seg / occ_pred: per-class IoU against the bags' ground truth, over all frames
+        from .downstream import DownstreamScores
+
+        scores = DownstreamScores(ckpt.build_model(device), device)
+    return Method(name or method_name(ckpt.stage, input_key), input_key, fn, info, ckpt.grid, scores)
 
 
 def raw_radar_method(grid) -> Method:
@@ -176,12 +182,14 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
         if scan.index not in chosen_set:
             continue
         eval_pts = evals.pop(scan.index)
-        gt = occupancy_gt(scan.gt, grid)[0] if scan.gt is not None else None
+        gt, bev = occupancy_gt(scan.gt, grid) if scan.gt is not None else (None, None)
         lidar_in = scan.lidar[inside_grid(scan.lidar, grid)]
         occs = {}
         for m in methods:
             occ = m.occupancy(scan.radar if m.input == "radar" else lidar_in)
             sums[m.name].add(evaluate_frame(occ, grid, origin, eval_pts, gt))
+            if m.downstream is not None and gt is not None:
+                m.downstream.add_frame(scan.radar if m.input == "radar" else lidar_in, gt, bev)
             if scan.index == figure_index:
                 occs[m.name] = occ
         if scan.index == figure_index:
@@ -326,6 +334,8 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
     metrics = DEPTH_METRICS + (("IoU",) if has_iou else ())
     results = build_results(per_sequence, metrics)
     results["methods"] = {m.name: m.info for m in all_methods}
+    results["downstream"] = {m.name: m.downstream.summary() for m in all_methods
+                             if m.downstream is not None and m.downstream.frames}
     results["frames"] = frames
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
@@ -333,7 +343,10 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
     try:
         tmp.mkdir()
         write_metrics_json(tmp / "metrics.json", results)
-        write_atomic(tmp / "report.md", report_markdown(results, all_methods, frames, has_iou))
+        from .downstream import downstream_markdown
+
+        write_atomic(tmp / "report.md", report_markdown(results, all_methods, frames, has_iou)
+                     + downstream_markdown(results["downstream"]))
         if figures:
             write_figures(tmp / "figures", figs, all_methods, grid)
         _replace_dir(tmp, out)
@@ -352,5 +365,9 @@ def run(args: argparse.Namespace) -> int:
     for name, m in results["mean"].items():
         print(f"rolls eval: {name}: " + ", ".join(f"{k} {m[k]:.4f}" for k in ("CD", "NFCD", "AR", "L2")
                                                   if isinstance(m.get(k), float) and math.isfinite(m[k])))
+    for name, tasks in results.get("downstream", {}).items():
+        for task, sc in tasks.items():
+            print(f"rolls eval: {name}: {task} mIoU {sc['miou']:.4f}, vehicle IoU {sc['vehicle_iou']:.4f} "
+                  f"({sc['frames']} frames)")
     print(f"rolls eval: report {args.out}/report.md")
     return 0

@@ -135,3 +135,23 @@ def evaluate_downstream(model, batches, device: str = "cpu") -> dict[str, dict]:
     finally:
         model.train(was_training)
     return scores.summary()
+
+
+def downstream_markdown(results: dict[str, dict]) -> str:
+    """``## Downstream tasks`` table of ``{method: {task: summary}}`` (``DownstreamScores.summary``);
+    empty string when there is nothing to show."""
+    if not results:
+        return ""
+    names = None
+    lines = ["", "## Downstream tasks", "",
+             "Per-class IoU pooled over all evaluated frames; mIoU over the semantic classes (empty / free left out).", ""]
+    for method, tasks in results.items():
+        for task, s in tasks.items():
+            if names is None:
+                names = [k[4:] for k in s if k.startswith("iou_")]
+                lines += ["| method | task | frames | mIoU | vehicle IoU | " + " | ".join(names) + " |",
+                          "|" + "---|" * (5 + len(names))]
+            cells = [f"{s.get('iou_' + n, math.nan):.3f}" for n in names]
+            lines.append(f"| {method} | {task} | {s['frames']} | {s['miou']:.3f} | {s['vehicle_iou']:.3f} | "
+                         + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
