@@ -117,6 +117,6 @@ class TPVEncoder(nn.Module):
             values = torch.relu(lin(pooled.view(-1, G * C)))  # [M, plane_channels]
             empty = torch.relu(lin.bias).expand(batch_size * H * W, -1)
             plane = empty.index_copy(0, occupied, values)  # [B*H*W, C']
-            # [B, C', H, W] in channels_last memory, no copy: the 2D convs run 25% faster on it
+            # [B, C', H, W] in channels_last memory, no copy: the 2D convs run ~20% faster on it
             out[p] = plane.view(batch_size, H, W, -1).permute(0, 3, 1, 2)
         return out
