@@ -124,7 +124,8 @@ class Checkpoint:
             model.load_state_dict(self.state_dict, strict=True)
         except RuntimeError as exc:
             first = str(exc).strip().splitlines()
-            raise RollsError(f"{self.path}: weights do not fit the model config ({first[0] if first else exc})") from exc
+            why = first[0] if first else exc
+            raise RollsError(f"{self.path}: weights do not fit the model config ({why})") from exc
         return model.to(device).eval()
 
     def summary(self) -> dict:
@@ -133,7 +134,8 @@ class Checkpoint:
 
         return {"path": str(self.path) if self.path else None, "model_id": self.model_id, "stage": self.stage,
                 "format_version": self.format_version, "created": self.created, "rolls_version": self.rolls_version,
-                "grid": self.grid.to_dict(), "grid_shape": list(self.grid.shape), "model_config": to_dict(self.model_config),
+                "grid": self.grid.to_dict(), "grid_shape": list(self.grid.shape),
+                "model_config": to_dict(self.model_config),
                 "feature_order": list(self.feature_order), "num_parameters": self.num_parameters,
                 "heads": {t: to_dict(c) for t, c in self.heads.items()},
                 "size_bytes": self.size_bytes, "training": _jsonable(self.training), "metrics": _jsonable(self.metrics),

@@ -214,9 +214,10 @@ class Predictor:
         self.grid: GridSpec = ckpt.grid
         self.model_id: str = ckpt.model_id
         inf = ckpt.inference or {}
-        self.fov = fov if isinstance(fov, FovConfig) else from_dict(FovConfig, fov if fov is not None else inf.get("fov"), "fov")
-        self.obstacle = (obstacle if isinstance(obstacle, ObstacleConfig)
-                         else from_dict(ObstacleConfig, obstacle if obstacle is not None else inf.get("obstacle"), "obstacle"))
+        # given here, else the checkpoint's defaults, else the dataclass defaults
+        self.fov = fov if isinstance(fov, FovConfig) else from_dict(FovConfig, inf.get("fov") if fov is None else fov, "fov")
+        self.obstacle = (obstacle if isinstance(obstacle, ObstacleConfig) else
+                         from_dict(ObstacleConfig, inf.get("obstacle") if obstacle is None else obstacle, "obstacle"))
         model = ckpt.build_model(self.device)
         self.model = fold_batchnorm(model) if mode == "fast" else model
         for p in self.model.parameters():

@@ -1,5 +1,4 @@
 """RollsNet shapes, the exact plane-projection algebra, the stage-1 losses, and a tiny overfit."""
-import numpy as np
 import pytest
 import torch
 

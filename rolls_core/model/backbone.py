@@ -19,8 +19,8 @@ class PlaneUNet(nn.Module):
 
     Encoder: a stem at stride 1 with ``widths[0]`` channels, then per further width one
     stride-2 conv and one 3x3 conv (strides 2, 4, ...). Decoder: from the deepest level, a 1x1
-    conv to the next shallower width, nearest upsampling to the skip's exact size (bilinear costs 5x more on CPU), add the
-    skip, a 3x3 conv; finally a 1x1 conv to ``c_out`` (no activation: the TPV feature T).
+    conv to the next shallower width, nearest upsampling to the skip's exact size (bilinear
+    costs several times more on CPU), add the skip, a 3x3 conv; finally a 1x1 conv to ``c_out`` (no activation: the TPV feature T).
     """
 
     def __init__(self, c_in: int, widths: tuple[int, ...], c_out: int):

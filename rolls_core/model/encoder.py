@@ -84,7 +84,8 @@ class TPVEncoder(nn.Module):
             sel = keep.nonzero()[:, 0]
             points, u64, idx, batch_idx = (t.index_select(0, sel) for t in (points, u64, idx, batch_idx))
         u, fidx = u64.float(), idx.float()  # float32 is exact enough once the index is known
-        feats = torch.cat([u * self.norm_scale - 1.0, 2.0 * (u - fidx) - 1.0, points[:, 3:5] / self.feature_scale], dim=1)
+        feats = torch.cat([u * self.norm_scale - 1.0, 2.0 * (u - fidx) - 1.0,
+                           points[:, 3:5] / self.feature_scale], dim=1)
         return feats, idx.to(torch.int64), batch_idx
 
     def forward(self, points: torch.Tensor, batch_idx: torch.Tensor, batch_size: int) -> dict[str, torch.Tensor]:

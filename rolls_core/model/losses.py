@@ -27,6 +27,7 @@ def stage1_losses(out: dict, batch: dict, w1: float = 1.0, w2: float = 1.0, w3: 
     target = batch["height_map"].to(device)
     h1 = masked_height_mse(out["height1"], target, mask)
     h2 = masked_height_mse(out["height2"], target, mask)
-    occ = F.binary_cross_entropy_with_logits(out["occ_logits"], batch["query_labels"].to(device, out["occ_logits"].dtype))
+    logits = out["occ_logits"]
+    occ = F.binary_cross_entropy_with_logits(logits, batch["query_labels"].to(device, logits.dtype))
     loss = w1 * h1 + w2 * h2 + w3 * occ
     return {"loss": loss, "height1": h1, "height2": h2, "occ": occ}
