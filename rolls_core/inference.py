@@ -242,7 +242,8 @@ class Predictor:
         self._bev_feat = None
         if self.has_bev_seg:  # pooled features of the head's columns (every bev_stride-th in x and y)
             st = self._seg.stride
-            self._bev_feat = torch.empty(-(-X // st), widths[0], -(-Y // st), device=self.device)
+            # [X', Y', H]: seen as [1, H, X', Y'] it is channels_last, the layout oneDNN's convs want
+            self._bev_feat = torch.empty(-(-X // st), -(-Y // st), widths[0], device=self.device)
         pose = inf.get("radar_pose") or {}
         self.set_radar_pose(pose.get("xyz", (0.0, 0.0, 0.0)), pose.get("rpy", (0.0, 0.0, 0.0)))
 
@@ -302,7 +303,7 @@ class Predictor:
                 if first < x1 - x0:
                     rows = self._hidden[0][:n].view(x1 - x0, Z, H, Y)[first::st, :, :, ::st]
                     i0 = (x0 + first) // st
-                    self._bev_feat[i0:i0 + rows.shape[0]] = self._seg.pool(rows)[0]
+                    self._bev_feat[i0:i0 + rows.shape[0]] = self._seg.pool(rows)[0].transpose(1, 2)
         return self._logits.add_(self._layers[-1][1])  # the output bias, once for the whole grid
 
     def _dense_naive(self, planes: dict) -> torch.Tensor:
@@ -317,14 +318,14 @@ class Predictor:
         centre (the reference) and pools them."""
         X, Y, Z = self.grid.shape
         if self.mode == "fast":
-            bev = self._bev_feat.permute(1, 0, 2)[None]  # [X, H, Y] -> [1, H, X, Y]
+            bev = self._bev_feat.permute(2, 0, 1)[None]  # [X', Y', H] -> [1, H, X', Y'] (channels_last)
         else:
             head = self.model.occ_head
             feats = torch.relu(head.first(head.fuse(planes, self.model.normalize(self._centres))))  # [1, XYZ, H]
             feats = feats.view(1, X, Y, Z, -1).permute(0, 1, 3, 4, 2)  # [1, X, Z, H, Y]
             st = self._seg.stride
             bev = self._seg.pool(feats[:, ::st, :, :, ::st])[0].permute(0, 2, 1, 3)
-        return self._seg.bev_logits(bev)[0].argmax(0).to(torch.uint8).cpu().numpy()
+        return self._seg.bev_classes(bev)[0].cpu().numpy()
 
     def predict(self, points) -> OccupancyResult:
         """``points [N, 5]`` float32 (x y z power doppler, grid frame) -> :class:`OccupancyResult`.

@@ -58,7 +58,7 @@ def test_bev_seg_fast_equals_naive_equals_training_forward(tmp_path, cfg, stride
             pooled, _ = net.heads["bev_seg"].pool(feats[:, ::stride, :, :, ::stride])  # [1, X', H, Y']
             ref = net.heads["bev_seg"](feats)[0].argmax(0).numpy()
         # the fast loop's pooled BEV features are the training path's, cell by cell
-        assert torch.allclose(fast._bev_feat, pooled[0], atol=1e-5)
+        assert torch.allclose(fast._bev_feat.permute(0, 2, 1), pooled[0], atol=1e-5)
         assert pooled.std() > 0.01  # not a constant map: the check has teeth
         assert np.array_equal(b.bev_seg, ref)
         assert np.array_equal(a.bev_seg, ref)

@@ -10,6 +10,11 @@ wall-clock figures include waiting for a core, the CPU time does not.
 
 Top-level keys are the 1,000-point paper-grid case: ``p50_ms``, ``p99_ms``, ``naive_p50_ms``;
 ``cases`` holds every row; ``targets`` says which of the project's targets are met.
+
+``bev_seg``: what the BEV segmentation head adds (paper grid, 1,000 points, fast mode): the
+same backbone with and without the head of ``params/train_bev_seg.yaml`` (or the bundled
+default's head), calls alternating so machine load hits both alike; ``delta_p50_ms`` (wall) and
+``delta_cpu_p50_ms`` (process CPU time) against the target of +10 ms.
 """
 from __future__ import annotations
 
@@ -29,7 +34,7 @@ _TORCH_FIRST = "torch" in sys.modules
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 POINTS = (300, 1000, 3000, 20000)
-TARGETS = {"p50_ms": 25.0, "p99_ms": 40.0, "speedup": 3.0, "delta_20000_ms": 5.0}
+TARGETS = {"p50_ms": 25.0, "p99_ms": 40.0, "speedup": 3.0, "delta_20000_ms": 5.0, "bev_seg_delta_ms": 10.0}
 
 
 def _grids():
@@ -121,6 +126,58 @@ def run(quick: bool) -> dict:
                          "p99_ms<=40": result["p99_ms"] <= TARGETS["p99_ms"],
                          "fast>=3x_naive": result["speedup"] >= TARGETS["speedup"],
                          "20000pts<=+5ms": result["delta_20000_ms"] <= TARGETS["delta_20000_ms"]}
+    with tempfile.TemporaryDirectory(prefix="rolls-bench-") as tmp:
+        result["bev_seg"] = bev_seg_case(Path(tmp), threads, runs=runs)
+    result["targets"]["bev_seg<=+10ms"] = result["bev_seg"]["delta_p50_ms"] <= TARGETS["bev_seg_delta_ms"]
+    rows.append({"grid": "128x128x15", "points": 1000, "mode": "fast+bev_seg", "p50_ms": result["bev_seg"]["p50_ms"],
+                 "p99_ms": result["bev_seg"]["p99_ms"], "cpu_p50_ms": result["bev_seg"]["cpu_p50_ms"],
+                 "runs": result["bev_seg"]["runs"], "model": result["bev_seg"]["model"]})
+    notes.append(f"bev_seg head: +{result['bev_seg']['delta_p50_ms']:.1f} ms p50 wall, "
+                 f"+{result['bev_seg']['delta_cpu_p50_ms']:.1f} ms CPU over the same model without it")
     result["table"] = [{k: v for k, v in r.items() if k != "model"} for r in rows]
     result["notes"] = notes + [f"targets: {result['targets']}"]
     return result
+
+
+def bev_seg_case(tmp: Path, threads: int, runs: int) -> dict:
+    """The fast Predictor with and without the BEV segmentation head, calls alternating."""
+    import torch
+
+    from ..checkpoint import DEFAULT_CHECKPOINT, load, save
+    from ..config import load_yaml
+    from ..grid import GridSpec
+    from ..inference import Predictor
+    from ..model import ModelConfig
+    from ..model.downstream import build_net
+
+    grid, cfg = GridSpec(), ModelConfig()
+    default = load(DEFAULT_CHECKPOINT) if DEFAULT_CHECKPOINT.exists() else None
+    if default is not None and default.grid == grid and "bev_seg" in default.heads:
+        seg, model = default.build_model(), default.model_id
+    else:
+        if default is not None:
+            cfg = default.model_config
+        yaml = Path(__file__).resolve().parents[2] / "params" / "train_bev_seg.yaml"
+        head = load_yaml(yaml).get("objective_options", {}).get("head", {}) if yaml.exists() else {}
+        torch.manual_seed(0)
+        seg, model = build_net(cfg, grid, {"bev_seg": head}).eval(), "random-init-bev_seg"
+    plain = build_net(seg.cfg, grid).eval()
+    plain.load_state_dict({k: v for k, v in seg.state_dict().items() if not k.startswith("heads.")})
+    preds = {name: Predictor.from_checkpoint(save(tmp / f"{name}.pt", net), threads=threads)
+             for name, net in (("plain", plain), ("bev_seg", seg))}
+    pts = radar_like_points(grid, 1000, seed=1000)
+    wall: dict[str, list] = {n: [] for n in preds}
+    cpu: dict[str, list] = {n: [] for n in preds}
+    for i in range(10 + max(runs, 5)):
+        for name in (("plain", "bev_seg") if i % 2 else ("bev_seg", "plain")):
+            c0, t0 = time.process_time(), time.perf_counter()
+            preds[name].predict(pts)
+            if i >= 10:  # after warm-up
+                wall[name].append((time.perf_counter() - t0) * 1e3)
+                cpu[name].append((time.process_time() - c0) * 1e3)
+    p50 = {n: float(np.median(v)) for n, v in wall.items()}
+    cpu50 = {n: float(np.median(v)) for n, v in cpu.items()}
+    return {"model": model, "runs": len(wall["plain"]), "plain_p50_ms": p50["plain"], "p50_ms": p50["bev_seg"],
+            "p99_ms": float(np.percentile(wall["bev_seg"], 99)), "delta_p50_ms": p50["bev_seg"] - p50["plain"],
+            "plain_cpu_p50_ms": cpu50["plain"], "cpu_p50_ms": cpu50["bev_seg"],
+            "delta_cpu_p50_ms": cpu50["bev_seg"] - cpu50["plain"]}

@@ -137,11 +137,20 @@ class DownstreamHead(nn.Module):
     def bev_logits(self, bev: torch.Tensor) -> torch.Tensor:
         """U-Net on the pooled BEV feature map ``[B, H, X', Y']`` -> ``[B, K or K*Z, X, Y]``
         (each output repeated over its ``s x s`` block of cells when ``bev_stride`` s > 1)."""
-        out = self.unet(bev)
-        if self.stride > 1:
-            X, Y = self.bev_shape
-            out = out.repeat_interleave(self.stride, dim=-2).repeat_interleave(self.stride, dim=-1)[..., :X, :Y]
-        return out
+        return self.upsample(self.unet(bev))
+
+    def upsample(self, low: torch.Tensor) -> torch.Tensor:
+        """``[..., X', Y']`` at ``bev_stride`` -> ``[..., X, Y]``: each value repeated over its block."""
+        if self.stride == 1:
+            return low
+        X, Y = self.bev_shape
+        return low.repeat_interleave(self.stride, dim=-2).repeat_interleave(self.stride, dim=-1)[..., :X, :Y]
+
+    def bev_classes(self, bev: torch.Tensor) -> torch.Tensor:
+        """``bev_seg`` class ids ``[B, X, Y]`` uint8 of the pooled map ``[B, H, X', Y']``: the argmax
+        is taken at the U-Net's resolution, then repeated (the same as upsampling the logits)."""
+        logits = self.unet(bev)  # [B, K, X', Y']
+        return self.upsample(logits.permute(0, 2, 3, 1).argmax(-1).to(torch.uint8))  # K last: a fast argmax
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         B, X, Z, H, Y = features.shape
