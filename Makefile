@@ -42,7 +42,7 @@ demo: setup
 
 # The bundled default model (rolls_core/weights/default.pt), from simulator bags; ~1 h on 2 cores.
 train-default: setup
-	$(PY) scripts/train_default.py threads=2 num_workers=1
+	$(PY) scripts/train_default.py
 
 # The paper's table on the standard simulated benchmark (see README: run time).
 benchmark-paper: setup

@@ -23,6 +23,12 @@ ROOT = Path(__file__).resolve().parents[1]
 TRAIN_BAGS = [(s, w, 100 + i) for i, (s, w) in enumerate(
     [(s, w) for s in ("urban", "loop", "rural") for w in ("clear", "fog")])]
 VAL_BAGS = [("urban", "clear", 200), ("loop", "clear", 201), ("rural", "clear", 202), ("urban", "fog", 203)]
+# Departures from the paper's schedule (batch 16, 7 epochs on 90,000 frames): ~600 simulated
+# frames at batch 16 x 7 epochs is only ~270 optimiser steps, too few for the occupancy field to
+# form (held-out voxel IoU 0.18 after it). Batch 8 for 16 epochs with a cosine decay gives ~1,200
+# steps in about the same hour on 2 cores. The paper's lr and AdamW settings are kept.
+DEFAULT_OVERRIDES = ["batch_size=8", "epochs=16", "schedule.name=cosine", "schedule.warmup_steps=50",
+                     "threads=2", "num_workers=1"]
 
 
 def sh(*cmd: str) -> None:
@@ -65,7 +71,8 @@ def main() -> int:
     run = work / "stage1"
     resume = ["--resume"] if (run / "last.pt").exists() else []
     sh(rolls, "train", "--config", str(args.config), "--out", str(run), *resume,
-       f"data.cache=[{work / 'cache' / 'train'}]", f"data.val_cache=[{work / 'cache' / 'val'}]", *args.overrides)
+       f"data.cache=[{work / 'cache' / 'train'}]", f"data.val_cache=[{work / 'cache' / 'val'}]",
+       *DEFAULT_OVERRIDES, *args.overrides)
     t_train = time.time() - t0 - t_data
     sh(str(bindir / "python"), str(ROOT / "scripts" / "score_default.py"), "--checkpoint", str(run / "last.pt"),
        "--val-cache", str(work / "cache" / "val"), "--out", str(args.weights),
