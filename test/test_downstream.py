@@ -78,7 +78,8 @@ def gt_cache(tmp_path_factory) -> Path:
 def small_config(cache: Path, objective: str, *overrides: str):
     model = ["model.point_channels=[8]", "model.pool_groups=[2, 2, 2]", "model.plane_channels=8",
              "model.backbone_channels=[8, 16]", "model.tpv_channels=8", "model.occ_hidden=[16]"]
-    return load_train_config(TEST_CONFIG, [f"data.cache=[{cache}]", f"data.val_cache=[{cache}]", f"objective={objective}",
+    return load_train_config(TEST_CONFIG, [f"data.cache=[{cache}]", f"data.val_cache=[{cache}]",
+                                           f"objective={objective}",
                                            "objective_options.head={unet_channels: [16, 16]}", *model, *overrides])
 
 
@@ -161,9 +162,10 @@ def test_bev_stride_pools_every_sth_column_and_repeats_over_blocks():
         assert seg.shape == (7, 16, 16) and occ.shape == (7, 16, 16, 8)
         # 16 cells at stride 3: blocks 0..2, 3..5, ..., 15 (the last one cropped to one cell)
         assert torch.equal(seg[:, 3:6, 12:15], seg[:, 3:4, 12:13].expand(7, 3, 3))
-        assert torch.equal(seg[:, 15, 15], net.heads["bev_seg"].unet(
-            net.heads["bev_seg"].pool(net.occupancy_features(net.encode(
-                pts, torch.zeros(len(pts), dtype=torch.int64), 1)["planes"])[:, ::3, :, :, ::3])[0].permute(0, 2, 1, 3))[0, :, 5, 5])
+        head = net.heads["bev_seg"]
+        feats = net.occupancy_features(net.encode(pts, torch.zeros(len(pts), dtype=torch.int64), 1)["planes"])
+        low = head.unet(head.pool(feats[:, ::3, :, :, ::3])[0].permute(0, 2, 1, 3))  # [1, 7, 6, 6]
+        assert torch.equal(seg[:, 15, 15], low[0, :, 5, 5])
         assert not torch.equal(seg[:, 0, 0], seg[:, 3, 0])
 
 

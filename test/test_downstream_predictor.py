@@ -18,7 +18,8 @@ SMALL = ModelConfig(point_channels=(16,), plane_channels=8, backbone_channels=(8
 def seg_net(seed=0, heads=None, cfg=SMALL, stride=1):
     """A random-init model with a bev_seg head and non-trivial BatchNorm statistics."""
     torch.manual_seed(seed)
-    net = build_net(cfg, GRID, heads if heads is not None else {"bev_seg": {"unet_channels": [8, 16], "bev_stride": stride}})
+    seg_head = {"bev_seg": {"unet_channels": [8, 16], "bev_stride": stride}}
+    net = build_net(cfg, GRID, heads if heads is not None else seg_head)
     with torch.no_grad():
         for m in net.modules():
             if isinstance(m, torch.nn.BatchNorm2d):

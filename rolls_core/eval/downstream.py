@@ -144,7 +144,8 @@ def downstream_markdown(results: dict[str, dict]) -> str:
         return ""
     names = None
     lines = ["", "## Downstream tasks", "",
-             "Per-class IoU pooled over all evaluated frames; mIoU over the semantic classes (empty / free left out).", ""]
+             "Per-class IoU pooled over all evaluated frames; mIoU over the semantic classes "
+             "(empty / free left out).", ""]
     for method, tasks in results.items():
         for task, s in tasks.items():
             if names is None:
