@@ -127,7 +127,7 @@ def run(quick: bool) -> dict:
                          "fast>=3x_naive": result["speedup"] >= TARGETS["speedup"],
                          "20000pts<=+5ms": result["delta_20000_ms"] <= TARGETS["delta_20000_ms"]}
     with tempfile.TemporaryDirectory(prefix="rolls-bench-") as tmp:
-        result["bev_seg"] = bev_seg_case(Path(tmp), threads, runs=runs)
+        result["bev_seg"] = bev_seg_case(Path(tmp), threads, runs=max(runs, 40))  # a median needs a few dozen
     result["targets"]["bev_seg<=+10ms"] = result["bev_seg"]["delta_p50_ms"] <= TARGETS["bev_seg_delta_ms"]
     rows.append({"grid": "128x128x15", "points": 1000, "mode": "fast+bev_seg", "p50_ms": result["bev_seg"]["p50_ms"],
                  "p99_ms": result["bev_seg"]["p99_ms"], "cpu_p50_ms": result["bev_seg"]["cpu_p50_ms"],
