@@ -102,11 +102,11 @@ class ZAttentionPool(nn.Module):
     def weights(self, features: torch.Tensor) -> torch.Tensor:
         """``[..., Z, Y]`` softmax weights over z of ``features [..., Z, H, Y]``."""
         x = features
-        for i, layer in enumerate(self.mlp):
-            x = _channel_matmul(layer, x)
-            if i < len(self.mlp) - 1:
-                x = torch.relu(x)
-        score = x[..., 0, :] + self.layer_bias[:, None]
+        for layer in self.mlp[:-1]:
+            x = torch.relu(_channel_matmul(layer, x))
+        last = self.mlp[-1]
+        # the output bias joins the per-layer bias: one add over [..., Z, Y] (this runs per frame in the node)
+        score = torch.matmul(last.weight, x)[..., 0, :] + (self.layer_bias + last.bias)[:, None]
         return torch.softmax(score, dim=-2)
 
     def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
