@@ -239,11 +239,10 @@ class Predictor:
         heads = getattr(self.model, "heads", None)
         self._seg = heads["bev_seg"] if heads is not None and "bev_seg" in heads else None
         self.has_bev_seg = self._seg is not None
-        self._bev_feat = None
-        if self.has_bev_seg:  # pooled features of the head's columns (every bev_stride-th in x and y)
-            st = self._seg.stride
-            # [X', Y', H]: seen as [1, H, X', Y'] it is channels_last, the layout oneDNN's convs want
-            self._bev_feat = torch.empty(-(-X // st), -(-Y // st), widths[0], device=self.device)
+        self._columns = self._bev_feat = None
+        if self.has_bev_seg:  # occupancy features [X', Y', Z, H] of the head's columns (every bev_stride-th
+            st = self._seg.stride  # in x and y), gathered slab by slab and pooled once per frame (few large ops)
+            self._columns = torch.empty(-(-X // st), -(-Y // st), Z, widths[0], device=self.device)
         pose = inf.get("radar_pose") or {}
         self.set_radar_pose(pose.get("xyz", (0.0, 0.0, 0.0)), pose.get("rpy", (0.0, 0.0, 0.0)))
 
@@ -303,7 +302,7 @@ class Predictor:
                 if first < x1 - x0:
                     rows = self._hidden[0][:n].view(x1 - x0, Z, H, Y)[first::st, :, :, ::st]
                     i0 = (x0 + first) // st
-                    self._bev_feat[i0:i0 + rows.shape[0]] = self._seg.pool(rows)[0].transpose(1, 2)
+                    self._columns[i0:i0 + rows.shape[0]] = rows.permute(0, 3, 1, 2)
         return self._logits.add_(self._layers[-1][1])  # the output bias, once for the whole grid
 
     def _dense_naive(self, planes: dict) -> torch.Tensor:
@@ -318,6 +317,8 @@ class Predictor:
         centre (the reference) and pools them."""
         X, Y, Z = self.grid.shape
         if self.mode == "fast":
+            Xs, Ys, _, H = self._columns.shape
+            self._bev_feat = self._seg.pool.pool_channels_last(self._columns.view(Xs * Ys, Z, H)).view(Xs, Ys, H)
             bev = self._bev_feat.permute(2, 0, 1)[None]  # [X', Y', H] -> [1, H, X', Y'] (channels_last)
         else:
             head = self.model.occ_head

@@ -113,6 +113,18 @@ class ZAttentionPool(nn.Module):
         w = self.weights(features)
         return (w[..., None, :] * features).sum(dim=-3), w
 
+    def pool_channels_last(self, features: torch.Tensor) -> torch.Tensor:
+        """The same pooling for ``features [N, Z, H]`` (one row per BEV pixel) -> ``[N, H]``: here
+        the score MLP is one GEMM and the weighted sum one batched ``[1, Z] @ [Z, H]`` matmul,
+        a handful of large ops (the fast Predictor path)."""
+        x = features
+        for layer in self.mlp[:-1]:
+            x = torch.relu(torch.nn.functional.linear(x, layer.weight, layer.bias))
+        last = self.mlp[-1]
+        score = torch.matmul(x, last.weight[0]) + (self.layer_bias + last.bias)  # [N, Z]
+        w = torch.softmax(score, dim=-1)
+        return torch.bmm(w[:, None, :], features)[:, 0]
+
 
 class DownstreamHead(nn.Module):
     """Z-attention pooling + U-Net for one task (module docstring).
