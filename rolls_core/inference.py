@@ -15,6 +15,11 @@ metres either relative to the ground (``reference: ground``, default: the ground
 estimated per frame as the median, over visible columns, of the top face of each column's
 lowest run of voxels with p >= ``occupied``; a flat-ground assumption) or in grid-frame z
 (``reference: grid``). A voxel belongs to the band when its z interval overlaps the band.
+
+A checkpoint with a ``bev_seg`` head (:mod:`rolls_core.model.downstream`) also yields
+``bev_seg``: the fast loop copies each slab's occupancy features (its first hidden layer, after
+the ReLU) of the head's columns into one buffer, pooled over z once per frame, then the head's
+U-Net; the naive mode samples those features at every voxel centre instead.
 """
 from __future__ import annotations
 
