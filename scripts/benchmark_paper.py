@@ -226,7 +226,9 @@ def main(argv=None) -> int:
         links.append(link)
     t = time.perf_counter()
     specs = [f"{'rolls_' + m if m in ('stage1', 'stage2', 'teacher') else m}={c}" for m, c in ckpts.items()]
-    results = evaluate(specs, links, out, max_frames=profile["eval_max_frames"], progress=not args.ci)
+    # BEV figures above the road: the simulated LiDAR sits 1.85 m over it (road voxels end at z = -1.4 m)
+    results = evaluate(specs, links, out, max_frames=profile["eval_max_frames"], progress=not args.ci,
+                       bev_band=(-1.4, 3.0))
     times["eval_s"] = time.perf_counter() - t
     times["total_s"] = sum(times.values())
 

@@ -52,6 +52,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="torch device of the models (default cpu)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     parser.add_argument("--no-figures", action="store_true", help="skip the figures")
+    parser.add_argument("--bev-band", nargs=2, type=float, default=None, metavar=("Z_LO", "Z_HI"),
+                        help="figures: BEV views show the max over voxel centres with z in [Z_LO, Z_HI) m "
+                             "(grid frame; default all z; e.g. -1.4 3 leaves out the road under a 1.85 m LiDAR)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -199,7 +202,7 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
     return sums, figure, len(chosen)
 
 
-def write_figures(folder: Path, figures: dict[str, dict], methods: list[Method], grid) -> list[Path]:
+def write_figures(folder: Path, figures: dict[str, dict], methods: list[Method], grid, z_band=None) -> list[Path]:
     """``<method>.png`` (one row per sequence) and ``stage2_vs_stage1.png`` into ``folder``."""
     from .figures import PanelRow, panel_figure
 
@@ -214,29 +217,33 @@ def write_figures(folder: Path, figures: dict[str, dict], methods: list[Method],
                                  fig["lidar"] if lidar_input else fig["radar"], fig["eval"], fig["occupancy"][m.name],
                                  input_label="LiDAR input" if lidar_input else "radar input"))
         if rows:
-            out.append(panel_figure(folder / f"{m.name}.png", rows, grid))
+            out.append(panel_figure(folder / f"{m.name}.png", rows, grid, z_band=z_band))
     names = {m.name for m in methods}
     if {"rolls_stage1", "rolls_stage2"} <= names:
-        out.append(stage2_figure(folder / "stage2_vs_stage1.png", figures, grid))
+        out.append(stage2_figure(folder / "stage2_vs_stage1.png", figures, grid, z_band=z_band))
     return out
 
 
-def stage2_figure(path: Path, figures: dict[str, dict], grid, threshold: float = 0.5) -> Path:
+def stage2_figure(path: Path, figures: dict[str, dict], grid, threshold: float = 0.5, z_band=None) -> Path:
     """Per sequence: stage-1 BEV, stage-2 BEV, and the change (red: occupied in stage 1 only,
-    i.e. what stage 2 removed; blue: added by stage 2), over the LiDAR ground truth."""
+    i.e. what stage 2 removed; blue: added by stage 2), over the LiDAR ground truth; BEV = any
+    voxel of the column with its centre z in ``z_band`` (default all)."""
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from .figures import bev_image, plot_bev, save_figure
+    from .figures import _band, plot_bev, save_figure
 
     seqs = [s for s, f in figures.items() if f is not None and "rolls_stage1" in f["occupancy"]]
     fig, axes = plt.subplots(len(seqs), 3, figsize=(12, 4.2 * len(seqs)), squeeze=False)
     for r, seq in enumerate(seqs):
         f = figures[seq]
-        s1, s2 = f["occupancy"]["rolls_stage1"] >= threshold, f["occupancy"]["rolls_stage2"] >= threshold
+        zs = _band(grid, 2, z_band)
+        s1 = f["occupancy"]["rolls_stage1"][:, :, zs] >= threshold
+        s2 = f["occupancy"]["rolls_stage2"][:, :, zs] >= threshold
         ax = axes[r]
-        plot_bev(ax[0], bev_image(s1.astype(np.float32), grid), grid, f["eval"], f"{seq}: stage 1 (>= {threshold:g})", "r", 0.1)
-        plot_bev(ax[1], bev_image(s2.astype(np.float32), grid), grid, f["eval"], f"{seq}: stage 2 (>= {threshold:g})", "r", 0.1)
+        band = "" if z_band is None else f", z in [{z_band[0]:g}, {z_band[1]:g}) m"
+        plot_bev(ax[0], s1.any(axis=2).astype(np.float32), grid, f["eval"], f"{seq}: stage 1 (>= {threshold:g}{band})", "r", 0.03)
+        plot_bev(ax[1], s2.any(axis=2).astype(np.float32), grid, f["eval"], f"{seq}: stage 2 (>= {threshold:g}{band})", "r", 0.03)
         removed = (s1 & ~s2).any(axis=2)
         added = (s2 & ~s1).any(axis=2)
         change = np.zeros((*grid.bev_shape, 3), np.float32)
@@ -290,7 +297,7 @@ def _replace_dir(tmp: Path, out: Path) -> None:
 
 def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, methods: list[str] | None = None,
              preset: str = "simulator", eval_topic: str | None = None, stride: int = 1, max_frames: int = 0,
-             device: str = "cpu", figures: bool = True, progress: bool = True) -> dict:
+             device: str = "cpu", figures: bool = True, progress: bool = True, bev_band=None) -> dict:
     """Everything ``rolls eval`` does; returns the results dict written to ``metrics.json``."""
     from ..config import from_dict
     from ..data import LabelsConfig
@@ -348,7 +355,7 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
         write_atomic(tmp / "report.md", report_markdown(results, all_methods, frames, has_iou)
                      + downstream_markdown(results["downstream"]))
         if figures:
-            write_figures(tmp / "figures", figs, all_methods, grid)
+            write_figures(tmp / "figures", figs, all_methods, grid, tuple(bev_band) if bev_band else None)
         _replace_dir(tmp, out)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -361,7 +368,7 @@ def run(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     results = evaluate(args.checkpoint, args.bag, args.out, args.methods, args.preset, args.eval_topic, args.stride,
-                       args.max_frames, args.device, not args.no_figures, not args.quiet)
+                       args.max_frames, args.device, not args.no_figures, not args.quiet, args.bev_band)
     for name, m in results["mean"].items():
         print(f"rolls eval: {name}: " + ", ".join(f"{k} {m[k]:.4f}" for k in ("CD", "NFCD", "AR", "L2")
                                                   if isinstance(m.get(k), float) and math.isfinite(m[k])))
