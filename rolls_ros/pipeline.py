@@ -23,6 +23,7 @@ import numpy as np
 
 import msg_adapters
 from msg_adapters import AdapterError, pointcloud2_to_features
+from rolls_core.eval.palette import PALETTE
 from rolls_core.errors import RollsError
 
 from .params import NodeConfig
@@ -36,10 +37,8 @@ DIAGNOSTIC_NAME = "rolls occupancy_node"
 
 # x y z prob, float32: the layout of /rolls/occupancy_3d points.
 OCC3D_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("prob", "<f4")])
-# rgb8 colours of the semantic labels (DESIGN.md section 4): unlabeled, ground, building, vehicle,
-# pedestrian, vegetation, pole.
-BEV_PALETTE = np.array([[0, 0, 0], [128, 64, 128], [70, 70, 70], [0, 0, 142], [220, 20, 60], [107, 142, 35],
-                        [153, 153, 153]], dtype=np.uint8)
+# rgb8 colours of the semantic labels (DESIGN.md section 4), [256, 3]: the project's one palette
+BEV_PALETTE = PALETTE
 
 
 class InputRejected(RollsError):
