@@ -124,7 +124,8 @@ def train_all(profile: dict, cache: Path, work: Path) -> dict[str, Path]:
         cfg = load_train_config(REPO / config, over)
         # max_steps is left out of the hash: a larger budget resumes the run instead of restarting it
         key = {"config": {k: v for k, v in to_dict(cfg).items() if k != "max_steps"},
-               "parents": [hashes[m] for m in ("stage1", "teacher")] if method == "stage2" else []}
+               # stage 2 also depends on how far its parents trained: their step budgets count
+               "parents": [(hashes[m], profile["steps"][m]) for m in ("stage1", "teacher")] if method == "stage2" else []}
         h = config_hash(key)[:10]
         hashes[method] = h
         run = work / "runs" / f"{method}-{h}"
