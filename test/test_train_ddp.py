@@ -14,7 +14,21 @@ from test_train import REPO, TEST_CONFIG, config, make_cache, state
 
 # batch 4 over 2 processes = 2 frames each; 8 training frames -> 2 optimizer steps. Augmentation
 # is off (the test config): its random draws differ per process by design.
-OVERRIDES = ("batch_size=4", "epochs=1", "optim.lr=1e-3")
+OVERRIDES = ("batch_size=4", "epochs=1", "optim.lr=1e-3")  # = LR, STEPS below
+
+
+LR, STEPS = 1e-3, 2
+
+
+def assert_weights_match(a: torch.Tensor, b: torch.Tensor, name: str) -> None:
+    """Weights after a few AdamW steps, one process vs two. Adam's first steps move each weight by
+    about lr * sign(grad), so an element whose gradient is ~0 (float32 summation-order noise, which
+    differs between one process and a gloo all-reduce) may step either way: such elements may
+    differ by up to 2 * lr * steps. Everything else, and at least 99% of each tensor, must agree
+    to float32 precision; a missing all-reduce or a per-process BatchNorm breaks that."""
+    close = torch.isclose(a, b, atol=1e-6, rtol=1e-5)
+    assert close.float().mean() >= 0.99, f"{name}: only {close.float().mean():.3f} of the elements agree"
+    assert (a - b).abs().max() <= 2 * LR * STEPS + 1e-6, name
 
 
 def free_port() -> int:
@@ -49,13 +63,14 @@ def test_two_processes_match_one(cache, tmp_path):
         assert torch.equal(r0["state"][k], r1["state"][k]), k
     # ... and equal to one process on the whole global batch (BatchNorm statistics and the masked
     # height means taken over the global batch)
-    # (float32 sums over the batch in another order: measured max error 6e-6 of the tensor's largest entry)
+    # (float32 sums over the batch in another order: measured max error 6e-6 to 1.3e-5 of the
+    # tensor's largest entry, depending on thread counts)
     ref = state(single.model)
     for n, g in single_grads.items():
-        assert (r0["grads"][n] - g).abs().max() <= 1e-5 * g.abs().max(), n
+        assert (r0["grads"][n] - g).abs().max() <= 1e-4 * g.abs().max(), n
     for k, v in ref.items():
         if v.is_floating_point():
-            torch.testing.assert_close(r0["state"][k], v, atol=1e-6, rtol=1e-5, msg=k)
+            assert_weights_match(r0["state"][k], v, k)
         else:
             assert torch.equal(r0["state"][k], v), k
     tr = [r for r in single.history if r["kind"] == "train"]
@@ -88,4 +103,7 @@ def test_torchrun_cli(cache, tmp_path):
     a = torch.load(tmp_path / "one" / "last.pt", weights_only=True)
     b = torch.load(tmp_path / "two" / "last.pt", weights_only=True)
     for k, v in a["state_dict"].items():
-        torch.testing.assert_close(b["state_dict"][k], v, atol=1e-6, rtol=1e-5, msg=k)
+        if v.is_floating_point():
+            assert_weights_match(b["state_dict"][k], v, k)
+        else:
+            assert torch.equal(b["state_dict"][k], v), k
