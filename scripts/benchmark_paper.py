@@ -46,8 +46,10 @@ PROFILES = {
         "eval_max_frames": 5,
         "lidar": {},  # the simulator's OS1-128-like default
         "queries": 8192,
-        # ~15 s per batch-16 step on the shared machine (load ~8): about 45 min of training in all
-        "steps": {"stage1": 60, "teacher": 40, "stage2": 40, "also_l": 30, "also_r": 30, "uno_l": 30, "uno_r": 30},
+        # 5x the first budget (60/40/40/30), which was sized before OMP_WAIT_POLICY=PASSIVE made a
+        # step ~7x cheaper on this loaded machine; runs with a smaller budget resume to this one
+        "steps": {"stage1": 300, "teacher": 200, "stage2": 200, "also_l": 150, "also_r": 150, "uno_l": 150,
+                  "uno_r": 150},
         "overrides": {},
         # a short budget: lr 1e-3 instead of the paper's 4e-4 (stage 2 keeps its 1e-4)
         "rolls_overrides": ["optim.lr=1e-3"],

@@ -3,7 +3,8 @@
 1. simulate the training bags (urban / loop / rural, clear and fog) and held-out validation
    bags (other seeds), skipping bags that already exist;
 2. ``rolls labels`` them into two caches;
-3. ``rolls train --config params/train_default.yaml`` (stage 1, paper optimiser defaults);
+3. ``rolls train --config params/train_stage1.yaml`` (stage 1; schedule below), then the BEV
+   segmentation head on the frozen network (``params/train_bev_seg.yaml``);
 4. score the result on the held-out frames against the simulator's true occupancy, beside the
    raw radar points rasterized into the grid (the geometric-costmap reference), and write
    ``rolls_core/weights/default.pt`` (weights only) and its model card ``default.md``.
@@ -20,15 +21,16 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+# one sequence per preset and weather (6 bags, 618 paired radar scans at 80 LiDAR frames each)
 TRAIN_BAGS = [(s, w, 100 + i) for i, (s, w) in enumerate(
     [(s, w) for s in ("urban", "loop", "rural") for w in ("clear", "fog")])]
 VAL_BAGS = [("urban", "clear", 200), ("loop", "clear", 201), ("rural", "clear", 202), ("urban", "fog", 203)]
-# Departures from the paper's schedule (batch 16, 7 epochs on 90,000 frames): ~600 simulated
-# frames at batch 16 x 7 epochs is only ~270 optimiser steps, too few for the occupancy field to
-# form (held-out voxel IoU 0.18 after it). Batch 8 for 16 epochs with a cosine decay gives ~1,200
-# steps in about the same hour on 2 cores. The paper's lr and AdamW settings are kept.
-DEFAULT_OVERRIDES = ["batch_size=8", "epochs=16", "schedule.name=cosine", "schedule.warmup_steps=50",
-                     "threads=2", "num_workers=1"]
+# The paper's schedule (AdamW, lr 4e-4, batch 16, 7 epochs: 266 steps here). Longer schedules
+# were tried and not kept: batch 8 x 12 epochs (924 steps) on the same bags, and on twice the bags
+# (1,848 steps), reached the same held-out voxel IoU (0.178, 0.171 vs 0.176) while the validation
+# query loss stopped falling after ~4 epochs, and they did worse on the node's obstacle-grid hit
+# rate (test_node.py; README "Default model").
+DEFAULT_OVERRIDES = ["threads=2", "num_workers=1"]
 
 
 def sh(*cmd: str) -> None:
@@ -73,8 +75,14 @@ def main() -> int:
     sh(rolls, "train", "--config", str(args.config), "--out", str(run), *resume,
        f"data.cache=[{work / 'cache' / 'train'}]", f"data.val_cache=[{work / 'cache' / 'val'}]",
        *DEFAULT_OVERRIDES, *args.overrides)
+    # the BEV segmentation head on the frozen stage-1 network (its occupancy stays bit-identical)
+    seg = work / "bev_seg"
+    resume = ["--resume"] if (seg / "last.pt").exists() else []
+    sh(rolls, "train", "--config", str(ROOT / "params" / "train_bev_seg.yaml"), "--out", str(seg), *resume,
+       f"init_from={run / 'last.pt'}", f"data.cache=[{work / 'cache' / 'train'}]",
+       f"data.val_cache=[{work / 'cache' / 'val'}]", "threads=2", "num_workers=1")
     t_train = time.time() - t0 - t_data
-    sh(str(bindir / "python"), str(ROOT / "scripts" / "score_default.py"), "--checkpoint", str(run / "last.pt"),
+    sh(str(bindir / "python"), str(ROOT / "scripts" / "score_default.py"), "--checkpoint", str(seg / "last.pt"),
        "--val-cache", str(work / "cache" / "val"), "--out", str(args.weights),
        "--timing", json.dumps({"data_s": round(t_data), "train_s": round(t_train)}))
     print(f"default model written to {args.weights} in {(time.time() - t0) / 60:.1f} min")
