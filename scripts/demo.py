@@ -10,7 +10,7 @@
    node's outputs into ``OUT/node_outputs`` (rosbag2, stamps = input stamps),
 4. stops the node with SIGINT, and writes into ``OUT``: ``occupancy.png`` (the OccupancyGrid
    over the LiDAR ground truth), ``height.png`` (the height map), ``occupancy_3d.png`` (side
-   view of the occupied voxels) and ``latency.md`` / ``latency.json`` (the node's own
+   view of the occupied voxels), ``bev_segmentation.png`` (when the model has that head) and ``latency.md`` / ``latency.json`` (the node's own
    /diagnostics: arrival -> publish p50/p99, drops, input rate).
 """
 from __future__ import annotations
@@ -196,6 +196,26 @@ def figures(input_bag: Path, outputs: Path, out: Path) -> list[Path]:
         ax.set_ylabel("z (m)")
         ax.set_title(f"/rolls/occupancy_3d side view: {len(pts)} occupied voxel centres")
         paths.append(_save(fig, out / "occupancy_3d.png"))
+        plt.close(fig)
+
+    # published only when the model has a BEV segmentation head (the bundled default has one)
+    seg = _messages(outputs, "/rolls/bev_segmentation/color")
+    if seg:
+        from rolls_core.eval.palette import CLASS_COLORS
+        from rolls_core.model.downstream import CLASS_NAMES
+        from matplotlib.patches import Patch
+
+        rgb = image_to_numpy(_nearest(seg, stamp)).astype(float) / 255.0
+        rgb[g.grid < 0] = (0.85, 0.9, 1.0)  # outside the radar's field of view
+        fig, ax = plt.subplots(figsize=(7, 7))
+        ax.imshow(rgb[::-1, ::-1], extent=(extent[3], extent[2], extent[0], extent[1]), interpolation="nearest")
+        ax.legend(handles=[Patch(color=np.asarray(CLASS_COLORS[k]) / 255.0, label=name)
+                           for k, name in enumerate(CLASS_NAMES) if k < len(CLASS_COLORS)],
+                  loc="lower left", fontsize=8)
+        ax.set_xlabel("y (m, left)")
+        ax.set_ylabel("x (m, forward)")
+        ax.set_title("/rolls/bev_segmentation/color (rgb8), blue-grey = outside the field of view")
+        paths.append(_save(fig, out / "bev_segmentation.png"))
         plt.close(fig)
     return paths
 
