@@ -3,8 +3,9 @@
 * :func:`occupancy_queries` -- R+ / R- / far-empty occupancy queries (``queries.py``).
 * :func:`height_map`, :func:`radar_mask` -- BEV targets and the masked-loss mask (``maps.py``).
 
-UnO-style ray samples (for the ``uno_*`` baselines) belong in a sibling ``rays.py`` with the
-same signature style ``(points, origin, rng, cfg) -> arrays``; not built yet.
+* :func:`rays.ray_samples` -- UnO-style free / occupied samples along LiDAR rays, for the
+  ``uno_*`` baselines (``rays.py``, imported on demand as ``rolls_core.labels.rays``).
+* :mod:`semantic` -- per-point LiDAR ``label`` ids (SemanticKITTI) -> the project's classes.
 """
 from .maps import height_map, inside_grid, radar_mask
 from .queries import QueryConfig, occupancy_queries
