@@ -7,25 +7,8 @@ from ..grid import GridSpec
 
 
 def inside_grid(points: np.ndarray, grid: GridSpec) -> np.ndarray:
-    """``[N]`` bool, the same as ``grid.in_bounds(points)`` but column by column in the points'
-    own dtype (6x faster on a 128-beam float32 scan: no [N, 3] temporaries, no upcast)."""
-    p = np.asarray(points)
-    if p.shape[0] == 0:
-        return np.zeros(0, dtype=bool)
-    dt = p.dtype if p.dtype.kind == "f" else np.float64
-    m = np.ones(p.shape[0], dtype=bool)
-    for axis, (lo, hi) in enumerate(grid.ranges):
-        c = p[:, axis]
-        # a bound rounded in a narrower dtype must not move a point across the edge
-        lo_c, hi_c = dt.type(lo), dt.type(hi)
-        if float(lo_c) < lo:
-            lo_c = np.nextafter(lo_c, dt.type(np.inf))
-        if float(hi_c) < hi:  # no value of dt lies in (hi_c, hi): x < hi <=> x <= hi_c
-            m &= c <= hi_c
-        else:
-            m &= c < hi_c
-        m &= c >= lo_c
-    return m
+    """``[N]`` bool: ``grid.in_bounds(points)`` (kept as the labels' name for it)."""
+    return grid.in_bounds(points)
 
 
 def _cells(points: np.ndarray, grid: GridSpec) -> tuple[np.ndarray, np.ndarray]:
