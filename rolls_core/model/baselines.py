@@ -37,6 +37,7 @@ from ..errors import RollsError
 from ..grid import GridSpec
 from .backbone import PlaneUNet
 from .config import ModelConfig
+from .encoder import point_mlp
 from .heads import sample_plane
 
 BASELINE_STAGES = ("also", "uno")
@@ -87,11 +88,7 @@ class VoxelOccNet(nn.Module):
         super().__init__()
         self.cfg, self.arch, self.grid = cfg, arch, grid
         X, Y, Z = grid.shape
-        layers, c_in = [], 8
-        for c in arch.point_channels:
-            layers += [nn.Linear(c_in, c), nn.ReLU(inplace=True)]
-            c_in = c
-        self.point_mlp = nn.Sequential(*layers)
+        self.point_mlp, c_in = point_mlp(8, arch.point_channels)
         self.voxel_channels = c_in
         # height-as-channels projection [Z*C] -> bev_channels, stored per z layer
         self.column_weight = nn.Parameter(torch.randn(Z, c_in, arch.bev_channels) / math.sqrt(Z * c_in))

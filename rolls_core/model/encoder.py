@@ -22,6 +22,16 @@ from .config import ModelConfig
 PLANES = ("bev", "fv", "sv")
 
 
+
+def point_mlp(c_in: int, widths) -> tuple[nn.Sequential, int]:
+    """The point-wise MLP (Linear + ReLU per width) of the sparse encoders; returns it and its
+    output width."""
+    layers = []
+    for c in widths:
+        layers += [nn.Linear(c_in, int(c)), nn.ReLU(inplace=True)]
+        c_in = int(c)
+    return nn.Sequential(*layers), c_in
+
 class TPVEncoder(nn.Module):
     """Points ``[P, 5]`` (x y z power doppler, grid frame) -> planes ``F_BEV``, ``F_FV``, ``F_SV``.
 
@@ -54,11 +64,7 @@ class TPVEncoder(nn.Module):
         # a group can't be finer than one voxel along the collapsed axis
         for p, n in zip(PLANES, (Z, X, Y)):
             self.groups[p] = min(self.groups[p], n)
-        layers, c_in = [], 8
-        for c in cfg.point_channels:
-            layers += [nn.Linear(c_in, c), nn.ReLU(inplace=True)]
-            c_in = c
-        self.point_mlp = nn.Sequential(*layers)
+        self.point_mlp, c_in = point_mlp(8, cfg.point_channels)
         self.channels = c_in
         self.compress = nn.ModuleDict({p: nn.Linear(c_in * self.groups[p], cfg.plane_channels) for p in PLANES})
         # voxel indices in float64, as GridSpec.point_to_index computes them (float32 puts
