@@ -175,12 +175,16 @@ class CloudFeatures:
         dropped_nonfinite: rows removed because one of the five values was NaN or Inf.
         missing: optional features absent from the cloud (their column is 0).
         source_fields: feature name -> the cloud's field name it was read from.
+        extra: requested extra field name -> ``[N]`` array aligned with ``features`` rows (the
+            same NaN/Inf rows dropped), in the field's own type, native byte order (a uint32
+            SemanticKITTI label keeps its instance bits exactly). Fields the cloud lacks are absent.
     """
 
     features: np.ndarray
     dropped_nonfinite: int = 0
     missing: tuple[str, ...] = ()
     source_fields: dict[str, str] = field(default_factory=dict)
+    extra: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 def resolve_feature_fields(names: Sequence[str], aliases: dict[str, Sequence[str]] | None = None,
@@ -207,7 +211,25 @@ def resolve_feature_fields(names: Sequence[str], aliases: dict[str, Sequence[str
     return used, tuple(missing)
 
 
-def pointcloud2_to_features(msg: Any, aliases: dict[str, Sequence[str]] | None = None) -> CloudFeatures:
+def _extra_fields(points: np.ndarray, extra: Sequence[str], where: str) -> dict[str, np.ndarray]:
+    """Copies of the requested fields present in ``points`` (first element of a ``count > 1``
+    field), native byte order, original type: no float conversion, so integer ids stay exact."""
+    if isinstance(extra, str):
+        raise AdapterError(f"{where}: extra must be a sequence of field names, got the string {extra!r}")
+    names = points.dtype.names or ()
+    out = {}
+    for name in extra:
+        if not isinstance(name, str):
+            raise AdapterError(f"{where}: extra field names must be strings, got {name!r}")
+        if name in names:
+            src = points[name]
+            src = src[:, 0] if src.ndim > 1 else src
+            out[name] = src.astype(src.dtype.newbyteorder("="), copy=True)  # the message buffer may be reused
+    return out
+
+
+def pointcloud2_to_features(msg: Any, aliases: dict[str, Sequence[str]] | None = None,
+                            extra: Sequence[str] = ()) -> CloudFeatures:
     """PointCloud2 -> ``[N, 5]`` float32 (x, y, z, power, doppler) with NaN/Inf rows dropped.
 
     ``aliases`` overrides the lookup list of ``power`` / ``doppler`` field names
@@ -215,12 +237,15 @@ def pointcloud2_to_features(msg: Any, aliases: dict[str, Sequence[str]] | None =
     x, y or z is an :class:`AdapterError` (except for an empty cloud with no fields at all,
     e.g. a default-constructed message, which gives ``[0, 5]``); missing optional features
     are 0 and listed in ``missing``. Values too large for float32 become Inf and are dropped.
+    ``extra``: names of further per-point fields (e.g. ``("label",)``) returned in
+    ``CloudFeatures.extra`` row-aligned with ``features``; a name the cloud lacks is left out.
     """
     where = _msg_name(msg)
     points = read_points(msg)
     names = points.dtype.names or ()
     if points.size == 0 and not names:
-        return CloudFeatures(np.zeros((0, 5), np.float32), 0, FEATURE_NAMES[3:], {})
+        return CloudFeatures(np.zeros((0, 5), np.float32), 0, FEATURE_NAMES[3:], {},
+                             _extra_fields(points, extra, where) if extra else {})
     used, missing = resolve_feature_fields(names, aliases, where)
     out = np.empty((points.shape[0], 5), dtype=np.float32)
     with np.errstate(over="ignore", invalid="ignore"):  # float64 -> float32 overflow is dropped below
@@ -230,11 +255,13 @@ def pointcloud2_to_features(msg: Any, aliases: dict[str, Sequence[str]] | None =
                 out[:, col] = src[:, 0] if src.ndim > 1 else src  # converts type and byte order in one pass
             else:
                 out[:, col] = 0.0
+    more = _extra_fields(points, extra, where) if extra else {}
     fin = np.isfinite(out)
     if fin.all():  # the common case: one contiguous pass, no per-row reduction
-        return CloudFeatures(out, 0, missing, used)
+        return CloudFeatures(out, 0, missing, used, more)
     keep = fin[:, 0] & fin[:, 1] & fin[:, 2] & fin[:, 3] & fin[:, 4]  # 4x faster than all(axis=1)
-    return CloudFeatures(out[keep], int(keep.size - np.count_nonzero(keep)), missing, used)
+    return CloudFeatures(out[keep], int(keep.size - np.count_nonzero(keep)), missing, used,
+                         {k: v[keep] for k, v in more.items()})
 
 
 def _datatype_of(dt: np.dtype, name: str) -> int:
