@@ -99,4 +99,5 @@ def test_sqlite3_and_ros1_versions_of_a_sim_bag_give_the_same_cache(tmp_path):
     for key in ("radar", "lidar", "queries", "query_labels", "height_map", "radar_mask"):
         for ds in caches[1:]:
             np.testing.assert_array_equal(caches[0].frame(0)[key], ds.frame(0)[key], err_msg=key)
-    assert "occ_gt" in caches[0].frame(0) and "occ_gt" not in caches[2].frame(0)  # GT topic not converted
+    # the GT topic was not converted: the ROS 1 twin's GT comes from the LiDAR labels, with unknown (254) voxels
+    assert 254 not in caches[0].frame(0)["occ_gt"] and 254 in caches[2].frame(0)["occ_gt"]

@@ -6,7 +6,12 @@ Two passes over a bag through ``rosbags.highlevel.AnyReader``:
    cloud is decoded), plus ``/tf_static``; then pairing (:func:`.pairing.pair_by_stamp`) and
    the radar -> LiDAR extrinsic (:func:`.extrinsics.resolve_extrinsic`);
 2. the clouds a pair needs, decoded with ``msg_adapters.pointcloud2_to_features`` and joined
-   as they stream by, so memory holds only the scans waiting for their partner.
+   as they stream by, so memory holds only the scans waiting for their partner. The LiDAR's
+   per-point ``data.lidar_label_field`` (when the cloud has it) is read in its own integer type
+   and mapped through ``data.label_table`` to rolls classes (:attr:`PairedScan.lidar_labels`).
+
+Ground truth: the bag's ``data.gt_topic`` when present and usable, else the LiDAR labels
+(:func:`.cache.frame_ground_truth`); the bag report's ``gt_source`` says which gave it.
 """
 from __future__ import annotations
 
@@ -21,6 +26,7 @@ from msg_adapters import AdapterError, pointcloud2_to_features
 
 from ..errors import RollsError
 from ..labels import inside_grid
+from ..labels.semantic import map_point_labels
 from .config import LabelsConfig
 from .extrinsics import StaticTransforms, resolve_extrinsic, transform_points
 from .pairing import pair_by_stamp
@@ -41,6 +47,8 @@ class PairedScan:
         lidar: ``[N, 5]`` float32 x y z intensity 0, grid frame.
         radar_ns, lidar_ns: header stamps (ns).
         gt: ``[M, 4]`` float32 simulator ground-truth voxel centres x y z label, or None.
+        lidar_labels: ``[N]`` uint8 rolls classes of ``lidar``'s rows (``data.lidar_label_field``
+            mapped through ``data.label_table``), or None when the cloud has no such field.
     """
 
     index: int
@@ -49,6 +57,7 @@ class PairedScan:
     radar_ns: int
     lidar_ns: int
     gt: np.ndarray | None = None
+    lidar_labels: np.ndarray | None = None
 
 
 def _open(bag: Path):
@@ -77,10 +86,26 @@ def _header(raw: memoryview | bytes, ros2: bool) -> tuple[int, str]:
 
 
 def _features(reader, conn, raw, aliases=None) -> np.ndarray:
+    return _cloud(reader, conn, raw, aliases).features
+
+
+def _cloud(reader, conn, raw, aliases=None, extra=()):
     msg = reader.deserialize(raw, conn.msgtype)
     try:
-        return pointcloud2_to_features(msg, aliases).features
+        return pointcloud2_to_features(msg, aliases, extra)
     except AdapterError as exc:
+        raise RollsError(f"{conn.topic}: {exc}") from exc
+
+
+def _lidar(reader, conn, raw, field: str | None, lut) -> tuple[np.ndarray, np.ndarray | None]:
+    """A LiDAR cloud -> ``(features [N, 5], rolls classes [N] uint8 or None)``."""
+    cloud = _cloud(reader, conn, raw, LIDAR_ALIASES, (field,) if field else ())
+    raw_labels = cloud.extra.get(field) if field else None
+    if raw_labels is None:
+        return cloud.features, None
+    try:
+        return cloud.features, map_point_labels(raw_labels, lut, field)
+    except RollsError as exc:
         raise RollsError(f"{conn.topic}: {exc}") from exc
 
 
@@ -88,7 +113,8 @@ def iter_paired_scans(bag: str | Path, cfg: LabelsConfig, report: dict | None = 
     """Yield the bag's radar scans that have a LiDAR partner, in the grid frame.
 
     ``report`` (a dict) is filled with topics, counts (``radar_scans``, ``lidar_scans``,
-    ``paired``, ``unpaired_radar``, ``gt_frames``), frames and the extrinsic used. Raises
+    ``paired``, ``unpaired_radar``, ``gt_frames``, ``lidar_label_scans``: decoded LiDAR scans
+    with the label field), frames and the extrinsic used. Raises
     :class:`RollsError` for a missing topic, a missing extrinsic or an unreadable bag.
     """
     from rosbags.highlevel import AnyReaderError
@@ -182,6 +208,9 @@ def _scans(reader, bag: Path, cfg: LabelsConfig, report: dict) -> Iterator[Paire
         if gt_of[r] >= 0 and t_lidar_gt is not None:
             need["gt"].setdefault(int(gt_of[r]), []).append(int(r))
     missing = {int(r): 2 + int(gt_of[r] >= 0 and t_lidar_gt is not None) for r in wanted}
+    label_field = d.lidar_label_field
+    lut = d.label_lut() if label_field else None
+    report["lidar_label_scans"] = 0
     uses = {k: {i: len(v) for i, v in need[k].items()} for k in need}
     store: dict[tuple[str, int], np.ndarray] = {}
     counter = {k: -1 for k in cloud_topics}
@@ -195,7 +224,8 @@ def _scans(reader, bag: Path, cfg: LabelsConfig, report: dict) -> Iterator[Paire
         if kind == "radar":
             store[kind, i] = transform_points(_features(reader, conn, raw), t_lidar_radar)
         elif kind == "lidar":
-            store[kind, i] = _features(reader, conn, raw, LIDAR_ALIASES)
+            store[kind, i] = _lidar(reader, conn, raw, label_field, lut)
+            report["lidar_label_scans"] += store[kind, i][1] is not None
         else:
             gt = _features(reader, conn, raw, {"power": ("label",), "doppler": ()})[:, :4]
             store[kind, i] = transform_points(gt, t_lidar_gt)
@@ -204,8 +234,9 @@ def _scans(reader, bag: Path, cfg: LabelsConfig, report: dict) -> Iterator[Paire
             if missing[r]:
                 continue
             li, gi = int(pairing.lidar_index[r]), int(gt_of[r]) if t_lidar_gt is not None else -1
-            yield PairedScan(r, store["radar", r], store["lidar", li], int(radar_ns[r]), int(lidar_ns[li]),
-                             store.get(("gt", gi)) if gi >= 0 else None)
+            lidar, labels = store["lidar", li]
+            yield PairedScan(r, store["radar", r], lidar, int(radar_ns[r]), int(lidar_ns[li]),
+                             store.get(("gt", gi)) if gi >= 0 else None, labels)
             for key in (("radar", r), ("lidar", li)) + ((("gt", gi),) if gi >= 0 else ()):
                 uses[key[0]][key[1]] -= 1
                 if uses[key[0]][key[1]] == 0:
@@ -213,18 +244,28 @@ def _scans(reader, bag: Path, cfg: LabelsConfig, report: dict) -> Iterator[Paire
 
 
 def read_bag_frames(bag: str | Path, stem: str, cfg: LabelsConfig):
-    """:class:`.cache.BagFrames` of one bag: its paired scans labelled by :func:`.cache.label_frame`."""
+    """:class:`.cache.BagFrames` of one bag: its paired scans labelled by :func:`.cache.label_frame`.
+
+    The report gains ``gt_source``: ``gt_topic``, ``lidar_labels``, both joined by ``+`` when
+    frames differ (a GT message missing for some scans), or ``none``; and the per-source frame
+    counts ``gt_source_frames``."""
     from .cache import BagFrames, frame_rng, label_frame
 
-    report: dict = {"skipped_no_lidar_in_grid": 0}
+    report: dict = {"skipped_no_lidar_in_grid": 0, "gt_source": "none", "gt_source_frames": {}}
     origin = np.zeros(3)  # the grid frame is the LiDAR frame: the sensor sits at its origin
+    counts = report["gt_source_frames"]
 
     def frames():
         for scan in iter_paired_scans(bag, cfg, report):
             if not inside_grid(scan.lidar, cfg.grid).any():  # e.g. a blinded LiDAR: no label, skip the frame
                 report["skipped_no_lidar_in_grid"] += 1
                 continue
-            yield label_frame(scan.radar, scan.lidar, origin, cfg, frame_rng(cfg.cache.seed, stem, scan.index),
-                              f"{stem}:{scan.index}", (scan.radar_ns, scan.lidar_ns), scan.gt)
+            frame = label_frame(scan.radar, scan.lidar, origin, cfg, frame_rng(cfg.cache.seed, stem, scan.index),
+                                f"{stem}:{scan.index}", (scan.radar_ns, scan.lidar_ns), scan.gt, scan.lidar_labels,
+                                gt_rng=frame_rng(cfg.cache.seed, stem, scan.index, stream=1))
+            source = frame.pop("gt_source", "none")
+            counts[source] = counts.get(source, 0) + 1
+            report["gt_source"] = "+".join(sorted(k for k in counts if k != "none")) or "none"
+            yield frame
 
     return BagFrames(frames(), report)

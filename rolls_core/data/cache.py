@@ -24,6 +24,7 @@ from ..config import config_hash, to_dict
 from ..errors import RollsError
 from ..grid import GridSpec
 from ..labels import height_map, inside_grid, occupancy_queries, radar_mask
+from ..labels.semantic import MAX_CLASS, UNKNOWN, lidar_label_gt_points, load_label_table, observed_free
 from .config import LabelsConfig
 from .shards import write_shard
 
@@ -36,7 +37,8 @@ def occupancy_gt(gt_points: np.ndarray, grid: GridSpec) -> tuple[np.ndarray, np.
     """Simulator ground truth -> ``occ_gt [X, Y, Z]`` and ``bev_labels [X, Y]`` (uint8 class ids).
 
     ``gt_points [N, 4]``: occupied voxel centres x y z (grid frame) and their class label.
-    In ``occ_gt`` 0 means free, so an occupied voxel labelled 0 (unlabeled) is stored as 255.
+    In ``occ_gt`` 0 means free, so an occupied voxel labelled 0 (unlabeled) is stored as 255;
+    labels above 253 are clipped to 253 (254 is reserved for unknown, :func:`lidar_occupancy_gt`).
     BEV rule: the class of the highest occupied non-ground voxel of the column; a column with
     only ground is ground (1); an empty column is 0. (Poles and vehicles beat the road under them.)
     """
@@ -50,7 +52,7 @@ def occupancy_gt(gt_points: np.ndarray, grid: GridSpec) -> tuple[np.ndarray, np.
     idx = grid.point_to_index(p[inside])
     idx = np.minimum(idx, np.array([nx - 1, ny - 1, nz - 1]))
     lab = p[inside, 3].astype(np.int64)
-    lab = np.where(lab <= 0, 255, np.minimum(lab, 254)).astype(np.uint8)
+    lab = np.where(lab <= 0, 255, np.minimum(lab, MAX_CLASS)).astype(np.uint8)
     occ[idx[:, 0], idx[:, 1], idx[:, 2]] = lab
     flat = idx[:, 0] * ny + idx[:, 1]
     bev_flat = bev.reshape(-1)
@@ -63,9 +65,47 @@ def occupancy_gt(gt_points: np.ndarray, grid: GridSpec) -> tuple[np.ndarray, np.
     return occ, bev
 
 
+def lidar_occupancy_gt(lidar: np.ndarray, classes: np.ndarray, origin: np.ndarray, grid: GridSpec,
+                       rng: np.random.Generator, max_rays: int = 16384, free_margin: float = 0.4
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Labelled LiDAR -> ``occ_gt [X, Y, Z]`` / ``bev_labels [X, Y]`` uint8 that know what they do not know.
+
+    ``lidar [N, >=3]`` points (grid frame, m) with ``classes [N]`` rolls ids, seen from
+    ``origin [3]``. Observed occupied: the hit voxels, class by the per-voxel vote
+    (:func:`..labels.semantic.lidar_label_gt_points`) and the simulator's rules
+    (:func:`occupancy_gt`: 255 for an occupied voxel with only unlabeled points). Observed free
+    (0): voxels that up to ``max_rays`` rays passed through before their return
+    (:func:`..labels.semantic.observed_free`; rays onto ground stop a voxel height above it). Everything else is :data:`UNKNOWN` (254).
+    BEV: columns with a hit follow :func:`occupancy_gt`; a column without a hit is unknown
+    even when rays crossed it (its ground may just lie between two beams; docs/readme/data.md).
+    """
+    occ, bev = occupancy_gt(lidar_label_gt_points(lidar, classes, grid), grid)
+    free = observed_free(lidar, origin, grid, rng, max_rays, free_margin, ground=np.asarray(classes) == GROUND)
+    occ[(occ == 0) & ~free] = UNKNOWN
+    hit = (occ != 0) & (occ != UNKNOWN)
+    bev[~hit.any(axis=2)] = UNKNOWN
+    return occ, bev
+
+
+def frame_ground_truth(lidar: np.ndarray, origin: np.ndarray, cfg: LabelsConfig, rng: np.random.Generator,
+                       gt_points: np.ndarray | None = None, lidar_labels: np.ndarray | None = None
+                       ) -> tuple[np.ndarray, np.ndarray, str] | None:
+    """``(occ_gt, bev_labels, source)`` of one frame, or None: the GT topic's voxels when given
+    (``source`` ``gt_topic``), else the LiDAR's own labels (``lidar_labels``, via
+    :func:`lidar_occupancy_gt` with ``data.label_rays`` / ``data.label_free_margin``).
+    The one code path of ``rolls labels`` and ``rolls eval``."""
+    if gt_points is not None:
+        return (*occupancy_gt(gt_points, cfg.grid), "gt_topic")
+    if lidar_labels is not None:
+        return (*lidar_occupancy_gt(lidar, lidar_labels, origin, cfg.grid, rng, cfg.data.label_rays,
+                                    cfg.data.label_free_margin), "lidar_labels")
+    return None
+
+
 def label_frame(radar: np.ndarray, lidar: np.ndarray, origin: np.ndarray, cfg: LabelsConfig,
                 rng: np.random.Generator, frame_id: str, stamps: tuple[int, int] = (0, 0),
-                gt_points: np.ndarray | None = None) -> dict:
+                gt_points: np.ndarray | None = None, lidar_labels: np.ndarray | None = None,
+                gt_rng: np.random.Generator | None = None) -> dict:
     """One paired scan -> the cache fields of one frame (see :mod:`.shards`).
 
     Args:
@@ -74,6 +114,11 @@ def label_frame(radar: np.ndarray, lidar: np.ndarray, origin: np.ndarray, cfg: L
         origin: ``[3]`` LiDAR sensor position, grid frame (zeros when grid frame = LiDAR frame).
         rng: the frame's randomness (query sampling, subsampling).
         gt_points: ``[M, 4]`` simulator ground truth voxel centres + label, or None.
+        lidar_labels: ``[N]`` uint8 rolls classes of ``lidar``'s rows, or None; used for the
+            ground truth when ``gt_points`` is None (:func:`frame_ground_truth`).
+        gt_rng: randomness of the ground truth's ray subset (default ``rng``);
+            :func:`frame_rng` ``stream=1`` lets ``rolls eval`` draw the same rays.
+    Sets ``frame["gt_source"]`` (not stored in the cache) when there is ground truth.
     """
     grid = cfg.grid
     radar = np.asarray(radar, np.float32)
@@ -96,14 +141,16 @@ def label_frame(radar: np.ndarray, lidar: np.ndarray, origin: np.ndarray, cfg: L
         "radar_mask": radar_mask(radar_in, grid), "lidar_origin": np.asarray(origin, np.float32).reshape(3),
         "stamps": np.asarray(stamps, np.int64),
     }
-    if gt_points is not None:
-        frame["occ_gt"], frame["bev_labels"] = occupancy_gt(gt_points, grid)
+    gt = frame_ground_truth(lidar, origin, cfg, rng if gt_rng is None else gt_rng, gt_points, lidar_labels)
+    if gt is not None:
+        frame["occ_gt"], frame["bev_labels"], frame["gt_source"] = gt
     return frame
 
 
-def frame_rng(seed: int, stem: str, index: int) -> np.random.Generator:
-    """Deterministic per-frame generator: same (seed, bag, radar index) -> same queries."""
-    return np.random.default_rng([seed, zlib.crc32(stem.encode()), index])
+def frame_rng(seed: int, stem: str, index: int, stream: int = 0) -> np.random.Generator:
+    """Deterministic per-frame generator: same (seed, bag, radar index) -> same queries.
+    ``stream`` > 0 gives independent generators of the same frame (1: the ground truth's rays)."""
+    return np.random.default_rng([seed, zlib.crc32(stem.encode()), index] + ([stream] if stream else []))
 
 
 def bag_fingerprint(path: Path) -> dict:
@@ -116,8 +163,11 @@ def bag_fingerprint(path: Path) -> dict:
 
 
 def cache_key(bags: list[Path], cfg: LabelsConfig) -> str:
-    return config_hash({"version": CACHE_VERSION, "config": to_dict(cfg),
-                        "bags": [bag_fingerprint(b) for b in bags]})
+    key = {"version": CACHE_VERSION, "config": to_dict(cfg), "bags": [bag_fingerprint(b) for b in bags]}
+    table = cfg.data.label_table
+    if table and Path(table).is_file():  # an edited table file must rebuild the cache
+        key["label_table"] = sorted(load_label_table(table).items())
+    return config_hash(key)
 
 
 class BagFrames:

@@ -3,7 +3,8 @@
 YAML layout (every key optional)::
 
     data:    {preset: msc_rad4r, lidar_topic: /os_cloud_node/points, pair_tolerance: 0.05,
-              radar_to_lidar: [x, y, z, roll, pitch, yaw]}
+              radar_to_lidar: [x, y, z, roll, pitch, yaw], lidar_label_field: label,
+              label_table: semantic_kitti, label_rays: 16384, label_free_margin: 0.4}
     grid:    {x_range: [0, 51.2], y_range: [-25.6, 25.6], z_range: [-3, 3], voxel_size: 0.4}
     queries: {num_queries: 8192, occupied_fraction: 0.5, near_empty_fraction: 0.25, surface_offset: 0.1}
     cache:   {shard_frames: 64, lidar_max_points: 120000, lidar_dtype: float16, seed: 0}
@@ -11,6 +12,7 @@ YAML layout (every key optional)::
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
+from pathlib import Path
 
 from ..errors import RollsError
 from ..grid import GridSpec
@@ -22,11 +24,14 @@ from ..labels import QueryConfig
 # A cloud's non-empty ``header.frame_id`` always wins over the preset's frame name.
 PRESETS: dict[str, dict[str, str | None]] = {
     "simulator": {"radar_topic": "/radar/points", "lidar_topic": "/lidar/points",
-                  "radar_frame": "radar", "lidar_frame": "lidar", "gt_topic": "/eval/occupancy_gt"},
+                  "radar_frame": "radar", "lidar_frame": "lidar", "gt_topic": "/eval/occupancy_gt",
+                  "label_table": "rolls"},  # the simulator's LiDAR label field holds rolls class ids
     "msc_rad4r": {"radar_topic": "/oculii_radar/point_cloud", "lidar_topic": "/os_cloud_node/points",
-                  "radar_frame": "oculii_radar", "lidar_frame": "os_sensor", "gt_topic": None},
+                  "radar_frame": "oculii_radar", "lidar_frame": "os_sensor", "gt_topic": None,
+                  "label_table": "semantic_kitti"},
     "ntu4dradlm": {"radar_topic": "/radar_enhanced_pcl", "lidar_topic": "/livox/lidar",
-                   "radar_frame": "radar", "lidar_frame": "livox_frame", "gt_topic": None},
+                   "radar_frame": "radar", "lidar_frame": "livox_frame", "gt_topic": None,
+                   "label_table": "semantic_kitti"},
 }
 
 
@@ -38,7 +43,16 @@ class DataConfig:
         preset: ``simulator`` (default), ``msc_rad4r`` or ``ntu4dradlm``; fills the fields left None.
         radar_topic, lidar_topic: sensor_msgs/PointCloud2 topics.
         radar_frame, lidar_frame: frame names used when a cloud's header has none.
-        gt_topic: simulator ground truth (voxel centres x y z label); None or missing -> no GT.
+        gt_topic: simulator ground truth (voxel centres x y z label); None or missing -> no GT
+            from it (then the LiDAR labels give it, when the cloud has them).
+        lidar_label_field: per-point semantic label field of the LiDAR cloud (default ``label``;
+            None: not read). Where the bag has no usable ``gt_topic``, it gives ``occ_gt`` /
+            ``bev_labels`` with unobserved voxels marked unknown (docs/readme/data.md).
+        label_table: raw label id -> rolls class: ``semantic_kitti`` (uint32, semantic id in the
+            lower 16 bits), ``rolls`` (ids already rolls classes 0..6, the simulator's LiDAR) or
+            the path of a YAML mapping ``{raw_id: class}``. Default from the preset.
+        label_rays: at most this many LiDAR rays per frame mark the voxels they pass as observed free.
+        label_free_margin: the last metres of each ray before its return are not marked free.
         pair_tolerance: max |radar stamp - LiDAR stamp| in seconds for a pair (default 50 ms).
         radar_to_lidar: ``[x, y, z, roll, pitch, yaw]`` (m, rad): the radar's pose in the LiDAR
             frame, used when the bag's ``/tf_static`` cannot connect the two frames.
@@ -54,6 +68,10 @@ class DataConfig:
     pair_tolerance: float = 0.05
     radar_to_lidar: list[float] | None = None
     extrinsic_source: str = "auto"
+    lidar_label_field: str | None = "label"
+    label_table: str | None = None
+    label_rays: int = 16384
+    label_free_margin: float = 0.4
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
@@ -73,6 +91,21 @@ class DataConfig:
             raise RollsError(f"data.extrinsic_source must be auto, tf_static or config, got {self.extrinsic_source!r}")
         if self.extrinsic_source == "config" and self.radar_to_lidar is None:
             raise RollsError("data.extrinsic_source is 'config' but data.radar_to_lidar is not set")
+        if self.lidar_label_field is not None and not self.lidar_label_field:
+            raise RollsError("data.lidar_label_field must be a field name or null (not read)")
+        if self.label_rays < 1 or not self.label_free_margin >= 0:
+            raise RollsError(f"data.label_rays must be >= 1 and data.label_free_margin >= 0 m, got "
+                             f"{self.label_rays}, {self.label_free_margin}")
+        self.label_lut()  # a bad table fails here, naming its file, not mid-bag
+
+    def label_lut(self):
+        """``[65536]`` uint8 raw id -> rolls class of ``label_table`` (:func:`..labels.semantic.table_lut`)."""
+        from ..labels.semantic import TABLES, table_lut
+
+        spec = self.label_table or "semantic_kitti"
+        if spec not in TABLES and not Path(spec).is_file():
+            raise RollsError(f"data.label_table: {spec!r} is neither {' nor '.join(TABLES)} nor a YAML file")
+        return table_lut(spec)
 
 
 @dataclass

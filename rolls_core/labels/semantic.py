@@ -12,7 +12,9 @@ form (occupied voxel centres + class, ``[M, 4]``), so :func:`rolls_core.data.cac
 makes ``occ_gt`` / ``bev_labels`` from either source with the same rules. A voxel's class is
 the majority of its labelled points (unlabeled points vote only where nothing else does: such
 a voxel stays occupied-unlabeled, 255 in ``occ_gt``); ties go to the smaller class id.
-Unlike the simulator's GT, LiDAR only knows the voxels it hit: everything else reads as free.
+Unlike the simulator's GT, LiDAR only knows what it observed: the voxels it hit and, by
+:func:`observed_free`, the voxels its rays passed through. Everything else is :data:`UNKNOWN`
+(254), which no loss and no metric counts (:func:`rolls_core.data.cache.lidar_occupancy_gt`).
 """
 from __future__ import annotations
 
@@ -36,6 +38,10 @@ SEMANTIC_KITTI: dict[int, int] = {
     252: 3, 253: 4, 254: 4, 255: 4, 256: 3, 257: 3, 258: 3, 259: 3,  # moving-*: car, bicyclist, person,
 }                                                                     # motorcyclist, on-rails, bus, truck, other
 NUM_IDS = 1 << 16  # semantic ids are the lower 16 bits
+UNKNOWN = 254  # occ_gt / bev_labels: not observed by the LiDAR; ignored by every loss and metric
+OCCUPIED_UNLABELED = 255  # occ_gt / bev_labels: occupied, class unknown; ignored by the semantic loss
+MAX_CLASS = 253  # class ids a table may produce: 254 and 255 are reserved
+TABLES = ("semantic_kitti", "rolls")  # built-in names of data.label_table (else a YAML path)
 
 
 def label_lut(table: dict[int, int] | None = None) -> np.ndarray:
@@ -47,8 +53,8 @@ def label_lut(table: dict[int, int] | None = None) -> np.ndarray:
             raw, cls = int(raw), int(cls)
         except (TypeError, ValueError) as exc:
             raise RollsError(f"label table: entry {raw!r}: {cls!r} is not integer -> integer") from exc
-        if not 0 <= raw < NUM_IDS or not 0 <= cls <= 254:
-            raise RollsError(f"label table: entry {raw}: {cls} out of range (raw id 0..65535, class 0..254)")
+        if not 0 <= raw < NUM_IDS or not 0 <= cls <= MAX_CLASS:
+            raise RollsError(f"label table: entry {raw}: {cls} out of range (raw id 0..65535, class 0..{MAX_CLASS})")
         lut[raw] = cls
     return lut
 
@@ -58,11 +64,26 @@ def load_label_table(path: str | Path) -> dict[int, int]:
     from ..config import load_yaml
 
     table = load_yaml(path)
+    if not isinstance(table, dict) or not table:
+        raise RollsError(f"{path}: label table must be a non-empty YAML mapping {{raw_id: class}}, "
+                         f"got {type(table).__name__}")
     try:
         label_lut(table)
     except RollsError as exc:
         raise RollsError(f"{path}: {exc}") from exc
     return {int(k): int(v) for k, v in table.items()}
+
+
+def table_lut(spec: str) -> np.ndarray:
+    """The ``[65536]`` lookup table of a ``data.label_table`` value: ``semantic_kitti``
+    (:data:`SEMANTIC_KITTI`), ``rolls`` (ids already rolls classes: identity up to
+    :data:`MAX_CLASS`, e.g. the simulator's uint8 LiDAR labels; the reserved 254 / 255 -> 0), or
+    the path of a YAML table (:func:`load_label_table`)."""
+    if spec == "semantic_kitti":
+        return label_lut(SEMANTIC_KITTI)
+    if spec == "rolls":
+        return label_lut({i: i for i in range(MAX_CLASS + 1)})
+    return label_lut(load_label_table(spec))
 
 
 def map_point_labels(raw, lut: np.ndarray | None = None, name: str = "label") -> np.ndarray:
@@ -103,3 +124,91 @@ def lidar_label_gt_points(points, classes, grid: GridSpec) -> np.ndarray:
     best = order[first]
     ijk = np.stack(np.unravel_index(vox[best], (nx, ny, nz)), axis=1)
     return np.c_[grid.index_to_center(ijk), cls[best]].astype(np.float32)
+
+
+def observed_free(points, origin, grid: GridSpec, rng: np.random.Generator, max_rays: int = 16384,
+                  free_margin: float = 0.4, ground=None) -> np.ndarray:
+    """``[X, Y, Z]`` bool: voxels a LiDAR ray passed through before its return (observed free).
+
+    Up to ``max_rays`` rays (a random subset of ``points [N, >=3]``, grid frame, m) from
+    ``origin [3]`` are clipped to the grid box and sampled every ``step`` = half the smallest
+    voxel edge (one random phase per ray, so no voxel row is systematically skipped), from the
+    origin to ``free_margin`` metres before the return (range noise, and a return that grazes
+    a voxel's neighbour). Rays descending onto a return flagged ``ground [N]`` (bool, e.g. class
+    1) stop one voxel height above it instead: a grazing ray crosses the voxel layer that holds
+    the ground surface metres before it hits it, and that voxel is occupied.
+    All rays at once: one ragged ``[S]`` sample array, no Python loop. A voxel a ray only clips
+    at a corner between two samples stays unobserved (conservative).
+    """
+    p = np.asarray(points)
+    if p.ndim != 2 or p.shape[1] < 3:
+        raise RollsError(f"observed_free: points must be [N, >=3], got shape {p.shape}")
+    nx, ny, nz = grid.shape
+    free = np.zeros(nx * ny * nz, bool)
+    c = np.asarray(origin, np.float64).reshape(3)
+    p = p[:, :3]
+    g = np.zeros(p.shape[0], bool) if ground is None else np.asarray(ground, bool).reshape(-1)
+    if g.shape[0] != p.shape[0]:
+        raise RollsError(f"observed_free: ground needs one flag per point, got {g.shape[0]} for {p.shape[0]}")
+    if p.shape[0] > max_rays:
+        pick = rng.choice(p.shape[0], max_rays, replace=False)
+        p, g = p[pick], g[pick]
+    v = p.astype(np.float64) - c
+    d = np.sqrt((v * v).sum(1))
+    ok = np.isfinite(d) & (d > free_margin)
+    v, d, g = v[ok], d[ok], g[ok]
+    if d.size == 0:
+        return free.reshape(nx, ny, nz)
+    u = v / d[:, None]
+    lo, hi = grid.lower, grid.upper
+    with np.errstate(divide="ignore", invalid="ignore"):  # axis-parallel rays: +-inf slabs
+        ta, tb = (lo - c) / u, (hi - c) / u
+        near, far = np.fmin(ta, tb), np.fmax(ta, tb)  # fmin/fmax: 0/0 (origin on a face) is no constraint
+    near = np.where(np.isnan(near), -np.inf, near).max(1)
+    far = np.where(np.isnan(far), np.inf, far).min(1)
+    t0 = np.maximum(near, 0.0)
+    margin = np.full(d.shape, float(free_margin))
+    down = g & (u[:, 2] < 0)
+    margin[down] = np.maximum(margin[down], grid.voxel[2] / -u[down, 2])  # z(t) >= z_hit + vz
+    t1 = np.minimum(far, d - margin)
+    step = float(grid.voxel.min()) / 2.0
+    # sample k of a ray sits at t0 + (k + phase) * step; n = how many of them fall before t1
+    phase = rng.random(d.size)
+    n = np.ceil((t1 - t0) / step - phase).astype(np.int64)
+    keep = n > 0
+    if not keep.any():
+        return free.reshape(nx, ny, nz)
+    n = n[keep]
+    start = np.repeat((t0[keep] + phase[keep] * step).astype(np.float32), n)
+    ft = np.float32 if start.size < 1 << 24 else np.float64  # float32 counts are exact below 2**24
+    k = np.arange(start.size, dtype=ft)
+    k -= np.repeat((np.cumsum(n) - n).astype(ft), n)
+    t = np.multiply(k, ft(step), out=k)
+    t += start
+    # per axis in voxel units: (c - lower) / voxel + t * u / voxel, float32, truncated (>= 0 here)
+    a = (c - lo) / grid.voxel
+    b = u[keep] / grid.voxel
+    flat = None
+    for axis, size in enumerate((nx, ny, nz)):
+        f = np.repeat(b[:, axis].astype(np.float32), n)
+        f *= t
+        f += np.float32(a[axis])
+        i = f.astype(np.int32)
+        np.clip(i, 0, size - 1, out=i)  # slab ends may round onto a face
+        if flat is None:
+            flat = i
+        else:
+            flat *= size
+            flat += i
+    free[flat] = True
+    return free.reshape(nx, ny, nz)
+    u, t0, t1, n = u[keep], t0[keep], t1[keep], n[keep]
+    ray = np.repeat(np.arange(n.size), n)
+    k = np.arange(ray.size) - np.repeat(np.cumsum(n) - n, n)
+    t = t0[ray] + (k + rng.random(n.size)[ray]) * step
+    inside = t < t1[ray]
+    ray, t = ray[inside], t[inside]
+    idx = np.floor((c + t[:, None] * u[ray] - lo) / grid.voxel).astype(np.int64)
+    np.clip(idx, 0, np.array([nx - 1, ny - 1, nz - 1]), out=idx)  # the slab ends may round onto the far face
+    free[(idx[:, 0] * ny + idx[:, 1]) * nz + idx[:, 2]] = True
+    return free.reshape(nx, ny, nz)
