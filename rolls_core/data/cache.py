@@ -75,7 +75,8 @@ def lidar_occupancy_gt(lidar: np.ndarray, classes: np.ndarray, origin: np.ndarra
     (:func:`..labels.semantic.lidar_label_gt_points`) and the simulator's rules
     (:func:`occupancy_gt`: 255 for an occupied voxel with only unlabeled points). Observed free
     (0): voxels that up to ``max_rays`` rays passed through before their return
-    (:func:`..labels.semantic.observed_free`; rays onto ground stop a voxel height above it). Everything else is :data:`UNKNOWN` (254).
+    (:func:`..labels.semantic.observed_free`; rays onto ground stop a voxel height above it).
+    Everything else is :data:`UNKNOWN` (254).
     BEV: columns with a hit follow :func:`occupancy_gt`; a column without a hit is unknown
     even when rays crossed it (its ground may just lie between two beams; docs/readme/data.md).
     """

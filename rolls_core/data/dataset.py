@@ -18,6 +18,7 @@ import torch
 from ..errors import RollsError
 from ..grid import GridSpec
 from ..labels import height_map, inside_grid, radar_mask
+from ..labels.semantic import UNKNOWN
 from .shards import ShardReader
 
 
@@ -31,7 +32,8 @@ class AugmentConfig:
         yaw_max_deg: yaw rotation about the LiDAR origin drawn from U(-a, a) degrees. Points
             and queries are rotated exactly; the height map is recomputed from the rotated
             cached LiDAR points, the radar mask from the rotated radar points, and ground-truth
-            voxels are resampled nearest-neighbour. Points leaving the grid are dropped,
+            voxels are resampled nearest-neighbour (unknown, 254, stays unknown; cells from
+            outside the grid are 0, or unknown where the GT has unknown cells). Points leaving the grid are dropped,
             queries leaving it are replaced by copies of the remaining ones (Q stays fixed).
         radar_dropout: each radar point is dropped with this probability (mask recomputed).
     """
@@ -116,7 +118,9 @@ def rotate_yaw(sample: dict, angle: float, grid: GridSpec, rng: np.random.Genera
         for key in ("occ_gt", "bev_labels"):
             if key in sample:
                 m = sample[key]
-                res = np.zeros_like(m).reshape(nx * ny, *m.shape[2:])
+                # cells rotated in from outside the grid: free for complete (simulator) GT, unknown
+                # for GT that has unknown cells (LiDAR labels), which then also survive the resampling
+                res = np.full_like(m, UNKNOWN if (m == UNKNOWN).any() else 0).reshape(nx * ny, *m.shape[2:])
                 res[ok] = m[sij[ok, 0], sij[ok, 1]]
                 out[key] = res.reshape(m.shape)
     return out

@@ -2,13 +2,15 @@
 
 Labels are the ids of :data:`rolls_core.model.downstream.CLASS_NAMES` (0 empty / free, 1 ground,
 2 building, 3 vehicle, 4 pedestrian, 5 vegetation, 6 pole); ground truth 255 (occupied but
-unlabeled) is not scored. Scoring:
+unlabeled) is not scored, and 254 (unknown: not observed by a real bag's LiDAR,
+:func:`rolls_core.data.cache.lidar_occupancy_gt`) is not scored by anything. Scoring:
 
 * ``iou_<class>``: ``TP / (TP + FP + FN)`` over all scored cells / voxels of all frames
   (pooled, not averaged per frame); NaN when the class is absent from both prediction and truth.
 * ``miou``: mean of the finite IoUs of the semantic classes 1..K-1 (without empty / free, as
   SSC benchmarks do); ``vehicle_iou`` is ``iou_vehicle`` again, reported on its own.
-* ``occ_pred`` also gets ``geometry_iou``: occupied (any class, 255 included) vs free.
+* ``occ_pred`` also gets ``geometry_iou``: occupied (any class, 255 included) vs free, over
+  the known voxels (254 left out).
 
 One confusion matrix per task carries everything, so training validation
 (:mod:`rolls_core.train.objectives_downstream`) and ``rolls eval`` score the same way.
@@ -20,6 +22,7 @@ import math
 import numpy as np
 
 from ..errors import RollsError
+from ..labels.semantic import UNKNOWN
 from .metrics import confusion_matrix, mean_iou
 
 IGNORE_INDEX = 255
@@ -60,8 +63,11 @@ def downstream_metrics(cm, geometry: tuple[float, float, float] | None = None) -
 
 
 def geometry_counts(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
-    """``[3]`` (tp, fp, fn) of occupied voxels: predicted class > 0 vs truth > 0 (255 included)."""
-    p, g = np.asarray(pred) > 0, np.asarray(gt) > 0
+    """``[3]`` (tp, fp, fn) of occupied voxels: predicted class > 0 vs truth > 0 (255 included),
+    counting only voxels whose truth is known (not :data:`UNKNOWN`)."""
+    gt = np.asarray(gt)
+    known = gt != UNKNOWN
+    p, g = (np.asarray(pred) > 0) & known, (gt > 0) & known
     return np.array([(p & g).sum(), (p & ~g).sum(), (~p & g).sum()], dtype=np.int64)
 
 
@@ -90,7 +96,8 @@ class DownstreamScores:
         for t, h in self.heads.items():
             pred = out[f"{t}_logits"].argmax(1).cpu().numpy()
             gt = np.asarray(targets[TARGET_KEYS[t]])
-            scored = np.where(gt < h.cfg.num_classes, gt, IGNORE_INDEX)  # ids >= K: not scored (as in training)
+            # ids >= K and unknown: not scored (as in training)
+            scored = np.where((gt < h.cfg.num_classes) & (gt != UNKNOWN), gt, IGNORE_INDEX)
             self.cms[t] += confusion_matrix(pred, scored, h.cfg.num_classes, ignore_index=IGNORE_INDEX)
             if t == "occ_pred":
                 self.geo += geometry_counts(pred, gt)
