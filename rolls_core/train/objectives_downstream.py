@@ -13,7 +13,8 @@ by name; the head starts fresh). ``objective_options``:
 
 Loss: cross-entropy over BEV cells (``bev_labels``) or voxels (``occ_gt``), mean over the
 scored targets weighted by their class weight; ground truth 255 (occupied but unlabeled) is
-ignored, and so are class ids >= K. Id 0 (empty column / free voxel) is a class of its own.
+ignored, and so are 254 (unknown: unobserved by a real bag's LiDAR) and class ids >= K.
+Id 0 (empty column / free voxel) is a class of its own.
 Validation: the figures of :func:`rolls_core.eval.downstream.downstream_metrics` (per-class
 IoU, ``miou`` over classes 1..K-1, ``vehicle_iou``, ``accuracy``; ``geometry_iou`` for
 ``occ_pred``) plus ``loss``.
@@ -28,7 +29,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..errors import RollsError
-from ..eval.downstream import IGNORE_INDEX, TARGET_KEYS, downstream_metrics
+from ..eval.downstream import IGNORE_INDEX, TARGET_KEYS, UNKNOWN, downstream_metrics
 from ..model import stage1_losses
 from ..model.downstream import DownstreamConfig, RollsDownstreamNet
 from .objectives import Objective, model_inputs
@@ -71,7 +72,8 @@ class DownstreamObjective(Objective):
             raise RollsError(f"{self.task}: the training cache has no {key!r} ground truth; build it from "
                              "simulated bags (/eval/occupancy_gt) or LiDAR with a per-point label field")
         t = batch[key].long()
-        return torch.where(t >= self.options.head.num_classes, IGNORE_INDEX, t)  # unknown ids: not scored
+        # foreign ids (>= K) and unknown (unobserved) voxels: not scored
+        return torch.where((t >= self.options.head.num_classes) | (t == UNKNOWN), IGNORE_INDEX, t)
 
     def forward(self, model: nn.Module, batch: dict) -> dict:
         points, bidx, B = model_inputs(batch, self.cfg.model.input_key)
@@ -112,7 +114,9 @@ class DownstreamObjective(Objective):
         sums = {f"cm_{i}": cm[i] for i in range(K * K)}
         sums.update(ce=ce, weight=denom)
         if self.task == "occ_pred":
-            p, g = pred > 0, batch[TARGET_KEYS[self.task]] > 0
+            gt = batch[TARGET_KEYS[self.task]]
+            known = gt != UNKNOWN  # geometry of the observed voxels only (255 counts as occupied)
+            p, g = (pred > 0) & known, (gt > 0) & known
             sums.update(geo_tp=(p & g).sum(), geo_fp=(p & ~g).sum(), geo_fn=(~p & g).sum())
         return sums
 
