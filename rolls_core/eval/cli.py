@@ -9,7 +9,10 @@ The UnO / 4D-Occ protocol of DESIGN.md section 6 over bags, for every method giv
   grid frame is the LiDAR frame, so the origin is 0);
 * radar-input methods get the frame's radar scan (in the grid frame); LiDAR-input methods get
   the LiDAR topic's scan (``/lidar/points``: in simulated fog or smoke, the degraded one);
-* ``raw_radar`` is always included; occupancy IoU against ``/eval/occupancy_gt`` when present.
+* ``raw_radar`` is always included; occupancy IoU against ``/eval/occupancy_gt`` when present;
+* downstream heads are scored against the frame's ground truth by the cache's one code path
+  (``rolls_core.data.cache.frame_ground_truth``): the GT topic, else the LiDAR's per-point
+  labels (unobserved voxels unknown, not scored). ``metrics.json["gt_source"]`` says which.
 
 Metrics per frame (:func:`rolls_core.eval.metrics.evaluate_frame`), averaged per sequence
 (= bag) and over sequences. Writes ``REPORT/metrics.json`` (``{"sequences": {seq: {method:
@@ -45,6 +48,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--methods", nargs="+", default=None, metavar="NAME",
                         help="evaluate only these methods (default: every checkpoint given, and raw_radar)")
     parser.add_argument("--preset", default="simulator", help="topic preset of the bags (rolls labels presets)")
+    parser.add_argument("--label-table", default=None, metavar="TABLE",
+                        help="ids of the LiDAR's per-point label field (data.label_table: semantic_kitti, rolls or "
+                             "a YAML path; default: the preset's); ground truth of bags without a GT topic")
     parser.add_argument("--eval-topic", default=None,
                         help=f"LiDAR topic of the evaluation rays (default: {CLEAN_TOPIC} if present, else the LiDAR topic)")
     parser.add_argument("--stride", type=int, default=1, help="evaluate every STRIDE-th radar scan (default 1)")
@@ -142,17 +148,19 @@ def _sequence_names(bags: list[Path]) -> list[str]:
 
 
 def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, stride: int, max_frames: int,
-                 progress: bool, keep_figure_frame: bool) -> tuple[dict, dict | None, int]:
+                 progress: bool, keep_figure_frame: bool, gt_sources: dict | None = None
+                 ) -> tuple[dict, dict | None, int]:
     """Evaluate ``methods`` on one bag. Returns ``({method: FrameMetrics}, figure frame or None,
     frames)``; the figure frame is the middle evaluated frame: ``{"radar", "lidar", "eval",
-    "occupancy": {method: [X, Y, Z]}, "index"}``."""
+    "occupancy": {method: [X, Y, Z]}, "index"}``. ``gt_sources`` (a dict) counts the frames
+    per ground-truth source (``gt_topic`` / ``lidar_labels`` / ``none``)."""
     import copy
 
     import numpy as np
     from tqdm import tqdm
 
     from ..data.bags import iter_paired_scans
-    from ..data.cache import occupancy_gt
+    from ..data.cache import _unique_stems, frame_ground_truth, frame_rng
     from ..errors import RollsError
     from ..labels import inside_grid
     from .metrics import FrameMetrics, evaluate_frame
@@ -164,7 +172,7 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
         raise RollsError(f"{bag}: no evaluation LiDAR topic {topic!r} (topics: {sorted(topics)})")
     # pass 1: the evaluation scans (in-grid points only: only their rays count)
     ecfg = copy.deepcopy(cfg)
-    ecfg.data.lidar_topic, ecfg.data.gt_topic = topic, None
+    ecfg.data.lidar_topic, ecfg.data.gt_topic, ecfg.data.lidar_label_field = topic, None, None
     evals = {}
     for scan in iter_paired_scans(bag, ecfg):
         if scan.index % stride == 0:
@@ -179,18 +187,24 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
     sums = {m.name: FrameMetrics() for m in methods}
     figure = None
     origin = np.zeros(3)  # grid frame = LiDAR frame (as the training reader): the sensor sits at 0
+    stem = _unique_stems([bag])[0]  # the cache's name of the bag: the same rays mark the same voxels free
+    gt_sources = {} if gt_sources is None else gt_sources
     bar = tqdm(total=len(chosen), desc=bag.name, disable=not progress, file=sys.stderr, dynamic_ncols=True)
     # pass 2: radar, the LiDAR topic's scan (LiDAR-input methods) and ground truth
     for scan in iter_paired_scans(bag, cfg):
         if scan.index not in chosen_set:
             continue
         eval_pts = evals.pop(scan.index)
-        gt, bev = occupancy_gt(scan.gt, grid) if scan.gt is not None else (None, None)
+        truth = frame_ground_truth(scan.lidar, origin, cfg, frame_rng(cfg.cache.seed, stem, scan.index, stream=1),
+                                   scan.gt, scan.lidar_labels)
+        gt, bev, source = truth if truth is not None else (None, None, "none")
+        gt_sources[source] = gt_sources.get(source, 0) + 1
+        iou_gt = gt if source == "gt_topic" else None  # occupancy IoU: complete (simulator) GT only
         lidar_in = scan.lidar[inside_grid(scan.lidar, grid)]
         occs = {}
         for m in methods:
             occ = m.occupancy(scan.radar if m.input == "radar" else lidar_in)
-            sums[m.name].add(evaluate_frame(occ, grid, origin, eval_pts, gt))
+            sums[m.name].add(evaluate_frame(occ, grid, origin, eval_pts, iou_gt))
             if m.downstream is not None and gt is not None:
                 m.downstream.add_frame(scan.radar if m.input == "radar" else lidar_in, gt, bev)
             if scan.index == figure_index:
@@ -297,7 +311,8 @@ def _replace_dir(tmp: Path, out: Path) -> None:
 
 def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, methods: list[str] | None = None,
              preset: str = "simulator", eval_topic: str | None = None, stride: int = 1, max_frames: int = 0,
-             device: str = "cpu", figures: bool = True, progress: bool = True, bev_band=None) -> dict:
+             device: str = "cpu", figures: bool = True, progress: bool = True, bev_band=None,
+             label_table: str | None = None) -> dict:
     """Everything ``rolls eval`` does; returns the results dict written to ``metrics.json``."""
     from ..config import from_dict
     from ..data import LabelsConfig
@@ -330,11 +345,14 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
         if unknown:
             raise RollsError(f"--methods: {unknown} not given (have {[m.name for m in all_methods]})")
         all_methods = [m for m in all_methods if m.name in methods or m.name == "raw_radar"]
-    cfg = from_dict(LabelsConfig, {"data": {"preset": preset}, "grid": grid.to_dict()}, "eval")
-    per_sequence, figs, frames = {}, {}, {}
+    data = {"preset": preset, **({"label_table": label_table} if label_table else {})}
+    cfg = from_dict(LabelsConfig, {"data": data, "grid": grid.to_dict()}, "eval")
+    per_sequence, figs, frames, gt_source = {}, {}, {}, {}
     has_iou = False
     for seq, bag in zip(_sequence_names(bag_paths), bag_paths):
-        sums, fig, n = evaluate_bag(bag, all_methods, cfg, eval_topic, stride, max_frames, progress, figures)
+        gt_source[seq] = {}
+        sums, fig, n = evaluate_bag(bag, all_methods, cfg, eval_topic, stride, max_frames, progress, figures,
+                                    gt_source[seq])
         per_sequence[seq] = {name: fm.summary() for name, fm in sums.items()}
         has_iou |= any("IoU" in s for s in per_sequence[seq].values())
         figs[seq], frames[seq] = fig, n
@@ -344,6 +362,7 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
     results["downstream"] = {m.name: m.downstream.summary() for m in all_methods
                              if m.downstream is not None and m.downstream.frames}
     results["frames"] = frames
+    results["gt_source"] = gt_source
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
@@ -368,7 +387,8 @@ def run(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     results = evaluate(args.checkpoint, args.bag, args.out, args.methods, args.preset, args.eval_topic, args.stride,
-                       args.max_frames, args.device, not args.no_figures, not args.quiet, args.bev_band)
+                       args.max_frames, args.device, not args.no_figures, not args.quiet, args.bev_band,
+                       args.label_table)
     for name, m in results["mean"].items():
         print(f"rolls eval: {name}: " + ", ".join(f"{k} {m[k]:.4f}" for k in ("CD", "NFCD", "AR", "L2")
                                                   if isinstance(m.get(k), float) and math.isfinite(m[k])))
