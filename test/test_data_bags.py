@@ -37,8 +37,10 @@ def radar_scan(points):
 
 
 def write_bag(path, radar_stamps, lidar_stamps, tf=TF_CHAIN, ros1=False, radar_pts=((0.0, -8.0, 0.5, 7.0, 1.5),),
-              radar_frame="radar", lidar_frame="lidar", radar_topic="/radar/points", lidar_topic="/lidar/points"):
-    """A bag with radar / LiDAR clouds at the given stamps (ns) and an optional /tf_static."""
+              radar_frame="radar", lidar_frame="lidar", radar_topic="/radar/points", lidar_topic="/lidar/points",
+              lidar_scan=None):
+    """A bag with radar / LiDAR clouds at the given stamps (ns) and an optional /tf_static;
+    ``lidar_scan(k)`` -> structured array of the k-th LiDAR scan (default :func:`wall_scan`)."""
     from rosbags.typesys import Stores, get_typestore
 
     ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_JAZZY)
@@ -60,7 +62,8 @@ def write_bag(path, radar_stamps, lidar_stamps, tf=TF_CHAIN, ros1=False, radar_p
         m = numpy_to_pointcloud2(radar_scan(radar_pts), header(radar_frame, ns), PC2, PF, data_as="ndarray")
         msgs.append((ns, radar_topic, PC2.__msgtype__, ser(m, PC2.__msgtype__)))
     for k, ns in enumerate(lidar_stamps):
-        m = numpy_to_pointcloud2(wall_scan(seed=k), header(lidar_frame, ns), PC2, PF, data_as="ndarray")
+        scan = wall_scan(seed=k) if lidar_scan is None else lidar_scan(k)
+        m = numpy_to_pointcloud2(scan, header(lidar_frame, ns), PC2, PF, data_as="ndarray")
         msgs.append((ns, lidar_topic, PC2.__msgtype__, ser(m, PC2.__msgtype__)))
     if tf:
         TS, TF, Tr, V, Q = (T["geometry_msgs/msg/TransformStamped"], T["tf2_msgs/msg/TFMessage"],
