@@ -323,14 +323,13 @@ class Predictor:
         X, Y, Z = self.grid.shape
         if self.mode == "fast":
             Xs, Ys, _, H = self._columns.shape
-            self._bev_feat = self._seg.pool.pool_channels_last(self._columns.view(Xs * Ys, Z, H)).view(Xs, Ys, H)
+            self._bev_feat = self._seg.pool_columns(self._columns.view(Xs * Ys, Z, H)).view(Xs, Ys, H)
             bev = self._bev_feat.permute(2, 0, 1)[None]  # [X', Y', H] -> [1, H, X', Y'] (channels_last)
         else:
             head = self.model.occ_head
             feats = torch.relu(head.first(head.fuse(planes, self.model.normalize(self._centres))))  # [1, XYZ, H]
             feats = feats.view(1, X, Y, Z, -1).permute(0, 1, 3, 4, 2)  # [1, X, Z, H, Y]
-            st = self._seg.stride
-            bev = self._seg.pool(feats[:, ::st, :, :, ::st])[0].permute(0, 2, 1, 3)
+            bev = self._seg.pooled(feats)
         return self._seg.bev_classes(bev)[0].cpu().numpy()
 
     def predict(self, points) -> OccupancyResult:

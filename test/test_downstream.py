@@ -311,3 +311,35 @@ def test_downstream_scores_frame_by_frame_by_hand():
     assert s["miou"] == pytest.approx(64 / scored)  # vehicle is the only semantic class present
     with pytest.raises(RollsError, match="occ_gt|bev_labels"):
         scores.add_frame(np.zeros((0, 5), np.float32))
+
+
+def test_backbone_lr_scale_sets_the_backbone_groups_rate(gt_cache, tmp_path):
+    cfg = small_config(gt_cache, "bev_seg", "objective_options.backbone_lr_scale=0.1", "optim.lr=2e-3",
+                       "epochs=1", "batch_size=3", "data.val_fraction=0.0")
+    res = train(cfg, tmp_path / "run")
+    from rolls_core.train.checkpoints import load_training_state
+
+    groups = load_training_state(res.checkpoint)["optimizer"]["param_groups"]
+    assert [g["lr"] for g in groups] == pytest.approx([2e-4, 2e-3])  # backbone, head
+    params = dict(res.model.named_parameters())
+    n_head = sum(1 for n in params if n.startswith("heads."))
+    assert [len(g["params"]) for g in groups] == [len(params) - n_head, n_head] and n_head > 0
+    with pytest.raises(RollsError, match="backbone_lr_scale"):
+        small_config(gt_cache, "bev_seg", "objective_options.backbone_lr_scale=0")
+
+
+def test_feature_norm_makes_the_head_blind_to_the_feature_scale():
+    """A pre-trained backbone's occupancy features are ~15x a fresh one's; with feature_norm
+    (training mode: batch statistics) the head sees the same normalised input at either scale."""
+    from rolls_core.model.downstream import DownstreamConfig, DownstreamHead
+
+    torch.manual_seed(0)
+    head = DownstreamHead("bev_seg", DownstreamConfig(unet_channels=(8,), feature_norm=True), 6, GRID)
+    f = torch.rand(2, *GRID.shape[:1], GRID.shape[2], 6, GRID.shape[1])  # [B, X, Z, H, Y]
+    a, b = head.normalize(f), head.normalize(15.0 * f + 3.0)
+    assert torch.allclose(a, b, atol=1e-4)
+    per_channel = a.transpose(0, 3).reshape(6, -1)
+    assert torch.allclose(per_channel.mean(1), torch.zeros(6), atol=1e-5)
+    assert torch.allclose(per_channel.std(1), torch.ones(6), atol=1e-3)
+    plain = DownstreamHead("bev_seg", DownstreamConfig(unet_channels=(8,)), 6, GRID)
+    assert plain.norm is None and plain.normalize(f) is f

@@ -15,14 +15,14 @@ SMALL = ModelConfig(point_channels=(16,), plane_channels=8, backbone_channels=(8
                     occ_hidden=(16,))
 
 
-def seg_net(seed=0, heads=None, cfg=SMALL, stride=1):
+def seg_net(seed=0, heads=None, cfg=SMALL, stride=1, norm=False):
     """A random-init model with a bev_seg head and non-trivial BatchNorm statistics."""
     torch.manual_seed(seed)
-    seg_head = {"bev_seg": {"unet_channels": [8, 16], "bev_stride": stride}}
+    seg_head = {"bev_seg": {"unet_channels": [8, 16], "bev_stride": stride, "feature_norm": norm}}
     net = build_net(cfg, GRID, heads if heads is not None else seg_head)
     with torch.no_grad():
         for m in net.modules():
-            if isinstance(m, torch.nn.BatchNorm2d):
+            if isinstance(m, (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d)):
                 m.running_mean.normal_(0, 0.5)
                 m.running_var.uniform_(0.5, 2.0)
         if heads is None:
@@ -36,14 +36,15 @@ def radar_points(n, seed):
     return np.c_[xyz, rng.normal(10, 5, n), rng.normal(0, 2, n)].astype(np.float32)
 
 
-@pytest.mark.parametrize("cfg,stride,chunk", [
-    (SMALL, 1, 8192),
-    (ModelConfig(**{**SMALL.__dict__, "occ_hidden": (16, 8), "plane_stride": 2}), 1, 8192),
-    (SMALL, 2, 3 * 16 * 8),  # slabs of 3 x rows: the stride's rows fall at varying offsets in a slab
-    (SMALL, 3, 4 * 16 * 8),  # 20 x 16 cells -> a 7 x 6 map, the last block cropped
-], ids=["one-hidden", "two-hidden-plane-stride2", "bev-stride2", "bev-stride3"])
-def test_bev_seg_fast_equals_naive_equals_training_forward(tmp_path, cfg, stride, chunk):
-    net = seg_net(cfg=cfg, stride=stride)
+@pytest.mark.parametrize("cfg,stride,chunk,norm", [
+    (SMALL, 1, 8192, False),
+    (ModelConfig(**{**SMALL.__dict__, "occ_hidden": (16, 8), "plane_stride": 2}), 1, 8192, False),
+    (SMALL, 2, 3 * 16 * 8, False),  # slabs of 3 x rows: the stride's rows fall at varying offsets in a slab
+    (SMALL, 3, 4 * 16 * 8, False),  # 20 x 16 cells -> a 7 x 6 map, the last block cropped
+    (SMALL, 2, 3 * 16 * 8, True),  # feature_norm: the BatchNorm1d (non-trivial statistics) on both paths
+], ids=["one-hidden", "two-hidden-plane-stride2", "bev-stride2", "bev-stride3", "bev-stride2-feature-norm"])
+def test_bev_seg_fast_equals_naive_equals_training_forward(tmp_path, cfg, stride, chunk, norm):
+    net = seg_net(cfg=cfg, stride=stride, norm=norm)
     path = checkpoint.save(tmp_path / "seg.pt", net, stage="bev_seg")
     fast = Predictor.from_checkpoint(path, mode="fast", chunk_voxels=chunk)
     naive = Predictor.from_checkpoint(path, mode="naive")
@@ -56,7 +57,8 @@ def test_bev_seg_fast_equals_naive_equals_training_forward(tmp_path, cfg, stride
             t = torch.from_numpy(pts)
             out = net.encode(t, torch.zeros(n, dtype=torch.int64), 1)
             feats = net.occupancy_features(out["planes"])  # [1, X, Z, H, Y]
-            pooled, _ = net.heads["bev_seg"].pool(feats[:, ::stride, :, :, ::stride])  # [1, X', H, Y']
+            head = net.heads["bev_seg"]
+            pooled, _ = head.pool(head.normalize(feats[:, ::stride, :, :, ::stride]))  # [1, X', H, Y']
             ref = net.heads["bev_seg"](feats)[0].argmax(0).numpy()
         # the fast loop's pooled BEV features are the training path's, cell by cell
         assert torch.allclose(fast._bev_feat.permute(0, 2, 1), pooled[0], atol=1e-5)

@@ -57,12 +57,19 @@ class DownstreamConfig:
             and y (columns ``(s i, s j)``) and the U-Net runs at that resolution; its output is
             repeated over each ``s x s`` block of cells (nearest upsampling). 2 makes the head
             about 4x cheaper (the latency budget of the live node); 1 is full resolution.
+        feature_norm: a BatchNorm over the H channels of the occupancy features before the head
+            reads them (scoring, pooling, the ``occ_pred`` voxel classifier). A pre-trained
+            backbone's features are ~15x larger than a fresh one's (std 1.2 vs 0.08 on the
+            held-out frames), which made a fresh head learn slower on pre-trained features than
+            on random ones; normalised, both start alike. False (the default) reads checkpoints
+            written before the option existed; the shipped configs set it.
     """
 
     num_classes: int = len(CLASS_NAMES)
     score_hidden: tuple[int, ...] = (8,)
     unet_channels: tuple[int, ...] = (16, 32, 64)
     bev_stride: int = 1
+    feature_norm: bool = False
 
     def __post_init__(self) -> None:
         self.score_hidden = tuple(self.score_hidden)
@@ -145,6 +152,28 @@ class DownstreamHead(nn.Module):
         self.pool = ZAttentionPool(feature_channels, Z, cfg.score_hidden)
         self.unet = PlaneUNet(feature_channels, cfg.unet_channels, K if task == "bev_seg" else K * Z)
         self.voxel = nn.Linear(feature_channels, K) if task == "occ_pred" else None
+        self.norm = nn.BatchNorm1d(feature_channels) if cfg.feature_norm else None
+
+    def normalize(self, features: torch.Tensor) -> torch.Tensor:
+        """``feature_norm`` on ``features [B, X, Z, H, Y]`` (identity without it)."""
+        if self.norm is None:
+            return features
+        B, X, Z, H, Y = features.shape
+        return self.norm(features.reshape(B * X * Z, H, Y)).view(B, X, Z, H, Y)
+
+    def pooled(self, features: torch.Tensor) -> torch.Tensor:
+        """BEV feature map ``[B, H, X', Y']`` of ``features [B, X, Z, H, Y]``: every ``bev_stride``-th
+        column, normalised, z-attention pooled."""
+        s = self.stride
+        cols = features[:, ::s, :, :, ::s] if s > 1 else features
+        bev, _ = self.pool(self.normalize(cols))  # [B, X', H, Y']
+        return bev.permute(0, 2, 1, 3)
+
+    def pool_columns(self, columns: torch.Tensor) -> torch.Tensor:
+        """The same for one frame's columns ``[N, Z, H]`` (channels last, the fast Predictor path) -> ``[N, H]``."""
+        if self.norm is not None:
+            columns = self.norm(columns.transpose(1, 2)).transpose(1, 2)
+        return self.pool.pool_channels_last(columns)
 
     def bev_logits(self, bev: torch.Tensor) -> torch.Tensor:
         """U-Net on the pooled BEV feature map ``[B, H, X', Y']`` -> ``[B, K or K*Z, X, Y]``
@@ -166,14 +195,12 @@ class DownstreamHead(nn.Module):
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         B, X, Z, H, Y = features.shape
-        s = self.stride
-        bev, _ = self.pool(features[:, ::s, :, :, ::s] if s > 1 else features)  # [B, X', H, Y']
-        out = self.bev_logits(bev.permute(0, 2, 1, 3))
+        out = self.bev_logits(self.pooled(features))
         if self.task == "bev_seg":
             return out
         K = int(self.cfg.num_classes)
         column = out.view(B, K, Z, X, Y).permute(0, 1, 3, 4, 2)  # [B, K, X, Y, Z]
-        voxel = _channel_matmul(self.voxel, features)  # [B, X, Z, K, Y]
+        voxel = _channel_matmul(self.voxel, self.normalize(features))  # [B, X, Z, K, Y]
         return column + voxel.permute(0, 3, 1, 4, 2)
 
 

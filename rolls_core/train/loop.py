@@ -200,7 +200,7 @@ def _train(cfg: TrainConfig, out: Path, resume: bool, dist: distributed.Dist) ->
         if dist.is_main:
             print(f"rolls train: initialised from {cfg.init_from}; new: {len(missing)} tensors {missing[:4]}, "
                   f"unused: {len(unused)} {unused[:4]}", file=sys.stderr)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.optim.lr, betas=tuple(cfg.optim.betas),
+    optimizer = torch.optim.AdamW(objective.param_groups(model), lr=cfg.optim.lr, betas=tuple(cfg.optim.betas),
                                   eps=cfg.optim.eps, weight_decay=cfg.optim.weight_decay)
     step, epoch, batch_in_epoch, history = 0, 0, 0, []
     if state is not None:
@@ -240,7 +240,7 @@ def _train(cfg: TrainConfig, out: Path, resume: bool, dist: distributed.Dist) ->
             batch = to_device(batch, device)
             lr = lr_at(step, schedule_steps, cfg)
             for group in optimizer.param_groups:
-                group["lr"] = lr
+                group["lr"] = lr * group.get("lr_scale", 1.0)
             terms = objective.loss(train_model, batch)
             optimizer.zero_grad(set_to_none=True)
             terms["loss"].backward()

@@ -53,6 +53,11 @@ class Objective:
     def build_model(self) -> nn.Module:
         raise NotImplementedError
 
+    def param_groups(self, model: nn.Module) -> list[dict]:
+        """Optimizer parameter groups; a group's ``lr_scale`` (default 1) multiplies the
+        schedule's learning rate for its parameters (e.g. a smaller rate for a pre-trained backbone)."""
+        return [{"params": list(model.parameters()), "lr_scale": 1.0}]
+
     def loss(self, model: nn.Module, batch: dict) -> dict[str, torch.Tensor]:
         """Training loss of one batch: ``{"loss": scalar to minimise, <term>: scalar, ...}``."""
         raise NotImplementedError

@@ -9,6 +9,9 @@ by name; the head starts fresh). ``objective_options``:
 * ``class_weights`` ([]: all 1): K per-class weights of the cross-entropy, ids 0..K-1.
 * ``stage1_weight`` (0): adds ``stage1_weight * (w1 L_h1 + w2 L_h2 + w3 L_occ)`` (the run's
   ``loss`` weights) so a fine-tuned backbone keeps its occupancy skill; needs the cache's queries.
+* ``backbone_lr_scale`` (1): the backbone's learning rate is the schedule's times this (the head
+  keeps the full rate): the usual transfer-learning knob (e.g. the paper's 1e-4 for a pre-trained
+  backbone under a fresh head at 1e-3). docs/readme/downstream.md says what it did here.
 * ``head``: :class:`~rolls_core.model.downstream.DownstreamConfig` (score MLP, U-Net widths).
 
 Loss: cross-entropy over BEV cells (``bev_labels``) or voxels (``occ_gt``), mean over the
@@ -42,6 +45,7 @@ class DownstreamOptions:
     freeze_backbone: bool = False
     class_weights: list[float] = field(default_factory=list)
     stage1_weight: float = 0.0
+    backbone_lr_scale: float = 1.0
     head: DownstreamConfig = field(default_factory=DownstreamConfig)
 
     def validate(self) -> None:
@@ -51,6 +55,9 @@ class DownstreamOptions:
                              f"got {self.class_weights}")
         if self.stage1_weight < 0:
             raise RollsError(f"stage1_weight must be >= 0, got {self.stage1_weight}")
+        if not self.backbone_lr_scale > 0:
+            raise RollsError(f"backbone_lr_scale must be > 0 (freeze_backbone: true freezes it), "
+                             f"got {self.backbone_lr_scale}")
         if self.freeze_backbone and self.stage1_weight > 0:
             raise RollsError("stage1_weight > 0 needs a trainable backbone (freeze_backbone: false)")
 
@@ -65,6 +72,13 @@ class DownstreamObjective(Objective):
         model = RollsDownstreamNet(self.cfg.model, self.grid, {self.task: self.options.head})
         model.freeze_backbone(self.options.freeze_backbone)
         return model
+
+    def param_groups(self, model: nn.Module) -> list[dict]:
+        named = list(model.named_parameters())
+        head = [p for n, p in named if n.startswith("heads.")]
+        backbone = [p for n, p in named if not n.startswith("heads.")]
+        return [{"params": backbone, "lr_scale": float(self.options.backbone_lr_scale)},
+                {"params": head, "lr_scale": 1.0}]
 
     def target(self, batch: dict) -> torch.Tensor:
         key = TARGET_KEYS[self.task]
