@@ -231,3 +231,40 @@ def test_simulated_bag_labels_from_the_lidar_agree_with_the_simulator_gt(tmp_pat
                       progress=False, log=lambda m: None)
     assert man["bags"][0]["gt_source"] == "gt_topic"
     assert UNKNOWN not in RollsDataset(tmp_path / "gt").frame(0)["occ_gt"]
+
+
+def test_rolls_eval_scores_downstream_heads_against_lidar_labels_without_a_gt_topic(tmp_path):
+    import json
+
+    from rosbags.convert import convert
+
+    from rolls_core import checkpoint
+    from rolls_core.cli import main
+    from rolls_core.data.cache import frame_ground_truth, frame_rng
+    from test_downstream_eval import GRID as EGRID, SMALL as ESMALL
+
+    sim = make_sim_bag(tmp_path / "m", frames=2)
+    bag = tmp_path / f"{sim.name}.bag"  # the ROS 1 twin without /eval/occupancy_gt
+    convert([sim], bag, "", 0, None, "file", None, None, [],
+            ["/radar/points", "/lidar/points", "/lidar/points_clean", "/tf_static"], [], [])
+    torch.manual_seed(0)
+    net = build_net(ESMALL, EGRID, {"bev_seg": {"unet_channels": [8], "bev_stride": 2},
+                                    "occ_pred": {"unet_channels": [8]}}).eval()
+    ckpt = checkpoint.save(tmp_path / "seg.pt", net, stage="bev_seg")
+    assert main(["eval", "--quiet", "--no-figures", "--checkpoint", f"seg={ckpt}", "--bag", str(bag),
+                 "--out", str(tmp_path / "report")]) == 0
+    res = json.loads((tmp_path / "report" / "metrics.json").read_text())
+    assert res["gt_source"] == {sim.name: {"lidar_labels": 2}}
+    assert "IoU" not in res["mean"]["raw_radar"]  # occupancy IoU needs the complete simulator GT
+    # exactly the known, labelled cells of the cache's own ground truth are scored
+    cfg = from_dict(LabelsConfig, {"grid": EGRID.to_dict()})
+    occ_cells = bev_cells = 0
+    for scan in iter_paired_scans(bag, cfg):
+        occ, bev, source = frame_ground_truth(scan.lidar, np.zeros(3), cfg, frame_rng(0, sim.name, scan.index, 1),
+                                              scan.gt, scan.lidar_labels)
+        assert source == "lidar_labels" and (occ == UNKNOWN).any()
+        occ_cells += int(((occ != 255) & (occ != UNKNOWN)).sum())
+        bev_cells += int(((bev != 255) & (bev != UNKNOWN)).sum())
+    down = res["downstream"]["seg"]
+    assert int(np.sum(down["occ_pred"]["confusion"])) == occ_cells > 0
+    assert int(np.sum(down["bev_seg"]["confusion"])) == bev_cells > 0
