@@ -4,6 +4,9 @@
   radar mask, LiDAR subsample + float16) on a 128-beam x 1024-step scan (the simulator's
   OS1-128-like LiDAR) of an analytic street: ground plane 1.8 m below the sensor, facades
   6-14 m to either side, and boxes. Target >= 50 frames/s, goal 200.
+* ``label_frame`` with LiDAR-label ground truth (a real bag's per-point ``label`` field, no GT
+  topic: voxel vote + observed-free ray samples of ``data.label_rays`` rays, unknown elsewhere),
+  and that ground truth alone, on the same scan labelled ground below 1.7 m, building above.
 * its parts, and the reference: a per-point Python loop for the height map (the naive path),
   timed in the same process on a 10 000-point slice and scaled.
 * ``rolls labels`` end to end (bag reading, decoding, pairing, labelling with GT, shard
@@ -13,6 +16,7 @@
 """
 from __future__ import annotations
 
+import copy
 import math
 import os
 import tempfile
@@ -93,7 +97,7 @@ def _loader_rate(cache: Path, augment, batches: int, workers: int = 2) -> float:
 
 def run(quick: bool = False) -> dict:
     from ..data import AugmentConfig, LabelsConfig, build_cache
-    from ..data.cache import BagFrames, frame_rng, label_frame
+    from ..data.cache import BagFrames, frame_rng, label_frame, lidar_occupancy_gt
     from ..labels import height_map, occupancy_queries, radar_mask
 
     cfg = LabelsConfig()
@@ -112,6 +116,14 @@ def run(quick: bool = False) -> dict:
     rng = np.random.default_rng(0)
     full = measure(lambda: label_frame(radar, scan, origin, cfg, rng, "bench:0"), runs=runs, warmup=3)
     row("label_frame (all of it)", full, scan.shape[0], "target >= 50/s, goal 200/s")
+    classes = np.where(scan[:, 2] < -1.7, 1, 2).astype(np.uint8)  # ground / building
+    d = cfg.data
+    row("label_frame + LiDAR-label GT", measure(lambda: label_frame(radar, scan, origin, cfg, rng, "bench:0",
+                                                                    lidar_labels=classes), runs=runs, warmup=3),
+        scan.shape[0], f"{d.label_rays} rays, step {grid.voxel.min() / 2:g} m")
+    row("LiDAR-label GT alone (vote + observed free)",
+        measure(lambda: lidar_occupancy_gt(scan, classes, origin, grid, rng, d.label_rays, d.label_free_margin),
+                runs=runs, warmup=3), scan.shape[0])
     row("occupancy_queries", measure(lambda: occupancy_queries(scan, origin, rng, cfg.queries, grid), runs=runs,
                                      warmup=3), scan.shape[0], f"Q = {cfg.queries.num_queries}")
     row("height_map", measure(lambda: height_map(in_grid, grid), runs=runs, warmup=3), in_grid.shape[0])
@@ -121,7 +133,7 @@ def run(quick: bool = False) -> dict:
     scale = in_grid.shape[0] / part.shape[0]
     naive = {k: v * scale if k.endswith("_ms") else v for k, v in naive.items()}
     row("height_map naive loop (reference)", naive, in_grid.shape[0], "per-point Python, scaled from 10k points")
-    speedup = naive["p50_ms"] / rows[2]["p50_ms"]
+    speedup = naive["p50_ms"] / next(r["p50_ms"] for r in rows if r["stage"] == "height_map")
 
     # ---- end to end on a simulated 128-beam bag: read + decode + pair + label + write -----
     e2e_rows = []
@@ -130,12 +142,18 @@ def run(quick: bool = False) -> dict:
 
         frames = 5 if quick else 20
         simulate_bag(SimConfig(frames=frames), Path(tmp) / "sim", progress=False)
-        t0 = time.perf_counter()
-        man = build_cache([Path(tmp) / "sim"], Path(tmp) / "cache", cfg, progress=False, log=lambda m: None)
-        dt = time.perf_counter() - t0
-        e2e_rows.append({"stage": "rolls labels end to end (simulated bag)", "points": "",
-                         "p50_ms": 1e3 * dt / man["frames"], "frames_per_s": man["frames"] / dt,
-                         "note": f"{man['frames']} radar frames, {man['bags'][0]['lidar_scans']} LiDAR scans, GT on"})
+        # GT topic, then the same bag with it withheld: GT from the LiDAR's label field
+        lidar_gt = copy.deepcopy(cfg)
+        lidar_gt.data.gt_topic = "/withheld"
+        for name, c in (("GT topic", cfg), ("LiDAR-label GT", lidar_gt)):
+            t0 = time.perf_counter()
+            man = build_cache([Path(tmp) / "sim"], Path(tmp) / f"cache_{len(e2e_rows)}", c, progress=False,
+                              log=lambda m: None)
+            dt = time.perf_counter() - t0
+            e2e_rows.append({"stage": f"rolls labels end to end (simulated bag, {name})", "points": "",
+                             "p50_ms": 1e3 * dt / man["frames"], "frames_per_s": man["frames"] / dt,
+                             "note": f"{man['frames']} radar frames, {man['bags'][0]['lidar_scans']} LiDAR scans, "
+                                     f"gt_source {man['bags'][0]['gt_source']}"})
 
     # ---- loader -------------------------------------------------------------------------
     n_frames = 32 if quick else 64
@@ -157,6 +175,7 @@ def run(quick: bool = False) -> dict:
                   f"height map {speedup:.0f}x faster than the per-point loop; OMP_NUM_THREADS="
                   f"{os.environ.get('OMP_NUM_THREADS', 'unset')}"],
         "label_frames_per_s": 1e3 / full["p50_ms"],
+        "label_frames_per_s_lidar_gt": rows[1]["frames_per_s"],
         "end_to_end_frames_per_s": e2e_rows[0]["frames_per_s"],
         "loader_samples_per_s": {r["stage"]: r["samples_per_s"] for r in loader_rows},
         "environment": environment(),

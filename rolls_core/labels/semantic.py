@@ -105,13 +105,15 @@ def map_point_labels(raw, lut: np.ndarray | None = None, name: str = "label") ->
 def lidar_label_gt_points(points, classes, grid: GridSpec) -> np.ndarray:
     """``[M, 4]`` float32 centres (grid frame) + class of the voxels hit by ``points [N, >=3]``
     with ``classes [N]`` (rolls ids); majority vote per voxel (module docstring)."""
-    p = np.asarray(points, dtype=np.float64)
-    c = np.asarray(classes).reshape(-1).astype(np.int64)
+    p = np.asarray(points)
+    c = np.asarray(classes).reshape(-1)
     if p.ndim != 2 or p.shape[1] < 3 or p.shape[0] != c.shape[0]:
         raise RollsError(f"lidar_label_gt_points: need points [N, >=3] and classes [N], got {p.shape} and {c.shape}")
-    keep = grid.in_bounds(p) & np.isfinite(p[:, :3]).all(axis=1)
-    idx = grid.point_to_index(p[keep])
-    c = c[keep]
+    if p.dtype.kind != "f":
+        p = p.astype(np.float64)
+    keep = grid.in_bounds(p)  # in the points' own dtype (no float64 copy of the scan); NaN / Inf rows fail it
+    idx = grid.point_to_index(p[keep, :3])
+    c = c[keep].astype(np.int64)
     nx, ny, nz = grid.shape
     flat = (idx[:, 0] * ny + idx[:, 1]) * nz + idx[:, 2]
     # votes per (voxel, class); unlabeled (0) counts only as a last resort
@@ -201,14 +203,4 @@ def observed_free(points, origin, grid: GridSpec, rng: np.random.Generator, max_
             flat *= size
             flat += i
     free[flat] = True
-    return free.reshape(nx, ny, nz)
-    u, t0, t1, n = u[keep], t0[keep], t1[keep], n[keep]
-    ray = np.repeat(np.arange(n.size), n)
-    k = np.arange(ray.size) - np.repeat(np.cumsum(n) - n, n)
-    t = t0[ray] + (k + rng.random(n.size)[ray]) * step
-    inside = t < t1[ray]
-    ray, t = ray[inside], t[inside]
-    idx = np.floor((c + t[:, None] * u[ray] - lo) / grid.voxel).astype(np.int64)
-    np.clip(idx, 0, np.array([nx - 1, ny - 1, nz - 1]), out=idx)  # the slab ends may round onto the far face
-    free[(idx[:, 0] * ny + idx[:, 1]) * nz + idx[:, 2]] = True
     return free.reshape(nx, ny, nz)
