@@ -6,7 +6,8 @@
   6-14 m to either side, and boxes. Target >= 50 frames/s, goal 200.
 * ``label_frame`` with LiDAR-label ground truth (a real bag's per-point ``label`` field, no GT
   topic: voxel vote + observed-free ray samples of ``data.label_rays`` rays, unknown elsewhere),
-  and that ground truth alone, on the same scan labelled ground below 1.7 m, building above.
+  and that ground truth alone, on the same scan labelled ground below 1.7 m, building above;
+  on the simulated bag below, its agreement with the simulator's GT (:func:`lidar_label_agreement`).
 * its parts, and the reference: a per-point Python loop for the height map (the naive path),
   timed in the same process on a 10 000-point slice and scaled.
 * ``rolls labels`` end to end (bag reading, decoding, pairing, labelling with GT, shard
@@ -95,6 +96,33 @@ def _loader_rate(cache: Path, augment, batches: int, workers: int = 2) -> float:
     return n / (time.perf_counter() - t0)
 
 
+def lidar_label_agreement(gt_cache: Path, lidar_cache: Path) -> dict:
+    """How well LiDAR-label ground truth matches the simulator's, over the frames of two caches of
+    one bag (built with the GT topic, and with it withheld): fractions of the hit voxels occupied
+    in the simulator GT and with its class, of the observed-free voxels free, of the known BEV
+    columns equal; and the share of unknown voxels."""
+    from ..data import RollsDataset
+    from ..errors import RollsError
+    from ..labels.semantic import OCCUPIED_UNLABELED, UNKNOWN
+
+    a, b = RollsDataset(gt_cache), RollsDataset(lidar_cache)
+    c = np.zeros(9)
+    for i in range(len(a)):
+        fa, fb = a.frame(i), b.frame(i)
+        if fa["frame_id"] != fb["frame_id"]:
+            raise RollsError(f"lidar_label_agreement: frame {i} is {fa['frame_id']} in one cache, {fb['frame_id']} in the other")
+        s_occ, occ, s_bev, bev = fa["occ_gt"], fb["occ_gt"], fa["bev_labels"], fb["bev_labels"]
+        hit = (occ != 0) & (occ != UNKNOWN)
+        lab = hit & (occ != OCCUPIED_UNLABELED)
+        free, col = occ == 0, bev != UNKNOWN
+        c += [hit.sum(), (hit & (s_occ > 0)).sum(), lab.sum(), (lab & (occ == s_occ)).sum(), free.sum(),
+              (free & (s_occ == 0)).sum(), col.sum(), (col & (bev == s_bev)).sum(), (occ == UNKNOWN).mean()]
+    return {"frames": len(a), "hit_voxels_occupied_in_gt": c[1] / c[0], "hit_voxels_same_class": c[3] / c[2],
+            "observed_free_voxels_free_in_gt": c[5] / c[4], "known_bev_columns_equal": c[7] / c[6],
+            "unknown_voxel_share": c[8] / len(a), "hit_voxels_per_frame": c[0] / len(a),
+            "observed_free_voxels_per_frame": c[4] / len(a)}
+
+
 def run(quick: bool = False) -> dict:
     from ..data import AugmentConfig, LabelsConfig, build_cache
     from ..data.cache import BagFrames, frame_rng, label_frame, lidar_occupancy_gt
@@ -154,6 +182,7 @@ def run(quick: bool = False) -> dict:
                              "p50_ms": 1e3 * dt / man["frames"], "frames_per_s": man["frames"] / dt,
                              "note": f"{man['frames']} radar frames, {man['bags'][0]['lidar_scans']} LiDAR scans, "
                                      f"gt_source {man['bags'][0]['gt_source']}"})
+        agreement = lidar_label_agreement(Path(tmp) / "cache_0", Path(tmp) / "cache_1")
 
     # ---- loader -------------------------------------------------------------------------
     n_frames = 32 if quick else 64
@@ -173,10 +202,14 @@ def run(quick: bool = False) -> dict:
         "table": rows + e2e_rows + loader_rows,
         "notes": [f"scan: 128 beams x 1024 steps = {scan.shape[0]} points, {in_grid.shape[0]} in the grid; "
                   f"height map {speedup:.0f}x faster than the per-point loop; OMP_NUM_THREADS="
-                  f"{os.environ.get('OMP_NUM_THREADS', 'unset')}"],
+                  f"{os.environ.get('OMP_NUM_THREADS', 'unset')}",
+                  "LiDAR-label GT vs the simulator's GT (same bag): " + ", ".join(
+                      f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in agreement.items())],
         "label_frames_per_s": 1e3 / full["p50_ms"],
         "label_frames_per_s_lidar_gt": rows[1]["frames_per_s"],
         "end_to_end_frames_per_s": e2e_rows[0]["frames_per_s"],
+        "end_to_end_frames_per_s_lidar_gt": e2e_rows[1]["frames_per_s"],
+        "lidar_label_agreement": agreement,
         "loader_samples_per_s": {r["stage"]: r["samples_per_s"] for r in loader_rows},
         "environment": environment(),
     }
