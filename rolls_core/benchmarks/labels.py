@@ -110,7 +110,8 @@ def lidar_label_agreement(gt_cache: Path, lidar_cache: Path) -> dict:
     for i in range(len(a)):
         fa, fb = a.frame(i), b.frame(i)
         if fa["frame_id"] != fb["frame_id"]:
-            raise RollsError(f"lidar_label_agreement: frame {i} is {fa['frame_id']} in one cache, {fb['frame_id']} in the other")
+            raise RollsError(f"lidar_label_agreement: frame {i} is {fa['frame_id']} in one cache, "
+                             f"{fb['frame_id']} in the other")
         s_occ, occ, s_bev, bev = fa["occ_gt"], fb["occ_gt"], fa["bev_labels"], fb["bev_labels"]
         hit = (occ != 0) & (occ != UNKNOWN)
         lab = hit & (occ != OCCUPIED_UNLABELED)
