@@ -74,5 +74,6 @@ def test_palette_by_hand():
     assert rgb[0, 0].tolist() == [0, 0, 0] and rgb[0, 1].tolist() == [0, 0, 142]  # empty black, vehicle blue
     assert rgb[1, 0].tolist() == [255, 255, 255] and rgb[1, 1].tolist() == [255, 0, 255]  # unlabeled, foreign id
     assert colorize(np.array([4, 6])).tolist() == [[220, 20, 60], [153, 153, 153]]  # int64 input
+    assert colorize(np.array([254], np.uint8)).tolist() == [[96, 96, 96]]  # not observed (real-bag labels)
     with pytest.raises(RollsError, match="0..255"):
         colorize(np.array([300]))
