@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.rolls-setup-stamp
 
-.PHONY: setup test test-all test-train bench bench-all bench-adapters demo train-default benchmark-paper clean
+.PHONY: setup test test-all test-train bench bench-all bench-adapters demo train-default benchmark-paper transfer clean
 
 setup: $(STAMP)
 
@@ -47,6 +47,11 @@ train-default: setup
 # The paper's table on the standard simulated benchmark (see README: run time).
 benchmark-paper: setup
 	$(PY) scripts/benchmark_paper.py
+
+# Issue 8's acceptance: pre-trained vs scratch fine-tuning on the downstream tasks (~13 min with
+# the bags of train-default present, 5 seeds; simulates what is missing); docs/readme/downstream.md.
+transfer: setup
+	$(PY) scripts/downstream_transfer.py
 
 clean:
 	rm -rf $(VENV) build install log *.egg-info demo_out

@@ -61,7 +61,7 @@ PROFILES = {
                                "schedule.name=cosine", "schedule.warmup_steps=50", "schedule.min_lr_ratio=0.05"],
         "finetune_overrides": ["batch_size=4", "max_steps=200", "epochs=1000", "optim.lr=1e-3",
                                "objective_options.freeze_backbone=false", "objective_options.head.feature_norm=true"],
-        "tasks": ["bev_seg", "occ_pred"], "seeds": [0, 1, 2], "curve_every": 2,
+        "tasks": ["bev_seg", "occ_pred"], "seeds": [0, 1, 2, 3, 4], "curve_every": 2,
     },
     "ci": {
         "pretrain": [("urban", "clear", 1), ("loop", "clear", 2)], "labelled": [("urban", "clear", 1)],
@@ -199,8 +199,19 @@ def summarize(scores: dict, tasks, seeds) -> tuple[list[str], dict]:
         pre = [p["miou"] for p in final["pretrained"]]
         scr = [p["miou"] for p in final["scratch"]]
         wins = sum(a > b for a, b in zip(pre, scr))
+        # the learning curve: mean mIoU over seeds at each scored budget both inits reached
+        curve = {}
+        for init in INITS:
+            runs = [scores[task][init][s] for s in seeds]
+            n = min(len(r) for r in runs)
+            curve[init] = [(runs[0][i]["step"], statistics.fmean(r[i]["miou"] for r in runs)) for i in range(n)]
+        n = min(len(curve["pretrained"]), len(curve["scratch"]))
+        ahead = sum(curve["pretrained"][i][1] > curve["scratch"][i][1] for i in range(n))
         verdict[task] = {"pretrained_mean": stats(pre)[0], "scratch_mean": stats(scr)[0],
                          "difference": stats(pre)[0] - stats(scr)[0], "seed_wins": wins, "seeds": len(seeds),
+                         # PASS: higher on the mean AND ahead in most seeds (paired by seed), at the budget
+                         "passed": stats(pre)[0] > stats(scr)[0] and 2 * wins > len(seeds),
+                         "curve": curve, "budgets_ahead": ahead, "budgets": n,
                          "pretrained_vehicle": stats([p["vehicle_iou"] for p in final["pretrained"]])[0],
                          "scratch_vehicle": stats([p["vehicle_iou"] for p in final["scratch"]])[0],
                          "steps": final["pretrained"][0]["step"]}
@@ -308,11 +319,13 @@ def main(argv=None) -> int:
              f"Scored on {n['heldout']} held-out frames ({', '.join(b.name for b in sets['heldout'])}); "
              "mIoU over classes 1-6 of the last checkpoint.", "", *table, ""]
     for task, v in verdict.items():
-        ok = v["difference"] > 0
-        lines.append(f"- **{'PASS' if ok else 'FAIL'}** `{task}`: pre-trained mean mIoU {v['pretrained_mean']:.3f} vs "
+        lines.append(f"- **{'PASS' if v['passed'] else 'FAIL'}** `{task}` (higher mean and ahead in most seeds): "
+                     f"pre-trained mean mIoU {v['pretrained_mean']:.3f} vs "
                      f"scratch {v['scratch_mean']:.3f} ({v['difference']:+.3f}); pre-trained ahead in "
                      f"{v['seed_wins']} of {v['seeds']} seeds; vehicle IoU {v['pretrained_vehicle']:.3f} vs "
-                     f"{v['scratch_vehicle']:.3f}")
+                     f"{v['scratch_vehicle']:.3f}; mean curve ahead at {v['budgets_ahead']} of {v['budgets']} "
+                     "budgets (" + ", ".join(f"{a[0]}: {a[1]:.3f}/{b[1]:.3f}" for a, b in
+                                             zip(v["curve"]["pretrained"], v["curve"]["scratch"])) + ")")
     times["total_s"] = sum(times.values())
     lines += ["", "Learning curves: `transfer_curves.png`. Wall time: "
               + ", ".join(f"{k} {v:.0f}" for k, v in times.items()) + f"; load average {os.getloadavg()[0]:.1f}."]

@@ -32,6 +32,8 @@ def test_transfer_ci_end_to_end_and_reuse(tmp_path, capsys):
         v = res["verdict"][task]
         assert v["seeds"] == 2 and 0 <= v["seed_wins"] <= 2
         assert abs(v["difference"] - (v["pretrained_mean"] - v["scratch_mean"])) < 1e-12
+        assert v["passed"] == (v["difference"] > 0 and v["seed_wins"] == 2)  # 2 seeds: both must win
+        assert v["budgets"] == 2 and len(v["curve"]["pretrained"]) == 2  # one step per epoch: scored at steps 1 and 2
     md = (out / "transfer.md").read_text()
     assert md.count("| `bev_seg` |") == 2 and ("**PASS** `occ_pred`" in md or "**FAIL** `occ_pred`" in md)
     assert (out / "transfer_curves.png").stat().st_size > 10_000
