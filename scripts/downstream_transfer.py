@@ -60,7 +60,10 @@ PROFILES = {
         "pretrain_overrides": ["batch_size=8", "max_steps=2000", "epochs=1000", "optim.lr=1e-3",
                                "schedule.name=cosine", "schedule.warmup_steps=50", "schedule.min_lr_ratio=0.05"],
         "finetune_overrides": ["batch_size=4", "max_steps=200", "epochs=1000", "optim.lr=1e-3",
-                               "objective_options.freeze_backbone=false", "objective_options.head.feature_norm=true"],
+                               "objective_options.freeze_backbone=false"],
+        # the head with and without the BatchNorm on its input features (docs/readme/downstream.md)
+        "variants": {"plain": ["objective_options.head.feature_norm=false"],
+                     "feature_norm": ["objective_options.head.feature_norm=true"]},
         "tasks": ["bev_seg", "occ_pred"], "seeds": [0, 1, 2, 3, 4], "curve_every": 2,
     },
     "ci": {
@@ -73,8 +76,8 @@ PROFILES = {
                   "model.backbone_channels=[8,16]", "model.tpv_channels=8", "model.occ_hidden=[16]"],
         "pretrain_overrides": ["batch_size=2", "max_steps=3", "epochs=1000"],
         "finetune_overrides": ["batch_size=2", "max_steps=2", "epochs=1000", "objective_options.freeze_backbone=false",
-                               "objective_options.head.feature_norm=true",
                                "objective_options.head.unet_channels=[8,16]"],
+        "variants": {"plain": ["objective_options.head.feature_norm=false"]},
         "tasks": ["bev_seg", "occ_pred"], "seeds": [0, 1], "curve_every": 1,
     },
 }
@@ -120,16 +123,30 @@ def steps_done(run: Path) -> int:
     return int(load(last).training.get("step", 0))
 
 
+FIXED = ["threads=1", "num_workers=0", "device=cpu", "progress=false"]  # every run: 1 thread, no workers
+
+
+def run_dir(work: Path, name: str, config: str, overrides: list[str]) -> Path:
+    """``WORK/runs/<name>-<hash>``: the hash covers the resolved training config (data, init_from,
+    sizes, options; not ``max_steps``), so a changed setting trains anew instead of reusing a run,
+    and a larger budget resumes it."""
+    from rolls_core.config import config_hash, to_dict
+    from rolls_core.train import load_train_config
+
+    cfg = to_dict(load_train_config(REPO / config, [*overrides, *FIXED]))
+    cfg.pop("max_steps", None)
+    return work / "runs" / f"{name}-{config_hash(cfg)[:10]}"
+
+
 def train_run(config: str, run: Path, overrides: list[str], budget: int) -> Path:
-    """``rolls train`` in a subprocess (1 thread: ``--jobs`` of them share the cores); reused or
-    resumed when ``run`` exists."""
+    """``rolls train`` in a subprocess (1 thread: ``--jobs`` of them share the cores); reused when
+    ``run`` reached ``budget``, resumed when it has fewer steps."""
     done = steps_done(run)
     if done >= budget:
         log(f"reusing {run.name} ({done} steps)")
         return run
     cmd = [sys.executable, "-m", "rolls_core.cli", "train", "--config", str(REPO / config), "--out", str(run),
-           *(["--resume"] if done >= 0 else []), *overrides, "threads=1", "num_workers=0", "device=cpu",
-           "progress=false"]
+           *(["--resume"] if done >= 0 else []), *overrides, *FIXED]
     t0 = time.perf_counter()
     log(f"training {run.name}")
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -219,30 +236,35 @@ def summarize(scores: dict, tasks, seeds) -> tuple[list[str], dict]:
 
 
 def curves_figure(scores: dict, tasks, seeds, path: Path) -> None:
+    """Held-out mIoU against fine-tuning steps: one row per head variant, one column per task;
+    thin lines are seeds, thick lines their mean."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
 
-    fig, axes = plt.subplots(1, len(tasks), figsize=(5.2 * len(tasks), 3.8), squeeze=False)
-    for ax, task in zip(axes[0], tasks):
-        for init, colour in zip(INITS, ("tab:blue", "tab:orange")):
-            runs = [scores[task][init][s] for s in seeds]
-            n = min(len(r) for r in runs)
-            steps = np.array([r["step"] for r in runs[0][:n]])
-            m = np.array([[p["miou"] for p in r[:n]] for r in runs])
-            for row in m:
-                ax.plot(steps, row, color=colour, alpha=0.3, lw=1)
-            ax.plot(steps, m.mean(0), color=colour, lw=2, marker="o", label=f"{init} (mean of {len(seeds)} seeds)")
-        ax.set_title(f"{task}: held-out mIoU")
-        ax.set_xlabel("fine-tuning steps")
-        ax.set_ylabel("mIoU (classes 1-6)")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+    variants = list(scores)
+    fig, axes = plt.subplots(len(variants), len(tasks), figsize=(5.2 * len(tasks), 3.6 * len(variants)),
+                             squeeze=False)
+    for row, variant in zip(axes, variants):
+        for ax, task in zip(row, tasks):
+            for init, colour in zip(INITS, ("tab:blue", "tab:orange")):
+                runs = [scores[variant][task][init][s] for s in seeds]
+                n = min(len(r) for r in runs)
+                steps = np.array([r["step"] for r in runs[0][:n]])
+                m = np.array([[p["miou"] for p in r[:n]] for r in runs])
+                for line in m:
+                    ax.plot(steps, line, color=colour, alpha=0.3, lw=1)
+                ax.plot(steps, m.mean(0), color=colour, lw=2, marker="o", label=f"{init} (mean of {len(seeds)} seeds)")
+            ax.set_title(f"{task}, head `{variant}`: held-out mIoU")
+            ax.set_xlabel("fine-tuning steps")
+            ax.set_ylabel("mIoU (classes 1-6)")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=8)
     fig.tight_layout()
     tmp = path.with_name(path.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=110)
+    fig.savefig(tmp, dpi=100)
     plt.close(fig)
     tmp.replace(path)
 
@@ -279,35 +301,38 @@ def main(argv=None) -> int:
         pretrained = Path(args.pretrained)
     else:
         budget = int(next(o for o in prof["pretrain_overrides"] if o.startswith("max_steps=")).split("=")[1])
-        run = train_run("params/train_stage1.yaml", work / "runs" / "stage1", [
-            f"data.cache=[{caches['pretrain']}]", f"data.val_cache=[{caches['heldout']}]",
-            *prof["pretrain_overrides"], *model], budget)
+        ov = [f"data.cache=[{caches['pretrain']}]", f"data.val_cache=[{caches['heldout']}]",
+              *prof["pretrain_overrides"], *model]
+        run = train_run("params/train_stage1.yaml", run_dir(work, "stage1", "params/train_stage1.yaml", ov), ov, budget)
         pretrained = run / "last.pt"
     times["pretrain_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
     budget = int(next(o for o in prof["finetune_overrides"] if o.startswith("max_steps=")).split("=")[1])
+    variants = prof["variants"]
     jobs = []
-    for task in prof["tasks"]:
-        for seed in prof["seeds"]:
-            for init in INITS:
-                ov = [f"data.cache=[{caches['labelled']}]", "data.val_fraction=0.0", f"seed={seed}",
-                      f"init_from={pretrained if init == 'pretrained' else 'null'}", *prof["finetune_overrides"], *model]
-                jobs.append((f"params/train_{task}.yaml", work / "runs" / f"{task}_{init}_s{seed}", ov))
+    for variant, extra in variants.items():
+        for task in prof["tasks"]:
+            for seed in prof["seeds"]:
+                for init in INITS:
+                    ov = [f"data.cache=[{caches['labelled']}]", "data.val_fraction=0.0", f"seed={seed}",
+                          f"init_from={pretrained if init == 'pretrained' else 'null'}", *prof["finetune_overrides"],
+                          *extra, *model]
+                    config = f"params/train_{task}.yaml"
+                    jobs.append((config, run_dir(work, f"{task}_{init}_s{seed}", config, ov), ov,
+                                 (variant, task, init, seed)))
     with ThreadPoolExecutor(max(1, args.jobs)) as pool:
         runs = list(pool.map(lambda j: train_run(j[0], j[1], j[2], budget), jobs))
     times["finetune_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    scores: dict = {task: {init: {} for init in INITS} for task in prof["tasks"]}
+    scores: dict = {v: {task: {init: {} for init in INITS} for task in prof["tasks"]} for v in variants}
     with ThreadPoolExecutor(max(1, args.jobs)) as pool:
         pts = list(pool.map(lambda r: score_run(r, caches["heldout"], prof["curve_every"]), runs))
-    for (config, run, _), points in zip(jobs, pts):
-        task, init, seed = run.name.rsplit("_", 2)[0], run.name.rsplit("_", 2)[1], int(run.name.rsplit("_s", 1)[1])
-        scores[task][init][seed] = points
+    for (_, run, _, (variant, task, init, seed)), points in zip(jobs, pts):
+        scores[variant][task][init][seed] = points
     times["score_s"] = time.perf_counter() - t
 
-    table, verdict = summarize(scores, prof["tasks"], prof["seeds"])
     from rolls_core.data.dataset import RollsDataset
 
     n = {k: len(RollsDataset(v)) for k, v in caches.items()}
@@ -315,26 +340,34 @@ def main(argv=None) -> int:
              f"Pre-training: stage 1 on {n['pretrain']} frames ({len(sets['pretrain'])} sequences), "
              f"LiDAR pseudo labels only; checkpoint `{pretrained}`.",
              f"Fine-tuning: {n['labelled']} labelled frames ({', '.join(b.name for b in sets['labelled'])}), "
-             f"{budget} steps, `{' '.join(prof['finetune_overrides'])}`, seeds {prof['seeds']}.",
+             f"{budget} steps, `{' '.join(prof['finetune_overrides'])}`, seeds {prof['seeds']}; the same config, "
+             "data, seed and budget for both inits.",
              f"Scored on {n['heldout']} held-out frames ({', '.join(b.name for b in sets['heldout'])}); "
-             "mIoU over classes 1-6 of the last checkpoint.", "", *table, ""]
-    for task, v in verdict.items():
-        lines.append(f"- **{'PASS' if v['passed'] else 'FAIL'}** `{task}` (higher mean and ahead in most seeds): "
-                     f"pre-trained mean mIoU {v['pretrained_mean']:.3f} vs "
-                     f"scratch {v['scratch_mean']:.3f} ({v['difference']:+.3f}); pre-trained ahead in "
-                     f"{v['seed_wins']} of {v['seeds']} seeds; vehicle IoU {v['pretrained_vehicle']:.3f} vs "
-                     f"{v['scratch_vehicle']:.3f}; mean curve ahead at {v['budgets_ahead']} of {v['budgets']} "
-                     "budgets (" + ", ".join(f"{a[0]}: {a[1]:.3f}/{b[1]:.3f}" for a, b in
-                                             zip(v["curve"]["pretrained"], v["curve"]["scratch"])) + ")")
+             "mIoU over classes 1-6 of the last checkpoint. PASS: a higher mean over seeds and ahead in most "
+             "seeds (paired by seed)."]
+    verdicts = {}
+    for variant, extra in variants.items():
+        table, verdict = summarize(scores[variant], prof["tasks"], prof["seeds"])
+        verdicts[variant] = verdict
+        lines += ["", f"## Head variant `{variant}` (`{' '.join(extra) or 'the config as it is'}`)", "", *table, ""]
+        for task, v in verdict.items():
+            lines.append(f"- **{'PASS' if v['passed'] else 'FAIL'}** `{task}`: pre-trained mean mIoU "
+                         f"{v['pretrained_mean']:.3f} vs scratch {v['scratch_mean']:.3f} ({v['difference']:+.3f}); "
+                         f"pre-trained ahead in {v['seed_wins']} of {v['seeds']} seeds; vehicle IoU "
+                         f"{v['pretrained_vehicle']:.3f} vs {v['scratch_vehicle']:.3f}; mean curve ahead at "
+                         f"{v['budgets_ahead']} of {v['budgets']} budgets (step: pre-trained/scratch "
+                         + ", ".join(f"{a[0]}: {a[1]:.3f}/{b[1]:.3f}" for a, b in
+                                     zip(v["curve"]["pretrained"], v["curve"]["scratch"])) + ")")
     times["total_s"] = sum(times.values())
-    lines += ["", "Learning curves: `transfer_curves.png`. Wall time: "
+    lines += ["", "Learning curves: `transfer_curves.png`. Wall time (s): "
               + ", ".join(f"{k} {v:.0f}" for k, v in times.items()) + f"; load average {os.getloadavg()[0]:.1f}."]
     out.mkdir(parents=True, exist_ok=True)
     from rolls_core.eval.report import write_atomic
 
     write_atomic(out / "transfer.md", "\n".join(lines) + "\n")
-    write_atomic(out / "transfer.json", json.dumps({"profile": name, "verdict": verdict, "scores": scores,
-                                                    "frames": n, "times": times, "pretrained": str(pretrained)},
+    write_atomic(out / "transfer.json", json.dumps({"profile": name, "verdict": verdicts, "scores": scores,
+                                                    "frames": n, "times": times, "pretrained": str(pretrained),
+                                                    "runs": {str(r): list(j[3]) for j, r in zip(jobs, runs)}},
                                                    indent=1) + "\n")
     curves_figure(scores, prof["tasks"], prof["seeds"], out / "transfer_curves.png")
     print("\n".join(lines))

@@ -4,7 +4,9 @@
    bags (other seeds), skipping bags that already exist;
 2. ``rolls labels`` them into two caches;
 3. ``rolls train --config params/train_stage1.yaml`` (stage 1; schedule below), then the BEV
-   segmentation head on the frozen network (``params/train_bev_seg.yaml``);
+   segmentation head on the frozen network (``params/train_bev_seg.yaml``) on twice the bags
+   (the training bags plus six more seeds: semantic ground truth for more scenes; the frozen
+   occupancy network is unchanged by it);
 4. score the result on the held-out frames against the simulator's true occupancy, beside the
    raw radar points rasterized into the grid (the geometric-costmap reference), and write
    ``rolls_core/weights/default.pt`` (weights only) and its model card ``default.md``.
@@ -24,6 +26,9 @@ ROOT = Path(__file__).resolve().parents[1]
 # one sequence per preset and weather (6 bags, 618 paired radar scans at 80 LiDAR frames each)
 TRAIN_BAGS = [(s, w, 100 + i) for i, (s, w) in enumerate(
     [(s, w) for s in ("urban", "loop", "rural") for w in ("clear", "fog")])]
+# the BEV head's extra bags: the same presets and weathers, seeds 106-111
+HEAD_BAGS = [(s, w, 106 + i) for i, (s, w) in enumerate([(s, w) for s in ("urban", "loop", "rural")
+                                                         for w in ("clear", "fog")])]
 VAL_BAGS = [("urban", "clear", 200), ("loop", "clear", 201), ("rural", "clear", 202), ("urban", "fog", 203)]
 # The paper's schedule (AdamW, lr 4e-4, batch 16, 7 epochs: 266 steps here). Longer schedules
 # were tried and not kept: batch 8 x 12 epochs (924 steps) on the same bags, and on twice the bags
@@ -64,7 +69,8 @@ def main() -> int:
         return out
 
     train_bags, val_bags = bags(TRAIN_BAGS, args.frames), bags(VAL_BAGS, args.val_frames)
-    for name, group in (("train", train_bags), ("val", val_bags)):
+    head_bags = bags(HEAD_BAGS, args.frames)
+    for name, group in (("train", train_bags), ("val", val_bags), ("train2", head_bags)):
         cmd = [rolls, "labels", "--out", str(work / "cache" / name), "--no-progress", "--strict"]
         for b in group:
             cmd += ["--bag", str(b)]
@@ -76,10 +82,10 @@ def main() -> int:
        f"data.cache=[{work / 'cache' / 'train'}]", f"data.val_cache=[{work / 'cache' / 'val'}]",
        *DEFAULT_OVERRIDES, *args.overrides)
     # the BEV segmentation head on the frozen stage-1 network (its occupancy stays bit-identical)
-    seg = work / "bev_seg"
+    seg = work / "bev_seg_v2"  # v2: feature_norm head on 12 bags (v1: no norm, 6 bags)
     resume = ["--resume"] if (seg / "last.pt").exists() else []
     sh(rolls, "train", "--config", str(ROOT / "params" / "train_bev_seg.yaml"), "--out", str(seg), *resume,
-       f"init_from={run / 'last.pt'}", f"data.cache=[{work / 'cache' / 'train'}]",
+       f"init_from={run / 'last.pt'}", f"data.cache=[{work / 'cache' / 'train'},{work / 'cache' / 'train2'}]",
        f"data.val_cache=[{work / 'cache' / 'val'}]", "threads=2", "num_workers=1")
     t_train = time.time() - t0 - t_data
     sh(str(bindir / "python"), str(ROOT / "scripts" / "score_default.py"), "--checkpoint", str(seg / "last.pt"),

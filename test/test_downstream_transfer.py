@@ -22,14 +22,14 @@ def test_transfer_ci_end_to_end_and_reuse(tmp_path, capsys):
     out = work / "report"
     res = json.loads((out / "transfer.json").read_text())
     prof = dt.PROFILES["ci"]
-    assert set(res["verdict"]) == {"bev_seg", "occ_pred"}
+    assert set(res["verdict"]) == {"plain"} and set(res["verdict"]["plain"]) == {"bev_seg", "occ_pred"}
     for task in ("bev_seg", "occ_pred"):
         for init in ("pretrained", "scratch"):
-            assert sorted(res["scores"][task][init]) == [str(s) for s in prof["seeds"]]
-            for points in res["scores"][task][init].values():
+            assert sorted(res["scores"]["plain"][task][init]) == [str(s) for s in prof["seeds"]]
+            for points in res["scores"]["plain"][task][init].values():
                 assert points[-1]["step"] == 2  # the budget; scored at every epoch's checkpoint
                 assert 0.0 <= points[-1]["miou"] <= 1.0 and "vehicle_iou" in points[-1]
-        v = res["verdict"][task]
+        v = res["verdict"]["plain"][task]
         assert v["seeds"] == 2 and 0 <= v["seed_wins"] <= 2
         assert abs(v["difference"] - (v["pretrained_mean"] - v["scratch_mean"])) < 1e-12
         assert v["passed"] == (v["difference"] > 0 and v["seed_wins"] == 2)  # 2 seeds: both must win
@@ -40,9 +40,20 @@ def test_transfer_ci_end_to_end_and_reuse(tmp_path, capsys):
     # the pre-trained runs start from the stage-1 run's weights, the scratch runs do not
     from rolls_core.config import load_yaml
 
-    cfg = load_yaml(work / "runs" / "bev_seg_pretrained_s0" / "config.yaml")
-    assert cfg["init_from"] == str(work / "runs" / "stage1" / "last.pt")
-    assert load_yaml(work / "runs" / "bev_seg_scratch_s0" / "config.yaml")["init_from"] is None
+    def one_run(prefix):
+        (run,) = [d for d in (work / "runs").glob(prefix + "-*") if d.is_dir()]
+        return run
+
+    stage1, pre, scratch = one_run("stage1"), one_run("bev_seg_pretrained_s0"), one_run("bev_seg_scratch_s0")
+    assert load_yaml(pre / "config.yaml")["init_from"] == str(stage1 / "last.pt")
+    assert load_yaml(scratch / "config.yaml")["init_from"] is None
+    # a run's directory names its resolved config: another setting is another run
+    ov = ["seed=0", "init_from=null"]
+    assert dt.run_dir(work, "x", "params/train_bev_seg.yaml", ov) == dt.run_dir(work, "x", "params/train_bev_seg.yaml", ov)
+    assert dt.run_dir(work, "x", "params/train_bev_seg.yaml", ov) != dt.run_dir(
+        work, "x", "params/train_bev_seg.yaml", [*ov, "objective_options.head.feature_norm=false"])
+    assert dt.run_dir(work, "x", "params/train_bev_seg.yaml", ov) == dt.run_dir(
+        work, "x", "params/train_bev_seg.yaml", [*ov, "max_steps=7"])  # a budget change resumes
     # again: every run is reused (nothing retrains), scores come from their cache files
     before = {p: p.stat().st_mtime_ns for p in (work / "runs").glob("*/last.pt")}
     capsys.readouterr()
