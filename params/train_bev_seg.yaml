@@ -16,7 +16,7 @@ objective_options:
     score_hidden: []         # the z-scoring MLP: one linear layer H -> 1 per voxel (+ a learned per-layer bias)
     unet_channels: [8, 16, 32]
     bev_stride: 2            # pool every 2nd column in x and y, U-Net at 64 x 64, repeat over 2 x 2 cells
-    feature_norm: true       # BatchNorm on the occupancy features: a pre-trained backbone's are ~15x a fresh one's
+    feature_norm: false      # true: a BatchNorm on the occupancy features; measured worse for pre-trained (make transfer)
 init_from: runs/stage1/last.pt
 data:
   cache: [cache/train]

@@ -16,7 +16,7 @@ objective_options:
     score_hidden: [8]        # the z-scoring MLP: H -> 8 -> 1 per voxel (+ a learned per-layer bias)
     unet_channels: [16, 32, 64]
     bev_stride: 1            # offline task: full resolution
-    feature_norm: true       # BatchNorm on the occupancy features: a pre-trained backbone's are ~15x a fresh one's
+    feature_norm: false      # true: a BatchNorm on the occupancy features; measured worse for pre-trained (make transfer)
 init_from: runs/stage1/last.pt
 data:
   cache: [cache/train]

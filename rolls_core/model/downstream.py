@@ -59,10 +59,10 @@ class DownstreamConfig:
             about 4x cheaper (the latency budget of the live node); 1 is full resolution.
         feature_norm: a BatchNorm over the H channels of the occupancy features before the head
             reads them (scoring, pooling, the ``occ_pred`` voxel classifier). A pre-trained
-            backbone's features are ~15x larger than a fresh one's (std 1.2 vs 0.08 on the
-            held-out frames), which made a fresh head learn slower on pre-trained features than
-            on random ones; normalised, both start alike. False (the default) reads checkpoints
-            written before the option existed; the shipped configs set it.
+            backbone's features are ~15x larger than a fresh one's (std 1.2 vs 0.08 on held-out
+            frames); the option makes the head blind to that scale. Measured (``make transfer``,
+            5 seeds) it helped scratch a little and pre-trained runs not at all, so it is off
+            (the paper's head) in the shipped configs; kept for other backbones and data.
     """
 
     num_classes: int = len(CLASS_NAMES)
