@@ -116,10 +116,24 @@ def run(quick: bool = False, predictor: Any = None) -> dict:
 
     # The reference path: the same cloud, already in the grid frame, straight into predict(), on a
     # fresh thread like the node's worker (the main thread's torch/OpenMP state differs).
+    # Twice: back to back (warm caches) and at the radar's rate like the node (idle gaps between
+    # calls: on this machine one call then takes ~1.3x as long), so the node's own overhead is
+    # the difference to the second.
     points = node.pipeline.transform(pointcloud2_to_features(cloud).features)
     box: dict = {}
-    ref = threading.Thread(target=lambda: box.update(
-        direct=measure(lambda: predictor.predict(points), runs=max(20, runs // 3), warmup=5)))
+
+    def paced() -> None:
+        times, due = [], time.perf_counter()
+        for i in range(warmup + max(20, runs // 3)):
+            time.sleep(max(0.0, due - time.perf_counter()))
+            due += period
+            t = time.perf_counter()
+            predictor.predict(points)
+            times.append((time.perf_counter() - t) * 1e3)
+        box["paced"] = np.asarray(times[warmup:])
+
+    ref = threading.Thread(target=lambda: (box.update(
+        direct=measure(lambda: predictor.predict(points), runs=max(20, runs // 3), warmup=5)), paced()))
     ref.start()
     ref.join()
     direct = box["direct"]
@@ -133,8 +147,9 @@ def run(quick: bool = False, predictor: Any = None) -> dict:
              row("node: queue wait (arrival -> worker)", wait),
              row("node: predictor.predict inside node", predict_in_node),
              row("client round trip (pub -> grid received)", np.asarray(round_trip)),
-             {"path": "predictor.predict direct (reference)", "p50_ms": direct["p50_ms"],
-              "p99_ms": direct["p99_ms"], "runs": direct["runs"]}]
+             {"path": "predictor.predict direct, back to back (reference)", "p50_ms": direct["p50_ms"],
+              "p99_ms": direct["p99_ms"], "runs": direct["runs"]},
+             row(f"predictor.predict direct, paced at {RATE_HZ:g} Hz (reference)", box["paced"])]
     p50, p99, out50 = table[0]["p50_ms"], table[0]["p99_ms"], table[1]["p50_ms"]
     env = environment()
     env.update({"device": str(getattr(predictor, "device", "cpu")), "points": POINTS,
@@ -143,7 +158,8 @@ def run(quick: bool = False, predictor: Any = None) -> dict:
              f"p99 <= {TARGETS['p99_ms']:g} ms ({'met' if p99 <= TARGETS['p99_ms'] else 'MISSED'}), "
              f"outside predictor p50 <= {TARGETS['outside_p50_ms']:g} ms "
              f"({'met' if out50 <= TARGETS['outside_p50_ms'] else 'MISSED'})",
-             f"node p50 / direct predict p50 = {p50 / direct['p50_ms']:.2f}; dropped {snap.get('clouds_dropped', 0)}, "
+             f"node p50 / direct predict p50 = {p50 / direct['p50_ms']:.2f} back to back, "
+             f"{p50 / table[-1]['p50_ms']:.2f} paced at {RATE_HZ:g} Hz; dropped {snap.get('clouds_dropped', 0)}, "
              f"errors {snap['errors_total']}"]
     return {"table": table, "notes": notes, "environment": env,
             "p50_ms": p50, "p99_ms": p99, "outside_p50_ms": out50, "targets": TARGETS}
