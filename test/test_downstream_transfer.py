@@ -51,7 +51,7 @@ def test_transfer_ci_end_to_end_and_reuse(tmp_path, capsys):
     ov = ["seed=0", "init_from=null"]
     assert dt.run_dir(work, "x", "params/train_bev_seg.yaml", ov) == dt.run_dir(work, "x", "params/train_bev_seg.yaml", ov)
     assert dt.run_dir(work, "x", "params/train_bev_seg.yaml", ov) != dt.run_dir(
-        work, "x", "params/train_bev_seg.yaml", [*ov, "objective_options.head.feature_norm=false"])
+        work, "x", "params/train_bev_seg.yaml", [*ov, "objective_options.head.feature_norm=true"])
     assert dt.run_dir(work, "x", "params/train_bev_seg.yaml", ov) == dt.run_dir(
         work, "x", "params/train_bev_seg.yaml", [*ov, "max_steps=7"])  # a budget change resumes
     # again: every run is reused (nothing retrains), scores come from their cache files
