@@ -105,15 +105,9 @@ class NodeProcess:
 
 
 def _messages(bag: Path, topic: str) -> list[tuple[int, object]]:
-    from rosbags.highlevel import AnyReader
+    from rolls_core.data.bags import topic_messages
 
-    with AnyReader([bag]) as reader:
-        conns = [c for c in reader.connections if c.topic == topic]
-        out = []
-        for c, _, raw in reader.messages(connections=conns):
-            m = reader.deserialize(raw, c.msgtype)
-            out.append((m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec, m))
-        return out
+    return topic_messages(bag, topic)
 
 
 def _nearest(items: list[tuple[int, object]], stamp: int):

@@ -1,22 +1,13 @@
 """``scripts/downstream_transfer.py --ci``: the pre-trained vs scratch protocol of issue 8 shrunk to
 seconds (simulate, label, pre-train, fine-tune both inits per task and seed, score held-out
 checkpoints, report), and run reuse."""
-import importlib.util
 import json
-from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-
-
-def load_script():
-    spec = importlib.util.spec_from_file_location("downstream_transfer", REPO / "scripts" / "downstream_transfer.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+from script_loader import load_script
 
 
 def test_transfer_ci_end_to_end_and_reuse(tmp_path, capsys):
-    dt = load_script()
+    dt = load_script("downstream_transfer")
     work = tmp_path / "work"
     assert dt.main(["--ci", "--work", str(work), "--jobs", "2"]) == 0
     out = work / "report"

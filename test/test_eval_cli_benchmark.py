@@ -1,21 +1,12 @@
 """``scripts/benchmark_paper.py --ci``: the whole paper benchmark (simulate, label, train every
 method, evaluate, acceptance checks) shrunk to about a minute, and run reuse by config hash."""
-import importlib.util
 import json
-from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-
-
-def load_script():
-    spec = importlib.util.spec_from_file_location("benchmark_paper", REPO / "scripts" / "benchmark_paper.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+from script_loader import load_script
 
 
 def test_benchmark_ci_end_to_end_and_reuse(tmp_path, capsys):
-    bench = load_script()
+    bench = load_script("benchmark_paper")
     work = tmp_path / "work"
     assert bench.main(["--ci", "--work", str(work)]) == 0
     out = work / "report"

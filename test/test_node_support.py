@@ -186,15 +186,9 @@ def sim_bag(tmp_path: Path, frames: int = 6, seed: int = 0, weather: str = "clea
 
 def bag_messages(bag: Path, topic: str) -> list[tuple[int, Any]]:
     """``(header stamp ns, rosbags message)`` of every message on ``topic``, in bag order."""
-    from rosbags.highlevel import AnyReader
+    from rolls_core.data.bags import topic_messages
 
-    with AnyReader([Path(bag)]) as reader:
-        conns = [c for c in reader.connections if c.topic == topic]
-        out = []
-        for conn, _, raw in reader.messages(connections=conns):
-            msg = reader.deserialize(raw, conn.msgtype)
-            out.append((msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec, msg))
-        return out
+    return topic_messages(bag, topic)
 
 
 def bag_raw(bag: Path, topic: str) -> list[tuple[int, bytes]]:

@@ -243,6 +243,18 @@ def _scans(reader, bag: Path, cfg: LabelsConfig, report: dict) -> Iterator[Paire
                     del store[key]
 
 
+def topic_messages(bag: str | Path, topic: str) -> list[tuple[int, object]]:
+    """``(header stamp ns, message)`` of every message on ``topic`` of a rosbag2 / ROS 1 bag, in
+    bag order (messages deserialized by rosbags; for figures and tests, not the labelling path)."""
+    with _open(Path(bag)) as reader:
+        conns = [c for c in reader.connections if c.topic == topic]
+        out = []
+        for conn, _, raw in reader.messages(connections=conns):
+            msg = reader.deserialize(raw, conn.msgtype)
+            out.append((msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec, msg))
+        return out
+
+
 def read_bag_frames(bag: str | Path, stem: str, cfg: LabelsConfig):
     """:class:`.cache.BagFrames` of one bag: its paired scans labelled by :func:`.cache.label_frame`.
 
