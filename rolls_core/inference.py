@@ -245,6 +245,7 @@ class Predictor:
         self._seg = heads["bev_seg"] if heads is not None and "bev_seg" in heads else None
         self.has_bev_seg = self._seg is not None
         self._columns = self._bev_feat = None
+        self._pending_planes = None  # planes of a predict(..., bev_seg=False) awaiting finish_bev_seg()
         if self.has_bev_seg:  # occupancy features [X', Y', Z, H] of the head's columns (every bev_stride-th
             st = self._seg.stride  # in x and y), gathered slab by slab and pooled once per frame (few large ops)
             self._columns = torch.empty(-(-X // st), -(-Y // st), Z, widths[0], device=self.device)
@@ -316,6 +317,15 @@ class Predictor:
         m = self.model
         return m.occ_head(planes, m.normalize(self._centres))[0]
 
+    def finish_bev_seg(self) -> np.ndarray | None:
+        """``[X, Y]`` uint8 BEV segmentation of the last ``predict(points, bev_seg=False)``
+        (identical to what ``predict(points)`` returns); None when nothing is pending."""
+        planes, self._pending_planes = self._pending_planes, None
+        if planes is None:
+            return None
+        with torch.inference_mode():
+            return self._bev_seg(planes)
+
     def _bev_seg(self, planes: dict) -> np.ndarray:
         """``[X, Y]`` uint8 class ids of the BEV segmentation head. Fast mode reads the features
         pooled in :meth:`_dense_fast`; naive mode samples the occupancy features at every voxel
@@ -332,9 +342,14 @@ class Predictor:
             bev = self._seg.pooled(feats)
         return self._seg.bev_classes(bev)[0].cpu().numpy()
 
-    def predict(self, points) -> OccupancyResult:
+    def predict(self, points, bev_seg: bool = True) -> OccupancyResult:
         """``points [N, 5]`` float32 (x y z power doppler, grid frame) -> :class:`OccupancyResult`.
-        Points outside the grid or with non-finite values are ignored; N may be 0."""
+        Points outside the grid or with non-finite values are ignored; N may be 0.
+
+        ``bev_seg=False`` (a model with a BEV head) leaves ``result.bev_seg`` None and keeps what the
+        head needs, so :meth:`finish_bev_seg` computes it later: the node publishes the
+        OccupancyGrid first and pays for the segmentation after (the column gathering of the fast
+        path stays inside this call)."""
         t0 = time.perf_counter()
         pts = self._points(points)
         X, Y, Z = self.grid.shape
@@ -353,14 +368,17 @@ class Predictor:
             occupancy = prob.cpu().numpy().copy(order="C")  # always a fresh array: buffers are reused
             height_map = height.cpu().numpy().astype(np.float32, copy=True)
             t3 = time.perf_counter()
-            bev_seg = self._bev_seg(planes) if self.has_bev_seg else None
+            self._pending_planes = None
+            if self.has_bev_seg and not bev_seg:
+                self._pending_planes = planes
+            bev_seg = self._bev_seg(planes) if self.has_bev_seg and bev_seg else None
         t3s = time.perf_counter()
         obstacle, ground = obstacle_band(self.grid, self.obstacle, occupancy, self.visible)
         t4 = time.perf_counter()
         ms = lambda a, b: (b - a) * 1e3  # noqa: E731
         timings = {"encode": ms(t0, t1), "backbone": ms(t1, t2), "occupancy": ms(t2, t3),
                    "obstacle": ms(t3s, t4), "total": ms(t0, t4)}
-        if self.has_bev_seg:
+        if bev_seg is not None:
             timings["bev_seg"] = ms(t3, t3s)  # the U-Net; fast mode pools inside "occupancy"
         return OccupancyResult(occupancy=occupancy, obstacle_grid=obstacle, height_map=height_map,
                                visible=self.visible.copy(), bev_seg=bev_seg, ground_z=ground, timings=timings)

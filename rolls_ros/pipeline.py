@@ -269,8 +269,10 @@ class OccupancyPipeline:
         self._sync_predictor()
         points = self.transform(points)
         t2 = time.perf_counter()
+        # with a BEV head: occupancy first, the segmentation after the grid is out (build_messages)
+        deferred = bool(self.predictor.has_bev_seg) and hasattr(self.predictor, "finish_bev_seg")
         try:
-            result = self.predictor.predict(points)
+            result = self.predictor.predict(points, bev_seg=False) if deferred else self.predictor.predict(points)
         except RollsError as exc:
             self.stats.error("predict", str(exc))
             raise
@@ -286,7 +288,9 @@ class OccupancyPipeline:
                        ) -> dict[str, Any]:
         """The enabled output messages for one ``OccupancyResult``, all stamped ``stamp``.
         ``emit(topic, msg)`` is called as each is built, the OccupancyGrid first, so the node
-        publishes the grid before paying for the other outputs."""
+        publishes the grid before paying for the other outputs; a BEV segmentation that
+        :meth:`process` deferred (``predict(..., bev_seg=False)``) is computed here, after the
+        grid, height and 3D outputs are out."""
         c, config, grid = self.classes, self.config, self.grid
         header = c.header(grid.frame_id, stamp)
         out: dict[str, Any] = {}
@@ -302,6 +306,11 @@ class OccupancyPipeline:
         if config["publish.occupancy_3d"]:
             put(OCCUPANCY_3D_TOPIC, msg_adapters.numpy_to_pointcloud2(
                 self.occupied_voxels(result.occupancy, config["occupancy_3d.threshold"]), header, classes=c))
+        if self.predictor.has_bev_seg and getattr(result, "bev_seg", None) is None \
+                and hasattr(self.predictor, "finish_bev_seg"):  # deferred by process(): the grid is out
+            t = time.perf_counter()
+            result.bev_seg = self.predictor.finish_bev_seg()
+            result.timings["bev_seg"] = (time.perf_counter() - t) * 1e3
         if self.predictor.has_bev_seg and getattr(result, "bev_seg", None) is not None:
             seg = np.asarray(result.bev_seg, dtype=np.uint8)
             put(BEV_SEG_TOPIC, msg_adapters.numpy_to_image(seg, "mono8", header, classes=c))

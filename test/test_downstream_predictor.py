@@ -87,3 +87,23 @@ def test_occ_pred_only_model_has_no_bev_seg(tmp_path):
     path = checkpoint.save(tmp_path / "occ.pt", seg_net(heads={"occ_pred": {"unet_channels": [8]}}))
     pred = Predictor.from_checkpoint(path)
     assert not pred.has_bev_seg and pred.predict(radar_points(50, 0)).bev_seg is None
+
+
+@pytest.mark.parametrize("mode", ["fast", "naive"])
+def test_deferred_bev_seg_equals_the_inline_one(tmp_path, mode):
+    """predict(points, bev_seg=False) then finish_bev_seg() gives what predict(points) gives (the
+    node publishes the OccupancyGrid in between); nothing pending -> None."""
+    path = checkpoint.save(tmp_path / "seg.pt", seg_net(stride=2), stage="bev_seg")
+    pred = Predictor.from_checkpoint(path, mode=mode, chunk_voxels=3 * 16 * 8)
+    for seed in (0, 1):
+        pts = radar_points(250, seed)
+        inline = pred.predict(pts)
+        deferred = pred.predict(pts, bev_seg=False)
+        assert deferred.bev_seg is None and "bev_seg" not in deferred.timings
+        np.testing.assert_array_equal(deferred.occupancy, inline.occupancy)
+        seg = pred.finish_bev_seg()
+        np.testing.assert_array_equal(seg, inline.bev_seg)
+        assert len(np.unique(seg)) > 1  # not a constant map: the check has teeth
+        assert pred.finish_bev_seg() is None
+    pred.predict(radar_points(10, 3))  # an inline call leaves nothing pending
+    assert pred.finish_bev_seg() is None

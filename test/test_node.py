@@ -322,5 +322,32 @@ def test_bev_segmentation_is_published_only_by_a_model_with_that_head(tmp_path, 
         from rolls_ros.pipeline import BEV_PALETTE
 
         np.testing.assert_array_equal(rgb, BEV_PALETTE[expected])
+        # the grid goes out before the segmentation is computed (a deferred predict)
+        order, seg_done = [], []
+        finish = seg_predictor.finish_bev_seg
+
+        def traced_finish():
+            seg_done.append(len(order))
+            return finish()
+
+        seg_predictor.finish_bev_seg = traced_finish
+        out = pipeline.process(cloud, lambda topic, msg: order.append(topic))
+        assert order[0] == "/rolls/occupancy" and seg_done == [order.index("/rolls/bev_segmentation")]
+        np.testing.assert_array_equal(out.result.bev_seg, expected)
+        assert out.result.timings["bev_seg"] > 0
     finally:
         h.close()
+
+
+def test_node_bev_seg_benchmark_suite_runs_and_reports_the_increment():
+    """`rolls bench --suite node_bev_seg --quick`: the node with and without the default model's
+    head, one run each; the figures are what the table says (no timing is asserted)."""
+    require_default_model()
+    from rolls_ros import bench_bev_seg
+
+    res = bench_bev_seg.run(quick=True)
+    rows = {r["model"]: r for r in res["table"]}
+    assert set(rows) == {"with head", "without head"} and all(r["p50_ms"] > 0 for r in rows.values())
+    assert res["delta_p50_ms"] == pytest.approx(rows["with head"]["p50_ms"] - rows["without head"]["p50_ms"])
+    assert res["paired_delta_ms"] == [pytest.approx(res["delta_p50_ms"])]
+    assert "bev_seg<=+10ms" in res["targets"] and "target <= +10 ms" in res["notes"][0]

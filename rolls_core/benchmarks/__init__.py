@@ -26,6 +26,7 @@ SUITES: dict[str, str] = {
     "sim": "rolls_core.benchmarks.sim",
     "labels": "rolls_core.benchmarks.labels",
     "node": "rolls_ros.bench",
+    "node_bev_seg": "rolls_ros.bench_bev_seg",
 }
 
 
