@@ -121,6 +121,8 @@ def run(quick: bool = False, predictor: Any = None) -> dict:
     # the difference to the second.
     points = node.pipeline.transform(pointcloud2_to_features(cloud).features)
     box: dict = {}
+    # the grid's share of predict, as the node calls it (a BEV head finishes after the grid)
+    grid_kwargs = {"bev_seg": False} if getattr(predictor, "has_bev_seg", False) else {}
 
     def paced() -> None:
         times, due = [], time.perf_counter()
@@ -128,12 +130,13 @@ def run(quick: bool = False, predictor: Any = None) -> dict:
             time.sleep(max(0.0, due - time.perf_counter()))
             due += period
             t = time.perf_counter()
-            predictor.predict(points)
+            predictor.predict(points, **grid_kwargs)
             times.append((time.perf_counter() - t) * 1e3)
         box["paced"] = np.asarray(times[warmup:])
 
     ref = threading.Thread(target=lambda: (box.update(
-        direct=measure(lambda: predictor.predict(points), runs=max(20, runs // 3), warmup=5)), paced()))
+        direct=measure(lambda: predictor.predict(points, **grid_kwargs), runs=max(20, runs // 3), warmup=5)),
+        paced()))
     ref.start()
     ref.join()
     direct = box["direct"]
