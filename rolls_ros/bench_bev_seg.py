@@ -23,7 +23,6 @@ def run(quick: bool = False, pairs: int | None = None) -> dict:
     from rolls_core import checkpoint
     from rolls_core.benchmarks import environment
     from rolls_core.inference import Predictor
-    from rolls_core.model.downstream import build_net
 
     from . import bench
 
@@ -32,9 +31,7 @@ def run(quick: bool = False, pairs: int | None = None) -> dict:
     if "bev_seg" not in ck.heads:
         return {"table": [], "notes": [f"the default model {ck.model_id} has no BEV head: nothing to compare"],
                 "environment": environment()}
-    seg = ck.build_model()
-    plain = build_net(ck.model_config, ck.grid).eval()
-    plain.load_state_dict({k: v for k, v in seg.state_dict().items() if not k.startswith("heads.")})
+    plain = ck.build_model().without_heads()
     runs: dict[str, list[tuple[float, float]]] = {"without head": [], "with head": []}
     with tempfile.TemporaryDirectory(prefix="rolls-bench-") as tmp:
         path = checkpoint.save(Path(tmp) / "plain.pt", plain, stage="stage1", inference=dict(ck.inference))

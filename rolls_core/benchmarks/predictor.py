@@ -161,8 +161,7 @@ def bev_seg_case(tmp: Path, threads: int, runs: int) -> dict:
         head = load_yaml(yaml).get("objective_options", {}).get("head", {}) if yaml.exists() else {}
         torch.manual_seed(0)
         seg, model = build_net(cfg, grid, {"bev_seg": head}).eval(), "random-init-bev_seg"
-    plain = build_net(seg.cfg, grid).eval()
-    plain.load_state_dict({k: v for k, v in seg.state_dict().items() if not k.startswith("heads.")})
+    plain = seg.without_heads()
     preds = {name: Predictor.from_checkpoint(save(tmp / f"{name}.pt", net), threads=threads)
              for name, net in (("plain", plain), ("bev_seg", seg))}
     pts = radar_like_points(grid, 1000, seed=1000)

@@ -226,6 +226,13 @@ class RollsDownstreamNet(RollsNet):
     def head_configs(self) -> dict[str, DownstreamConfig]:
         return {t: h.cfg for t, h in self.heads.items()}
 
+    def without_heads(self) -> RollsNet:
+        """A plain :class:`RollsNet` (eval mode) with this model's backbone weights: the same
+        occupancy, no downstream head (the benchmarks' reference)."""
+        plain = RollsNet(self.cfg, self.grid).eval()
+        plain.load_state_dict({k: v for k, v in self.state_dict().items() if not k.startswith("heads.")})
+        return plain
+
     def freeze_backbone(self, frozen: bool = True) -> None:
         self.backbone_frozen = bool(frozen)
         for name, p in self.named_parameters():
