@@ -48,7 +48,7 @@ train-default: setup
 benchmark-paper: setup
 	$(PY) scripts/benchmark_paper.py
 
-# Issue 8's acceptance: pre-trained vs scratch fine-tuning on the downstream tasks, 5 seeds, two head
+# Downstream tasks: pre-trained vs scratch fine-tuning on the downstream tasks, 5 seeds, two head
 # variants (~40 min on 2 cores from nothing; simulates missing bags into runs/default/bags); see
 # docs/readme/downstream.md.
 transfer: setup

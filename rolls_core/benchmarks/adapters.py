@@ -1,4 +1,4 @@
-"""``rolls bench --suite adapters``: message adapter speed (issue 2 targets).
+"""``rolls bench --suite adapters``: message adapter speed.
 
 Decode a 100,000-point radar cloud to the ``[N, 5]`` features and build a 512 x 512
 OccupancyGrid (rclpy class), timed beside naive references in the same process: a

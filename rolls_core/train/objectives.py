@@ -124,17 +124,17 @@ class Stage1(Objective):
                 "height_mae": s["abs2"] / cells, "height1_mae": s["abs1"] / cells}
 
 
-# objective name -> class; see the module docstring for the stages still to be added here.
+# objective name -> class
 OBJECTIVES: dict[str, type[Objective]] = {
     "stage1": Stage1,
 }
 
-# issue 7: teacher, stage 2 and the ALSO / UnO baselines (rolls_core/train/objectives_occupancy.py)
+# teacher, stage 2 and the ALSO / UnO baselines (rolls_core/train/objectives_occupancy.py)
 from .objectives_occupancy import Also, Stage2, Teacher, Uno  # noqa: E402  (they subclass Stage1 above)
 
 OBJECTIVES.update(teacher=Teacher, stage2=Stage2, also=Also, uno=Uno)
 
-# issue 8: downstream heads (rolls_core/train/objectives_downstream.py)
+# downstream heads (rolls_core/train/objectives_downstream.py)
 from .objectives_downstream import BevSeg, OccPred  # noqa: E402  (they subclass Objective above)
 
 OBJECTIVES.update(bev_seg=BevSeg, occ_pred=OccPred)
