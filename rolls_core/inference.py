@@ -11,10 +11,16 @@ the three planes at every voxel centre and the full MLP per voxel, through the s
 
 The obstacle grid (int8 0..100, -1 unknown) is the maximum occupancy probability over a band
 of z per BEV cell, -1 outside the radar's field of view and range. The band is given in
-metres either relative to the ground (``reference: ground``, default: the ground height is
-estimated per frame as the median, over visible columns, of the top face of each column's
-lowest run of voxels with p >= ``occupied``; a flat-ground assumption) or in grid-frame z
+metres either relative to the ground (``reference: ground``, default) or in grid-frame z
 (``reference: grid``). A voxel belongs to the band when its z interval overlaps the band.
+The ground is the mounting ground (:attr:`Predictor.mount_ground_z`: the radar's z in the grid
+frame minus ``radar_height_m``, or an explicit ``ground_z``) unless the frame's own estimate
+agrees with it within ``max_ground_deviation_m``. The per-frame estimate is the median, over
+visible columns, of the top face of each column's lowest run of voxels with p >= ``occupied``
+(a flat-ground assumption). A visible cell holding a radar return at obstacle height (the
+return's z inside the band) is published at least ``return_floor`` (default 50: above Nav2's
+free threshold 25, below its occupied threshold 65), so a return is never called free by the
+band alone. A mounting whose band misses the grid's z range is refused (``RollsError``).
 
 A checkpoint with a ``bev_seg`` head (:mod:`rolls_core.model.downstream`) also yields
 ``bev_seg``: the fast loop copies each slab's occupancy features (its first hidden layer, after
@@ -40,6 +46,8 @@ from .errors import RollsError
 from .grid import GridSpec
 
 MODES = ("fast", "naive")
+# Nav2's default free threshold (free_thresh 0.25) on the 0..100 grid: below this a cell is free
+FREE_BELOW = 25
 
 
 @dataclass
@@ -64,15 +72,22 @@ class ObstacleConfig:
     """Which z band of the occupancy makes the BEV obstacle grid (see the module docstring).
 
     ``band``: (low, high) metres, above the ground (``reference: ground``) or grid-frame z
-    (``reference: grid``). ``ground_z``: grid-frame ground height used when too few columns
-    (< ``min_ground_cells``) show an occupied voxel; None means the grid floor ``z_min``.
-    ``occupied``: probability at which a voxel counts as occupied for the ground estimate."""
+    (``reference: grid``). ``radar_height_m``: the radar's height above the ground (m), which
+    puts the mounting ground at the radar's grid-frame z minus this. ``ground_z``: grid-frame
+    ground height that replaces the mounting ground when set. ``max_ground_deviation_m``: a
+    per-frame ground estimate (needs >= ``min_ground_cells`` visible columns showing an occupied
+    voxel) is used only within this distance of the mounting ground. ``occupied``: probability at
+    which a voxel counts as occupied for that estimate. ``return_floor``: the least value (0..100)
+    of a visible cell holding a radar return at obstacle height."""
 
     reference: str = "ground"
     band: tuple[float, float] = (0.25, 2.0)
+    radar_height_m: float = 0.7
+    max_ground_deviation_m: float = 0.4
     ground_z: float | None = None
     occupied: float = 0.5
     min_ground_cells: int = 20
+    return_floor: int = 50
 
     def validate(self) -> None:
         if self.reference not in ("ground", "grid"):
@@ -81,6 +96,20 @@ class ObstacleConfig:
             raise RollsError(f"obstacle.band must be (low, high) with low < high, got {self.band!r}")
         if not 0.0 < self.occupied < 1.0:
             raise RollsError(f"obstacle.occupied must be in (0, 1), got {self.occupied}")
+        if not (math.isfinite(self.radar_height_m) and self.radar_height_m > 0.0):
+            raise RollsError(f"obstacle.radar_height_m must be > 0 (the radar above the ground), "
+                             f"got {self.radar_height_m}")
+        if not self.max_ground_deviation_m >= 0.0:
+            raise RollsError(f"obstacle.max_ground_deviation_m must be >= 0, got {self.max_ground_deviation_m}")
+        if not FREE_BELOW <= self.return_floor <= 100:
+            raise RollsError(f"obstacle.return_floor must be in {FREE_BELOW}..100 (below {FREE_BELOW} "
+                             f"is free to Nav2), got {self.return_floor}")
+
+    def band_z(self, ground_z: float | None) -> tuple[float, float]:
+        """The band as grid-frame z ``(low, high)`` (m) over the ground ``ground_z``."""
+        if self.reference == "grid":
+            return float(self.band[0]), float(self.band[1])
+        return ground_z + self.band[0], ground_z + self.band[1]
 
 
 @dataclass
@@ -93,6 +122,8 @@ class OccupancyResult:
     visible [X, Y] bool: inside the radar's field of view and range.
     bev_seg [X, Y] uint8 class ids, or None when the model has no BEV segmentation head.
     ground_z: grid-frame ground height the obstacle band was measured from (m), or None.
+    ground_source: which ground that is: ``"frame"`` (this frame's estimate, agreeing with the
+        mounting ground), ``"mount"`` (the mounting ground), or None (``reference: grid``).
     timings: stage -> milliseconds (encode, backbone, occupancy, obstacle, total; bev_seg: the
         segmentation U-Net, when the model has that head).
     """
@@ -103,6 +134,7 @@ class OccupancyResult:
     visible: np.ndarray
     bev_seg: np.ndarray | None = None
     ground_z: float | None = None
+    ground_source: str | None = None
     timings: dict[str, float] = field(default_factory=dict)
 
 
@@ -127,41 +159,97 @@ def visible_cells(grid: GridSpec, fov: FovConfig, xyz, rpy) -> np.ndarray:
     return (np.abs(az) <= fov.azimuth_half_deg) & (rng <= fov.max_range_m) & (rng >= fov.min_range_m)
 
 
-def obstacle_band(grid: GridSpec, cfg: ObstacleConfig, occupancy: np.ndarray, visible: np.ndarray):
-    """``(obstacle [X, Y] int8, ground_z)`` from ``occupancy [X, Y, Z]`` probabilities (module docstring)."""
-    z_lo = grid.z_range[0] + np.arange(grid.shape[2]) * grid.voxel_size[2]  # voxel bottoms
-    z_hi = z_lo + grid.voxel_size[2]
+def _bands_overlap_grid(grid: GridSpec, lo: float, hi: float) -> bool:
+    return lo < grid.z_range[1] and hi > grid.z_range[0]
+
+
+def band_ground(grid: GridSpec, cfg: ObstacleConfig, occupancy: np.ndarray, visible: np.ndarray,
+                mount_ground_z: float) -> tuple[float | None, str | None]:
+    """``(ground_z, source)`` the band is measured from (module docstring): this frame's estimate
+    from ``occupancy [X, Y, Z]`` when it lies within ``max_ground_deviation_m`` of
+    ``mount_ground_z`` (grid-frame z, m) and its band overlaps the grid (``"frame"``), else the
+    mounting ground (``"mount"``); ``(None, None)`` for ``reference: grid``."""
+    if cfg.reference == "grid":
+        return None, None
+    # top of each column's lowest occupied run (what lies under the surface is occupied too:
+    # occupied queries sit behind the LiDAR hits); layer by layer, [X, Y] at a time
     Z = grid.shape[2]
-    ground = None
-    if cfg.reference == "ground":
-        # top of each column's lowest occupied run (what lies under the surface is occupied too:
-        # occupied queries sit behind the LiDAR hits); layer by layer, [X, Y] at a time
-        occ = occupancy >= cfg.occupied
-        started = np.zeros(grid.bev_shape, dtype=bool)
-        top = np.full(grid.bev_shape, Z)  # index of the first free voxel above the run
-        for k in range(Z):
-            layer = occ[:, :, k]
-            top[started & ~layer & (top == Z)] = k
-            started |= layer
-        has = started & visible
-        if int(has.sum()) >= cfg.min_ground_cells:
-            faces = grid.z_range[0] + np.arange(Z + 1) * grid.voxel_size[2]
-            ground = float(np.median(faces[top[has]]))
-        else:
-            ground = float(grid.z_range[0] if cfg.ground_z is None else cfg.ground_z)
-        lo, hi = ground + cfg.band[0], ground + cfg.band[1]
-    else:
-        lo, hi = cfg.band
-    in_band = np.nonzero((z_hi > lo) & (z_lo < hi))[0]
+    occ = occupancy >= cfg.occupied
+    started = np.zeros(grid.bev_shape, dtype=bool)
+    top = np.full(grid.bev_shape, Z)  # index of the first free voxel above the run
+    for k in range(Z):
+        layer = occ[:, :, k]
+        top[started & ~layer & (top == Z)] = k
+        started |= layer
+    has = started & visible
+    if int(has.sum()) >= cfg.min_ground_cells:
+        faces = grid.z_range[0] + np.arange(Z + 1) * grid.voxel_size[2]
+        estimate = float(np.median(faces[top[has]]))
+        if abs(estimate - mount_ground_z) <= cfg.max_ground_deviation_m \
+                and _bands_overlap_grid(grid, *cfg.band_z(estimate)):
+            return estimate, "frame"
+    return float(mount_ground_z), "mount"
+
+
+def band_grid(grid: GridSpec, cfg: ObstacleConfig, occupancy: np.ndarray, visible: np.ndarray,
+              ground_z: float | None, radar_points: np.ndarray | None = None) -> np.ndarray:
+    """``[X, Y]`` int8 obstacle grid: the peak of ``occupancy [X, Y, Z]`` over the band above
+    ``ground_z`` (see :func:`band_ground`), -1 outside ``visible [X, Y]``, and at least
+    ``cfg.return_floor`` in visible cells holding a point of ``radar_points [N, >=3]`` (grid
+    frame, m; NaN rows ignored) whose z lies in the band."""
+    lo, hi = cfg.band_z(ground_z)
+    z_lo = grid.z_range[0] + np.arange(grid.shape[2]) * grid.voxel_size[2]  # voxel bottoms
+    in_band = np.nonzero((z_lo + grid.voxel_size[2] > lo) & (z_lo < hi))[0]
     if in_band.size:
         peak = occupancy[:, :, in_band[0]].copy()
         for k in in_band[1:]:  # layer by layer: a max over a short strided last axis is 15x slower
             np.maximum(peak, occupancy[:, :, k], out=peak)
         out = np.rint(peak * 100.0).astype(np.int8)
-    else:  # the band lies outside the grid: nothing can be an obstacle
-        out = np.zeros(grid.bev_shape, dtype=np.int8)
+    else:  # the band misses the grid (refused at start for the mounting ground): nothing is known
+        out = np.full(grid.bev_shape, -1, dtype=np.int8)
+    if radar_points is not None and len(radar_points):
+        p = np.asarray(radar_points)[:, :3]
+        X, Y, _ = grid.shape
+        i = np.floor((p[:, 0] - grid.x_range[0]) / grid.voxel_size[0])
+        j = np.floor((p[:, 1] - grid.y_range[0]) / grid.voxel_size[1])
+        keep = (i >= 0) & (i < X) & (j >= 0) & (j < Y) & (p[:, 2] >= lo) & (p[:, 2] < hi)  # False for NaN
+        if keep.any():
+            held = np.bincount(i[keep].astype(np.int64) * Y + j[keep].astype(np.int64), minlength=X * Y) > 0
+            flat = out.reshape(-1)
+            flat[held] = np.maximum(flat[held], cfg.return_floor)
     out[~visible] = -1
-    return out, ground
+    return out
+
+
+def obstacle_band(grid: GridSpec, cfg: ObstacleConfig, occupancy: np.ndarray, visible: np.ndarray,
+                  mount_ground_z: float, radar_points: np.ndarray | None = None):
+    """``(obstacle [X, Y] int8, ground_z)``: the published obstacle grid of ``occupancy [X, Y, Z]``
+    (module docstring), with the ground of :func:`band_ground` (None for ``reference: grid``) over
+    the mounting ground ``mount_ground_z`` (grid-frame z, m), and the radar-return floor from
+    ``radar_points [N, >=3]`` (grid frame) when given. Pure."""
+    ground, _ = band_ground(grid, cfg, occupancy, visible, mount_ground_z)
+    return band_grid(grid, cfg, occupancy, visible, ground, radar_points), ground
+
+
+def mounting_ground(grid: GridSpec, cfg: ObstacleConfig, radar_z: float) -> float:
+    """Grid-frame z (m) of the ground under a radar at grid-frame height ``radar_z``: ``ground_z``
+    when set, else ``radar_z - radar_height_m``. Raises :class:`RollsError` when the radar lies
+    outside the grid's z range or not above that ground, or the band over it misses the grid."""
+    z0, z1 = grid.z_range
+    if not z0 <= radar_z <= z1:
+        raise RollsError(f"radar pose: z {radar_z:g} m lies outside the grid's z range [{z0:g}, {z1:g}] m "
+                         "(check radar_to_grid.xyz)")
+    ground = float(radar_z - cfg.radar_height_m if cfg.ground_z is None else cfg.ground_z)
+    if cfg.reference == "ground" and not radar_z > ground:
+        raise RollsError(f"radar pose: the radar (z {radar_z:g} m) is not above the ground (z {ground:g} m, "
+                         "obstacle.ground_z)")
+    lo, hi = cfg.band_z(ground)
+    if not _bands_overlap_grid(grid, lo, hi):
+        where = f"over the ground at z {ground:g} m " if cfg.reference == "ground" else ""
+        raise RollsError(f"obstacle band: z [{lo:g}, {hi:g}] m {where}lies outside the grid's z range "
+                         f"[{z0:g}, {z1:g}] m: every cell would be free (check radar_to_grid.xyz, "
+                         "obstacle.radar_height and obstacle.band)")
+    return ground
 
 
 def fold_batchnorm(model: nn.Module) -> nn.Module:
@@ -219,10 +307,11 @@ class Predictor:
         self.grid: GridSpec = ckpt.grid
         self.model_id: str = ckpt.model_id
         inf = ckpt.inference or {}
-        # given here, else the checkpoint's defaults, else the dataclass defaults
+        # given here, else the checkpoint's defaults, else the dataclass defaults (obstacle: key by key)
         self.fov = fov if isinstance(fov, FovConfig) else from_dict(FovConfig, inf.get("fov") if fov is None else fov, "fov")
         self.obstacle = (obstacle if isinstance(obstacle, ObstacleConfig) else
-                         from_dict(ObstacleConfig, inf.get("obstacle") if obstacle is None else obstacle, "obstacle"))
+                         from_dict(ObstacleConfig, {**(inf.get("obstacle") or {}), **(obstacle or {})}, "obstacle"))
+        self.obstacle.validate()
         model = ckpt.build_model(self.device)
         self.model = fold_batchnorm(model) if mode == "fast" else model
         for p in self.model.parameters():
@@ -259,10 +348,13 @@ class Predictor:
         return cls(load(path, map_location="cpu"), device=device, threads=threads, mode=mode, **kwargs)
 
     def set_radar_pose(self, xyz, rpy) -> None:
-        """The radar's pose in the grid frame (metres, radians roll pitch yaw); recomputes ``visible``."""
+        """The radar's pose in the grid frame (metres, radians roll pitch yaw); recomputes ``visible``
+        and :attr:`mount_ground_z` (grid-frame z of the ground under the radar, see
+        :func:`mounting_ground`, which raises :class:`RollsError` for a band outside the grid)."""
         xyz, rpy = np.asarray(xyz, dtype=np.float64).reshape(-1), np.asarray(rpy, dtype=np.float64).reshape(-1)
         if xyz.shape != (3,) or rpy.shape != (3,) or not (np.isfinite(xyz).all() and np.isfinite(rpy).all()):
             raise RollsError(f"radar pose: need finite xyz (3) and rpy (3), got {xyz.tolist()}, {rpy.tolist()}")
+        self.mount_ground_z = mounting_ground(self.grid, self.obstacle, float(xyz[2]))
         self.radar_xyz, self.radar_rpy = xyz, rpy
         self.visible = visible_cells(self.grid, self.fov, xyz, rpy)
 
@@ -373,7 +465,8 @@ class Predictor:
                 self._pending_planes = planes
             bev_seg = self._bev_seg(planes) if self.has_bev_seg and bev_seg else None
         t3s = time.perf_counter()
-        obstacle, ground = obstacle_band(self.grid, self.obstacle, occupancy, self.visible)
+        ground, source = band_ground(self.grid, self.obstacle, occupancy, self.visible, self.mount_ground_z)
+        obstacle = band_grid(self.grid, self.obstacle, occupancy, self.visible, ground, pts.cpu().numpy())
         t4 = time.perf_counter()
         ms = lambda a, b: (b - a) * 1e3  # noqa: E731
         timings = {"encode": ms(t0, t1), "backbone": ms(t1, t2), "occupancy": ms(t2, t3),
@@ -381,4 +474,5 @@ class Predictor:
         if bev_seg is not None:
             timings["bev_seg"] = ms(t3, t3s)  # the U-Net; fast mode pools inside "occupancy"
         return OccupancyResult(occupancy=occupancy, obstacle_grid=obstacle, height_map=height_map,
-                               visible=self.visible.copy(), bev_seg=bev_seg, ground_z=ground, timings=timings)
+                               visible=self.visible.copy(), bev_seg=bev_seg, ground_z=ground,
+                               ground_source=source, timings=timings)

@@ -129,19 +129,19 @@ def test_flat_ground_is_not_an_obstacle_but_a_half_metre_box_is():
     occ = _scene()
     vis = np.ones(PAPER.bev_shape, bool)
     vis[:, :10] = False
-    grid_, ground = obstacle_band(PAPER, ObstacleConfig(), occ, vis)  # band 0.25 .. 2.0 m above ground
-    assert ground == pytest.approx(-1.8)  # top face of the lowest occupied run (layers 0..2)
+    grid_, ground = obstacle_band(PAPER, ObstacleConfig(), occ, vis, -1.7)  # band 0.25 .. 2.0 m above ground
+    assert ground == pytest.approx(-1.8)  # top face of the lowest occupied run (layers 0..2), 0.1 m off the mount
     assert (grid_[25:28, 64:67] == 95).all()
     box = np.zeros(PAPER.bev_shape, bool)
     box[25:28, 64:67] = True
     assert (grid_[~box & vis] == 2).all()  # ground cells: only the free-space 0.02 shows
     assert (grid_[~vis] == -1).all()
     # a box lower than the band's bottom is not an obstacle: raise the band above 0.4 m
-    high, _ = obstacle_band(PAPER, ObstacleConfig(band=(0.45, 2.0)), occ, vis)
+    high, _ = obstacle_band(PAPER, ObstacleConfig(band=(0.45, 2.0)), occ, vis, -1.8)
     assert (high[25:28, 64:67] == 95).all()  # layer 4 ([-1.4, -1.0)) still overlaps [-1.35, 0.2)
     low_box = occ.copy()
     low_box[25:28, 64:67, 4] = 0.02  # now the box is 0.4 m tall: layer 3 only
-    high, _ = obstacle_band(PAPER, ObstacleConfig(band=(0.45, 2.0)), low_box, vis)
+    high, _ = obstacle_band(PAPER, ObstacleConfig(band=(0.45, 2.0)), low_box, vis, -1.8)
     assert (high[25:28, 64:67] == 2).all()
 
 
@@ -149,14 +149,14 @@ def test_obstacle_band_in_grid_z_and_ground_fallback():
     occ = _scene()
     vis = np.ones(PAPER.bev_shape, bool)
     # absolute band [-1.5, 0.0) in grid z: layers 3..7 ([-1.8, 0.2)) overlap it
-    g, ground = obstacle_band(PAPER, ObstacleConfig(reference="grid", band=(-1.5, 0.0)), occ, vis)
+    g, ground = obstacle_band(PAPER, ObstacleConfig(reference="grid", band=(-1.5, 0.0)), occ, vis, -1.8)
     assert ground is None and (g[25:28, 64:67] == 95).all() and g[0, 0] == 2
     # a band that includes the ground layer marks the ground (90) everywhere
-    g, _ = obstacle_band(PAPER, ObstacleConfig(reference="grid", band=(-2.0, 0.0)), occ, vis)
+    g, _ = obstacle_band(PAPER, ObstacleConfig(reference="grid", band=(-2.0, 0.0)), occ, vis, -1.8)
     assert g[0, 0] == 90
-    # nothing occupied: the ground falls back to ground_z
+    # nothing occupied: too few columns for an estimate, the mounting ground is used
     empty = np.zeros_like(occ)
-    g, ground = obstacle_band(PAPER, ObstacleConfig(ground_z=-1.7), empty, vis)
+    g, ground = obstacle_band(PAPER, ObstacleConfig(), empty, vis, -1.7)
     assert ground == -1.7 and (g == 0).all()
 
 
