@@ -80,7 +80,7 @@ def test_unknown_is_ignored_by_loss_and_metrics(tmp_path):
     assert geometry_counts(np.array([3, 3, 3, 3]), np.array([1, 0, UNKNOWN, UNKNOWN])).tolist() == [1, 1, 0]
     assert geometry_counts(np.array([0, 3]), np.array([255, UNKNOWN])).tolist() == [0, 0, 1]  # 255 is occupied
     # the loss: unknown cells are not scored (as 255); uniform logits -> CE log 7 per scored cell
-    from rolls_core.train.objectives_downstream import OccPred
+    from rolls_core.train.objectives import OccPred
 
     cache = make_gt_cache(tmp_path, 1)
     dist = type("D", (), {"share": staticmethod(lambda n: torch.tensor(1.0))})()

@@ -22,7 +22,7 @@ from rolls_core.grid import GridSpec
 from rolls_core.model import ModelConfig
 from rolls_core.model.downstream import DownstreamConfig, RollsDownstreamNet, ZAttentionPool, build_net
 from rolls_core.train import load_train_config, train
-from rolls_core.train.objectives_downstream import BevSeg
+from rolls_core.train.objectives import BevSeg
 
 REPO = Path(__file__).resolve().parents[1]
 TEST_CONFIG = REPO / "params" / "train_stage1_test.yaml"

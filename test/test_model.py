@@ -5,7 +5,7 @@ import torch
 from rolls_core.config import from_dict
 from rolls_core.errors import RollsError
 from rolls_core.grid import GridSpec
-from rolls_core.model import ModelConfig, RollsNet, masked_height_mse, stage1_losses
+from rolls_core.model import ModelConfig, RollsNet, masked_height_mse, stage1_losses, weighted_loss
 
 # odd sizes everywhere: 13 x 11 x 7 voxels
 ODD = GridSpec(x_range=(0.0, 5.2), y_range=(-2.2, 2.2), z_range=(-1.0, 1.8), voxel_size=0.4)
@@ -137,12 +137,16 @@ def test_height_loss_ignores_cells_without_radar():
     batch = _batch(ODD, 2, 16, gen)
     with torch.no_grad():
         out = net.forward_batch(batch)
-        a = stage1_losses(out, batch, 1.0, 0.5, 2.0)
+        mask = batch["radar_mask"] & batch["height_valid"]
+        weights = {"height1": 1.0, "height2": 0.5, "occ": 2.0}
+        a = stage1_losses(out, batch, mask)
+        a["loss"] = weighted_loss(a, weights)
         # change the targets (and the predictions) wherever the mask is off
         off = ~(batch["radar_mask"] & batch["height_valid"])
         batch2 = dict(batch, height_map=torch.where(off, batch["height_map"] + 100.0, batch["height_map"]))
         out2 = dict(out, height1=torch.where(off, out["height1"] - 50.0, out["height1"]))
-        b = stage1_losses(out2, batch2, 1.0, 0.5, 2.0)
+        b = stage1_losses(out2, batch2, mask)
+        b["loss"] = weighted_loss(b, weights)
     for k in ("loss", "height1", "height2", "occ"):
         assert a[k].item() == b[k].item()
     # the weighted total is what it says
@@ -152,7 +156,7 @@ def test_height_loss_ignores_cells_without_radar():
     batch3 = dict(batch, height_map=batch["height_map"].clone())
     batch3["height_map"][tuple(on)] += 1.0
     with torch.no_grad():
-        assert stage1_losses(out, batch3)["height1"].item() != a["height1"].item()
+        assert stage1_losses(out, batch3, mask)["height1"].item() != a["height1"].item()
 
 
 def test_teacher_reads_lidar_points():
@@ -162,9 +166,9 @@ def test_teacher_reads_lidar_points():
     with torch.no_grad():
         a = net.forward_batch(batch)["occ_logits"]
         b = net(batch["lidar_points"], batch["lidar_batch_idx"], 2, batch["queries"])["occ_logits"]
-        losses = stage1_losses(net.forward_batch(batch), batch, mask_key=None)
+        losses = stage1_losses(net.forward_batch(batch), batch, batch["height_valid"])
     torch.testing.assert_close(a, b)
-    assert torch.isfinite(losses["loss"])
+    assert all(torch.isfinite(v) for v in losses.values())
     with pytest.raises(RollsError, match="lidar_points"):
         net.forward_batch({k: v for k, v in batch.items() if k != "lidar_points"})
 
@@ -194,14 +198,16 @@ def test_tiny_run_overfits_a_few_frames():
     net = RollsNet(SMALL, grid)
     opt = torch.optim.AdamW(net.parameters(), lr=3e-3, weight_decay=0.01)
     first = None
+    mask = batch["radar_mask"] & batch["height_valid"]
+    weights = {"height1": 1.0, "height2": 1.0, "occ": 1.0}
     for _ in range(60):
-        losses = stage1_losses(net.forward_batch(batch), batch)
+        losses = stage1_losses(net.forward_batch(batch), batch, mask)
         first = losses["occ"].item() if first is None else first
         opt.zero_grad()
-        losses["loss"].backward()
+        weighted_loss(losses, weights).backward()
         opt.step()
     net.eval()
     with torch.no_grad():
-        final = stage1_losses(net.forward_batch(batch), batch)
+        final = stage1_losses(net.forward_batch(batch), batch, mask)
     assert final["occ"].item() < 0.5 * first
     assert final["height1"].item() < 0.1  # target height 1 m everywhere, bias starts at 1 m

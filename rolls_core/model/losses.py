@@ -1,4 +1,5 @@
-"""Stage-1 losses: L = w1 L_height^1 + w2 L_height^2 + w3 L_occ (paper eq. for stage 1)."""
+"""Stage-1 losses: L = w1 L_height^1 + w2 L_height^2 + w3 L_occ (paper eq. for stage 1): the
+unweighted terms (:func:`stage1_losses`) and the weighting (:func:`weighted_loss`)."""
 from __future__ import annotations
 
 import torch
@@ -14,20 +15,23 @@ def masked_height_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tens
     return sq.sum() / m.sum().clamp(min=1).to(pred.dtype)
 
 
-def stage1_losses(out: dict, batch: dict, w1: float = 1.0, w2: float = 1.0, w3: float = 1.0,
-                  mask_key: str | None = "radar_mask") -> dict[str, torch.Tensor]:
-    """Losses of one batch. ``out`` is :meth:`RollsNet.forward` output (with queries); ``batch``
-    the training batch of docs/contracts.md. Height losses average over cells with
-    ``batch[mask_key] & height_valid`` (the paper's M, restricted to cells with a LiDAR
-    label; ``mask_key=None`` uses ``height_valid`` alone, e.g. for the LiDAR-input teacher).
-    Returns ``{"loss", "height1", "height2", "occ"}`` scalar tensors (``loss`` weighted)."""
+def stage1_losses(out: dict, batch: dict, mask: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Unweighted stage-1 terms of one batch. ``out`` is :meth:`RollsNet.forward` output (with
+    queries); ``batch`` the training batch of docs/contracts.md. Height losses average over the
+    cells of ``mask [B, X, Y]`` (the paper's M: ``radar_mask & height_valid`` for a radar model,
+    ``height_valid`` for the LiDAR-input teacher). Returns ``{"height1", "height2", "occ"}``
+    scalar tensors; :func:`weighted_loss` combines them."""
     device = out["height1"].device
-    valid = batch["height_valid"].to(device, torch.bool)
-    mask = valid if mask_key is None else valid & batch[mask_key].to(device, torch.bool)
+    mask = mask.to(device, torch.bool)
     target = batch["height_map"].to(device)
     h1 = masked_height_mse(out["height1"], target, mask)
     h2 = masked_height_mse(out["height2"], target, mask)
     logits = out["occ_logits"]
     occ = F.binary_cross_entropy_with_logits(logits, batch["query_labels"].to(device, logits.dtype))
-    loss = w1 * h1 + w2 * h2 + w3 * occ
-    return {"loss": loss, "height1": h1, "height2": h2, "occ": occ}
+    return {"height1": h1, "height2": h2, "occ": occ}
+
+
+def weighted_loss(terms: dict, weights: dict[str, float]):
+    """``sum_k weights[k] * terms[k]`` over the keys of ``weights`` (tensors or floats): the one
+    place a loss's weights are applied."""
+    return sum(w * terms[k] for k, w in weights.items())

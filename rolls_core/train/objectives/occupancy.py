@@ -1,4 +1,4 @@
-"""Objectives of issue 7: the LiDAR teacher, stage 2, and the ALSO / UnO baselines.
+"""Objectives of the LiDAR teacher, stage 2, and the ALSO / UnO baselines.
 
 * ``teacher``  (:class:`Teacher`): the stage-1 network and losses with LiDAR input
   (``model.input_key: lidar``). The height terms average over the cells the LiDAR input
@@ -22,10 +22,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..errors import RollsError
-from ..labels.rays import RayConfig, ray_samples
-from ..model.baselines import VoxelNetConfig, VoxelOccNet
-from .objectives import Objective, Stage1, model_inputs
+from ...errors import RollsError
+from ...labels.rays import RayConfig, ray_samples
+from ...model.baselines import VoxelNetConfig, VoxelOccNet
+from .base import Objective, model_inputs
+from .stage1 import Stage1
 
 
 def _kl_to_teacher(student_logits: torch.Tensor, teacher_logits: torch.Tensor, reduction: str = "mean") -> torch.Tensor:
@@ -64,19 +65,8 @@ class Teacher(Stage1):
         return super().build_model()
 
     def height_mask(self, batch: dict) -> torch.Tensor:
+        # the LiDAR model's M is its own input's cells: nothing of the radar is read
         return batch["height_valid"]
-
-    @staticmethod
-    def _lidar_only(batch: dict) -> dict:
-        # Stage-1 losses mask heights by batch["radar_mask"] & height_valid: the LiDAR model's M
-        # is its own input's cells, so the radar mask is replaced and nothing radar is read.
-        return {**batch, "radar_mask": batch["height_valid"]}
-
-    def loss(self, model: nn.Module, batch: dict) -> dict[str, torch.Tensor]:
-        return super().loss(model, self._lidar_only(batch))
-
-    def val_sums(self, model: nn.Module, batch: dict) -> dict[str, torch.Tensor]:
-        return super().val_sums(model, self._lidar_only(batch))
 
 
 @dataclass
@@ -127,7 +117,7 @@ class Stage2(Stage1):
 
     def __init__(self, cfg, grid, dist):
         super().__init__(cfg, grid, dist)
-        from ..checkpoint import load
+        from ...checkpoint import load
 
         try:
             ckpt = load(self.options.teacher, expected_grid=grid)
@@ -140,7 +130,6 @@ class Stage2(Stage1):
         self.teacher = ckpt.build_model(str(dist.device))
         for p in self.teacher.parameters():
             p.requires_grad_(False)
-        self._last_out: dict | None = None
 
     def build_model(self) -> nn.Module:
         if self.cfg.model.input_key != "radar":
@@ -172,22 +161,18 @@ class Stage2(Stage1):
         logits = out["occ_logits"]
         out = {**out, "occ_logits": logits[:, :Q], "agree_query": _kl_to_teacher(logits[:, :Q], teacher[:, :Q])}
         out["agree_voxel"] = _kl_to_teacher(logits[:, Q:], teacher[:, Q:]) if at.shape[1] > Q else logits.new_zeros(())
-        # Stage1.loss calls forward and returns only its own terms: keep the output for loss()
-        self._last_out = out
         return out
 
-    def loss(self, model: nn.Module, batch: dict) -> dict[str, torch.Tensor]:
-        terms = super().loss(model, batch)
-        out, self._last_out = self._last_out, None
+    def loss_weights(self) -> dict[str, float]:
         o = self.options
-        terms["loss"] = terms["loss"] + o.query_weight * out["agree_query"] + o.voxel_weight * out["agree_voxel"]
-        terms["agree_query"], terms["agree_voxel"] = out["agree_query"], out["agree_voxel"]
-        return terms
+        return {**super().loss_weights(), "agree_query": o.query_weight, "agree_voxel": o.voxel_weight}
+
+    def terms(self, out: dict, batch: dict) -> dict[str, torch.Tensor]:
+        return {**super().terms(out, batch), "agree_query": out["agree_query"], "agree_voxel": out["agree_voxel"]}
 
     @torch.no_grad()
     def val_sums(self, model: nn.Module, batch: dict) -> dict[str, torch.Tensor]:
         sums = super().val_sums(model, batch)
-        self._last_out = None
         net = getattr(model, "module", model)
         points, bidx, B = model_inputs(batch, "radar")
         lp, lidx, _ = model_inputs(batch, "lidar")

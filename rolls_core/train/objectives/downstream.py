@@ -31,11 +31,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..errors import RollsError
-from ..eval.downstream import IGNORE_INDEX, TARGET_KEYS, UNKNOWN, downstream_metrics
-from ..model import stage1_losses
-from ..model.downstream import DownstreamConfig, RollsDownstreamNet
-from .objectives import Objective, model_inputs
+from ...errors import RollsError
+from ...eval.downstream import IGNORE_INDEX, TARGET_KEYS, UNKNOWN, downstream_metrics
+from ...model import weighted_loss
+from ...model.downstream import DownstreamConfig, RollsDownstreamNet
+from .base import Objective, model_inputs
+from .stage1 import stage1_terms, stage1_weights
 
 
 @dataclass
@@ -108,12 +109,10 @@ class DownstreamObjective(Objective):
         # a mean over this process's targets, rescaled to its share of the global mean (DDP)
         terms = {"ce": ce / denom.clamp_min(1e-6) * self.dist.share(denom)}
         terms["loss"] = terms["ce"]
-        if self.options.stage1_weight > 0:
-            w = self.cfg.loss
-            t = stage1_losses(out, batch, w.w1, w.w2, w.w3)
-            share = self.dist.share((batch["radar_mask"] & batch["height_valid"]).sum())
-            terms["stage1"] = w.w1 * t["height1"] * share + w.w2 * t["height2"] * share + w.w3 * t["occ"]
-            terms["loss"] = terms["loss"] + self.options.stage1_weight * terms["stage1"]
+        if self.options.stage1_weight > 0:  # the stage-1 terms keep a fine-tuned backbone's occupancy skill
+            t = stage1_terms(out, batch, batch["radar_mask"] & batch["height_valid"], self.dist)
+            terms["stage1"] = weighted_loss(t, stage1_weights(self.cfg.loss))
+            terms["loss"] = weighted_loss(terms, {"ce": 1.0, "stage1": self.options.stage1_weight})
         return terms
 
     @torch.no_grad()
