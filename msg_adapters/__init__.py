@@ -17,8 +17,11 @@ from .message_classes import MessageClasses, rclpy_classes, rosbags_classes
 from .pointcloud2 import (
     DATATYPES,
     DEFAULT_ALIASES,
+    DEFAULT_LIMITS,
     FEATURE_NAMES,
+    MAX_POINT_BYTES,
     CloudFeatures,
+    PointLimits,
     as_byte_buffer,
     fill_uint8,
     numpy_to_pointcloud2,
@@ -30,9 +33,9 @@ from .pointcloud2 import (
 )
 
 __all__ = [
-    "AdapterError", "DATATYPES", "DEFAULT_ALIASES", "FEATURE_NAMES", "IMAGE_ENCODINGS", "CloudFeatures",
-    "MessageClasses", "OccupancyGridArray", "as_byte_buffer", "fill_uint8", "image_to_numpy",
-    "numpy_to_image", "numpy_to_occupancy_grid", "numpy_to_pointcloud2", "occupancy_grid_to_numpy",
-    "pointcloud2_dtype", "pointcloud2_to_features", "rclpy_classes", "read_points",
+    "AdapterError", "DATATYPES", "DEFAULT_ALIASES", "DEFAULT_LIMITS", "FEATURE_NAMES", "IMAGE_ENCODINGS",
+    "MAX_POINT_BYTES", "CloudFeatures", "MessageClasses", "OccupancyGridArray", "PointLimits", "as_byte_buffer",
+    "fill_uint8", "image_to_numpy", "numpy_to_image", "numpy_to_occupancy_grid", "numpy_to_pointcloud2",
+    "occupancy_grid_to_numpy", "pointcloud2_dtype", "pointcloud2_to_features", "rclpy_classes", "read_points",
     "resolve_feature_fields", "rosbags_classes", "structured_to_fields",
 ]

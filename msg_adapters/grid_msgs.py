@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from .errors import AdapterError
-from .pointcloud2 import as_byte_buffer
+from .pointcloud2 import UINT32_MAX, as_byte_buffer
 
 # encoding -> (numpy base type, channels). The builders and decoders share this table.
 IMAGE_ENCODINGS: dict[str, tuple[np.dtype, int]] = {
@@ -46,7 +46,7 @@ def _geometry(spec: Any, resolution: float | None, origin: Any, shape: tuple[int
             lower = np.asarray(spec.lower, dtype=np.float64).reshape(-1)
             voxel = np.asarray(spec.voxel, dtype=np.float64).reshape(-1)
             bev = tuple(int(v) for v in spec.bev_shape)
-        except (AttributeError, TypeError, ValueError) as exc:
+        except (AttributeError, TypeError, ValueError, OverflowError) as exc:
             raise AdapterError(f"{where}: spec must have lower, voxel and bev_shape ({exc})") from exc
         if lower.size < 2 or voxel.size < 2:
             raise AdapterError(f"{where}: spec.lower and spec.voxel need x and y, got {lower}, {voxel}")
@@ -61,7 +61,7 @@ def _geometry(spec: Any, resolution: float | None, origin: Any, shape: tuple[int
     try:
         resolution = float(resolution)
         o = [float(v) for v in origin]
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:
         raise AdapterError(f"{where}: resolution must be a number and origin (x, y[, z]) ({exc})") from exc
     if len(o) not in (2, 3) or not all(np.isfinite(o)):
         raise AdapterError(f"{where}: origin must be finite (x, y) or (x, y, z), got {origin!r}")
@@ -147,8 +147,8 @@ def occupancy_grid_to_numpy(msg: Any) -> OccupancyGridArray:
         data = msg.data
     except (AttributeError, TypeError, ValueError, OverflowError) as exc:
         raise AdapterError(f"{where}: not an OccupancyGrid ({exc})") from exc
-    if X < 0 or Y < 0:
-        raise AdapterError(f"{where}: negative width/height {X}/{Y}")
+    if not (0 <= X <= UINT32_MAX and 0 <= Y <= UINT32_MAX):
+        raise AdapterError(f"{where}: width/height must be uint32, got {X}/{Y}")
     buf = as_byte_buffer(data, where).view(np.int8)
     if buf.size != X * Y:
         raise AdapterError(f"{where}: data has {buf.size} cells, width {X} * height {Y} = {X * Y}")
@@ -162,8 +162,9 @@ def numpy_to_image(pixels: np.ndarray, encoding: str, header: Any, classes: Any,
     cells, written as ``height = Y`` rows of ``width = X`` (pixel row j, column i = cell
     (i, j), the OccupancyGrid layout). ``layout="image"``: ``pixels[H, W(, 3)]`` as is.
     Encodings: ``32FC1`` (any float array, e.g. a height map in metres), ``mono8`` (class
-    ids 0..255), ``rgb8`` (colours), and the others of :data:`IMAGE_ENCODINGS`. Integer
-    values outside the encoding's range are an error, not wrapped.
+    ids 0..255), ``rgb8`` (colours), and the others of :data:`IMAGE_ENCODINGS`. Values
+    outside the encoding's range (integers beyond its type, float64 beyond float32) are an
+    error, not wrapped or made inf.
     """
     where = f"Image({encoding})"
     if encoding not in IMAGE_ENCODINGS:
@@ -189,7 +190,11 @@ def numpy_to_image(pixels: np.ndarray, encoding: str, header: Any, classes: Any,
         rows = pixels
     else:
         raise AdapterError(f"{where}: layout must be 'grid' or 'image', got {layout!r}")
-    rows = rows.astype(base.newbyteorder("<"), copy=False)
+    try:
+        with np.errstate(over="raise"):  # a float64 beyond float32 would become inf
+            rows = rows.astype(base.newbyteorder("<"), copy=False)
+    except FloatingPointError as exc:
+        raise AdapterError(f"{where}: values do not fit {base} ({exc})") from exc
     H, W = rows.shape[:2]
     step = W * channels * base.itemsize
     return classes.Image(header=header, height=int(H), width=int(W), encoding=encoding, is_bigendian=0,
@@ -218,8 +223,8 @@ def image_to_numpy(msg: Any, layout: str = "grid") -> np.ndarray:
     if layout not in ("grid", "image"):
         raise AdapterError(f"{where}: layout must be 'grid' or 'image', got {layout!r}")
     base, channels = IMAGE_ENCODINGS[encoding]
-    if min(H, W, step) < 0:
-        raise AdapterError(f"{where}: negative height/width/step {H}/{W}/{step}")
+    if not all(0 <= v <= UINT32_MAX for v in (H, W, step)):
+        raise AdapterError(f"{where}: height/width/step must be uint32, got {H}/{W}/{step}")
     row_bytes = W * channels * base.itemsize
     if H and W and step < row_bytes:
         raise AdapterError(f"{where}: step {step} < width {W} * {channels * base.itemsize} bytes")

@@ -22,6 +22,8 @@ DATATYPES: dict[int, np.dtype] = {
     INT32: np.dtype("i4"), UINT32: np.dtype("u4"), FLOAT32: np.dtype("f4"), FLOAT64: np.dtype("f8"),
 }
 _NP_TO_DATATYPE = {v.str[1:]: k for k, v in DATATYPES.items()}
+UINT32_MAX = 2**32 - 1  # height, width, steps, offsets and counts are uint32 in the message
+MAX_POINT_BYTES = 2**31 - 1  # numpy's largest dtype (a C int): the bound on point_step and field ends
 
 # DESIGN.md section 3: vendor names of the optional features, in lookup order.
 FEATURE_NAMES = ("x", "y", "z", "power", "doppler")
@@ -73,9 +75,14 @@ def pointcloud2_dtype(fields: Iterable[Any], point_step: int | None, bigendian: 
     (``None``: just past the last field, for empty clouds that leave point_step 0).
 
     A field with ``count > 1`` becomes a sub-array of that length; a field with ``count == 0``
-    occupies nothing and is left out. Raises :class:`AdapterError` for unknown datatypes,
-    empty or duplicate names, negative offsets, fields that overlap or do not fit ``point_step``.
+    occupies nothing and is left out. Every offset, count and size is checked with Python ints
+    before numpy sees it. Raises :class:`AdapterError` for unknown datatypes, empty or duplicate
+    names, negative offsets, fields that overlap or do not fit ``point_step``, and points larger
+    than numpy can describe (:data:`MAX_POINT_BYTES`).
     """
+    if point_step is not None and point_step > MAX_POINT_BYTES:
+        raise AdapterError(f"{where}: point_step {point_step} is larger than the largest point numpy "
+                           f"can describe ({MAX_POINT_BYTES} bytes)")
     names, formats, spans = [], [], []
     order = ">" if bigendian else "<"
     seen: set[str] = set()
@@ -99,11 +106,14 @@ def pointcloud2_dtype(fields: Iterable[Any], point_step: int | None, bigendian: 
             raise AdapterError(f"{where}: field {name!r} has a negative offset ({off}) or count ({cnt})")
         if cnt == 0:
             continue  # a zero-count field occupies nothing
-        base = DATATYPES[dt].newbyteorder(order)
-        size = base.itemsize * cnt
+        size = DATATYPES[dt].itemsize * cnt  # Python ints: no overflow
         if point_step is not None and off + size > point_step:
             raise AdapterError(
                 f"{where}: field {name!r} (offset {off}, {size} bytes) does not fit point_step {point_step}")
+        if off + size > MAX_POINT_BYTES:
+            raise AdapterError(f"{where}: field {name!r} (offset {off}, count {cnt}, {size} bytes) ends past "
+                               f"the largest point numpy can describe ({MAX_POINT_BYTES} bytes)")
+        base = DATATYPES[dt].newbyteorder(order)
         names.append(name)
         formats.append(base if cnt == 1 else np.dtype((base, (cnt,))))
         spans.append((off, off + size, name))
@@ -111,12 +121,8 @@ def pointcloud2_dtype(fields: Iterable[Any], point_step: int | None, bigendian: 
     for (_, end, a), (start, _, b) in zip(spans_sorted, spans_sorted[1:]):
         if start < end:
             raise AdapterError(f"{where}: fields {a!r} and {b!r} overlap (bytes {start}..{end - 1})")
-    try:
-        itemsize = point_step if point_step is not None else max((s[1] for s in spans), default=0)
-        return np.dtype({"names": names, "formats": formats, "offsets": [s[0] for s in spans],
-                         "itemsize": itemsize})
-    except (ValueError, TypeError, OverflowError, MemoryError) as exc:  # e.g. an itemsize numpy refuses
-        raise AdapterError(f"{where}: fields cannot form a point layout ({exc})") from exc
+    itemsize = point_step if point_step is not None else max((s[1] for s in spans), default=0)
+    return np.dtype({"names": names, "formats": formats, "offsets": [s[0] for s in spans], "itemsize": itemsize})
 
 
 def _layout(msg: Any, where: str) -> tuple[int, int, int, int, bool, list, Any]:
@@ -128,9 +134,9 @@ def _layout(msg: Any, where: str) -> tuple[int, int, int, int, bool, list, Any]:
         data = msg.data
     except (AttributeError, TypeError, ValueError, OverflowError) as exc:
         raise AdapterError(f"{where}: not a PointCloud2 ({exc})") from exc
-    if min(height, width, point_step, row_step) < 0:
-        raise AdapterError(f"{where}: negative height/width/point_step/row_step "
-                           f"({height}/{width}/{point_step}/{row_step})")
+    if not all(0 <= v <= UINT32_MAX for v in (height, width, point_step, row_step)):
+        raise AdapterError(f"{where}: height/width/point_step/row_step must be uint32, got "
+                           f"{height}/{width}/{point_step}/{row_step}")
     return height, width, point_step, row_step, bigendian, fields, data
 
 
@@ -165,19 +171,67 @@ def read_points(msg: Any, organized: bool = False) -> np.ndarray:
     return grid.reshape(n)  # a view when rows are contiguous, one gather otherwise
 
 
+@dataclass(frozen=True)
+class PointLimits:
+    """Physical ranges of a radar point; :func:`pointcloud2_to_features` drops rows outside.
+
+    Attributes:
+        max_range_m: largest Euclidean distance of x, y, z from the origin of the cloud's frame (m).
+        power_range: ``(min, max)`` power in the sensor's own unit (dB SNR, dBsm or linear).
+        doppler_abs_max: largest |Doppler| (radial speed, m/s).
+    All bounds are inclusive and must be finite, so a row within them is finite too.
+    """
+
+    max_range_m: float = 1000.0
+    power_range: tuple[float, float] = (-1e4, 1e4)
+    doppler_abs_max: float = 200.0
+
+    def __post_init__(self):
+        try:
+            rng, dop = float(self.max_range_m), float(self.doppler_abs_max)
+            lo, hi = (float(v) for v in self.power_range)
+        except (TypeError, ValueError, OverflowError) as exc:
+            raise AdapterError(f"PointLimits: max_range_m and doppler_abs_max must be numbers, power_range "
+                               f"(min, max), got {self!r} ({exc})") from exc
+        if not (np.isfinite([rng, dop, lo, hi]).all() and rng > 0 and dop >= 0 and lo <= hi):
+            raise AdapterError(f"PointLimits: need finite max_range_m > 0, doppler_abs_max >= 0 and "
+                               f"power_range min <= max, got {rng}, {dop}, ({lo}, {hi})")
+        object.__setattr__(self, "max_range_m", rng)  # frozen: normalise once, here
+        object.__setattr__(self, "doppler_abs_max", dop)
+        object.__setattr__(self, "power_range", (lo, hi))
+
+    def mask(self, features: np.ndarray, origin: Sequence[float] | None = None) -> np.ndarray:
+        """``[N]`` bool: rows of ``features [N, 5]`` (x y z power doppler) within the limits;
+        NaN/Inf rows are False. ``origin``: the sensor's xyz in the points' frame (default 0)."""
+        x, y, z, power, doppler = (features[:, k] for k in range(5))
+        if origin is not None:
+            x, y, z = x - origin[0], y - origin[1], z - origin[2]
+        lo, hi = self.power_range
+        with np.errstate(over="ignore", invalid="ignore"):  # a square beyond float32 is inf: out of range
+            keep = x * x + y * y + z * z <= self.max_range_m ** 2
+            keep &= power >= lo
+            keep &= power <= hi
+            keep &= np.abs(doppler) <= self.doppler_abs_max
+        return keep
+
+
+DEFAULT_LIMITS = PointLimits()
+
+
 @dataclass
 class CloudFeatures:
     """Result of :func:`pointcloud2_to_features`.
 
     Attributes:
         features: ``[N, 5]`` float32 x, y, z, power, doppler (the cloud's frame; metres, the
-            vendor's power unit, m/s).
+            vendor's power unit, m/s), every row finite and within the :class:`PointLimits`.
         dropped_nonfinite: rows removed because one of the five values was NaN or Inf.
         missing: optional features absent from the cloud (their column is 0).
         source_fields: feature name -> the cloud's field name it was read from.
         extra: requested extra field name -> ``[N]`` array aligned with ``features`` rows (the
-            same NaN/Inf rows dropped), in the field's own type, native byte order (a uint32
+            same rows dropped), in the field's own type, native byte order (a uint32
             SemanticKITTI label keeps its instance bits exactly). Fields the cloud lacks are absent.
+        dropped_out_of_range: finite rows removed because they lie outside the limits.
     """
 
     features: np.ndarray
@@ -185,6 +239,7 @@ class CloudFeatures:
     missing: tuple[str, ...] = ()
     source_fields: dict[str, str] = field(default_factory=dict)
     extra: dict[str, np.ndarray] = field(default_factory=dict)
+    dropped_out_of_range: int = 0
 
 
 def resolve_feature_fields(names: Sequence[str], aliases: dict[str, Sequence[str]] | None = None,
@@ -229,18 +284,23 @@ def _extra_fields(points: np.ndarray, extra: Sequence[str], where: str) -> dict[
 
 
 def pointcloud2_to_features(msg: Any, aliases: dict[str, Sequence[str]] | None = None,
-                            extra: Sequence[str] = ()) -> CloudFeatures:
-    """PointCloud2 -> ``[N, 5]`` float32 (x, y, z, power, doppler) with NaN/Inf rows dropped.
+                            extra: Sequence[str] = (), limits: PointLimits | None = None) -> CloudFeatures:
+    """PointCloud2 -> ``[N, 5]`` float32 (x, y, z, power, doppler), NaN/Inf rows and rows
+    outside ``limits`` dropped and counted.
 
     ``aliases`` overrides the lookup list of ``power`` / ``doppler`` field names
     (DESIGN.md section 3). A field with ``count > 1`` contributes its first element. Missing
     x, y or z is an :class:`AdapterError` (except for an empty cloud with no fields at all,
     e.g. a default-constructed message, which gives ``[0, 5]``); missing optional features
     are 0 and listed in ``missing``. Values too large for float32 become Inf and are dropped.
+    ``limits``: :class:`PointLimits` (None: :data:`DEFAULT_LIMITS`, 1 km, power +-1e4, 200 m/s).
     ``extra``: names of further per-point fields (e.g. ``("label",)``) returned in
     ``CloudFeatures.extra`` row-aligned with ``features``; a name the cloud lacks is left out.
     """
     where = _msg_name(msg)
+    limits = DEFAULT_LIMITS if limits is None else limits
+    if not isinstance(limits, PointLimits):
+        raise AdapterError(f"{where}: limits must be a msg_adapters.PointLimits, got {type(limits).__name__}")
     points = read_points(msg)
     names = points.dtype.names or ()
     if points.size == 0 and not names:
@@ -256,12 +316,14 @@ def pointcloud2_to_features(msg: Any, aliases: dict[str, Sequence[str]] | None =
             else:
                 out[:, col] = 0.0
     more = _extra_fields(points, extra, where) if extra else {}
-    fin = np.isfinite(out)
-    if fin.all():  # the common case: one contiguous pass, no per-row reduction
+    keep = limits.mask(out)
+    kept = int(np.count_nonzero(keep))
+    if kept == keep.size:  # the common case: no row to drop, no copy
         return CloudFeatures(out, 0, missing, used, more)
-    keep = fin[:, 0] & fin[:, 1] & fin[:, 2] & fin[:, 3] & fin[:, 4]  # 4x faster than all(axis=1)
-    return CloudFeatures(out[keep], int(keep.size - np.count_nonzero(keep)), missing, used,
-                         {k: v[keep] for k, v in more.items()})
+    fin = np.isfinite(out)
+    finite = int(np.count_nonzero(fin[:, 0] & fin[:, 1] & fin[:, 2] & fin[:, 3] & fin[:, 4]))  # 4x faster than all(axis=1)
+    return CloudFeatures(out[keep], keep.size - finite, missing, used, {k: v[keep] for k, v in more.items()},
+                         finite - kept)
 
 
 def _datatype_of(dt: np.dtype, name: str) -> int:

@@ -122,12 +122,14 @@ def reference_points(msg, name):
                     for v in range(msg.height) for u in range(msg.width))
 
 
-def reference_features(msg):
-    """[N, 5] by ``struct.unpack_from`` per point, each value cast to float32, non-finite rows dropped."""
+def reference_features(msg, limits=ma.DEFAULT_LIMITS):
+    """``([N, 5], non-finite rows, out-of-range rows)`` by ``struct.unpack_from`` per point, each
+    value cast to float32 and each row checked against ``limits`` on its own."""
     order = ">" if msg.is_bigendian else "<"
     byname = {str(f.name): f for f in msg.fields if f.count > 0}  # count 0 occupies nothing
     used, _ = ma.resolve_feature_fields(list(byname))
-    data, out = bytes(msg.data), []
+    data, out, nonfinite, outside = bytes(msg.data), [], 0, 0
+    lo, hi = limits.power_range
     with np.errstate(over="ignore", invalid="ignore"):
         for v in range(msg.height):
             for u in range(msg.width):
@@ -137,9 +139,15 @@ def reference_features(msg):
                     f = byname.get(used.get(feat))
                     row.append(np.float32(struct.unpack_from(order + STRUCT[f.datatype], data, base + f.offset)[0])
                                if f is not None else np.float32(0))
-                if all(np.isfinite(row)):
+                x, y, z, power, doppler = row
+                if not all(np.isfinite(row)):
+                    nonfinite += 1
+                elif x * x + y * y + z * z > limits.max_range_m ** 2 or not lo <= power <= hi \
+                        or abs(doppler) > limits.doppler_abs_max:
+                    outside += 1
+                else:
                     out.append(row)
-    return np.array(out, np.float32).reshape(-1, 5)
+    return np.array(out, np.float32).reshape(-1, 5), nonfinite, outside
 
 
 @SETTINGS
@@ -148,10 +156,10 @@ def test_features_match_struct_reference(cloud, flavour_name):
     rng, dtype, shape = cloud
     msg = to_msg(random_points(rng, dtype, shape), flavour_name)
     res = ma.pointcloud2_to_features(msg)
-    ref = reference_features(msg)
+    ref, nonfinite, outside = reference_features(msg)
     assert res.features.dtype == np.float32 and res.features.shape == ref.shape
     np.testing.assert_array_equal(res.features, ref)
-    assert res.dropped_nonfinite == msg.height * msg.width - ref.shape[0]
+    assert (res.dropped_nonfinite, res.dropped_out_of_range) == (nonfinite, outside)
 
 
 # ---- fuzz ------------------------------------------------------------------------------------
@@ -229,9 +237,9 @@ def check_decode(msg):
     assert pts is not None, "features decoded a cloud that read_points refused"
     f = res.features
     assert f.dtype == np.float32 and f.ndim == 2 and f.shape[1] == 5 and np.isfinite(f).all()
-    assert f.shape[0] + res.dropped_nonfinite == pts.shape[0]
+    assert f.shape[0] + res.dropped_nonfinite + res.dropped_out_of_range == pts.shape[0]
     if f.shape[0]:
-        np.testing.assert_array_equal(f, reference_features(msg))
+        np.testing.assert_array_equal(f, reference_features(msg)[0])
     return True
 
 
