@@ -40,6 +40,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from msg_adapters import DEFAULT_LIMITS
+
 from .checkpoint import Checkpoint, load
 from .config import from_dict
 from .errors import RollsError
@@ -360,12 +362,18 @@ class Predictor:
 
     # ---- the per-frame path --------------------------------------------------------------
     def _points(self, points) -> torch.Tensor:
+        """``points [N, 5]`` (grid frame) -> float32 ``[N', 5]`` of the rows that are finite and
+        within :data:`msg_adapters.DEFAULT_LIMITS` (range from the radar), so a caller that skips
+        the adapter (eval, bench) cannot feed a power or Doppler of 3e38 to the network."""
         a = np.asarray(points)
         if a.ndim != 2 or a.shape[1] != 5:
             raise RollsError(f"predict: points must be [N, 5] (x y z power doppler), got shape {a.shape}")
-        if not np.issubdtype(a.dtype, np.number):
-            raise RollsError(f"predict: points must be numeric, got dtype {a.dtype}")
-        return torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32)).to(self.device)
+        if a.dtype.kind not in "iuf":
+            raise RollsError(f"predict: points must be real numbers, got dtype {a.dtype}")
+        with np.errstate(over="ignore"):  # a float64 beyond float32 becomes inf: dropped below
+            a = np.ascontiguousarray(a, dtype=np.float32)
+        keep = DEFAULT_LIMITS.mask(a, origin=self.radar_xyz)
+        return torch.from_numpy(a if keep.all() else a[keep]).to(self.device)
 
     def _dense_fast(self, planes: dict) -> torch.Tensor:
         """Logits ``[X, Z, Y]`` by the plane-projected first layer, slab by slab over x.
