@@ -9,7 +9,7 @@ from msg_adapters import numpy_to_pointcloud2
 from rolls_core.config import from_dict
 from rolls_core.data import LabelsConfig, RollsDataset, build_cache
 from rolls_core.data.bags import iter_paired_scans
-from rolls_core.data.extrinsics import StaticTransforms, from_xyz_rpy, quat_to_matrix, rpy_to_matrix
+from rolls_core.geometry import StaticTransforms, from_xyz_rpy, quaternion_to_matrix, rpy_to_matrix
 from rolls_core.data.pairing import pair_by_stamp
 from rolls_core.errors import RollsError
 
@@ -120,15 +120,15 @@ def test_pairing_with_jitter_and_beyond_tolerance():
 # ---- extrinsics ---------------------------------------------------------------------------
 def test_quaternion_and_rpy_agree():
     q = (0, 0, np.sin(0.3), np.cos(0.3))  # yaw 0.6 rad
-    np.testing.assert_allclose(quat_to_matrix(q), rpy_to_matrix(0, 0, 0.6), atol=1e-12)
-    r = rpy_to_matrix(0.1, -0.2, 0.3)
+    np.testing.assert_allclose(quaternion_to_matrix(q), rpy_to_matrix((0, 0, 0.6)), atol=1e-12)
+    r = rpy_to_matrix((0.1, -0.2, 0.3))
     np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
 
 
 def test_tf_chain_composes_by_hand():
     tf = StaticTransforms()
     for p, c, t, q in TF_CHAIN:
-        tf.add(p, c, from_xyz_rpy([*t, 0, 0, 0]) @ np.block([[quat_to_matrix(q), np.zeros((3, 1))], [0, 0, 0, 1]]))
+        tf.add(p, c, from_xyz_rpy([*t, 0, 0, 0]) @ np.block([[quaternion_to_matrix(q), np.zeros((3, 1))], [0, 0, 0, 1]]))
     T = tf.lookup("lidar", "radar")
     # radar point (0, -8, 0.5): yaw +90 -> base (8, 0, 0.5) + (2, 0, 0.5) = (10, 0, 1.0); lidar is 1 m up -> (10, 0, 0)
     np.testing.assert_allclose(T @ [0, -8, 0.5, 1], [10, 0, 0, 1], atol=1e-9)

@@ -28,7 +28,8 @@ from ..errors import RollsError
 from ..labels import inside_grid
 from ..labels.semantic import map_point_labels
 from .config import LabelsConfig
-from .extrinsics import StaticTransforms, resolve_extrinsic, transform_points
+from ..geometry import StaticTransforms, transform_points
+from .extrinsics import resolve_extrinsic
 from .pairing import pair_by_stamp
 
 TF_STATIC = "/tf_static"

@@ -9,7 +9,8 @@ import numpy as np
 from msg_adapters import numpy_to_pointcloud2
 
 from ..errors import RollsError
-from .ego import EgoState, Rigid, quaternion_from_matrix
+from ..geometry import quaternion_from_matrix
+from .ego import EgoState, Rigid
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 ODOMETRY = "nav_msgs/msg/Odometry"

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..geometry import rpy_to_matrix
 from .config import EgoConfig, Extrinsic
 from .world import World
 
@@ -19,35 +20,6 @@ def rotate(v: np.ndarray, rot: np.ndarray) -> np.ndarray:
     return (rot @ v.T).T
 
 
-def rpy_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    """``[3, 3]`` rotation ``Rz(yaw) Ry(pitch) Rx(roll)`` (radians)."""
-    cr, sr, cp, sp, cy, sy = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch), math.cos(yaw), math.sin(yaw)
-    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-                     [-sp, cp * sr, cp * cr]])
-
-
-def quaternion_from_matrix(r: np.ndarray) -> tuple[float, float, float, float]:
-    """``(x, y, z, w)`` unit quaternion of rotation matrix ``r [3, 3]`` (w >= 0)."""
-    m = np.asarray(r, dtype=np.float64)
-    tr = m[0, 0] + m[1, 1] + m[2, 2]
-    if tr > 0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        q = ((m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s)
-    else:
-        i = int(np.argmax([m[0, 0], m[1, 1], m[2, 2]]))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * math.sqrt(1.0 + m[i, i] - m[j, j] - m[k, k])
-        v = [0.0, 0.0, 0.0]
-        v[i] = 0.25 * s
-        v[j] = (m[j, i] + m[i, j]) / s
-        v[k] = (m[k, i] + m[i, k]) / s
-        q = (v[0], v[1], v[2], (m[k, j] - m[j, k]) / s)
-    q = np.asarray(q)
-    q = q / np.linalg.norm(q)
-    return tuple(float(v) for v in (q if q[3] >= 0 else -q))
-
-
 @dataclass(frozen=True)
 class Rigid:
     """A rigid transform ``x_parent = rot @ x_child + trans``."""
@@ -57,7 +29,7 @@ class Rigid:
 
     @staticmethod
     def from_extrinsic(e: Extrinsic) -> "Rigid":
-        return Rigid(rpy_matrix(*np.deg2rad(e.rpy_deg)), np.asarray(e.xyz, dtype=np.float64))
+        return Rigid(rpy_to_matrix(np.deg2rad(e.rpy_deg)), np.asarray(e.xyz, dtype=np.float64))
 
     def __matmul__(self, other: "Rigid") -> "Rigid":
         return Rigid(self.rot @ other.rot, self.rot @ other.trans + self.trans)
