@@ -21,5 +21,10 @@ occupancy_node:
       height: true                    # /rolls/height, sensor_msgs/Image 32FC1
       occupancy_3d: true              # /rolls/occupancy_3d, occupied voxel centres x y z prob
     occupancy_3d:
-      threshold: 0.5                  # voxels with p >= threshold go to /rolls/occupancy_3d
+      threshold: 0.65                 # voxels with p >= threshold go to /rolls/occupancy_3d (Nav2 occupied_thresh)
+      max_points: 20000               # at most this many per message: the most probable
+    obstacle:                         # the /rolls/occupancy band (docs/readme/node.md)
+      radar_height: 0.7               # * radar above the ground, m: band ground = radar_to_grid z - this
+      max_ground_deviation: 0.4       # * m: a per-frame ground estimate further off is ignored
+      return_floor: 50                # * least value of a cell holding a radar return at obstacle height
     diagnostics_period: 1.0           # * seconds between /diagnostics messages

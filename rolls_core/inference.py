@@ -210,13 +210,12 @@ def band_grid(grid: GridSpec, cfg: ObstacleConfig, occupancy: np.ndarray, visibl
     else:  # the band misses the grid (refused at start for the mounting ground): nothing is known
         out = np.full(grid.bev_shape, -1, dtype=np.int8)
     if radar_points is not None and len(radar_points):
-        p = np.asarray(radar_points)[:, :3]
-        X, Y, _ = grid.shape
-        i = np.floor((p[:, 0] - grid.x_range[0]) / grid.voxel_size[0])
-        j = np.floor((p[:, 1] - grid.y_range[0]) / grid.voxel_size[1])
-        keep = (i >= 0) & (i < X) & (j >= 0) & (j < Y) & (p[:, 2] >= lo) & (p[:, 2] < hi)  # False for NaN
+        p = np.asarray(radar_points)
+        keep = grid.in_bounds(p) & (p[:, 2] >= lo) & (p[:, 2] < hi)  # False for NaN rows
         if keep.any():
-            held = np.bincount(i[keep].astype(np.int64) * Y + j[keep].astype(np.int64), minlength=X * Y) > 0
+            Y = grid.shape[1]
+            ij = grid.point_to_cell(p[keep])
+            held = np.bincount(ij[:, 0] * Y + ij[:, 1], minlength=out.size) > 0
             flat = out.reshape(-1)
             flat[held] = np.maximum(flat[held], cfg.return_floor)
     out[~visible] = -1
@@ -349,16 +348,22 @@ class Predictor:
         """Load ``path`` (``None``: the bundled ``rolls_core/weights/default.pt``)."""
         return cls(load(path, map_location="cpu"), device=device, threads=threads, mode=mode, **kwargs)
 
+    def check_radar_pose(self, xyz, rpy) -> float:
+        """The mounting ground (grid-frame z, m) of the radar at pose ``xyz`` (m), ``rpy`` (rad) in
+        the grid frame, changing nothing; :class:`RollsError` for a pose :meth:`set_radar_pose` refuses."""
+        xyz, rpy = np.asarray(xyz, dtype=np.float64).reshape(-1), np.asarray(rpy, dtype=np.float64).reshape(-1)
+        if xyz.shape != (3,) or rpy.shape != (3,) or not (np.isfinite(xyz).all() and np.isfinite(rpy).all()):
+            raise RollsError(f"radar pose: need finite xyz (3) and rpy (3), got {xyz.tolist()}, {rpy.tolist()}")
+        return mounting_ground(self.grid, self.obstacle, float(xyz[2]))
+
     def set_radar_pose(self, xyz, rpy) -> None:
         """The radar's pose in the grid frame (metres, radians roll pitch yaw); recomputes ``visible``
         and :attr:`mount_ground_z` (grid-frame z of the ground under the radar, see
         :func:`mounting_ground`, which raises :class:`RollsError` for a band outside the grid)."""
-        xyz, rpy = np.asarray(xyz, dtype=np.float64).reshape(-1), np.asarray(rpy, dtype=np.float64).reshape(-1)
-        if xyz.shape != (3,) or rpy.shape != (3,) or not (np.isfinite(xyz).all() and np.isfinite(rpy).all()):
-            raise RollsError(f"radar pose: need finite xyz (3) and rpy (3), got {xyz.tolist()}, {rpy.tolist()}")
-        self.mount_ground_z = mounting_ground(self.grid, self.obstacle, float(xyz[2]))
-        self.radar_xyz, self.radar_rpy = xyz, rpy
-        self.visible = visible_cells(self.grid, self.fov, xyz, rpy)
+        self.mount_ground_z = self.check_radar_pose(xyz, rpy)
+        self.radar_xyz = np.asarray(xyz, dtype=np.float64).reshape(3)
+        self.radar_rpy = np.asarray(rpy, dtype=np.float64).reshape(3)
+        self.visible = visible_cells(self.grid, self.fov, self.radar_xyz, self.radar_rpy)
 
     # ---- the per-frame path --------------------------------------------------------------
     def _points(self, points) -> torch.Tensor:

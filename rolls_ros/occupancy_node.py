@@ -117,7 +117,7 @@ class OccupancyNode(Node):
 
     def _validate_parameters(self, parameters) -> SetParametersResult:
         try:
-            self.pipeline.config.replace(self._changes(parameters), running=True)
+            self.pipeline.check_pose(self.pipeline.config.replace(self._changes(parameters), running=True))
         except RollsError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
         return SetParametersResult(successful=True)

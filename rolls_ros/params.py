@@ -63,8 +63,17 @@ PARAMS: tuple[ParamSpec, ...] = (
               low=1, high=10_000_000),
     ParamSpec("publish.height", True, "bool", "publish /rolls/height (sensor_msgs/Image 32FC1)"),
     ParamSpec("publish.occupancy_3d", True, "bool", "publish /rolls/occupancy_3d (occupied voxel centres)"),
-    ParamSpec("occupancy_3d.threshold", 0.5, "float", "probability at or above which a voxel goes to "
-              "/rolls/occupancy_3d", low=0.0, high=1.0),
+    ParamSpec("occupancy_3d.threshold", 0.65, "float", "probability at or above which a voxel goes to "
+              "/rolls/occupancy_3d (0.65: Nav2's occupied_thresh)", low=0.0, high=1.0),
+    ParamSpec("occupancy_3d.max_points", 20000, "int", "most voxels per /rolls/occupancy_3d message: the most "
+              "probable are kept, the rest counted (occupancy_3d_voxels_cut)", low=1, high=10_000_000),
+    ParamSpec("obstacle.radar_height", 0.7, "float", "the radar's height above the ground, metres: the obstacle "
+              "band's ground is radar_to_grid z minus this", low=0.01, high=100.0, runtime=False),
+    ParamSpec("obstacle.max_ground_deviation", 0.4, "float", "metres: a per-frame ground estimate further than "
+              "this from the mounting ground is ignored (the mounting ground is used)", low=0.0, high=10.0,
+              runtime=False),
+    ParamSpec("obstacle.return_floor", 50, "int", "least /rolls/occupancy value of a visible cell holding a radar "
+              "return at obstacle height (25 or more: never free to Nav2)", low=25, high=100, runtime=False),
     ParamSpec("diagnostics_period", 1.0, "float", "seconds between /diagnostics messages", low=0.1, high=60.0,
               runtime=False),
 )
@@ -153,8 +162,15 @@ class NodeConfig:
         return list(self.values["radar_to_grid.xyz"]), list(self.values["radar_to_grid.rpy"])
 
     @property
+    def obstacle(self) -> dict:
+        """``rolls_core.inference.ObstacleConfig`` fields set by the ``obstacle.*`` parameters."""
+        return {"radar_height_m": self.values["obstacle.radar_height"],
+                "max_ground_deviation_m": self.values["obstacle.max_ground_deviation"],
+                "return_floor": self.values["obstacle.return_floor"]}
+
+    @property
     def aliases(self) -> dict[str, tuple[str, ...]]:
-        """Field alias overrides for ``msg_adapters.pointcloud2_to_features`` (only non-empty ones)."""
+        """Field names overriding the sensor preset's (only the non-empty ``fields.*`` parameters)."""
         out = {}
         for feat in ("power", "doppler"):
             names = _aliases(self.values[f"fields.{feat}"])

@@ -93,6 +93,8 @@ class PipelineOutput:
         messages: output topic -> message (only the enabled outputs).
         timings: stage -> ms: ``decode``, ``transform``, ``predict``, ``build``, ``total``.
         num_points: radar points given to the predictor.
+        blind: why the cloud held no usable point (then ``result`` is None and ``messages`` holds
+            only an all-unknown OccupancyGrid), else "".
     """
 
     stamp_ns: int
@@ -100,6 +102,7 @@ class PipelineOutput:
     messages: dict[str, Any]
     timings: dict[str, float]
     num_points: int
+    blind: str = ""
 
 
 @dataclass
@@ -209,6 +212,13 @@ class OccupancyPipeline:
             self._aliases = config.aliases
             self._pending_pose = (list(xyz), list(rpy))
 
+    def check_pose(self, config: NodeConfig) -> None:
+        """Raise :class:`RollsError` when the predictor would refuse ``config``'s radar pose (for
+        example an obstacle band outside the grid), before the change is taken."""
+        check = getattr(self.predictor, "check_radar_pose", None)
+        if check is not None:  # stand-ins without it take any pose
+            check(*config.extrinsic)
+
     def _sync_predictor(self) -> None:
         with self._config_lock:
             pose, self._pending_pose = self._pending_pose, None
@@ -257,17 +267,23 @@ class OccupancyPipeline:
 
     def process(self, cloud: Any, emit: Callable[[str, Any], None] | None = None) -> PipelineOutput:
         """Run one cloud end to end (``emit``: see :meth:`build_messages`). Raises
-        :class:`InputRejected` for a bad cloud (counted in :attr:`stats`) and :class:`RollsError`
-        if the predictor refuses the points."""
+        :class:`InputRejected` for a cloud that cannot be decoded (counted in :attr:`stats`) and
+        :class:`RollsError` if the predictor refuses the points. A blind cloud (no point left, or
+        none inside the grid) publishes an all-unknown OccupancyGrid only (:meth:`blind_output`)."""
         t0 = time.perf_counter()
         try:
             points, stamp, _ = self.decode(cloud)
         except InputRejected as exc:
+            if exc.kind == "empty":  # decoded, but nothing usable: unknown, never free
+                return self.blind_output(cloud.header.stamp, str(exc), t0, emit)
             self.stats.error(exc.kind, str(exc))
             raise
         t1 = time.perf_counter()
         self._sync_predictor()
         points = self.transform(points)
+        if not self.grid.in_bounds(points).any():
+            return self.blind_output(stamp, f"radar cloud ({cloud.header.frame_id!r}): none of its {len(points)} "
+                                            "points lies inside the grid (check radar_to_grid)", t0, emit)
         t2 = time.perf_counter()
         # with a BEV head: occupancy first, the segmentation after the grid is out (build_messages)
         deferred = bool(self.predictor.has_bev_seg) and hasattr(self.predictor, "finish_bev_seg")
@@ -280,9 +296,26 @@ class OccupancyPipeline:
         messages = self.build_messages(result, stamp, emit)
         t4 = time.perf_counter()
         self.stats.count("clouds_processed")
+        if getattr(result, "ground_source", None):  # which ground the band stood on: "mount" or "frame"
+            self.stats.count(f"ground_from_{result.ground_source}")
         timings = {"decode": (t1 - t0) * 1e3, "transform": (t2 - t1) * 1e3, "predict": (t3 - t2) * 1e3,
                    "build": (t4 - t3) * 1e3, "total": (t4 - t0) * 1e3}
         return PipelineOutput(stamp_ns(stamp), result, messages, timings, int(points.shape[0]))
+
+    def blind_output(self, stamp: Any, reason: str, t0: float,
+                     emit: Callable[[str, Any], None] | None = None) -> PipelineOutput:
+        """A cloud with no usable point: an OccupancyGrid of -1 (unknown) in every cell, and no
+        other output; counted as ``blind_scans`` with ``reason`` as the last error."""
+        self.stats.count("blind_scans")
+        self.stats.error("blind", reason)
+        c = self.classes
+        grid = msg_adapters.numpy_to_occupancy_grid(np.full(self.grid.bev_shape, -1, np.int8), self.grid,
+                                                    c.header(self.grid.frame_id, stamp), classes=c)
+        if emit is not None:
+            emit(OCCUPANCY_TOPIC, grid)
+        total = (time.perf_counter() - t0) * 1e3
+        timings = {"decode": total, "transform": 0.0, "predict": 0.0, "build": 0.0, "total": total}
+        return PipelineOutput(stamp_ns(stamp), None, {OCCUPANCY_TOPIC: grid}, timings, 0, blind=reason)
 
     def build_messages(self, result: Any, stamp: Any, emit: Callable[[str, Any], None] | None = None
                        ) -> dict[str, Any]:
@@ -304,8 +337,9 @@ class OccupancyPipeline:
         if config["publish.height"]:
             put(HEIGHT_TOPIC, msg_adapters.numpy_to_image(result.height_map, "32FC1", header, classes=c))
         if config["publish.occupancy_3d"]:
-            put(OCCUPANCY_3D_TOPIC, msg_adapters.numpy_to_pointcloud2(
-                self.occupied_voxels(result.occupancy, config["occupancy_3d.threshold"]), header, classes=c))
+            put(OCCUPANCY_3D_TOPIC, msg_adapters.numpy_to_pointcloud2(self.occupied_voxels(
+                result.occupancy, config["occupancy_3d.threshold"], config["occupancy_3d.max_points"]),
+                header, classes=c))
         if self.predictor.has_bev_seg and getattr(result, "bev_seg", None) is None \
                 and hasattr(self.predictor, "finish_bev_seg"):  # deferred by process(): the grid is out
             t = time.perf_counter()
@@ -318,13 +352,21 @@ class OccupancyPipeline:
                 BEV_PALETTE[np.minimum(seg, len(BEV_PALETTE) - 1)], "rgb8", header, classes=c))
         return out
 
-    def occupied_voxels(self, occupancy: np.ndarray, threshold: float) -> np.ndarray:
-        """``[M]`` OCC3D_DTYPE: centres (grid frame, m) and probability of voxels with p >= threshold."""
-        mask = occupancy >= threshold
-        pts = np.empty(int(np.count_nonzero(mask)), dtype=OCC3D_DTYPE)
-        centres = self._centres[mask]  # one boolean gather from the precomputed [X, Y, Z, 3] centres
+    def occupied_voxels(self, occupancy: np.ndarray, threshold: float, max_points: int | None = None
+                        ) -> np.ndarray:
+        """``[M]`` OCC3D_DTYPE: centres (grid frame, m) and probability of voxels with p >= threshold,
+        in grid order. Beyond ``max_points`` only the most probable are kept; the others are counted
+        in :attr:`stats` as ``occupancy_3d_voxels_cut``."""
+        prob = occupancy.reshape(-1)
+        idx = np.flatnonzero(prob >= threshold)
+        if max_points is not None and idx.size > max_points:
+            cut = idx.size - int(max_points)
+            idx = np.sort(idx[np.argpartition(prob[idx], cut)[cut:]])  # the max_points largest, grid order
+            self.stats.count("occupancy_3d_voxels_cut", cut)
+        pts = np.empty(idx.size, dtype=OCC3D_DTYPE)
+        centres = self._centres.reshape(-1, 3)[idx]  # one gather from the precomputed [X, Y, Z, 3] centres
         pts["x"], pts["y"], pts["z"] = centres[:, 0], centres[:, 1], centres[:, 2]
-        pts["prob"] = occupancy[mask]
+        pts["prob"] = prob[idx]
         return pts
 
     # ---- diagnostics -----------------------------------------------------------------------
@@ -392,7 +434,7 @@ def load_predictor(config: NodeConfig) -> Any:
     except ImportError as exc:  # a broken install: say so in one line rather than a traceback
         raise RollsError(f"the inference module cannot be imported ({exc})") from exc
     return Predictor.from_checkpoint(config["checkpoint"] or None, device=resolve_device(config["device"], torch),
-                                     threads=config["threads"])
+                                     threads=config["threads"], obstacle=config.obstacle)
 
 
 def resolve_device(device: str, torch: Any) -> str:

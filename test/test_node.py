@@ -161,7 +161,7 @@ def test_bad_input_is_counted_and_the_node_keeps_serving(harness):
     h.send_and_wait(h.cloud(radar_points(300), stamp=(40, 0)))
     bad = _bad_clouds(h)
     sent = [bad["empty"], *bad["bad_cloud"], bad["empty_nan"], bad["too_many_points"], bad["wrong_frame"]]
-    expected = {"errors.empty": 2, "errors.bad_cloud": 2, "errors.too_many_points": 1, "errors.wrong_frame": 1}
+    expected = {"errors.blind": 2, "errors.bad_cloud": 2, "errors.too_many_points": 1, "errors.wrong_frame": 1}
     stats = h.node.pipeline.stats
     for msg in sent:  # one at a time: a bad cloud replaced by the next one would not be counted
         before = sum(stats.errors.values())
@@ -178,11 +178,14 @@ def test_bad_input_is_counted_and_the_node_keeps_serving(harness):
     partly["power"][10:15] = np.nan
     grid = h.send_and_wait(h.cloud(partly, stamp=(60, 0)))
     assert grid.header.stamp.sec == 60
-    assert all(g.header.stamp.sec not in range(50, 56) for g in h.grids)  # no grid for a bad cloud
+    # no grid for a cloud that cannot be decoded; an all-unknown one for the empty and the all-NaN cloud
+    assert all(g.header.stamp.sec not in (51, 53, 54, 55) for g in h.grids)
+    blind = [g for g in h.grids if g.header.stamp.sec in (50, 52)]
+    assert {g.header.stamp.sec for g in blind} == {50, 52} and all((grid_array(g) == -1).all() for g in blind)
     diag = h.last_diagnostics(after=time.monotonic())
     for key, n in expected.items():
         assert int(diag[key]) >= n, (key, diag)
-    assert int(diag["errors.empty"]) + int(diag["errors.bad_cloud"]) + int(diag["errors.too_many_points"]) \
+    assert int(diag["errors.blind"]) + int(diag["errors.bad_cloud"]) + int(diag["errors.too_many_points"]) \
         + int(diag["errors.wrong_frame"]) == int(diag["errors_total"])
     assert int(diag["nonfinite_points_dropped"]) == 300 + 15
     assert diag["level"] == b"\x01" and "bad input" in diag["message"]

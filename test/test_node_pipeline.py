@@ -89,7 +89,8 @@ def pipeline():
     from msg_adapters import rosbags_classes
 
     c = rosbags_classes()
-    cfg = NodeConfig().replace({"radar_to_grid.xyz": [1.0, 0.0, 0.5], "radar_to_grid.rpy": [0.0, 0.0, math.pi]})
+    cfg = NodeConfig().replace({"radar_to_grid.xyz": [1.0, 0.0, 0.5], "radar_to_grid.rpy": [0.0, 0.0, math.pi],
+                                "radar_frame": "radar"})
     return OccupancyPipeline(_Fixed(), cfg, c, rosbags_diagnostic_classes(c.typestore)), c
 
 
@@ -143,3 +144,18 @@ def test_device_auto_falls_back_to_cpu_and_cuda_without_a_gpu_is_refused():
     assert resolve_device("cuda", gpu) == "cuda" and resolve_device("cpu", gpu) == "cpu"
     with pytest.raises(RollsError, match="cuda requested but torch sees no CUDA device"):
         resolve_device("cuda", no_gpu)
+
+
+def test_occupancy_3d_keeps_the_most_probable_voxels_up_to_max_points(pipeline):
+    p, _ = pipeline
+    occ = np.zeros(p.grid.shape, np.float32)  # 4 x 4 x 2 voxels of 1 m, z in [0, 2)
+    occ[0, 0, 0], occ[1, 0, 0], occ[2, 3, 1], occ[3, 3, 1], occ[0, 1, 1] = 0.7, 0.99, 0.8, 0.66, 0.64
+    assert NodeConfig()["occupancy_3d.threshold"] == 0.65 and NodeConfig()["occupancy_3d.max_points"] == 20000
+    all_ = p.occupied_voxels(occ, 0.65)
+    assert all_["prob"].tolist() == pytest.approx([0.7, 0.99, 0.8, 0.66])  # 0.64 is below; grid order
+    kept = p.occupied_voxels(occ, 0.65, max_points=2)
+    # the two most probable, 0.99 at (1, 0, 0) and 0.8 at (2, 3, 1), in grid order
+    assert kept["prob"].tolist() == pytest.approx([0.99, 0.8])
+    np.testing.assert_allclose([kept["x"], kept["y"], kept["z"]], [[1.5, 2.5], [-1.5, 1.5], [0.5, 1.5]])
+    assert p.stats.counters["occupancy_3d_voxels_cut"] == 2
+    assert len(p.occupied_voxels(occ, 0.65, max_points=4)) == 4 and p.stats.counters["occupancy_3d_voxels_cut"] == 2

@@ -1,0 +1,193 @@
+"""The published grid never calls the unknown free: blind scans, the mounting ground, the band
+inside the grid, radar returns at obstacle height, and /rolls/occupancy_3d's size."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rolls_core import checkpoint
+from rolls_core.errors import RollsError
+from rolls_core.grid import GridSpec
+from rolls_core.inference import ObstacleConfig, Predictor, obstacle_band
+from rolls_ros.params import NodeConfig
+from rolls_ros.pipeline import (OCCUPANCY_3D_TOPIC, OCCUPANCY_TOPIC, OccupancyPipeline, load_predictor,
+                                rosbags_diagnostic_classes)
+
+PAPER = GridSpec()  # 128 x 128 x 15 voxels of 0.4 m, z in [-3, 3): layer k spans [-3 + 0.4 k, -2.6 + 0.4 k)
+XYZ = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("power", "<f4"), ("doppler", "<f4")])
+
+
+@pytest.fixture(scope="module")
+def bundled():
+    return checkpoint.load(None, map_location="cpu")
+
+
+def _pipeline(ckpt, values: dict | None = None):
+    from msg_adapters import rosbags_classes
+
+    c = rosbags_classes()
+    cfg = NodeConfig().replace(values or {})
+    pred = Predictor(ckpt, threads=1, obstacle=cfg.obstacle)
+    return OccupancyPipeline(pred, cfg, c, rosbags_diagnostic_classes(c.typestore)), c
+
+
+def _cloud(c, rows, stamp=(7, 0)):
+    from msg_adapters import numpy_to_pointcloud2
+
+    pts = np.zeros(len(rows), XYZ)
+    for i, r in enumerate(rows):
+        pts[i] = r
+    return numpy_to_pointcloud2(pts, c.header("radar", stamp), classes=c)
+
+
+def test_blind_scans_publish_unknown_in_every_cell(bundled):
+    from msg_adapters import occupancy_grid_to_numpy
+
+    p, c = _pipeline(bundled)
+    nan = float("nan")
+    clouds = {"empty": _cloud(c, []), "all NaN": _cloud(c, [(nan, 0, 0, 10, 0), (1, nan, 0, 10, 0)]),
+              # radar frame x 200 m: grid x about 202 m, past the grid's 51.2 m
+              "all outside": _cloud(c, [(200, 0, 0, 10, 0), (210, 5, 1, 12, 0)])}
+    emitted = []
+    for name, msg in clouds.items():
+        out = p.process(msg, lambda topic, m: emitted.append(topic))
+        assert set(out.messages) == {OCCUPANCY_TOPIC} and out.result is None and out.blind, name
+        grid = occupancy_grid_to_numpy(out.messages[OCCUPANCY_TOPIC]).grid
+        assert grid.shape == (128, 128) and (grid == -1).all(), name  # unknown, never 0
+        assert out.stamp_ns == 7_000_000_000
+    assert emitted == [OCCUPANCY_TOPIC] * 3
+    assert p.stats.counters["blind_scans"] == 3 and p.stats.errors["blind"] == 3
+    assert "none of its 2 points lies inside the grid" in p.stats.last_error
+    status = p.diagnostics((8, 0)).status[0]
+    assert status.level == 1 and "none of its 2 points" in status.message
+    assert {kv.key: kv.value for kv in status.values}["blind_scans"] == "3"
+    # one point inside the grid is a scan: the field of view is published, not unknown
+    out = p.process(_cloud(c, [(10, 0, 0, 10, 0)]))
+    grid = occupancy_grid_to_numpy(out.messages[OCCUPANCY_TOPIC]).grid
+    assert not out.blind and (grid >= 0).sum() == out.result.visible.sum() > 1000
+
+
+def test_a_band_outside_the_grid_is_refused_at_start(bundled):
+    # radar at grid z -1.0, 4 m above the ground: ground -5.0, band -4.75 .. -3.0, the grid starts at -3.0
+    with pytest.raises(RollsError, match=r"obstacle band: z \[-4\.75, -3\] m over the ground at z -5 m lies "
+                                         r"outside the grid's z range \[-3, 3\] m"):
+        _pipeline(bundled, {"radar_to_grid.xyz": [2.5, 0.2, -1.0], "obstacle.radar_height": 4.0})
+    with pytest.raises(RollsError, match=r"radar pose: z 3\.5 m lies outside the grid's z range \[-3, 3\] m"):
+        _pipeline(bundled, {"radar_to_grid.xyz": [2.5, 0.2, 3.5]})
+    with pytest.raises(RollsError, match=r"obstacle band: z \[5, 6\] m lies outside"):
+        Predictor(bundled, obstacle={"reference": "grid", "band": [5.0, 6.0]})
+    with pytest.raises(RollsError, match="not above the ground"):
+        Predictor(bundled, obstacle={"ground_z": 0.5})  # radar at z 0 (no pose in the checkpoint)
+    with pytest.raises(RollsError, match="return_floor must be in 25..100"):
+        Predictor(bundled, obstacle={"return_floor": 20})
+    # at run time: the pose is checked before the parameter is taken; a refused pose changes nothing
+    p, _ = _pipeline(bundled)
+    assert p.predictor.mount_ground_z == pytest.approx(-1.098631 - 0.7)
+    with pytest.raises(RollsError, match="outside the grid's z range"):
+        p.check_pose(p.config.replace({"radar_to_grid.xyz": [2.5, 0.2, 3.5]}))
+    with pytest.raises(RollsError):
+        p.predictor.set_radar_pose([2.5, 0.2, 3.5], [0, 0, 0])
+    assert p.predictor.mount_ground_z == pytest.approx(-1.798631)
+    p.predictor.set_radar_pose([2.5, 0.2, -1.0], [0, 0, 0])
+    assert p.predictor.mount_ground_z == pytest.approx(-1.7)
+
+
+def _street():
+    """Paper grid at 0.02 (free) with a box of 0.95 at x [10, 11.2), y [0, 1.2), layers 3..4
+    (z [-1.8, -1.0)), standing on a ground at z -1.8."""
+    occ = np.full(PAPER.shape, 0.02, np.float32)
+    occ[25:28, 64:67, 3:5] = 0.95
+    return occ
+
+
+def test_the_mounting_ground_is_used_when_the_frame_estimate_is_off():
+    vis = np.ones(PAPER.bev_shape, bool)
+    occ = _street()
+    occ[:, :, 14] = 0.9  # only the top layer [2.6, 3.0) occupied: the frame's estimate is the grid's top, 3.0
+    grid, ground = obstacle_band(PAPER, ObstacleConfig(), occ, vis, -1.8)
+    # 4.8 m off the mounting ground: refused. The band over -1.8 is z -1.55 .. 0.2, layers 3..7
+    assert ground == pytest.approx(-1.8)
+    assert (grid[25:28, 64:67] == 95).all() and grid[0, 0] == 2 and grid[100, 100] == 2
+    # an estimate within max_ground_deviation_m (0.4) is taken: ground layer 2 [-2.2, -1.8) occupied
+    occ = _street()
+    occ[:, :, :3] = 0.9
+    for mount, expected in ((-1.5, -1.8), (-2.1, -1.8), (-1.3, -1.3), (-2.3, -2.3)):
+        _, ground = obstacle_band(PAPER, ObstacleConfig(), occ, vis, mount)
+        assert ground == pytest.approx(expected), mount  # 0.3 m off: the estimate; 0.5 m off: the mount
+
+
+def test_the_predictor_reports_which_ground_it_used(bundled):
+    pred = Predictor(bundled, threads=1)
+    pred.set_radar_pose([2.5, 0.2, -1.0], [0, 0, 0])
+    r = pred.predict(np.zeros((0, 5), np.float32))
+    assert r.ground_source in ("mount", "frame")
+    assert abs(r.ground_z - (-1.7)) <= 0.4 + 1e-9 and (r.ground_source == "mount") == (r.ground_z == -1.7)
+    r = Predictor(bundled, threads=1, obstacle={"reference": "grid", "band": [-1.5, 0.0]}).predict(
+        np.zeros((0, 5), np.float32))
+    assert r.ground_z is None and r.ground_source is None
+
+
+def test_a_radar_return_at_obstacle_height_is_never_free():
+    vis = np.ones(PAPER.bev_shape, bool)
+    vis[:, :10] = False
+    occ = _street()
+    occ[:, :, 2] = 0.9  # the ground: layer 2 [-2.2, -1.8), so the band is z -1.55 .. 0.2
+    nan = np.nan
+    returns = np.array([[14.2, 0.2, -1.0, 10, 0],    # 0.8 m above the ground: cell (35, 64) -> 50
+                        [14.3, 0.3, -0.9, 10, 0],    # the same cell again
+                        [16.2, 0.2, -1.75, 10, 0],   # 0.05 m above the ground: below the band, stays 2
+                        [18.2, 0.2, 0.5, 10, 0],     # 2.3 m above the ground: above the band, stays 2
+                        [10.5, 0.5, -1.2, 10, 0],    # inside the box: stays 95
+                        [20.2, -24.6, -1.0, 10, 0],  # a return outside the field of view: stays -1
+                        [nan, 0.2, -1.0, 10, 0],
+                        [60.0, 0.2, -1.0, 10, 0]])   # outside the grid
+    grid, ground = obstacle_band(PAPER, ObstacleConfig(), occ, vis, -1.8, returns)
+    assert ground == pytest.approx(-1.8)
+    assert grid[35, 64] == 50 and grid[40, 64] == 2 and grid[45, 64] == 2 and grid[26, 65] == 95
+    assert grid[50, 2] == -1
+    assert (grid == 50).sum() == 1 and (grid == 95).sum() == 9
+    floored, _ = obstacle_band(PAPER, ObstacleConfig(return_floor=70), occ, vis, -1.8, returns)
+    assert floored[35, 64] == 70 and floored[26, 65] == 95
+
+
+def _returns_published_free(p, msg, result) -> float | None:
+    """Share of visible cells holding a return 0.25 .. 2 m above the mounting ground that the
+    grid publishes free (< 25); None when no cell holds one."""
+    from msg_adapters import pointcloud2_to_features
+
+    pts = p.transform(pointcloud2_to_features(msg).features)
+    h = pts[:, 2] - p.predictor.mount_ground_z
+    ij = p.grid.point_to_cell(pts[p.grid.in_bounds(pts) & (h >= 0.25) & (h < 2.0)])
+    cells = np.zeros(p.grid.bev_shape, bool)
+    cells[ij[:, 0], ij[:, 1]] = True
+    cells &= result.visible
+    return float((result.obstacle_grid[cells] < 25).mean()) if cells.any() else None
+
+
+def test_sparse_and_dense_simulated_scans_keep_returns_and_occupancy_3d_small(bundled, tmp_path):
+    from msg_adapters import numpy_to_pointcloud2, read_points
+    from rolls_core.data.bags import topic_messages
+    from simdata import make_sim_bag
+
+    p, c = _pipeline(bundled)
+    rng = np.random.default_rng(0)
+    voxels = int(np.prod(p.grid.shape))
+    free = {"sparse": [], "dense": []}
+    occ3d = []
+    for _, msg in topic_messages(make_sim_bag(tmp_path, frames=4, seed=1), "/radar/points"):
+        pts = read_points(msg)
+        # the TI's density and field of view: 40 returns within +-60 deg azimuth
+        ahead = np.flatnonzero(np.abs(np.degrees(np.arctan2(pts["y"], pts["x"]))) <= 60.0)
+        sparse = numpy_to_pointcloud2(pts[rng.choice(ahead, 40, replace=False)], msg.header, classes=c)
+        for kind, cloud in (("sparse", sparse), ("dense", msg)):
+            out = p.process(cloud)
+            share = _returns_published_free(p, cloud, out.result)
+            if share is not None:
+                free[kind].append(share)
+            occ3d.append(out.messages[OCCUPANCY_3D_TOPIC].width / voxels)
+    print(f"median share of radar-return cells published free: sparse {np.median(free['sparse']):.3f} "
+          f"({len(free['sparse'])} scans), dense {np.median(free['dense']):.3f}; /rolls/occupancy_3d: at most "
+          f"{max(occ3d):.3f} of the {voxels} voxels per message")
+    assert len(free["sparse"]) >= 4 and len(free["dense"]) >= 4
+    assert np.median(free["sparse"]) <= 0.5 and np.median(free["dense"]) <= 0.5
+    assert 0 < max(occ3d) <= 0.2
