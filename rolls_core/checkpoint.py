@@ -22,7 +22,7 @@ and can never run code. Layout (format version 1)::
                     (rolls_core.model.downstream) whose head weights are ``heads.<task>.*``
     extra           anything else the trainer needs (optimizer state, RNG states, ...)
 
-Saving is atomic (temp file in the same folder, then ``os.replace``); every way a file can
+Saving is atomic (:func:`rolls_core.atomic.atomic_file`: a temp file in the same folder, then a rename); every way a file can
 be wrong (missing, truncated, another project's pickle, a plain state_dict, a newer format,
 another grid) raises :class:`~rolls_core.errors.RollsError` naming the file and the problem.
 """
@@ -32,7 +32,6 @@ import argparse
 import datetime as _dt
 import hashlib
 import json
-import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -164,6 +163,7 @@ def save(path: str | Path, model, *, stage: str = "stage1", training: dict | Non
     import torch
 
     from . import __version__
+    from .atomic import atomic_file
     from .config import to_dict
     from msg_adapters import FEATURE_NAMES
 
@@ -182,16 +182,8 @@ def save(path: str | Path, model, *, stage: str = "stage1", training: dict | Non
         _check_plain(payload[key], key)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as fh:
-            torch.save(payload, fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with atomic_file(path, "wb", fsync=True) as fh:
+        torch.save(payload, fh)
     return path
 
 

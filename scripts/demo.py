@@ -116,9 +116,10 @@ def _nearest(items: list[tuple[int, object]], stamp: int):
 
 
 def _save(fig, path: Path) -> Path:
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
-    os.replace(tmp, path)
+    from rolls_core.atomic import atomic_path
+
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, bbox_inches="tight")
     return path
 
 
@@ -267,13 +268,14 @@ def main(argv=None) -> int:
     paths = figures(bag, recorded, out)
     lat = latency_summary(recorded, radar_count, summary["wall_s"])
     lat["demo_total_s"] = round(time.perf_counter() - t_start, 1)
-    tmp = out / ".latency.json.tmp"
-    tmp.write_text(json.dumps(lat, indent=2) + "\n")
-    os.replace(tmp, out / "latency.json")
+    from rolls_core.atomic import atomic_file
+
+    with atomic_file(out / "latency.json", "w") as f:
+        f.write(json.dumps(lat, indent=2) + "\n")
     md = ["# rolls demo: latency summary", "", f"input: `{bag}`", "", "| figure | value |", "|---|---|"]
     md += [f"| {k} | {v:.2f} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in lat.items()]
-    (out / ".latency.md.tmp").write_text("\n".join(md) + "\n")
-    os.replace(out / ".latency.md.tmp", out / "latency.md")
+    with atomic_file(out / "latency.md", "w") as f:
+        f.write("\n".join(md) + "\n")
     for p in paths + [out / "latency.md", out / "latency.json"]:
         log(f"wrote {p}")
     print("\n".join(md[4:]))

@@ -190,9 +190,10 @@ def score_run(run: Path, heldout: Path, every: int) -> dict:
         (task, s), = res.items()
         points.append({"step": step, **{k: v for k, v in s.items() if k != "confusion"}})
     points.sort(key=lambda p: p["step"])
-    tmp = cache_file.with_suffix(".tmp")
-    tmp.write_text(json.dumps({"last_mtime_ns": stamp, "every": every, "points": points}, indent=1))
-    tmp.replace(cache_file)
+    from rolls_core.atomic import atomic_file
+
+    with atomic_file(cache_file, "w") as f:
+        f.write(json.dumps({"last_mtime_ns": stamp, "every": every, "points": points}, indent=1))
     return points
 
 
@@ -263,10 +264,11 @@ def curves_figure(scores: dict, tasks, seeds, path: Path) -> None:
             ax.grid(alpha=0.3)
             ax.legend(fontsize=8)
     fig.tight_layout()
-    tmp = path.with_name(path.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=100)
+    from rolls_core.atomic import atomic_path
+
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=100)
     plt.close(fig)
-    tmp.replace(path)
 
 
 def main(argv=None) -> int:

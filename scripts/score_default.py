@@ -28,6 +28,7 @@ def main() -> int:
     from tqdm import tqdm
 
     from rolls_core import checkpoint
+    from rolls_core.atomic import atomic_file
     from rolls_core.data.dataset import RollsDataset
     from rolls_core.eval.baselines import raw_radar_occupancy
     from rolls_core.inference import Predictor
@@ -66,9 +67,8 @@ def main() -> int:
     checkpoint.save(args.out, model, stage=ckpt.stage, training=training, metrics=metrics,
                     inference=dict(ckpt.inference), model_id=f"rolls-default-{ckpt.model_id.split('-')[-1]}")
     card = checkpoint.model_card_markdown(checkpoint.load(args.out))
-    tmp = args.out.with_suffix(".md.tmp")
-    tmp.write_text(card)
-    tmp.replace(args.out.with_suffix(".md"))
+    with atomic_file(args.out.with_suffix(".md"), "w") as f:
+        f.write(card)
     print(json.dumps(val, indent=1))
     if val["val_voxel_iou_rolls_stage1"] <= val["val_voxel_iou_raw_radar"]:
         print("WARNING: the model does not beat raw_radar on held-out voxel IoU", file=sys.stderr)

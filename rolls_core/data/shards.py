@@ -21,11 +21,11 @@ DDP ranks or DataLoader workers):
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 
+from ..atomic import atomic_file
 from ..errors import RollsError
 
 RAGGED = ("radar", "lidar")
@@ -34,10 +34,8 @@ OPTIONAL = ("occ_gt", "bev_labels")
 
 
 def _save(path: Path, array: np.ndarray) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
+    with atomic_file(path) as f:
         np.save(f, array)
-    os.replace(tmp, path)
 
 
 def write_shard(directory: Path, frames: list[dict]) -> dict:

@@ -8,6 +8,7 @@ import numpy as np
 
 from msg_adapters import numpy_to_pointcloud2
 
+from ..atomic import replace_dir
 from ..errors import RollsError
 from ..geometry import quaternion_from_matrix
 from .ego import EgoState, Rigid
@@ -116,15 +117,7 @@ class BagWriter:
 
     def commit(self) -> Path:
         self.writer.close()
-        if self.out.exists():
-            old = self.out.with_name(f".{self.out.name}.old")
-            if old.exists():
-                shutil.rmtree(old)
-            self.out.rename(old)
-            self.tmp.rename(self.out)
-            shutil.rmtree(old)
-        else:
-            self.tmp.rename(self.out)
+        replace_dir(self.tmp, self.out)
         self.staging.rmdir()
         return self.out
 

@@ -1,11 +1,11 @@
 """Bird's-eye-view preview: radar, LiDAR and ground truth side by side (matplotlib, Agg)."""
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 
+from ..atomic import atomic_path
 from ..errors import RollsError
 from ..grid import GridSpec
 from .world import LABEL_NAMES
@@ -54,8 +54,7 @@ def draw_preview(path: Path, lidar: np.ndarray, radar_xyz: np.ndarray, radar: np
         ax.set_ylabel("x (m)")
         ax.plot([0], [0], "k^", ms=8)
     fig.suptitle(title)
-    tmp = path.with_name(f".{path.name}.partial.png")
-    fig.savefig(tmp, dpi=90)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=90, format="png")
     plt.close(fig)
-    os.replace(tmp, path)
     return path

@@ -8,11 +8,11 @@ rewrites ``metrics.jsonl`` to exactly the rows up to the checkpoint before appen
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import yaml
 
+from ..atomic import atomic_path
 from ..config import to_dict
 
 METRICS = "metrics.jsonl"
@@ -21,13 +21,8 @@ PLOT = "loss_curves.png"
 
 def _replace(path: Path, write) -> None:
     """Write through ``write(tmp_path)`` then rename over ``path`` (no half-written file)."""
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
+    with atomic_path(path) as tmp:
         write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 class RunLog:
