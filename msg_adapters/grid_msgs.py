@@ -191,7 +191,7 @@ def numpy_to_image(pixels: np.ndarray, encoding: str, header: Any, classes: Any,
     else:
         raise AdapterError(f"{where}: layout must be 'grid' or 'image', got {layout!r}")
     try:
-        with np.errstate(over="raise"):  # a float64 beyond float32 would become inf
+        with np.errstate(over="raise", invalid="ignore"):  # a float64 beyond float32 would become inf
             rows = rows.astype(base.newbyteorder("<"), copy=False)
     except FloatingPointError as exc:
         raise AdapterError(f"{where}: values do not fit {base} ({exc})") from exc

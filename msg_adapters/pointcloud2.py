@@ -204,10 +204,10 @@ class PointLimits:
         """``[N]`` bool: rows of ``features [N, 5]`` (x y z power doppler) within the limits;
         NaN/Inf rows are False. ``origin``: the sensor's xyz in the points' frame (default 0)."""
         x, y, z, power, doppler = (features[:, k] for k in range(5))
-        if origin is not None:
-            x, y, z = x - origin[0], y - origin[1], z - origin[2]
         lo, hi = self.power_range
         with np.errstate(over="ignore", invalid="ignore"):  # a square beyond float32 is inf: out of range
+            if origin is not None:  # Python floats keep the columns' own type
+                x, y, z = x - float(origin[0]), y - float(origin[1]), z - float(origin[2])
             keep = x * x + y * y + z * z <= self.max_range_m ** 2
             keep &= power >= lo
             keep &= power <= hi
@@ -321,7 +321,8 @@ def pointcloud2_to_features(msg: Any, aliases: dict[str, Sequence[str]] | None =
     if kept == keep.size:  # the common case: no row to drop, no copy
         return CloudFeatures(out, 0, missing, used, more)
     fin = np.isfinite(out)
-    finite = int(np.count_nonzero(fin[:, 0] & fin[:, 1] & fin[:, 2] & fin[:, 3] & fin[:, 4]))  # 4x faster than all(axis=1)
+    rows = fin[:, 0] & fin[:, 1] & fin[:, 2] & fin[:, 3] & fin[:, 4]  # 4x faster than all(axis=1)
+    finite = int(np.count_nonzero(rows))
     return CloudFeatures(out[keep], keep.size - finite, missing, used, {k: v[keep] for k, v in more.items()},
                          finite - kept)
 

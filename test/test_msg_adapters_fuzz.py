@@ -10,6 +10,7 @@
 import array
 import functools
 import struct
+import warnings
 from types import SimpleNamespace
 
 import numpy as np
@@ -32,9 +33,11 @@ def flavour(name):
     return ma.rclpy_classes() if name == "rclpy" else ma.rosbags_classes()
 
 
-def make_dtype(rng, names, order):
-    """A structured dtype: random base types and counts, shuffled offsets with gaps, padded itemsize."""
-    specs = [(n, BASES[rng.integers(len(BASES))], int(rng.integers(1, 4))) for n in names]
+def make_dtype(rng, names, order, float_names=()):
+    """A structured dtype: random base types (float for ``float_names``) and counts, shuffled
+    offsets with gaps, padded itemsize."""
+    specs = [(n, str(rng.choice(["f4", "f8"])) if n in float_names else BASES[rng.integers(len(BASES))],
+              int(rng.integers(1, 4))) for n in names]
     offsets, off = [0] * len(specs), 0
     for k in rng.permutation(len(specs)):
         off += int(rng.integers(0, 6))  # gap before the field (fields need not be aligned)
@@ -266,3 +269,278 @@ def test_fuzz_mutated_clouds():
         outcomes["decoded" if ok else "refused"] += 1
     # Both branches must be exercised in earnest, or the fuzz proves nothing.
     assert outcomes["decoded"] > 600 and outcomes["refused"] > 600, outcomes
+
+
+# ---- structure classes: AdapterError, or finite features within the limits ----------------------
+# Each class builds duck-typed clouds of one kind of damage; every case must either raise
+# AdapterError or give float32 [N, 5] features that are finite, within the PointLimits, with every
+# point accounted for (kept + non-finite + out of range), and no warning or stderr output. Some
+# decoded clouds also go through the bundled model, as the adapter gives them and unfiltered.
+
+UINT32_EDGES = [0, 1, 2**31 - 1, 2**31, 2**32 - 1, 2**32, 2**40, -1]
+EXTREMES = [3e38, -3e38, 3.4028235e38, -3.4028235e38, np.inf, -np.inf, np.nan, 1e300, -1e300, 1e-45,
+            1000.0, 1000.001, 200.0, -200.001, 1e4, -10001.0]
+FEATURE_FIELDS = ["x", "y", "z", "power", "doppler"]
+
+
+def layout_cloud(rng, names=None, order=None, height=None, width=None, float_features=False, row_pad=0):
+    """A valid cloud (x y z first, random types, gaps and padding), every byte random;
+    ``float_features``: the five features of a float type, so any float value can be written."""
+    names = names or ["x", "y", "z"] + [n for n in rng.choice(NAMES, size=int(rng.integers(0, 5)), replace=False)
+                                        if n not in "xyz"]
+    dtype = make_dtype(rng, names, order or ("<" if rng.random() < 0.5 else ">"),
+                       FEATURE_FIELDS if float_features else ())
+    h = int(rng.integers(1, 4)) if height is None else height
+    w = int(rng.integers(0, 7)) if width is None else width
+    pts = random_points(rng, dtype, (h, w))
+    fields = ma.structured_to_fields(dtype, lambda **kw: SimpleNamespace(**kw))
+    rows = pts.view(np.uint8).reshape(h, w * dtype.itemsize)
+    rows = np.concatenate([rows, rng.integers(0, 256, (h, row_pad), dtype=np.uint8)], axis=1)
+    return SimpleNamespace(header=SimpleNamespace(frame_id="fuzz"), height=h, width=w, fields=fields,
+                           is_bigendian=big_endian(dtype), point_step=dtype.itemsize,
+                           row_step=dtype.itemsize * w + row_pad, data=rows.tobytes(), is_dense=False), pts
+
+
+def in_grid_values(rng, pts):
+    """Overwrite the features of ``pts`` with points inside the model's grid (float fields only)."""
+    n = pts.shape
+    lows_highs = {"x": (0, 51), "y": (-25, 25), "z": (-2, 4), "power": (0, 40), "doppler": (-20, 20)}
+    for name, (lo, hi) in lows_highs.items():
+        if name in pts.dtype.names and pts.dtype.fields[name][0].base.kind == "f":
+            pts[name] = rng.uniform(lo, hi, n + pts.dtype.fields[name][0].shape)
+
+
+def rebuild(msg, pts, row_pad=0):
+    rows = pts.view(np.uint8).reshape(msg.height, -1)
+    pad = np.zeros((msg.height, row_pad), np.uint8)
+    msg.data = np.concatenate([rows, pad], axis=1).tobytes()
+    msg.row_step = rows.shape[1] + row_pad
+
+
+def class_random_fields(rng):
+    """Fields with random names (x y z often, duplicates and empty names sometimes), types, offsets
+    and counts; point_step, row_step and the data length near what they need."""
+    names = list(rng.choice(NAMES + ["", "x", "power"], size=int(rng.integers(1, 9))))
+    if rng.random() < 0.6:
+        names = ["x", "y", "z"] + sorted(set(names) - {"x", "y", "z", ""})
+    fields, off, end = [], 0, 0
+    for n in names:
+        dt = int(rng.integers(1, 9)) if rng.random() < 0.97 else int(rng.choice([0, 9, 255]))
+        off = end + int(rng.integers(0, 3)) if rng.random() < 0.8 else int(rng.integers(0, 41))
+        count = int(rng.choice([0, 1, 1, 1, 2, 3]))
+        fields.append(SimpleNamespace(name=str(n), datatype=dt, offset=off, count=count))
+        end = max(end, off + (ma.DATATYPES[dt].itemsize * count if dt in ma.DATATYPES else 1))
+    h, w, ps = int(rng.integers(0, 4)), int(rng.integers(0, 7)), end + int(rng.integers(-1, 6))
+    rs = w * ps + int(rng.integers(-1, 8))
+    data = rng.integers(0, 256, max(0, h * rs + int(rng.integers(-1, 8))), dtype=np.uint8).tobytes()
+    return SimpleNamespace(header=SimpleNamespace(frame_id="fuzz"), height=h, width=w, fields=fields,
+                           is_bigendian=bool(rng.random() < 0.5), point_step=ps, row_step=rs, data=data)
+
+
+def class_bad_offsets(rng):
+    msg, _ = layout_cloud(rng)
+    for f in rng.choice(msg.fields, size=int(rng.integers(1, 3))):
+        other = msg.fields[int(rng.integers(len(msg.fields)))]
+        f.offset = int(rng.choice([msg.point_step - 1, msg.point_step, msg.point_step + 3, other.offset + 1,
+                                   *UINT32_EDGES]))
+    return msg
+
+
+def class_bad_steps(rng):
+    msg, _ = layout_cloud(rng)
+    ps, rs = msg.point_step, msg.row_step
+    if rng.random() < 0.7:
+        msg.point_step = int(rng.choice([ps - 1, ps + 1, 2 * ps, *UINT32_EDGES]))
+    if rng.random() < 0.7:
+        msg.row_step = int(rng.choice([rs - 1, rs + 1, 2 * rs, *UINT32_EDGES]))
+    return msg
+
+
+def class_row_step_data(rng):
+    pad = int(rng.integers(0, 18))
+    msg, pts = layout_cloud(rng, float_features=True)
+    in_grid_values(rng, pts)
+    rebuild(msg, pts, pad)
+    raw = bytes(msg.data)
+    cut = int(rng.choice([-msg.row_step, -1, 0, 0, 1, 7]))
+    msg.data = raw[:max(0, len(raw) + cut)] if cut < 0 else raw + bytes(cut)
+    if rng.random() < 0.3:
+        msg.row_step = int(rng.integers(0, msg.width * msg.point_step + 1))  # at most one point's room short
+    if rng.random() < 0.3:
+        msg.data = [np.frombuffer(msg.data, np.uint8).copy(), bytearray(msg.data), array.array("B", msg.data),
+                    memoryview(msg.data)][int(rng.integers(4))]
+    return msg
+
+
+def class_big_endian(rng):
+    msg, pts = layout_cloud(rng, order=">", float_features=rng.random() < 0.5)
+    if rng.random() < 0.5:
+        in_grid_values(rng, pts)
+        rebuild(msg, pts)
+    if rng.random() < 0.3:
+        msg.is_bigendian = not msg.is_bigendian  # the flag disagrees with the bytes
+    return msg
+
+
+def class_organized(rng):
+    pad = int(rng.integers(0, 18))
+    msg, pts = layout_cloud(rng, height=int(rng.integers(2, 9)), width=int(rng.integers(1, 9)),
+                            float_features=True)
+    in_grid_values(rng, pts)
+    rebuild(msg, pts, pad)
+    return msg
+
+
+def class_extreme_values(rng):
+    msg, pts = layout_cloud(rng, height=int(rng.integers(1, 3)), width=int(rng.integers(1, 40)),
+                            float_features=True)
+    in_grid_values(rng, pts)
+    flat = pts.reshape(-1)
+    with np.errstate(over="ignore"):  # 1e300 into a float32 field is inf: that is the point
+        for _ in range(int(rng.integers(1, max(2, flat.size)))):
+            name = str(rng.choice([n for n in FEATURE_FIELDS if n in pts.dtype.names]))
+            k = int(rng.integers(flat.size))
+            col = flat[name]
+            value = EXTREMES[int(rng.integers(len(EXTREMES)))]
+            if col.ndim > 1:
+                col[k, 0] = value
+            else:
+                col[k] = value
+    rebuild(msg, pts)
+    return msg
+
+
+def class_random_bytes(rng):
+    msg, _ = layout_cloud(rng, height=int(rng.integers(1, 4)), width=int(rng.integers(1, 30)))
+    msg.is_bigendian = bool(rng.random() < 0.5)
+    return msg
+
+
+def class_huge_counts(rng):
+    msg, _ = layout_cloud(rng)
+    f = msg.fields[int(rng.integers(len(msg.fields)))]
+    f.count = int(rng.choice([2**16, 2**20, 2**28, 2**29, 2**31 - 1, 2**32 - 1, 2**40]))
+    if rng.random() < 0.5:  # an empty cloud: only the field list can be wrong
+        msg.width, msg.point_step, msg.row_step, msg.data = 0, 0, 0, b""
+    return msg
+
+
+def class_max_point_step(rng):
+    msg, _ = layout_cloud(rng)
+    msg.width = int(rng.choice([0, 1, 2, msg.width]))
+    msg.point_step = 2**32 - 1
+    msg.row_step = int(rng.choice([0, 2**32 - 1, msg.row_step]))
+    return msg
+
+
+STRUCTURE_CLASSES = {
+    "random_fields": class_random_fields, "bad_offsets": class_bad_offsets, "bad_steps": class_bad_steps,
+    "row_step_data": class_row_step_data, "big_endian": class_big_endian, "organized": class_organized,
+    "extreme_values": class_extreme_values, "random_bytes": class_random_bytes,
+    "huge_counts": class_huge_counts, "max_point_step": class_max_point_step,
+}
+
+
+def random_limits(rng):
+    if rng.random() < 0.75:
+        return None
+    lo = float(rng.uniform(-100, 50))
+    return ma.PointLimits(max_range_m=float(rng.uniform(1, 2000)), power_range=(lo, lo + float(rng.uniform(0, 100))),
+                          doppler_abs_max=float(rng.uniform(0, 300)))
+
+
+def check_features(msg, res, limits):
+    """The decoded side of a case: finite, within the limits, every point accounted for."""
+    limits = limits or ma.DEFAULT_LIMITS
+    f = res.features
+    assert f.dtype == np.float32 and f.ndim == 2 and f.shape[1] == 5
+    assert np.isfinite(f).all(), "non-finite features"
+    x, y, z, power, doppler = f.astype(np.float64).T
+    assert (np.sqrt(x * x + y * y + z * z) <= limits.max_range_m * (1 + 1e-6)).all(), "beyond max_range_m"
+    assert ((power >= limits.power_range[0]) & (power <= limits.power_range[1])).all(), "power outside its range"
+    assert (np.abs(doppler) <= limits.doppler_abs_max).all(), "doppler beyond doppler_abs_max"
+    assert f.shape[0] + res.dropped_nonfinite + res.dropped_out_of_range == int(msg.height) * int(msg.width)
+    assert all(v.shape == (f.shape[0],) for v in res.extra.values())
+
+
+def unfiltered_features(msg):
+    """[N, 5] float32 straight from the cloud's fields, no row dropped: what a caller that skips
+    the adapter would hand the predictor."""
+    pts = ma.read_points(msg)
+    used, _ = ma.resolve_feature_fields(pts.dtype.names)
+    out = np.zeros((pts.shape[0], 5), np.float32)
+    with np.errstate(over="ignore", invalid="ignore"):
+        for col, feat in enumerate(ma.FEATURE_NAMES):
+            if feat in used:
+                src = pts[used[feat]]
+                out[:, col] = src[:, 0] if src.ndim > 1 else src
+    return out
+
+
+def run_structure_fuzz(cases, predict_cases, seed, predictor):
+    """``cases`` clouds spread over the classes; ``predict_cases`` decoded non-empty ones also go
+    through ``predictor``, with the adapter's features and unfiltered. Returns the tally."""
+    rng = np.random.default_rng(seed)
+    names = list(STRUCTURE_CLASSES)
+    tally = {"cases": 0, "decoded": 0, "refused": 0, "other_exceptions": [], "bad_features": [],
+             "out_of_range_rows": 0, "predicted": 0, "nonfinite_predictions": 0}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a numpy warning is a failure, not noise on stderr
+        for k in range(cases):
+            cls = names[k % len(names)]
+            limits = random_limits(rng)
+            try:
+                msg = STRUCTURE_CLASSES[cls](rng)
+                res = ma.pointcloud2_to_features(msg, extra=("label", "ring") if k % 3 == 0 else (), limits=limits)
+            except AdapterError:
+                tally["refused"] += 1
+                continue
+            except Exception as exc:  # anything but AdapterError is a bug in the adapter
+                tally["other_exceptions"].append(f"case {k} ({cls}): {type(exc).__name__}: {exc}")
+                continue
+            finally:
+                tally["cases"] += 1
+            tally["decoded"] += 1
+            tally["out_of_range_rows"] += res.dropped_out_of_range
+            try:
+                check_features(msg, res, limits)
+            except AssertionError as exc:
+                tally["bad_features"].append(f"case {k} ({cls}): {exc}")
+            if tally["predicted"] < predict_cases and res.features.shape[0] and cls in ("extreme_values", "organized",
+                                                                                       "big_endian"):
+                tally["predicted"] += 1
+                for points in (res.features, unfiltered_features(msg)):
+                    out = predictor.predict(points)
+                    if not (np.isfinite(out.occupancy).all() and np.isfinite(out.height_map).all()):
+                        tally["nonfinite_predictions"] += 1
+    return tally
+
+
+@pytest.fixture(scope="module")
+def predictor():
+    from rolls_core.inference import Predictor
+    return Predictor.from_checkpoint(None, threads=1)
+
+
+def assert_clean(tally, capfd, cases, predict_cases):
+    assert tally["other_exceptions"] == [] and tally["bad_features"] == [], tally
+    assert tally["nonfinite_predictions"] == 0, tally
+    assert capfd.readouterr().err == ""
+    # Both outcomes in earnest, out-of-range rows seen and the predictor reached, or the fuzz proves nothing.
+    assert tally["cases"] == cases and tally["decoded"] > cases // 4 and tally["refused"] > cases // 4, tally
+    assert tally["out_of_range_rows"] > cases and tally["predicted"] == predict_cases, tally
+
+
+def test_fuzz_structure_classes(predictor, capfd):
+    tally = run_structure_fuzz(400, 40, seed=7, predictor=predictor)
+    assert_clean(tally, capfd, 400, 40)
+
+
+@pytest.mark.slow
+def test_fuzz_structure_classes_many(predictor, capfd):
+    tally = run_structure_fuzz(12000, 400, seed=11, predictor=predictor)
+    with capfd.disabled():
+        print(f"\nstructure fuzz: {tally['cases']} cases, {tally['decoded']} decoded, {tally['refused']} refused, "
+              f"{len(tally['other_exceptions'])} other exceptions, {len(tally['bad_features'])} bad feature arrays, "
+              f"{tally['predicted']} through the predictor, {tally['nonfinite_predictions']} non-finite predictions")
+    assert_clean(tally, capfd, 12000, 400)
