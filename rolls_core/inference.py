@@ -375,7 +375,7 @@ class Predictor:
             raise RollsError(f"predict: points must be [N, 5] (x y z power doppler), got shape {a.shape}")
         if a.dtype.kind not in "iuf":
             raise RollsError(f"predict: points must be real numbers, got dtype {a.dtype}")
-        with np.errstate(over="ignore"):  # a float64 beyond float32 becomes inf: dropped below
+        with np.errstate(over="ignore", invalid="ignore"):  # float64 beyond float32 -> inf: dropped below
             a = np.ascontiguousarray(a, dtype=np.float32)
         keep = DEFAULT_LIMITS.mask(a, origin=self.radar_xyz)
         return torch.from_numpy(a if keep.all() else a[keep]).to(self.device)
