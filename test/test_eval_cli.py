@@ -52,14 +52,16 @@ def test_eval_writes_metrics_report_and_figures(setup, tmp_path):
     res = json.loads((out / "metrics.json").read_text())
     seqs = [b.name for b in setup["bags"]]
     assert list(res["sequences"]) == seqs
+    rows = {"rolls_stage1", "also_l", "raw_radar", "all_occupied", "ground_prior", "raw_radar_smear",
+            "rolls_stage1_no_input", "also_l_no_input"}
     for seq in seqs:
-        assert set(res["sequences"][seq]) == {"rolls_stage1", "also_l", "raw_radar"}
+        assert set(res["sequences"][seq]) == rows
         for m in res["sequences"][seq].values():
             assert m["frames"] == 3
             for k in ("CD", "NFCD", "AR", "L2", "IoU"):
                 assert m[k] is None or (isinstance(m[k], float) and m[k] >= 0), (k, m[k])
             assert m["CD"] is not None and m["L2"] is not None
-    assert set(res["mean"]) == {"rolls_stage1", "also_l", "raw_radar"}
+    assert set(res["mean"]) == rows
     for method, m in res["mean"].items():
         vals = [res["sequences"][s][method]["L2"] for s in seqs]
         assert math.isclose(m["L2"], sum(vals) / 2, rel_tol=1e-12)  # each sequence weighs one
@@ -71,7 +73,8 @@ def test_eval_writes_metrics_report_and_figures(setup, tmp_path):
     assert f"| {seqs[0]} CD | {seqs[0]} NFCD |" in header and header.endswith("| mean L2 |")
     assert "**" in md  # the best value of each column is bold
     figs = sorted(p.name for p in (out / "figures").iterdir())
-    assert figs == ["also_l.png", "raw_radar.png", "rolls_stage1.png"]
+    assert figs == ["also_l.png", "also_l_grid.png", "raw_radar.png", "raw_radar_smear.png", "rolls_stage1.png",
+                    "rolls_stage1_grid.png"]
     for f in figs:
         assert (out / "figures" / f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp folder left

@@ -1,8 +1,17 @@
-"""The methods of the paper's tables, and the one that needs no learning: ``raw_radar``.
+"""The methods of the paper's tables, the one that needs no learning (``raw_radar``), and the
+reference rows every table carries.
 
 :data:`METHODS` is the registry ``rolls eval`` walks, in the paper's row order. Learned methods
 are configurations of the one training loop (``rolls train --config <train_config>``) and are
 evaluated through a checkpoint; ``raw_radar`` computes its occupancy directly from the points.
+
+:data:`REFERENCES` are the rows that need no learning (:func:`reference_prediction`), each with
+the height map it publishes: ``all_occupied`` (every voxel; height the grid top ``z_max``),
+``ground_prior`` (the flat ground slab: the voxel layer whose z interval holds the mounting
+ground, nothing else; height the ground z), ``raw_radar`` and ``raw_radar_smear`` (the raw
+radar with the sensor's elevation uncertainty smeared from the radar's position, plus the
+ground slab; both with height ``max(ground z, highest radar point z)`` per column). Each learned
+model also gets ``<model>_no_input``: its own output on an empty scan.
 """
 from __future__ import annotations
 
@@ -111,6 +120,38 @@ METHODS: dict[str, Method] = {m.name: m for m in (
     Method("rolls_stage2", "Ours-stage2", "radar", "params/train_stage2.yaml",
            "4D-ROLLS stage 2: stage 1 fine-tuned to the LiDAR teacher"),
 )}
+
+
+# name -> (label, input, description); rows whose output does not depend on the frame's points have input "none"
+REFERENCES: dict[str, tuple[str, str, str]] = {
+    "all_occupied": ("All occupied", "none", "every voxel occupied (p = 1), no learning"),
+    "ground_prior": ("Ground prior", "none", "the flat ground slab at the mounting height and nothing else"),
+    "raw_radar": ("Raw radar", "radar", METHODS["raw_radar"].description),
+    "raw_radar_smear": ("Raw radar + smear", "radar",
+                        "raw radar with the sensor's elevation uncertainty smeared, plus the ground slab "
+                        "(what a costmap would do with the points)"),
+}
+NO_INPUT = "_no_input"  # suffix of a learned model's row on an empty scan
+
+
+def reference_prediction(name: str, points, grid: GridSpec, scene, elevation_smear_deg: float = 5.0):
+    """The :class:`~rolls_core.eval.navigation.Prediction` (occupancy and height map; the
+    obstacle grid is left to the band) of the reference row ``name`` (:data:`REFERENCES`) on
+    ``points [N, >=3]`` (grid frame) in ``scene`` (a :class:`~rolls_core.eval.navigation.NavScene`)."""
+    from .navigation import Prediction, ground_slab, radar_height
+
+    g = scene.ground_z
+    if name == "all_occupied":
+        return Prediction(np.ones(grid.shape, np.float32), None,
+                          np.full(grid.bev_shape, grid.z_range[1], np.float32))
+    if name == "ground_prior":
+        return Prediction(ground_slab(grid, g), None, np.full(grid.bev_shape, g, np.float32))
+    if name == "raw_radar":
+        return Prediction(raw_radar_occupancy(points, grid), None, radar_height(points, grid, g))
+    if name == "raw_radar_smear":
+        occ = np.maximum(raw_radar_occupancy(points, grid, elevation_smear_deg, scene.radar_xyz), ground_slab(grid, g))
+        return Prediction(occ, None, radar_height(points, grid, g))
+    raise RollsError(f"unknown reference row {name!r}; known: {', '.join(REFERENCES)}")
 
 
 def get_method(name: str) -> Method:

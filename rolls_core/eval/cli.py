@@ -9,16 +9,26 @@ The UnO / 4D-Occ protocol of DESIGN.md section 6 over bags, for every method giv
   grid frame is the LiDAR frame, so the origin is 0);
 * radar-input methods get the frame's radar scan (in the grid frame); LiDAR-input methods get
   the LiDAR topic's scan (``/lidar/points``: in simulated fog or smoke, the degraded one);
-* ``raw_radar`` is always included; occupancy IoU against ``/eval/occupancy_gt`` when present;
+* the reference rows are always included (``all_occupied``, ``ground_prior``, ``raw_radar``,
+  ``raw_radar_smear``; :mod:`rolls_core.eval.baselines`), and ``<model>_no_input`` for every
+  checkpoint (its output on an empty scan, computed once per bag); occupancy IoU against
+  ``/eval/occupancy_gt`` when present;
+* the navigation metrics (:mod:`rolls_core.eval.navigation`) where the evaluation LiDAR observed,
+  inside the radar's field of view, at the bag's radar pose (``/tf_static`` or the config) and
+  mounting ground; learned models that run through the Predictor are scored on their own
+  published grid, every other row on :func:`rolls_core.inference.obstacle_band` of its occupancy;
 * downstream heads are scored against the frame's ground truth by the cache's one code path
   (``rolls_core.data.cache.frame_ground_truth``): the GT topic, else the LiDAR's per-point
   labels (unobserved voxels unknown, not scored). ``metrics.json["gt_source"]`` says which.
 
-Metrics per frame (:func:`rolls_core.eval.metrics.evaluate_frame`), averaged per sequence
-(= bag) and over sequences. Writes ``REPORT/metrics.json`` (``{"sequences": {seq: {method:
-{...}}}, "mean": {method: {...}}, "methods": {...}}``), ``REPORT/report.md`` (the paper's table
-layout) and ``REPORT/figures/<method>.png`` (one row per sequence: input, LiDAR ground truth,
-predicted BEV, side slice) plus ``figures/stage2_vs_stage1.png`` when both stages are given.
+Metrics per frame (:func:`rolls_core.eval.metrics.evaluate_frame`,
+:func:`rolls_core.eval.navigation.navigation_metrics`), averaged per sequence (= bag) and over
+sequences. Writes ``REPORT/metrics.json`` (``{"sequences": {seq: {method: {...}}}, "mean":
+{method: {...}}, "methods": {...}, "navigation": {fov, obstacle, scenes}}``), ``REPORT/report.md``
+(the paper's table layout, then the navigation tables) and ``REPORT/figures/<method>.png`` (one
+row per sequence: input, LiDAR ground truth, predicted BEV, side slice; not for the rows that
+ignore the frame), ``figures/<model>_grid.png`` per learned model (its published grid over the
+observed truth) plus ``figures/stage2_vs_stage1.png`` when both stages are given.
 The report is built in a temporary folder beside REPORT and renamed into place.
 
 A checkpoint's method name comes from its stage and input (``stage1`` -> ``rolls_stage1``,
@@ -28,8 +38,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
-import shutil
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -61,19 +69,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bev-band", nargs=2, type=float, default=None, metavar=("Z_LO", "Z_HI"),
                         help="figures: BEV views show the max over voxel centres with z in [Z_LO, Z_HI) m "
                              "(grid frame; default all z; e.g. -1.4 3 leaves out the road under a 1.85 m LiDAR)")
+    parser.add_argument("--elevation-smear-deg", type=float, default=5.0, metavar="DEG",
+                        help="the raw_radar_smear row's elevation uncertainty, degrees (default 5)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 @dataclass
 class Method:
-    """One evaluated method: its name, input sensor and ``occupancy(points [N, 5]) -> [X, Y, Z]``."""
+    """One evaluated row: its name, input (``radar``, ``lidar`` or ``none``: the output does not
+    depend on the frame, computed once per bag) and ``predict(points [N, 5], scene) ->
+    navigation.Prediction`` (grid frame; ``scene`` the bag's :class:`~.navigation.NavScene`)."""
 
     name: str
-    input: str  # "radar" | "lidar"
-    occupancy: Callable
+    input: str  # "radar" | "lidar" | "none"
+    predict: Callable
     info: dict
-    grid: object = None  # the checkpoint's GridSpec (None for raw_radar)
+    grid: object = None  # the checkpoint's GridSpec (None for the reference rows)
     downstream: object = None  # rolls_core.eval.downstream.DownstreamScores when the model has heads
+    predictor: object = None  # the rolls_core.inference.Predictor of a learned radar model, else None
+    learned: bool = False
 
 
 def method_name(stage: str, input_key: str) -> str:
@@ -85,10 +99,31 @@ def method_name(stage: str, input_key: str) -> str:
     return STAGE_METHODS.get(stage, stage)
 
 
+def _predictor_fn(predictor, published: bool = True) -> Callable:
+    """``predict(points, scene)`` of a Predictor at the scene's radar pose and mounting ground:
+    its occupancy, height map and (``published``) its own obstacle grid."""
+    from dataclasses import replace
+
+    from .navigation import Prediction
+
+    current = {}
+
+    def predict(points, scene):
+        if current.get("scene") is not scene:
+            predictor.obstacle = replace(predictor.obstacle, ground_z=scene.ground_z)
+            predictor.set_radar_pose(scene.radar_xyz, scene.radar_rpy)
+            current["scene"] = scene
+        r = predictor.predict(points)
+        return Prediction(r.occupancy, r.obstacle_grid if published else None, r.height_map)
+
+    return predict
+
+
 def load_method(spec: str, device: str, grid=None) -> Method:
     """``[NAME=]PATH`` -> :class:`Method` (``RollsError`` for a bad file or another grid)."""
     from ..checkpoint import load
     from ..model.baselines import BASELINE_STAGES, load_baseline, occupancy_grid
+    from .navigation import Prediction
 
     name, sep, path = spec.partition("=")
     if not sep or "/" in name or not name:
@@ -97,27 +132,43 @@ def load_method(spec: str, device: str, grid=None) -> Method:
     input_key = ckpt.model_config.input_key
     info = {"checkpoint": str(path), "model_id": ckpt.model_id, "stage": ckpt.stage, "input": input_key,
             "grid": ckpt.grid.to_dict()}
+    predictor = None
     if ckpt.stage in BASELINE_STAGES:
         model = load_baseline(ckpt, device)
-        fn = lambda pts: occupancy_grid(model, pts)  # noqa: E731
+        fn = lambda pts, scene: Prediction(occupancy_grid(model, pts))  # noqa: E731
     else:
         from ..inference import Predictor
 
         predictor = Predictor(ckpt, device=device, mode="fast")
-        fn = lambda pts: predictor.predict(pts).occupancy  # noqa: E731
+        fn = _predictor_fn(predictor)
     scores = None
     if ckpt.heads:  # bev_seg / occ_pred: per-class IoU against the bags' ground truth, over all frames
         from .downstream import DownstreamScores
 
         scores = DownstreamScores(ckpt.build_model(device), device)
-    return Method(name or method_name(ckpt.stage, input_key), input_key, fn, info, ckpt.grid, scores)
+    return Method(name or method_name(ckpt.stage, input_key), input_key, fn, info, ckpt.grid, scores, predictor,
+                  learned=True)
 
 
-def raw_radar_method(grid) -> Method:
-    from .baselines import METHODS
+def no_input_method(m: Method) -> Method:
+    """``<model>_no_input``: the learned method ``m`` on an empty scan (what it learned about the
+    world without reading its input); its obstacle grid comes from the band like a reference row's."""
+    from .baselines import NO_INPUT
 
-    m = METHODS["raw_radar"]
-    return Method("raw_radar", "radar", lambda pts: m.occupancy(pts, grid), {"stage": "raw_radar", "input": "radar"})
+    fn = _predictor_fn(m.predictor, published=False) if m.predictor is not None else m.predict
+    return Method(m.name + NO_INPUT, "none", fn, {"stage": "no_input", "input": "none", "model": m.name}, m.grid)
+
+
+def reference_methods(grid, elevation_smear_deg: float) -> list[Method]:
+    """The rows that need no learning (:data:`.baselines.REFERENCES`)."""
+    from .baselines import REFERENCES, reference_prediction
+
+    def fn(name):
+        return lambda pts, scene: reference_prediction(name, pts, grid, scene, elevation_smear_deg)
+
+    info = {"raw_radar_smear": {"elevation_smear_deg": elevation_smear_deg}}
+    return [Method(name, inp, fn(name), {"stage": name, "input": inp, **info.get(name, {})})
+            for name, (_, inp, _) in REFERENCES.items()]
 
 
 def bag_topics(bag: Path) -> set[str]:
@@ -148,12 +199,15 @@ def _sequence_names(bags: list[Path]) -> list[str]:
 
 
 def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, stride: int, max_frames: int,
-                 progress: bool, keep_figure_frame: bool, gt_sources: dict | None = None
-                 ) -> tuple[dict, dict | None, int]:
+                 progress: bool, keep_figure_frame: bool, gt_sources: dict | None = None, fov=None, obstacle=None,
+                 scene_out: dict | None = None) -> tuple[dict, dict | None, int]:
     """Evaluate ``methods`` on one bag. Returns ``({method: FrameMetrics}, figure frame or None,
     frames)``; the figure frame is the middle evaluated frame: ``{"radar", "lidar", "eval",
-    "occupancy": {method: [X, Y, Z]}, "index"}``. ``gt_sources`` (a dict) counts the frames
-    per ground-truth source (``gt_topic`` / ``lidar_labels`` / ``none``)."""
+    "occupancy": {method: [X, Y, Z]}, "obstacle_grid": {method: [X, Y] int8}, "truth":
+    navigation.ObservedTruth, "index"}``. ``gt_sources`` (a dict) counts the frames per
+    ground-truth source (``gt_topic`` / ``lidar_labels`` / ``none``). ``fov`` / ``obstacle``:
+    the field of view and obstacle band of the navigation metrics (default the dataclasses');
+    ``scene_out`` (a dict) gets the bag's radar pose and mounting ground."""
     import copy
 
     import numpy as np
@@ -162,10 +216,15 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
     from ..data.bags import iter_paired_scans
     from ..data.cache import _unique_stems, frame_ground_truth, frame_rng
     from ..errors import RollsError
+    from ..inference import FovConfig, ObstacleConfig
     from ..labels import inside_grid
     from .metrics import FrameMetrics, evaluate_frame
+    from .navigation import (Prediction, navigation_metrics, observed_truth, occupancy_height, published_grid,
+                             scene_from_bag)
 
     grid = cfg.grid
+    fov = fov or FovConfig()
+    obstacle = obstacle or ObstacleConfig()
     topics = bag_topics(bag)
     topic = eval_topic or (CLEAN_TOPIC if CLEAN_TOPIC in topics else cfg.data.lidar_topic)
     if topic not in topics:
@@ -174,7 +233,8 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
     ecfg = copy.deepcopy(cfg)
     ecfg.data.lidar_topic, ecfg.data.gt_topic, ecfg.data.lidar_label_field = topic, None, None
     evals = {}
-    for scan in iter_paired_scans(bag, ecfg):
+    report: dict = {}
+    for scan in iter_paired_scans(bag, ecfg, report):
         if scan.index % stride == 0:
             evals[scan.index] = scan.lidar[inside_grid(scan.lidar, grid), :3].copy()
     chosen = sorted(i for i, e in evals.items() if len(e))
@@ -182,6 +242,11 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
         chosen = chosen[:: max(1, math.ceil(len(chosen) / max_frames))][:max_frames]
     if not chosen:
         raise RollsError(f"{bag}: no paired frame with evaluation LiDAR points in the grid")
+    scene = scene_from_bag(bag, report, grid, fov, obstacle)
+    if scene_out is not None:
+        scene_out.update(radar_xyz=scene.radar_xyz.round(6).tolist(), radar_rpy=scene.radar_rpy.round(6).tolist(),
+                         ground_z=round(scene.ground_z, 6), ground_source=scene.ground_source,
+                         visible_cells=int(scene.visible.sum()))
     chosen_set = set(chosen)
     figure_index = chosen[len(chosen) // 2] if keep_figure_frame else None
     sums = {m.name: FrameMetrics() for m in methods}
@@ -189,6 +254,18 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
     origin = np.zeros(3)  # grid frame = LiDAR frame (as the training reader): the sensor sits at 0
     stem = _unique_stems([bag])[0]  # the cache's name of the bag: the same rays mark the same voxels free
     gt_sources = {} if gt_sources is None else gt_sources
+
+    def complete(pred: Prediction, radar_points) -> Prediction:
+        """The published grid and height map of a row that does not make its own."""
+        if pred.obstacle_grid is None:
+            pred.obstacle_grid = published_grid(grid, obstacle, pred.occupancy, scene, radar_points)
+        if pred.height_map is None:
+            pred.height_map = occupancy_height(pred.occupancy, grid, scene.ground_z)
+        return pred
+
+    # rows that do not read the frame: once per bag
+    empty = np.zeros((0, 5), np.float32)
+    fixed = {m.name: complete(m.predict(empty, scene), None) for m in methods if m.input == "none"}
     bar = tqdm(total=len(chosen), desc=bag.name, disable=not progress, file=sys.stderr, dynamic_ncols=True)
     # pass 2: radar, the LiDAR topic's scan (LiDAR-input methods) and ground truth
     for scan in iter_paired_scans(bag, cfg):
@@ -200,28 +277,44 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
         gt, bev, source = truth if truth is not None else (None, None, "none")
         gt_sources[source] = gt_sources.get(source, 0) + 1
         iou_gt = gt if source == "gt_topic" else None  # occupancy IoU: complete (simulator) GT only
+        observed = observed_truth(eval_pts, origin, grid, scene, obstacle,
+                                  frame_rng(cfg.cache.seed, stem, scan.index, stream=2), cfg.data.label_rays,
+                                  cfg.data.label_free_margin)
         lidar_in = scan.lidar[inside_grid(scan.lidar, grid)]
-        occs = {}
+        occs, grids = {}, {}
         for m in methods:
-            occ = m.occupancy(scan.radar if m.input == "radar" else lidar_in)
-            sums[m.name].add(evaluate_frame(occ, grid, origin, eval_pts, iou_gt))
+            if m.input == "none":
+                pred = fixed[m.name]
+            else:
+                points = scan.radar if m.input == "radar" else lidar_in
+                pred = complete(m.predict(points, scene), scan.radar if m.input == "radar" else None)
+            frame = evaluate_frame(pred.occupancy, grid, origin, eval_pts, iou_gt)
+            frame.update(navigation_metrics(pred, observed, iou_gt))
+            sums[m.name].add(frame)
             if m.downstream is not None and gt is not None:
                 m.downstream.add_frame(scan.radar if m.input == "radar" else lidar_in, gt, bev)
             if scan.index == figure_index:
-                occs[m.name] = occ
+                occs[m.name], grids[m.name] = pred.occupancy, pred.obstacle_grid
         if scan.index == figure_index:
-            figure = {"index": scan.index, "radar": scan.radar, "lidar": lidar_in, "eval": eval_pts, "occupancy": occs}
+            figure = {"index": scan.index, "radar": scan.radar, "lidar": lidar_in, "eval": eval_pts, "occupancy": occs,
+                      "obstacle_grid": grids, "truth": observed}
         bar.update(1)
     bar.close()
     return sums, figure, len(chosen)
 
 
 def write_figures(folder: Path, figures: dict[str, dict], methods: list[Method], grid, z_band=None) -> list[Path]:
-    """``<method>.png`` (one row per sequence) and ``stage2_vs_stage1.png`` into ``folder``."""
+    """``<method>.png`` (one row per sequence; not for the rows that ignore the frame),
+    ``<model>_grid.png`` per learned model (its published grid over the observed truth) and
+    ``stage2_vs_stage1.png`` into ``folder``."""
     from .figures import PanelRow, panel_figure
+
+    from .figures import PublishedGridRow, published_grid_figure
 
     out = []
     for m in methods:
+        if m.input == "none":  # the same output every frame: its numbers say enough
+            continue
         rows = []
         for seq, fig in figures.items():
             if fig is None or m.name not in fig["occupancy"]:
@@ -232,6 +325,11 @@ def write_figures(folder: Path, figures: dict[str, dict], methods: list[Method],
                                  input_label="LiDAR input" if lidar_input else "radar input"))
         if rows:
             out.append(panel_figure(folder / f"{m.name}.png", rows, grid, z_band=z_band))
+        grids = [PublishedGridRow(f"{m.name} / {seq} (scan {fig['index']})", fig["obstacle_grid"][m.name],
+                                  fig["truth"].bev_obstacle, fig["truth"].bev_free)
+                 for seq, fig in figures.items() if fig is not None and m.name in fig["obstacle_grid"]]
+        if m.learned and grids:
+            out.append(published_grid_figure(folder / f"{m.name}_grid.png", grids, grid))
     names = {m.name for m in methods}
     if {"rolls_stage1", "rolls_stage2"} <= names:
         out.append(stage2_figure(folder / "stage2_vs_stage1.png", figures, grid, z_band=z_band))
@@ -277,8 +375,35 @@ def stage2_figure(path: Path, figures: dict[str, dict], grid, threshold: float =
     return save_figure(fig, path)
 
 
+def navigation_markdown(results: dict, methods: list[Method], has_iou: bool) -> str:
+    """The report's navigation section: the table over the mean of the sequences, one table per
+    sequence, and where each learned model loses to ``ground_prior`` or ``raw_radar_smear``."""
+    from .navigation import NAV_METRICS
+    from .report import HIGHER_IS_BETTER, losses, metric_table
+
+    metrics = NAV_METRICS + (("obs_gt_iou",) if has_iou else ())
+    learned = [m.name for m in methods if m.learned]
+    lines = ["## Navigation", "",
+             "Scored only where the evaluation LiDAR observed, inside the radar's field of view: voxels holding "
+             "a hit are occupied, voxels a ray crossed before its hit are free, the rest is not scored. `obs_*`: "
+             "voxels at p >= 0.5; `ece`: calibration over those voxels (10 bins); `bev_*`: the published grid "
+             "at Nav2's thresholds (occupied >= 65, free < 25) against the obstacle band's observed truth; "
+             "`bev_obstacle_called_free` is the dangerous error; `height_mae` (m): the published height map "
+             "against the highest LiDAR return per observed column"
+             + ("; `obs_gt_iou`: IoU against `/eval/occupancy_gt` over the observed voxels" if has_iou else "")
+             + ". Lower is better for " + ", ".join(f"`{k}`" for k in metrics if k not in HIGHER_IS_BETTER)
+             + ", higher for the rest; best in bold.", "",
+             "Mean over sequences:", "", metric_table(results["mean"], metrics)]
+    if learned:
+        lines += ["Where a learned model loses to `ground_prior` or `raw_radar_smear` (mean over sequences):", "",
+                  *losses(results["mean"], learned, metrics), ""]
+    for seq, by_method in results["sequences"].items():
+        lines += [f"Sequence {seq}:", "", metric_table(by_method, metrics)]
+    return "\n".join(lines) + "\n"
+
+
 def report_markdown(results: dict, methods: list[Method], frames: dict[str, int], has_iou: bool) -> str:
-    from .baselines import METHODS
+    from .baselines import METHODS, REFERENCES
     from .metrics import DEPTH_METRICS
     from .report import markdown_table
 
@@ -290,35 +415,40 @@ def report_markdown(results: dict, methods: list[Method], frames: dict[str, int]
     if has_iou:
         lines += ["Occupancy IoU (voxels >= 0.5 vs `/eval/occupancy_gt`; higher is better):", "",
                   markdown_table(results, ("IoU",))]
+    lines += [navigation_markdown(results, methods, has_iou)]
     lines += ["Frames per sequence: " + ", ".join(f"{s} {n}" for s, n in frames.items()), "", "Methods:", ""]
     for m in methods:
-        desc = METHODS[m.name].description if m.name in METHODS else m.info.get("stage", "")
+        if m.name in REFERENCES:
+            desc = REFERENCES[m.name][2]
+        elif m.name in METHODS:
+            desc = METHODS[m.name].description
+        elif m.info.get("stage") == "no_input":
+            desc = f"`{m.info['model']}` on an empty scan (what it learned without reading its input)"
+        else:
+            desc = m.info.get("stage", "")
         src = f" (`{m.info['checkpoint']}`, {m.info['model_id']})" if "checkpoint" in m.info else ""
         lines.append(f"- `{m.name}`: {desc}; {m.input} input{src}")
     return "\n".join(lines) + "\n"
 
 
-def _replace_dir(tmp: Path, out: Path) -> None:
-    """Move the finished report ``tmp`` to ``out``, replacing an earlier report there."""
-    old = None
-    if out.exists():
-        old = out.with_name(f".{out.name}.old-{os.getpid()}")
-        os.replace(out, old)
-    os.replace(tmp, out)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
-
-
 def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, methods: list[str] | None = None,
              preset: str = "simulator", eval_topic: str | None = None, stride: int = 1, max_frames: int = 0,
              device: str = "cpu", figures: bool = True, progress: bool = True, bev_band=None,
-             label_table: str | None = None) -> dict:
-    """Everything ``rolls eval`` does; returns the results dict written to ``metrics.json``."""
-    from ..config import from_dict
+             label_table: str | None = None, elevation_smear_deg: float = 5.0) -> dict:
+    """Everything ``rolls eval`` does; returns the results dict written to ``metrics.json``.
+
+    The navigation metrics use the field of view and obstacle band of the first learned model
+    that runs through the Predictor (its checkpoint's inference settings), else the defaults;
+    ``elevation_smear_deg``: the ``raw_radar_smear`` row's elevation uncertainty (degrees)."""
+    import copy
+
+    from ..config import from_dict, to_dict
     from ..data import LabelsConfig
     from ..errors import RollsError
     from ..grid import GridSpec
+    from ..inference import FovConfig, ObstacleConfig
     from .metrics import DEPTH_METRICS
+    from .navigation import NAV_METRICS
     from .report import build_results, write_atomic, write_metrics_json
 
     if stride < 1 or max_frames < 0:
@@ -339,45 +469,43 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
             raise RollsError(f"--checkpoint {spec}: a second {m.name!r} method; name them NAME=PATH")
         loaded.append(m)
     grid = grid or GridSpec()
-    all_methods = loaded + [raw_radar_method(grid)]
     if methods:
-        unknown = sorted(set(methods) - {m.name for m in all_methods})
+        unknown = sorted(set(methods) - {m.name for m in loaded} - {"raw_radar"})
         if unknown:
-            raise RollsError(f"--methods: {unknown} not given (have {[m.name for m in all_methods]})")
-        all_methods = [m for m in all_methods if m.name in methods or m.name == "raw_radar"]
+            raise RollsError(f"--methods: {unknown} not given (have {[m.name for m in loaded] + ['raw_radar']})")
+        loaded = [m for m in loaded if m.name in methods]
+    first = next((m.predictor for m in loaded if m.predictor is not None), None)
+    fov = copy.deepcopy(first.fov) if first is not None else FovConfig()
+    obstacle = copy.deepcopy(first.obstacle) if first is not None else ObstacleConfig()
+    all_methods = loaded + reference_methods(grid, elevation_smear_deg) + [no_input_method(m) for m in loaded]
     data = {"preset": preset, **({"label_table": label_table} if label_table else {})}
     cfg = from_dict(LabelsConfig, {"data": data, "grid": grid.to_dict()}, "eval")
-    per_sequence, figs, frames, gt_source = {}, {}, {}, {}
+    per_sequence, figs, frames, gt_source, scenes = {}, {}, {}, {}, {}
     has_iou = False
     for seq, bag in zip(_sequence_names(bag_paths), bag_paths):
-        gt_source[seq] = {}
+        gt_source[seq], scenes[seq] = {}, {}
         sums, fig, n = evaluate_bag(bag, all_methods, cfg, eval_topic, stride, max_frames, progress, figures,
-                                    gt_source[seq])
+                                    gt_source[seq], fov, obstacle, scenes[seq])
         per_sequence[seq] = {name: fm.summary() for name, fm in sums.items()}
         has_iou |= any("IoU" in s for s in per_sequence[seq].values())
         figs[seq], frames[seq] = fig, n
-    metrics = DEPTH_METRICS + (("IoU",) if has_iou else ())
+    metrics = DEPTH_METRICS + (("IoU",) if has_iou else ()) + NAV_METRICS + (("obs_gt_iou",) if has_iou else ())
     results = build_results(per_sequence, metrics)
     results["methods"] = {m.name: m.info for m in all_methods}
+    results["navigation"] = {"fov": to_dict(fov), "obstacle": to_dict(obstacle), "scenes": scenes}
     results["downstream"] = {m.name: m.downstream.summary() for m in all_methods
                              if m.downstream is not None and m.downstream.frames}
     results["frames"] = frames
     results["gt_source"] = gt_source
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    try:
-        tmp.mkdir()
-        write_metrics_json(tmp / "metrics.json", results)
-        from .downstream import downstream_markdown
+    from ..atomic import atomic_dir
+    from .downstream import downstream_markdown
 
+    with atomic_dir(out) as tmp:
+        write_metrics_json(tmp / "metrics.json", results)
         write_atomic(tmp / "report.md", report_markdown(results, all_methods, frames, has_iou)
                      + downstream_markdown(results["downstream"]))
         if figures:
             write_figures(tmp / "figures", figs, all_methods, grid, tuple(bev_band) if bev_band else None)
-        _replace_dir(tmp, out)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     return results
 
 
@@ -388,9 +516,10 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     results = evaluate(args.checkpoint, args.bag, args.out, args.methods, args.preset, args.eval_topic, args.stride,
                        args.max_frames, args.device, not args.no_figures, not args.quiet, args.bev_band,
-                       args.label_table)
+                       args.label_table, args.elevation_smear_deg)
     for name, m in results["mean"].items():
-        print(f"rolls eval: {name}: " + ", ".join(f"{k} {m[k]:.4f}" for k in ("CD", "NFCD", "AR", "L2")
+        print(f"rolls eval: {name}: " + ", ".join(f"{k} {m[k]:.4f}" for k in ("CD", "NFCD", "AR", "L2", "obs_iou",
+                                                                             "bev_obstacle_called_free", "height_mae")
                                                   if isinstance(m.get(k), float) and math.isfinite(m[k])))
     for name, tasks in results.get("downstream", {}).items():
         for task, sc in tasks.items():

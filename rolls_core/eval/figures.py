@@ -19,7 +19,7 @@ import numpy as np  # noqa: E402
 
 from ..errors import RollsError  # noqa: E402
 from ..grid import GridSpec  # noqa: E402
-from .atomic import atomic_file  # noqa: E402
+from ..atomic import atomic_file  # noqa: E402
 
 OCC_CMAP = "viridis"
 
@@ -161,5 +161,77 @@ def panel_figure(path: str | Path, rows: list[PanelRow], grid: GridSpec, z_band=
                        f"side slice y in [{y_band[0]:g}, {y_band[1]:g}) m; "
                        f"{int((occ >= threshold).sum())} voxels >= {threshold:g}", "r", 1.0)
         fig.colorbar(im, ax=ax[3], fraction=0.04, pad=0.02, label="occupancy")
+    fig.tight_layout()
+    return save_figure(fig, path, dpi)
+
+
+@dataclass
+class PublishedGridRow:
+    """One row of :func:`published_grid_figure`: a method's published grid on one frame.
+
+    Attributes:
+        title: row label, e.g. ``"rolls_stage1 / urban_clear (scan 12)"``.
+        obstacle_grid: ``[X, Y]`` int8 published grid (0..100, -1 unknown).
+        truth_obstacle, truth_free: ``[X, Y]`` bool observed obstacle / free cells.
+    """
+
+    title: str
+    obstacle_grid: np.ndarray
+    truth_obstacle: np.ndarray
+    truth_free: np.ndarray
+
+
+# outcome colours of the published grid against the observed truth
+OUTCOMES = (("obstacle published occupied", (1.0, 1.0, 1.0)), ("obstacle published free", (1.0, 0.1, 0.1)),
+            ("obstacle undecided", (1.0, 0.6, 0.0)), ("free published occupied", (0.3, 0.5, 1.0)),
+            ("free published free", (0.1, 0.55, 0.2)), ("free undecided", (0.5, 0.5, 0.5)))
+
+
+def published_grid_figure(path: str | Path, rows: list[PublishedGridRow], grid: GridSpec, dpi: int = 110) -> Path:
+    """Write a PNG with one row per :class:`PublishedGridRow` and two columns: the published grid
+    (0..100 grey scale, unknown -1 dark blue) with the observed obstacle cells outlined in red
+    dots, and each observed cell coloured by its outcome at Nav2's thresholds (:data:`OUTCOMES`:
+    red = an observed obstacle published free), unobserved black."""
+    from matplotlib.patches import Patch
+
+    from .navigation import NAV2_FREE, NAV2_OCCUPIED
+
+    if not rows:
+        raise RollsError("published_grid_figure: no rows to draw")
+    fig, axes = plt.subplots(len(rows), 2, figsize=(11, 4.6 * len(rows)), squeeze=False)
+    (x0, x1), (y0, y1) = grid.x_range, grid.y_range
+    for r, row in enumerate(rows):
+        g = np.asarray(row.obstacle_grid)
+        if g.shape != grid.bev_shape:
+            raise RollsError(f"figure: published grid must have shape {grid.bev_shape}, got {g.shape}")
+        img = np.zeros((*grid.bev_shape, 3), np.float32)
+        img[:] = (g.clip(0, 100) / 100.0)[..., None]
+        img[g < 0] = (0.05, 0.05, 0.3)
+        ax = axes[r]
+        ax[0].imshow(img, origin="lower", extent=(y0, y1, x0, x1), interpolation="nearest", aspect="equal")
+        i, j = np.nonzero(row.truth_obstacle)
+        c = grid.cell_to_center(np.stack([i, j], axis=1)) if i.size else np.zeros((0, 2))
+        ax[0].scatter(c[:, 1], c[:, 0], s=1.5, c="r", linewidths=0)
+        ax[0].set_title(f"{row.title}\npublished grid (white 100, black 0, blue unknown; red: observed obstacle)",
+                        fontsize=9)
+        pub_occ, pub_free = g >= NAV2_OCCUPIED, (g >= 0) & (g < NAV2_FREE)
+        undecided = ~pub_occ & ~pub_free
+        out = np.zeros((*grid.bev_shape, 3), np.float32)
+        for (_, colour), mask in zip(OUTCOMES, (row.truth_obstacle & pub_occ, row.truth_obstacle & pub_free,
+                                                row.truth_obstacle & undecided, row.truth_free & pub_occ,
+                                                row.truth_free & pub_free, row.truth_free & undecided)):
+            out[mask] = colour
+        ax[1].imshow(out, origin="lower", extent=(y0, y1, x0, x1), interpolation="nearest", aspect="equal")
+        n_obst = int(row.truth_obstacle.sum())
+        n_bad = int((row.truth_obstacle & pub_free).sum())
+        ax[1].set_title(f"against the observed truth: {n_bad} of {n_obst} obstacle cells published free", fontsize=9)
+        for a in ax:
+            a.set_xlim(y1, y0)
+            a.set_ylim(x0, x1)
+            a.set_xlabel("y (m)")
+            a.set_ylabel("x (m)")
+        if r == 0:
+            ax[1].legend(handles=[Patch(color=c, label=n) for n, c in OUTCOMES], fontsize=7, loc="upper right",
+                         framealpha=0.8, facecolor="black", labelcolor="white")
     fig.tight_layout()
     return save_figure(fig, path, dpi)

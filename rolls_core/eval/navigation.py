@@ -1,0 +1,275 @@
+"""Navigation metrics: what a robot feels, scored only where the evaluation LiDAR observed.
+
+Per frame (grid frame = LiDAR frame, the LiDAR at ``origin``), inside the radar's field of
+view (:func:`rolls_core.inference.visible_cells` of the Predictor's ``FovConfig`` at the bag's
+radar pose):
+
+* observed occupied: voxels holding an evaluation-scan hit;
+* observed free: voxels a ray crossed before its hit (:func:`rolls_core.labels.semantic.observed_free`,
+  a deterministic per-frame rng) that hold no hit (a hit wins: a grazing ray may cross the
+  voxel of another ray's return);
+* everything else is unknown and not scored.
+
+3D, a voxel predicted occupied at ``p >= 0.5``: ``obs_iou = TP / (TP + FP + FN)``,
+``obs_precision = TP / (TP + FP)``, ``obs_recall = TP / (TP + FN)`` and
+``obs_free_called_occupied = FP / observed free`` (TP: occupied and predicted, FP: free and
+predicted, FN: occupied and not predicted). ``ece`` over the observed voxels, 10 equal-width
+bins of p (p = 1 in the last): ``sum_b n_b / N |occupied share_b - mean p_b|``.
+``obs_gt_iou``: :func:`~rolls_core.eval.metrics.occupancy_iou` against the simulator's
+``/eval/occupancy_gt`` over the observed voxels only.
+
+BEV, on the published grid (int8 0..100, -1 unknown) at Nav2's thresholds: a cell is published
+occupied at ``>= 65`` and free at ``0..24``. Truth per visible column, with the obstacle band
+of :class:`~rolls_core.inference.ObstacleConfig` above the mounting ground (or in grid z for
+``reference: grid``; a voxel is in the band when its z interval overlaps it, as in
+:func:`~rolls_core.inference.obstacle_band`): *obstacle* when an observed occupied voxel lies
+in the band; *free* when an observed free voxel lies in the band and no observed occupied one
+does; else unknown. ``bev_obstacle_precision`` = published occupied among truth cells that are
+truly obstacles, ``bev_obstacle_recall`` = obstacle cells published occupied,
+``bev_obstacle_f1`` their harmonic mean, ``bev_free_recall`` = free cells published free,
+``bev_obstacle_called_free`` = obstacle cells published free (the dangerous error), and
+``bev_decided`` = truth cells published occupied or free (not 25..64, not -1).
+
+``height_mae`` (m): mean ``|published height - highest evaluation hit z|`` over the visible
+columns holding at least one hit (grid z).
+
+A ratio whose denominator is empty is NaN (left out of the sequence mean and counted).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..grid import GridSpec
+from ..inference import FREE_BELOW as NAV2_FREE
+
+# Nav2's occupied threshold (occupied_thresh 0.65) on the 0..100 grid; NAV2_FREE: its free_thresh 0.25
+NAV2_OCCUPIED = 65
+ECE_BINS = 10
+# base frames tried, in order, for the mounting ground (REP 105: z = 0 on the ground)
+BASE_FRAMES = ("base_footprint", "base_link")
+
+OBS_METRICS = ("obs_iou", "obs_precision", "obs_recall", "obs_free_called_occupied", "ece")
+BEV_METRICS = ("bev_obstacle_precision", "bev_obstacle_recall", "bev_obstacle_f1", "bev_free_recall",
+               "bev_obstacle_called_free", "bev_decided")
+NAV_METRICS = OBS_METRICS + BEV_METRICS + ("height_mae",)
+# metrics where lower is better (the rest: higher)
+LOWER_IS_BETTER = ("obs_free_called_occupied", "ece", "bev_obstacle_called_free", "height_mae")
+
+
+@dataclass(frozen=True)
+class NavScene:
+    """One bag's geometry for the navigation metrics (grid frame, m, rad).
+
+    radar_xyz [3], radar_rpy [3]: the radar's pose; visible [X, Y] bool: the field of view;
+    ground_z: grid-frame z of the mounting ground under the radar; ground_source:
+    ``ground_z`` (set in the obstacle config), ``tf_static`` (a base frame in the bag) or
+    ``radar_height`` (radar z - radar_height_m).
+    """
+
+    radar_xyz: np.ndarray
+    radar_rpy: np.ndarray
+    visible: np.ndarray
+    ground_z: float
+    ground_source: str
+
+
+@dataclass
+class Prediction:
+    """A method's output on one frame.
+
+    occupancy [X, Y, Z] float32 probabilities; obstacle_grid [X, Y] int8 (0..100, -1) as
+    published, or None (then :func:`published_grid` makes it); height_map [X, Y] float32 grid z
+    (m), or None (then :func:`occupancy_height`).
+    """
+
+    occupancy: np.ndarray
+    obstacle_grid: np.ndarray | None = None
+    height_map: np.ndarray | None = None
+
+
+@dataclass
+class ObservedTruth:
+    """One frame's observed truth (module docstring): occupied / free [X, Y, Z] bool (inside
+    the field of view), bev_obstacle / bev_free [X, Y] bool, top_z [X, Y] float (highest hit,
+    NaN where the visible column holds none)."""
+
+    occupied: np.ndarray
+    free: np.ndarray
+    bev_obstacle: np.ndarray
+    bev_free: np.ndarray
+    top_z: np.ndarray
+
+
+def tf_ground_z(bag: str | Path, lidar_frame: str, t_lidar_radar) -> float | None:
+    """Grid-frame (LiDAR-frame) z of the ground under the radar from the bag's ``/tf_static``:
+    the point of the base frame's z = 0 plane below the radar, or None without a base frame."""
+    from ..data.bags import TF_STATIC, _open
+    from ..geometry import StaticTransforms
+
+    tf = StaticTransforms()
+    with _open(Path(bag)) as reader:
+        conns = [c for c in reader.connections if c.topic == TF_STATIC]
+        for conn, _, raw in reader.messages(connections=conns):
+            tf.add_tf_message(reader.deserialize(raw, conn.msgtype))
+    for base in BASE_FRAMES:
+        t_lidar_base = tf.lookup(lidar_frame, base)
+        if t_lidar_base is None:
+            continue
+        radar_in_base = np.linalg.inv(t_lidar_base) @ np.asarray(t_lidar_radar, np.float64)[:, 3]
+        foot = np.array([radar_in_base[0], radar_in_base[1], 0.0, 1.0])
+        return float((t_lidar_base @ foot)[2])
+    return None
+
+
+def scene_from_bag(bag: str | Path, report: dict, grid: GridSpec, fov, obstacle) -> NavScene:
+    """The :class:`NavScene` of a bag from ``report`` (filled by
+    :func:`rolls_core.data.bags.iter_paired_scans`): radar pose from ``extrinsic.T_lidar_radar``,
+    field of view ``fov`` (FovConfig); ground: ``obstacle.ground_z`` when set, else the base
+    frame's ground from ``/tf_static``, else the radar's z minus ``obstacle.radar_height_m``
+    (:func:`~rolls_core.inference.mounting_ground`, which refuses a band outside the grid)."""
+    from dataclasses import replace
+
+    from ..geometry import matrix_to_rpy
+    from ..inference import mounting_ground, visible_cells
+
+    t = np.asarray(report["extrinsic"]["T_lidar_radar"], np.float64)
+    xyz, rpy = t[:3, 3].copy(), np.asarray(matrix_to_rpy(t[:3, :3]))
+    source = "ground_z"
+    if obstacle.ground_z is None:
+        tf_ground = tf_ground_z(bag, report.get("lidar_frame", ""), t)
+        source = "radar_height" if tf_ground is None else "tf_static"
+        obstacle = replace(obstacle, ground_z=tf_ground)
+    ground = mounting_ground(grid, obstacle, float(xyz[2]))
+    return NavScene(xyz, rpy, visible_cells(grid, fov, xyz, rpy), ground, source)
+
+
+def band_layers(grid: GridSpec, obstacle, ground_z: float) -> np.ndarray:
+    """``[Z]`` bool: voxel layers whose z interval overlaps the obstacle band over ``ground_z``."""
+    lo, hi = obstacle.band_z(ground_z)
+    z_lo = grid.z_range[0] + np.arange(grid.shape[2]) * grid.voxel_size[2]
+    return (z_lo + grid.voxel_size[2] > lo) & (z_lo < hi)
+
+
+def observed_truth(eval_points, origin, grid: GridSpec, scene: NavScene, obstacle, rng: np.random.Generator,
+                   max_rays: int = 16384, free_margin: float = 0.4) -> ObservedTruth:
+    """:class:`ObservedTruth` of one frame from the evaluation scan ``eval_points [N, >=3]``
+    (grid frame, inside the grid) seen from ``origin [3]``; ``max_rays`` / ``free_margin`` as
+    in :func:`~rolls_core.labels.semantic.observed_free`."""
+    from ..labels import height_map
+    from ..labels.semantic import observed_free
+
+    p = np.asarray(eval_points)[:, :3]
+    p = p[grid.in_bounds(p)]
+    idx = grid.point_to_index(p)
+    hit = np.zeros(grid.shape, bool)
+    hit[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+    vis = scene.visible[:, :, None]
+    occupied = hit & vis
+    free = observed_free(p, origin, grid, rng, max_rays, free_margin) & ~hit & vis
+    band = band_layers(grid, obstacle, scene.ground_z)
+    bev_obstacle = occupied[:, :, band].any(axis=2)
+    bev_free = free[:, :, band].any(axis=2) & ~bev_obstacle
+    hmap, valid = height_map(p, grid)
+    top_z = np.where(valid & scene.visible, hmap + grid.z_range[0], np.nan)
+    return ObservedTruth(occupied, free, bev_obstacle, bev_free, top_z)
+
+
+def published_grid(grid: GridSpec, obstacle, occupancy, scene: NavScene, radar_points=None) -> np.ndarray:
+    """``[X, Y]`` int8 obstacle grid of a row that does not publish its own: the node's
+    :func:`~rolls_core.inference.obstacle_band` on ``occupancy`` at the scene's field of view
+    and mounting ground (``radar_points [N, >=3]``: the frame's radar, for radar-input rows)."""
+    from ..inference import obstacle_band
+
+    out, _ = obstacle_band(grid, obstacle, occupancy, scene.visible, scene.ground_z, radar_points)
+    return out
+
+
+def occupancy_height(occupancy, grid: GridSpec, ground_z: float, threshold: float = 0.5) -> np.ndarray:
+    """``[X, Y]`` float32 height map (grid z) of a row without a height head: the top face of
+    the column's highest voxel with ``p >= threshold``, ``ground_z`` where none is."""
+    occ = np.asarray(occupancy) >= threshold
+    Z = grid.shape[2]
+    any_occ = occ.any(axis=2)
+    highest = Z - 1 - np.argmax(occ[:, :, ::-1], axis=2)
+    top = grid.z_range[0] + (highest + 1) * grid.voxel_size[2]
+    return np.where(any_occ, top, ground_z).astype(np.float32)
+
+
+def ground_slab(grid: GridSpec, ground_z: float) -> np.ndarray:
+    """``[X, Y, Z]`` float32: 1 in the voxel layer whose z interval holds ``ground_z``, else 0
+    (all 0 when the ground lies outside the grid)."""
+    occ = np.zeros(grid.shape, np.float32)
+    k = math.floor((ground_z - grid.z_range[0]) / grid.voxel_size[2])
+    if 0 <= k < grid.shape[2]:
+        occ[:, :, k] = 1.0
+    return occ
+
+
+def radar_height(points, grid: GridSpec, ground_z: float) -> np.ndarray:
+    """``[X, Y]`` float32 height map (grid z) of the raw radar rows: ``max(ground_z, highest
+    radar point z)`` per column (points inside the grid)."""
+    from ..labels import height_map
+
+    h, valid = height_map(np.asarray(points)[:, :3], grid)
+    return np.where(valid, np.maximum(h + grid.z_range[0], ground_z), ground_z).astype(np.float32)
+
+
+def _ratio(num, den) -> float:
+    return float(num / den) if den else math.nan
+
+
+def expected_calibration_error(p, occupied, bins: int = ECE_BINS) -> float:
+    """``sum_b n_b / N |occupied share_b - mean p_b|`` over ``bins`` equal-width bins of
+    ``p [N]`` in [0, 1] (p = 1 in the last bin); ``occupied [N]`` bool. NaN for N = 0."""
+    p = np.asarray(p, np.float64).reshape(-1)
+    y = np.asarray(occupied, bool).reshape(-1)
+    if p.size == 0:
+        return math.nan
+    b = np.minimum((p * bins).astype(np.int64), bins - 1)
+    n = np.bincount(b, minlength=bins)
+    sum_p = np.bincount(b, weights=p, minlength=bins)
+    sum_y = np.bincount(b, weights=y.astype(np.float64), minlength=bins)
+    return float(np.abs(sum_y - sum_p).sum() / p.size)  # n_b/N |y_b/n_b - p_b/n_b|
+
+
+def navigation_metrics(pred: Prediction, truth: ObservedTruth, occupancy_gt=None, threshold: float = 0.5) -> dict:
+    """The navigation metrics of one frame (module docstring) from a complete
+    :class:`Prediction` (obstacle grid and height map set); ``obs_gt_iou`` when
+    ``occupancy_gt [X, Y, Z]`` (0 free, else a class) is given."""
+    from .metrics import occupancy_iou
+
+    occ = np.asarray(pred.occupancy)
+    observed = truth.occupied | truth.free
+    p = occ[observed]
+    y = truth.occupied[observed]
+    called = p >= threshold
+    tp = int(np.count_nonzero(called & y))
+    fp = int(np.count_nonzero(called & ~y))
+    fn = int(np.count_nonzero(~called & y))
+    out = {"obs_iou": _ratio(tp, tp + fp + fn), "obs_precision": _ratio(tp, tp + fp),
+           "obs_recall": _ratio(tp, tp + fn), "obs_free_called_occupied": _ratio(fp, int(np.count_nonzero(~y))),
+           "ece": expected_calibration_error(p, y)}
+    g = np.asarray(pred.obstacle_grid)
+    pub_occ = g >= NAV2_OCCUPIED
+    pub_free = (g >= 0) & (g < NAV2_FREE)
+    obst, free = truth.bev_obstacle, truth.bev_free
+    n_obst, n_free = int(obst.sum()), int(free.sum())
+    hit = int(np.count_nonzero(pub_occ & obst))
+    called_occ = int(np.count_nonzero(pub_occ & (obst | free)))
+    precision, recall = _ratio(hit, called_occ), _ratio(hit, n_obst)
+    out.update(bev_obstacle_precision=precision, bev_obstacle_recall=recall,
+               bev_obstacle_f1=(2 * precision * recall / (precision + recall) if precision + recall > 0 else
+                                (0.0 if precision == 0 and recall == 0 else math.nan)),
+               bev_free_recall=_ratio(int(np.count_nonzero(pub_free & free)), n_free),
+               bev_obstacle_called_free=_ratio(int(np.count_nonzero(pub_free & obst)), n_obst),
+               bev_decided=_ratio(int(np.count_nonzero((pub_occ | pub_free) & (obst | free))), n_obst + n_free))
+    cols = np.isfinite(truth.top_z)
+    out["height_mae"] = (float(np.abs(np.asarray(pred.height_map, np.float64)[cols] - truth.top_z[cols]).mean())
+                         if cols.any() else math.nan)
+    if occupancy_gt is not None:
+        out["obs_gt_iou"] = occupancy_iou(occ, occupancy_gt, threshold, mask=observed)
+    return out

@@ -1,0 +1,227 @@
+"""Navigation metrics on grids small enough to work out by hand: the observed truth of a ray,
+the 3D / BEV / calibration / height numbers of a known prediction, the reference rows, and
+``rolls eval`` writing them for every row."""
+import json
+import math
+
+import numpy as np
+import pytest
+
+from rolls_core.geometry import from_xyz_rpy, invert
+from rolls_core.eval.baselines import reference_prediction
+from rolls_core.eval.navigation import (NavScene, ObservedTruth, Prediction, expected_calibration_error,
+                                        navigation_metrics, observed_truth, occupancy_height,
+                                        published_grid, radar_height)
+from rolls_core.grid import GridSpec
+from rolls_core.inference import ObstacleConfig
+
+# 4 x 4 x 3 voxels of 1 m: x [0, 4), y [-2, 2), z [0, 3)
+G = GridSpec.from_dict({"x_range": [0, 4], "y_range": [-2, 2], "z_range": [0, 3], "voxel_size": 1.0})
+BAND_Z1 = ObstacleConfig(reference="grid", band=(1.0, 2.0))  # exactly the middle layer (k = 1)
+
+
+def scene(visible=None, ground_z=0.5, radar=(0.0, 0.5, 1.5)):
+    vis = np.ones(G.bev_shape, bool) if visible is None else visible
+    return NavScene(np.asarray(radar, float), np.zeros(3), vis, ground_z, "test")
+
+
+def test_a_ray_along_x_marks_the_voxels_before_its_hit_free_and_the_hit_occupied():
+    vis = np.ones(G.bev_shape, bool)
+    vis[:, 3] = False  # the column y in [1, 2) lies outside the field of view
+    hits = np.array([[3.5, 0.5, 1.5],   # voxel (3, 2, 1), reached along x from the origin
+                     [1.5, 1.5, 0.5]])  # voxel (1, 3, 0): not visible, not scored
+    t = observed_truth(hits, np.array([0.0, 0.5, 1.5]), G, scene(vis), BAND_Z1, np.random.default_rng(0),
+                       free_margin=0.6)
+    assert list(zip(*np.nonzero(t.occupied))) == [(3, 2, 1)]
+    # samples up to 3.5 - 0.6 = 2.9 m: voxels x = 0, 1, 2 of the ray's row
+    assert list(zip(*np.nonzero(t.free))) == [(0, 2, 1), (1, 2, 1), (2, 2, 1)]
+    assert list(zip(*np.nonzero(t.bev_obstacle))) == [(3, 2)]
+    assert list(zip(*np.nonzero(t.bev_free))) == [(0, 2), (1, 2), (2, 2)]
+    assert t.top_z[3, 2] == pytest.approx(1.5) and np.isfinite(t.top_z).sum() == 1  # (1, 3) is not visible
+
+
+def test_a_hit_wins_over_a_ray_that_crosses_its_voxel():
+    # the second ray passes through (1, 2, 1), which holds the first ray's return
+    hits = np.array([[1.5, 0.5, 1.5], [3.5, 0.5, 1.5]])
+    t = observed_truth(hits, np.array([0.0, 0.5, 1.5]), G, scene(), BAND_Z1, np.random.default_rng(0),
+                       free_margin=0.6)
+    assert t.occupied[1, 2, 1] and t.occupied[3, 2, 1] and not t.free[1, 2, 1]
+    assert t.free[0, 2, 1] and t.free[2, 2, 1]
+
+
+def truth_by_hand():
+    """2 observed occupied voxels, 4 observed free; BEV: 2 obstacle cells, 4 free cells."""
+    occ = np.zeros(G.shape, bool)
+    free = np.zeros(G.shape, bool)
+    occ[0, 0, 1] = occ[0, 1, 1] = True
+    free[1, 0, 1] = free[1, 1, 1] = free[1, 2, 1] = free[1, 3, 1] = True
+    obst = np.zeros(G.bev_shape, bool)
+    bfree = np.zeros(G.bev_shape, bool)
+    obst[2, 0] = obst[2, 1] = True
+    bfree[3, 0] = bfree[3, 1] = bfree[3, 2] = bfree[3, 3] = True
+    top = np.full(G.bev_shape, np.nan)
+    top[0, 0], top[0, 1] = 1.5, 2.5
+    return ObservedTruth(occ, free, obst, bfree, top)
+
+
+def prediction_by_hand():
+    p = np.full(G.shape, 0.95, np.float32)  # unobserved voxels: whatever they hold is not scored
+    p[0, 0, 1], p[0, 1, 1] = 0.9, 0.2  # occupied: one called (TP), one missed (FN)
+    p[1, 0, 1], p[1, 1, 1], p[1, 2, 1], p[1, 3, 1] = 0.7, 0.1, 0.1, 0.3  # free: one called occupied (FP)
+    g = np.full(G.bev_shape, 90, np.int8)  # cells without truth are not scored
+    g[2, 0], g[2, 1] = 65, 10  # obstacles: published occupied (at the threshold), published free
+    g[3, 0], g[3, 1], g[3, 2], g[3, 3] = 70, 24, 64, 25  # free: occupied, free, undecided, undecided
+    h = np.full(G.bev_shape, 9.0, np.float32)
+    h[0, 0], h[0, 1] = 1.0, 3.0
+    return Prediction(p, g, h)
+
+
+def test_metrics_of_a_known_prediction():
+    m = navigation_metrics(prediction_by_hand(), truth_by_hand())
+    assert m["obs_iou"] == pytest.approx(1 / 3)  # TP 1, FP 1, FN 1
+    assert m["obs_precision"] == pytest.approx(1 / 2) and m["obs_recall"] == pytest.approx(1 / 2)
+    assert m["obs_free_called_occupied"] == pytest.approx(1 / 4)
+    # bins: 0.9 (occupied) |1 - 0.9|, 0.2 (occupied) |1 - 0.2|, 0.7 |0 - 0.7|, 0.1 0.1 (2 voxels) |0 - 0.1|,
+    # 0.3 |0 - 0.3|: (0.1 + 0.8 + 0.7 + 2 * 0.1 + 0.3) / 6
+    assert m["ece"] == pytest.approx(2.1 / 6, abs=1e-6)
+    assert m["bev_obstacle_precision"] == pytest.approx(1 / 2)  # published occupied: (2, 0) right, (3, 0) wrong
+    assert m["bev_obstacle_recall"] == pytest.approx(1 / 2) and m["bev_obstacle_f1"] == pytest.approx(1 / 2)
+    assert m["bev_free_recall"] == pytest.approx(1 / 4)  # only 24 is free; 25 and 64 are undecided
+    assert m["bev_obstacle_called_free"] == pytest.approx(1 / 2)
+    assert m["bev_decided"] == pytest.approx(4 / 6)
+    assert m["height_mae"] == pytest.approx(0.5)  # |1.0 - 1.5| and |3.0 - 2.5|
+    assert "obs_gt_iou" not in m
+
+
+def test_ground_truth_iou_counts_observed_voxels_only():
+    from rolls_core.eval.metrics import occupancy_iou
+
+    gt = np.zeros(G.shape, np.uint8)
+    gt[0, 0, 1] = gt[1, 0, 1] = 2  # the two observed voxels predicted occupied
+    gt[3, 3, 2] = 2  # unobserved; predicted 0.95 like all unobserved voxels
+    pred = prediction_by_hand()
+    assert navigation_metrics(pred, truth_by_hand(), gt)["obs_gt_iou"] == pytest.approx(1.0)
+    assert occupancy_iou(pred.occupancy, gt) < 0.1  # the full volume: 3 of the 45 predicted voxels
+
+
+def test_empty_truth_gives_nan_not_a_crash():
+    t = ObservedTruth(*(np.zeros(G.shape, bool),) * 2, *(np.zeros(G.bev_shape, bool),) * 2,
+                      np.full(G.bev_shape, np.nan))
+    m = navigation_metrics(prediction_by_hand(), t)
+    assert all(math.isnan(v) for v in m.values()), m
+
+
+def test_calibration_error_is_zero_when_p_matches_the_occupied_share():
+    p = np.full(20, 0.15)
+    y = np.zeros(20, bool)
+    y[:3] = True  # 3 of 20 = 0.15
+    assert expected_calibration_error(p, y) == pytest.approx(0.0, abs=1e-12)
+    assert expected_calibration_error([1.0, 1.0], [False, False]) == pytest.approx(1.0)  # p = 1: the last bin
+    assert math.isnan(expected_calibration_error([], []))
+
+
+def test_reference_rows_by_hand():
+    s = scene(ground_z=1.2)
+    all_occ = reference_prediction("all_occupied", np.zeros((0, 5)), G, s)
+    assert all_occ.occupancy.min() == 1.0 and (all_occ.height_map == 3.0).all()  # z_max
+    ground = reference_prediction("ground_prior", np.zeros((0, 5)), G, s)
+    assert ground.occupancy[:, :, 1].min() == 1.0 and ground.occupancy.sum() == 16  # layer [1, 2) holds 1.2
+    assert (ground.height_map == np.float32(1.2)).all()
+    pts = np.array([[2.5, 0.5, 1.5, 10, 0], [2.5, 0.5, 0.3, 10, 0]], np.float32)
+    # radar at (0.5, 0.5, 1.5), the point 2 m away: tan(a) = 0.5 smears z by +-1 m, layers 0..2
+    smear = reference_prediction("raw_radar_smear", pts, G, scene(ground_z=1.2, radar=(0.5, 0.5, 1.5)),
+                                 math.degrees(math.atan(0.5)))
+    assert smear.occupancy[2, 2].tolist() == [1.0, 1.0, 1.0]
+    assert smear.occupancy.sum() == 3 + 15  # the column, plus the ground layer's other 15 cells
+    raw = reference_prediction("raw_radar", pts, G, s)
+    assert raw.occupancy.sum() == 2 and raw.height_map[2, 2] == 1.5 and raw.height_map[0, 0] == np.float32(1.2)
+
+
+def test_height_maps_of_rows_without_a_height_head():
+    occ = np.zeros(G.shape, np.float32)
+    occ[1, 1, 0] = occ[1, 1, 1] = 0.8
+    occ[2, 2, 0] = 0.4  # below 0.5: not occupied
+    h = occupancy_height(occ, G, ground_z=0.25)
+    assert h[1, 1] == 2.0 and h[2, 2] == 0.25 and h[0, 0] == 0.25  # the top face of layer 1
+    r = radar_height(np.array([[1.5, -1.5, 0.1], [1.5, -1.5, 2.2]]), G, ground_z=0.25)
+    assert r[1, 0] == pytest.approx(2.2) and r[3, 3] == 0.25
+    assert radar_height(np.array([[1.5, -1.5, 0.1]]), G, ground_z=0.25)[1, 0] == 0.25  # below the ground
+
+
+def test_published_grid_of_a_reference_row_is_the_band_inside_the_field_of_view():
+    vis = np.zeros(G.bev_shape, bool)
+    vis[:2] = True
+    s = scene(vis)
+    occ = np.zeros(G.shape, np.float32)
+    occ[0, 0, 1] = 0.7  # in the band (layer 1)
+    occ[1, 1, 2] = 0.9  # above it
+    g = published_grid(G, BAND_Z1, occ, s)
+    assert g[0, 0] == 70 and g[1, 1] == 0 and (g[2:] == -1).all()
+    # a radar return in the band is never published free
+    g = published_grid(G, BAND_Z1, occ, s, np.array([[1.5, -0.5, 1.5]]))
+    assert g[1, 1] == BAND_Z1.return_floor
+
+
+# ---- rolls eval end to end ----------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    import torch
+
+    from rolls_core import checkpoint
+    from rolls_core.cli import main
+    from rolls_core.model import ModelConfig, RollsNet
+    from simdata import make_sim_bag
+
+    root = tmp_path_factory.mktemp("nav")
+    bag = make_sim_bag(root, frames=3)
+    grid = GridSpec.from_dict({"x_range": [0, 12.8], "y_range": [-6.4, 6.4], "z_range": [-3, 3], "voxel_size": 0.4})
+    torch.manual_seed(0)
+    small = ModelConfig(point_channels=(8,), pool_groups=(2, 2, 2), plane_channels=8, backbone_channels=(8, 16),
+                        tpv_channels=8, occ_hidden=(16,))
+    ckpt = checkpoint.save(root / "s1.pt", RollsNet(small, grid).eval(), stage="stage1")
+    out = root / "report"
+    assert main(["eval", "--quiet", "--checkpoint", str(ckpt), "--bag", str(bag), "--out", str(out)]) == 0
+    return {"out": out, "bag": bag, "res": json.loads((out / "metrics.json").read_text())}
+
+
+NAV_KEYS = ("obs_iou", "obs_precision", "obs_recall", "obs_free_called_occupied", "ece", "bev_obstacle_precision",
+            "bev_obstacle_recall", "bev_obstacle_f1", "bev_free_recall", "bev_obstacle_called_free", "bev_decided",
+            "height_mae", "obs_gt_iou")
+
+
+def test_rolls_eval_writes_navigation_metrics_for_every_row(report):
+    res = report["res"]
+    rows = {"rolls_stage1", "rolls_stage1_no_input", "all_occupied", "ground_prior", "raw_radar", "raw_radar_smear"}
+    seq = report["bag"].name
+    assert set(res["mean"]) == rows and set(res["sequences"][seq]) == rows
+    for name in rows:
+        for k in NAV_KEYS + ("CD", "IoU"):
+            assert k in res["mean"][name] and k in res["sequences"][seq][name], (name, k)
+    a = res["mean"]["all_occupied"]
+    assert a["obs_recall"] == 1.0 and a["obs_free_called_occupied"] == 1.0
+    assert a["bev_obstacle_recall"] == 1.0 and a["bev_free_recall"] == 0.0 and a["bev_decided"] == 1.0
+    assert 0.0 < a["obs_precision"] == a["obs_iou"] < 1.0  # the occupied share of the observed voxels
+    gp = res["mean"]["ground_prior"]
+    assert gp["bev_obstacle_recall"] == 0.0 and gp["bev_obstacle_called_free"] == 1.0
+    assert gp["obs_recall"] > 0.0  # the ground layer holds hits
+    # the simulator's base_link sits on the ground: the ground under the radar, by hand from /tf_static
+    from simdata import small_config
+
+    sim = small_config(frames=3)
+    rad = from_xyz_rpy([*sim.radar_extrinsic.xyz, *np.radians(sim.radar_extrinsic.rpy_deg)])
+    lid = from_xyz_rpy([*sim.lidar_extrinsic.xyz, *np.radians(sim.lidar_extrinsic.rpy_deg)])
+    foot = invert(lid) @ np.array([rad[0, 3], rad[1, 3], 0.0, 1.0])
+    sc = res["navigation"]["scenes"][seq]
+    assert sc["ground_source"] == "tf_static" and sc["ground_z"] == pytest.approx(foot[2], abs=1e-5)
+    assert sc["ground_z"] == pytest.approx(sc["radar_xyz"][2] - 0.7, abs=0.1)  # the radar 0.7 m above it
+
+
+def test_rolls_eval_report_says_where_a_model_loses(report):
+    md = (report["out"] / "report.md").read_text()
+    assert "## Navigation" in md and "| Ground prior |" in md and "| Raw radar + smear |" in md
+    assert "| rolls_stage1_no_input |" in md
+    plain = [line for line in md.splitlines() if line.startswith("- obs_iou:")]
+    assert len(plain) == 1 and ("loses to" in plain[0] or "no learned model loses" in plain[0])
+    figs = sorted(p.name for p in (report["out"] / "figures").iterdir())
+    assert "rolls_stage1_grid.png" in figs and "all_occupied.png" not in figs
