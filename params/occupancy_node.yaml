@@ -3,7 +3,8 @@
 occupancy_node:
   ros__parameters:
     input_topic: /radar/points        # * radar sensor_msgs/PointCloud2 (sensor-data QoS)
-    radar_frame: radar                # frame_id the clouds must carry; "" accepts any
+    radar_frame: ""                   # frame_id the clouds must carry; "" accepts any (first one logged)
+    sensor: sim                       # * sim | ti_iwr6843 | conti_ars548 | oculii_eagle | zf_frgen21 | my.yaml
     checkpoint: ""                    # * model checkpoint (.pt); "" = bundled rolls_core/weights/default.pt
     device: cpu                       # * cpu | cuda | auto
     threads: 1                        # * torch intra-op threads (see docs/readme/node.md)
@@ -13,9 +14,9 @@ occupancy_node:
     radar_to_grid:
       xyz: [2.521828, 0.168506, -1.098631]     # metres
       rpy: [-0.012735, -0.046946, 0.024782]    # radians, R = Rz(yaw) Ry(pitch) Rx(roll)
-    fields:                           # PointField names, comma-separated; "" = built-in alias lists
-      power: ""                       #   (power, Power, rcs, RCS, intensity, snr, snr_db)
-      doppler: ""                     #   (doppler, Doppler, velocity, v, v_r, v_doppler_mps)
+    fields:                           # PointField names, comma-separated; "" = the sensor preset's
+      power: ""                       #   (sim: power, Power, rcs, RCS, intensity, snr, snr_db)
+      doppler: ""                     #   (sim: doppler, Doppler, velocity, v, v_r, v_doppler_mps)
     max_points: 100000                # bigger clouds are rejected and counted
     publish:
       height: true                    # /rolls/height, sensor_msgs/Image 32FC1
@@ -28,3 +29,10 @@ occupancy_node:
       max_ground_deviation: 0.4       # * m: a per-frame ground estimate further off is ignored
       return_floor: 50                # * least value of a cell holding a radar return at obstacle height
     diagnostics_period: 1.0           # * seconds between /diagnostics messages
+    diagnostics:                      # /diagnostics levels (docs/readme/node.md)
+      window: 5.0                     # seconds of recent input judged
+      max_drop_rate: 0.2              # WARN above this share of dropped clouds
+      latency_budget_ms: 100.0        # WARN when p99 latency exceeds this
+      expected_rate_hz: 0.0           # WARN below this input rate (minus rate_tolerance); 0 = off
+      rate_tolerance: 0.1
+      timeout: 3.0                    # ERROR when no cloud for this long

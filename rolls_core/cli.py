@@ -16,6 +16,7 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("rolls_core.sim.cli", "simulate paired 4D radar / LiDAR scans into a rosbag2"),
     "labels": ("rolls_core.data.cli", "turn bags into a cached, labelled training set"),
+    "bag-check": ("rolls_core.data.bag_check", "a bag's topics, counts, time span and damage, without processing it"),
     "train": ("rolls_core.train.cli", "train a model (stage1, teacher, stage2, baselines, heads)"),
     "eval": ("rolls_core.eval.cli", "evaluate checkpoints on bags: CD / NFCD / AR / L2, report"),
     "replay": ("rolls_ros.replay", "run the node's pipeline over a bag (offline or --live over DDS)"),

@@ -43,8 +43,12 @@ class ParamSpec:
 PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("input_topic", "/radar/points", "str", "radar sensor_msgs/PointCloud2 topic (sensor-data QoS)",
               runtime=False),
-    ParamSpec("radar_frame", "radar", "str",
-              "frame_id the radar clouds must carry (the extrinsic maps this frame); empty accepts any frame"),
+    ParamSpec("radar_frame", "", "str",
+              "frame_id the radar clouds must carry (the extrinsic maps this frame); empty accepts any frame "
+              "(the first cloud's frame is logged)"),
+    ParamSpec("sensor", "sim", "str",
+              "radar sensor preset: sim, ti_iwr6843, conti_ars548, oculii_eagle, zf_frgen21 or a preset YAML "
+              "file; its power/Doppler fields, unit and mapping onto the model's power scale", runtime=False),
     ParamSpec("checkpoint", "", "str", "model checkpoint (.pt); empty = the bundled default model",
               runtime=False),
     ParamSpec("device", "cpu", "str", "inference device", choices=DEVICES, runtime=False),
@@ -56,9 +60,9 @@ PARAMS: tuple[ParamSpec, ...] = (
               "radar orientation in the grid frame, radians (roll pitch yaw, R = Rz Ry Rx)",
               low=-math.pi, high=math.pi),
     ParamSpec("fields.power", "", "str",
-              "comma-separated PointField names tried for radar power; empty = built-in aliases"),
+              "comma-separated PointField names tried for radar power; empty = the sensor preset's"),
     ParamSpec("fields.doppler", "", "str",
-              "comma-separated PointField names tried for Doppler velocity; empty = built-in aliases"),
+              "comma-separated PointField names tried for Doppler velocity; empty = the sensor preset's"),
     ParamSpec("max_points", 100000, "int", "clouds with more points are rejected (counted, not processed)",
               low=1, high=10_000_000),
     ParamSpec("publish.height", True, "bool", "publish /rolls/height (sensor_msgs/Image 32FC1)"),
@@ -76,6 +80,18 @@ PARAMS: tuple[ParamSpec, ...] = (
               "return at obstacle height (25 or more: never free to Nav2)", low=25, high=100, runtime=False),
     ParamSpec("diagnostics_period", 1.0, "float", "seconds between /diagnostics messages", low=0.1, high=60.0,
               runtime=False),
+    ParamSpec("diagnostics.window", 5.0, "float", "seconds of recent input the /diagnostics level judges "
+              "(drop rate, rejections, p99 latency, input rate)", low=0.5, high=600.0),
+    ParamSpec("diagnostics.max_drop_rate", 0.2, "float", "WARN when more than this share of the window's clouds "
+              "was dropped (the newest cloud wins while inference is busy)", low=0.0, high=1.0),
+    ParamSpec("diagnostics.latency_budget_ms", 100.0, "float", "WARN when the window's p99 latency (arrival to "
+              "published grid) exceeds this, ms", low=1.0, high=60000.0),
+    ParamSpec("diagnostics.expected_rate_hz", 0.0, "float", "the radar's rate: WARN when the window's input rate "
+              "falls below it by more than diagnostics.rate_tolerance; 0 = not checked", low=0.0, high=1000.0),
+    ParamSpec("diagnostics.rate_tolerance", 0.1, "float", "allowed shortfall of the input rate, a share of "
+              "diagnostics.expected_rate_hz", low=0.0, high=1.0),
+    ParamSpec("diagnostics.timeout", 3.0, "float", "ERROR when no radar cloud has arrived for this many seconds "
+              "(since the start too)", low=0.1, high=3600.0),
 )
 SPECS: dict[str, ParamSpec] = {p.name: p for p in PARAMS}
 

@@ -8,11 +8,14 @@ Because the node and ``rolls replay`` call the same object, a test of one is a t
 
 Frames: the cloud is in the radar frame (``radar_frame`` parameter); the extrinsic
 ``radar_to_grid.xyz / .rpy`` maps it into the grid frame (``predictor.grid.frame_id``), in
-which every output is expressed. Stamps: every output carries the input cloud's stamp.
+which every output is expressed. Stamps: every output carries the input cloud's stamp, a zero
+stamp too (tf2 reads 0 as "latest"; warned once). Power and Doppler are decoded through the
+``sensor`` preset (:mod:`rolls_core.sensors`) onto the model's scale.
 """
 from __future__ import annotations
 
 import math
+import sys
 import threading
 import time
 from collections import Counter, deque
@@ -22,10 +25,12 @@ from typing import Any, Callable
 import numpy as np
 
 import msg_adapters
-from msg_adapters import AdapterError, pointcloud2_to_features
+from msg_adapters import AdapterError
 from rolls_core.eval.palette import PALETTE
 from rolls_core.errors import RollsError
+from rolls_core.sensors import load_sensor, range_warnings, reference_range
 
+from .health import assess
 from .params import NodeConfig
 
 OCCUPANCY_TOPIC = "/rolls/occupancy"
@@ -107,12 +112,21 @@ class PipelineOutput:
 
 @dataclass
 class PipelineStats:
-    """Counters and latency windows shown on /diagnostics (thread-safe)."""
+    """Counters and latency windows shown on /diagnostics (thread-safe).
+
+    Besides the totals, the events of the last ``window_s`` seconds of :attr:`clock` (received,
+    dropped, rejected and published clouds, and the published clouds' latencies) feed the
+    ``window.*`` values of :meth:`snapshot`, from which :func:`rolls_ros.health.assess` sets the
+    /diagnostics level. ``clock``: seconds, ``time.monotonic`` in the node; offline replay uses
+    bag time (:meth:`use_clock`). A ``blind`` error (a published all-unknown grid) is no rejection.
+    """
 
     window: int = 1000
     counters: Counter = field(default_factory=Counter)
     errors: Counter = field(default_factory=Counter)
     last_error: str = ""
+    window_s: float = 5.0
+    clock: Callable[[], float] = time.monotonic
 
     def __post_init__(self):
         self._lock = threading.Lock()
@@ -121,20 +135,36 @@ class PipelineStats:
         self.outside_ms: deque = deque(maxlen=self.window)
         self.wait_ms: deque = deque(maxlen=self.window)  # arrival -> the worker takes the cloud
         self.arrivals: deque = deque(maxlen=self.window)  # monotonic seconds of received clouds
+        # (clock s, value) of the recent events; bounded so that no snapshot for a while cannot grow them
+        self._recent = {k: deque(maxlen=100 * self.window) for k in ("received", "dropped", "rejected", "published")}
+        self.started = self.clock()
+        self.last_arrival: float | None = None
+
+    def use_clock(self, clock: Callable[[], float]) -> None:
+        """Measure windows, rates and timeouts on ``clock`` (seconds) from now on."""
+        with self._lock:
+            self.clock = clock
+            self.started = clock()
 
     def count(self, name: str, n: int = 1) -> None:
         with self._lock:
             self.counters[name] += n
+            if name == "clouds_dropped":
+                self._recent["dropped"].append((self.clock(), n))
 
     def error(self, kind: str, message: str) -> None:
         with self._lock:
             self.errors[kind] += 1
             self.last_error = message
+            if kind != "blind":
+                self._recent["rejected"].append((self.clock(), message))
 
     def arrival(self, t: float) -> None:
         with self._lock:
             self.counters["clouds_received"] += 1
             self.arrivals.append(t)
+            self.last_arrival = t
+            self._recent["received"].append((t, 1))
 
     def latency(self, total_ms: float, predict_ms: float, wait_ms: float = 0.0) -> None:
         """One published cloud: end-to-end ms, of which ``predict_ms`` in the Predictor and
@@ -144,13 +174,37 @@ class PipelineStats:
             self.latency_ms.append(total_ms)
             self.predict_ms.append(predict_ms)
             self.outside_ms.append(total_ms - predict_ms)
+            self._recent["published"].append((self.clock(), total_ms))
+
+    def _window(self, now: float) -> dict:
+        """``window.*`` values over the last ``window_s`` s (caller holds the lock)."""
+        for events in self._recent.values():
+            while events and now - events[0][0] > self.window_s:
+                events.popleft()
+        received = sum(n for _, n in self._recent["received"])
+        dropped = sum(n for _, n in self._recent["dropped"])
+        lat = np.asarray([ms for _, ms in self._recent["published"]], dtype=np.float64)
+        span = min(self.window_s, now - self.started)
+        return {
+            "window.seconds": float(self.window_s), "window.received": int(received),
+            "window.dropped": int(dropped), "window.rejected": len(self._recent["rejected"]),
+            "window.published": int(lat.size),
+            "window.drop_rate": dropped / received if received else 0.0,
+            "window.rate_hz": received / span if span > 0 else 0.0,
+            "window.latency_p99_ms": float(np.percentile(lat, 99)) if lat.size else float("nan"),
+            "window.last_rejection": self._recent["rejected"][-1][1] if self._recent["rejected"] else "",
+            "seconds_since_start": float(now - self.started),
+            "seconds_since_last_cloud": float(now - self.last_arrival) if self.last_arrival is not None
+            else float("nan"),
+        }
 
     def snapshot(self, now: float | None = None) -> dict:
-        """Plain numbers: latency p50/p99 (ms), input rate (Hz over the last 5 s), counters."""
+        """Plain numbers: latency p50/p99 (ms), input rate (Hz over the last 5 s), counters, and
+        the ``window.*`` values of the last ``window_s`` s (``now``: on :attr:`clock`)."""
         with self._lock:
             lat, pred, out, wait = (np.asarray(d, dtype=np.float64) for d in (self.latency_ms, self.predict_ms,
                                                                                self.outside_ms, self.wait_ms))
-            now = time.monotonic() if now is None else now
+            now = self.clock() if now is None else now
             recent = [t for t in self.arrivals if now - t <= 5.0]
             rate = (len(recent) - 1) / (recent[-1] - recent[0]) if len(recent) > 1 and recent[-1] > recent[0] \
                 else 0.0
@@ -166,6 +220,7 @@ class PipelineStats:
             }
             snap.update({k: int(v) for k, v in self.counters.items()})
             snap.update({f"errors.{k}": int(v) for k, v in self.errors.items()})
+            snap.update(self._window(now))
         return snap
 
 
@@ -178,9 +233,13 @@ class OccupancyPipeline:
         config: the node's parameters (:class:`~rolls_ros.params.NodeConfig`).
         classes: ``msg_adapters.MessageClasses`` to build output messages with.
         diag_classes: :class:`DiagnosticClasses` of the same flavour (for /diagnostics).
+        log: ``log(level, message)`` (level ``info`` or ``warn``) for the once-only notices about
+            the input (its frame, a zero stamp, power or density far from the model's training
+            range); default: one line on stderr.
     """
 
-    def __init__(self, predictor: Any, config: NodeConfig, classes: Any, diag_classes: "DiagnosticClasses"):
+    def __init__(self, predictor: Any, config: NodeConfig, classes: Any, diag_classes: "DiagnosticClasses",
+                 log: Callable[[str, str], None] | None = None):
         self.predictor = predictor
         self.grid = predictor.grid
         vx, vy, _ = self.grid.voxel_size
@@ -194,6 +253,11 @@ class OccupancyPipeline:
         self._config_lock = threading.Lock()
         self.config = config
         self._errors_at_last_diag = 0
+        self.log = log or (lambda level, message: print(f"rolls: {level}: {message}", file=sys.stderr))
+        self._noticed: set[str] = set()  # the once-only notices already given
+        ckpt = getattr(predictor, "ckpt", None)
+        self._reference, self._reference_name = reference_range(getattr(ckpt, "input_range", None))
+        self.sensor = None
         self.apply_config(config)
         self._sync_predictor()
 
@@ -202,13 +266,17 @@ class OccupancyPipeline:
         """Take new parameter values (run-time changes included; called from the executor thread
         while the worker may be mid-cloud). The frame transform is swapped as one tuple; the
         Predictor, which is not thread-safe, gets the new radar pose from the worker before its
-        next cloud (:meth:`process`)."""
+        next cloud (:meth:`process`). The ``sensor`` preset is loaded here (a bad name or YAML
+        raises :class:`RollsError`); ``fields.power`` / ``fields.doppler`` override its fields."""
         xyz, rpy = config.extrinsic
         rotation = rpy_to_matrix(rpy).astype(np.float32)
+        same = self.sensor is not None and config["sensor"] == self.config["sensor"]
+        sensor = self.sensor if same else load_sensor(config["sensor"])
         with self._config_lock:
             self.config = config
             # points are rows: p' = p R^T + t
             self._transform = (np.ascontiguousarray(rotation.T), np.asarray(xyz, dtype=np.float32))
+            self.sensor = sensor
             self._aliases = config.aliases
             self._pending_pose = (list(xyz), list(rpy))
 
@@ -227,14 +295,17 @@ class OccupancyPipeline:
 
     # ---- stages -----------------------------------------------------------------------------
     def decode(self, cloud: Any) -> tuple[np.ndarray, Any, int]:
-        """PointCloud2 -> (``[N, 5]`` float32 x y z power doppler in the radar frame, stamp, dropped
-        non-finite rows, also counted in :attr:`stats`). Raises :class:`InputRejected` naming the
-        problem."""
+        """PointCloud2 -> (``[N, 5]`` float32 x y z power doppler in the radar frame, power and
+        Doppler on the model's scale through the ``sensor`` preset; stamp; dropped rows: NaN/Inf
+        or outside the preset's limits, also counted in :attr:`stats`). Raises
+        :class:`InputRejected` naming the problem. Logs once: the first cloud's frame, a zero
+        stamp, a cloud whose power or density lies far from the model's training range."""
         config = self.config
         try:
             header = cloud.header
             frame = str(header.frame_id)
             stamp = header.stamp
+            ns = stamp_ns(stamp)
             n = int(cloud.height) * int(cloud.width)
         except (AttributeError, TypeError, ValueError) as exc:
             raise InputRejected("malformed", f"radar cloud is not a PointCloud2 ({exc})") from None
@@ -242,20 +313,56 @@ class OccupancyPipeline:
         if expected and frame != expected:
             raise InputRejected("wrong_frame", f"radar cloud in frame {frame!r}, expected {expected!r} "
                                                "(parameter radar_frame)")
+        self._notice("frame", "info", f"first radar cloud: frame {frame!r}, {n} points, sensor preset "
+                     f"{config['sensor']!r}" + ("" if expected else " (radar_frame is empty: any frame is accepted; "
+                                                "radar_to_grid must be this frame's pose)"))
+        if ns == 0:
+            self._notice("zero_stamp", "warn", f"radar cloud ({frame!r}) has a zero header stamp: the outputs keep it "
+                         "(tf2 reads 0 as 'latest'), diagnostics rates use arrival time")
         if n > config["max_points"]:  # checked before decoding: a 2M-point cloud costs nothing
             raise InputRejected("too_many_points", f"radar cloud ({frame!r}) has {n} points, more than "
                                                    f"max_points={config['max_points']}")
         try:
-            feats = pointcloud2_to_features(cloud, aliases=self._aliases or None)
+            feats = self.sensor.decode(cloud, aliases=self._aliases)
         except AdapterError as exc:
             raise InputRejected("bad_cloud", str(exc)) from None
         points = feats.features
         if feats.dropped_nonfinite:
             self.stats.count("nonfinite_points_dropped", feats.dropped_nonfinite)
+        if feats.dropped_out_of_range:
+            self.stats.count("out_of_range_points_dropped", feats.dropped_out_of_range)
         if points.shape[0] == 0:
-            what = f"all {feats.dropped_nonfinite} points are NaN/Inf" if feats.dropped_nonfinite else "no points"
+            dropped = [f"{feats.dropped_nonfinite} NaN/Inf"] if feats.dropped_nonfinite else []
+            if feats.dropped_out_of_range:
+                lo, hi = self.sensor.power_range
+                dropped.append(f"{feats.dropped_out_of_range} outside the limits of sensor preset "
+                               f"{config['sensor']!r} (power {lo:g} to {hi:g})")
+            what = "no usable point (" + ", ".join(dropped) + ")" if dropped else "no points"
             raise InputRejected("empty", f"radar cloud ({frame!r}) has {what}")
-        return points, stamp, feats.dropped_nonfinite
+        self._check_input_range(cloud, feats, frame)
+        return points, stamp, feats.dropped_nonfinite + feats.dropped_out_of_range
+
+    def _check_input_range(self, cloud: Any, feats: Any, frame: str) -> None:
+        """Warn once when a cloud has no power field, or its power or density lies far from the
+        model's training range (:func:`rolls_core.sensors.range_warnings`)."""
+        if not {"no_power", "power", "density"} - self._noticed:
+            return
+        no_power = "power" in feats.missing
+        if no_power:
+            tried = self._aliases.get("power", self.sensor.power_fields)
+            self._notice("no_power", "warn", f"radar cloud ({frame!r}) has none of the power fields {list(tried)} "
+                         f"(fields: {[f.name for f in cloud.fields]}): power is 0 for every point; set the sensor "
+                         "parameter to your radar's preset or fields.power")
+        power = feats.features[:, 3] if not no_power else feats.features[:0, 3]
+        for kind, message in range_warnings(power, feats.features.shape[0], self._reference, self._reference_name,
+                                            self.config["sensor"]).items():
+            self._notice(kind, "warn", message)
+
+    def _notice(self, key: str, level: str, message: str) -> None:
+        """``log(level, message)`` the first time ``key`` comes up."""
+        if key not in self._noticed:
+            self._noticed.add(key)
+            self.log(level, message)
 
     def transform(self, points: np.ndarray) -> np.ndarray:
         """``[N, 5]`` radar-frame features -> grid frame (xyz rotated + shifted; power and Doppler,
@@ -372,20 +479,20 @@ class OccupancyPipeline:
     # ---- diagnostics -----------------------------------------------------------------------
     def diagnostics(self, stamp: Any, extra: dict | None = None, level: int | None = None) -> Any:
         """``diagnostic_msgs/DiagnosticArray`` with the latency p50/p99, drops, input rate, error
-        counters and model id. Level: WARN while errors have been counted since the previous call."""
+        counters, the ``window.*`` values and model id. Level and message: :func:`rolls_ros.health.assess`
+        over the last ``diagnostics.window`` s (``level`` overrides the level)."""
+        self.stats.window_s = float(self.config["diagnostics.window"])
         snap = self.stats.snapshot()
         snap.update(extra or {})
         errors = snap["errors_total"]
         new_errors = errors - self._errors_at_last_diag
         self._errors_at_last_diag = errors
-        if level is None:
-            level = 1 if new_errors else 0
-        message = (f"{new_errors} bad input(s) since last report; last: {snap['last_error']}" if new_errors
-                   else "ok")
+        assessed, message = assess(snap, self.config, new_errors)
+        level = assessed if level is None else level
         values = {"model_id": str(getattr(self.predictor, "model_id", "")),
                   "grid_frame": self.grid.frame_id,
                   "bev_segmentation": "published" if self.predictor.has_bev_seg else "skipped: model has no BEV head",
-                  **{k: v for k, v in snap.items() if k != "last_error"}}
+                  **{k: v for k, v in snap.items() if k not in ("last_error", "window.last_rejection")}}
         return self.diag_classes.array(stamp, level, DIAGNOSTIC_NAME, message, str(values["model_id"]),
                                        values, self.classes)
 

@@ -47,6 +47,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", help="model checkpoint (default: the params file's, else the bundled model)")
     parser.add_argument("--params", type=Path, help="node parameter file (default: params/occupancy_node.yaml)")
     parser.add_argument("--topic", help="radar topic in the bag (default: the input_topic parameter)")
+    parser.add_argument("--sensor", help="radar sensor preset (sim, ti_iwr6843, conti_ars548, oculii_eagle, "
+                                         "zf_frgen21) or a preset YAML (default: the sensor parameter)")
     parser.add_argument("--extrinsic-from-bag", action="store_true",
                         help="take radar_to_grid from the bag's /tf_static instead of the params file")
     parser.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap", help="output storage (mcap)")
@@ -61,6 +63,13 @@ def run(args: argparse.Namespace) -> int:
     if not args.bag.exists():
         raise RollsError(f"{args.bag}: no such bag")
     config = load_config(args.params, args.checkpoint)
+    if args.sensor:
+        if args.live:
+            raise RollsError("--sensor is for offline replay; a live node takes the sensor parameter")
+        from rolls_core.sensors import load_sensor
+
+        load_sensor(args.sensor)  # a bad preset fails before the model loads
+        config = config.replace({"sensor": args.sensor})
     topic = args.topic or config["input_topic"]
     if args.live:
         if not (args.rate > 0 and math.isfinite(args.rate)):
@@ -95,23 +104,22 @@ def load_config(params: Path | None, checkpoint: str | None = None) -> NodeConfi
 
 
 def _open_reader(bag: Path):
-    from rosbags.highlevel import AnyReader
-    from rosbags.typesys import Stores, get_typestore
+    """An open reader of ``bag``; a damaged rosbag2 gives what it still holds
+    (:class:`rolls_core.data.recovery.BagReader`, whose ``recovery`` says what)."""
+    from rolls_core.data.recovery import BagReader
 
-    bag = Path(bag)
-    if not bag.exists():
-        raise RollsError(f"{bag}: no such bag")
-    try:
-        reader = AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_JAZZY))
-        reader.open()
-    except Exception as exc:  # noqa: BLE001 - rosbags raises many types for unreadable bags
-        raise RollsError(f"{bag}: cannot open bag ({type(exc).__name__}: {exc})") from exc
+    reader = BagReader(bag)
+    reader.open()
     return reader
 
 
-def radar_messages(bag: Path, topic: str) -> Iterator[tuple[int, bytes, Any]]:
-    """``(bag timestamp ns, raw CDR bytes, rosbags PointCloud2)`` of ``topic``, in bag order."""
+def radar_messages(bag: Path, topic: str, state: dict | None = None) -> Iterator[tuple[int, bytes, Any]]:
+    """``(bag timestamp ns, raw CDR bytes, rosbags PointCloud2)`` of ``topic``, in bag order; the
+    message is None for bytes that do not deserialize (``state["error"]`` then says why).
+    ``state["recovery"]``: what a damaged bag gave (None for a healthy one), set once opened."""
+    state = {} if state is None else state
     reader = _open_reader(bag)
+    state["recovery"] = reader.recovery
     try:
         conns = [c for c in reader.connections if c.topic == topic]
         if not conns:
@@ -119,7 +127,11 @@ def radar_messages(bag: Path, topic: str) -> Iterator[tuple[int, bytes, Any]]:
         if conns[0].msgtype != "sensor_msgs/msg/PointCloud2":
             raise RollsError(f"{bag}: {topic} is {conns[0].msgtype}, expected sensor_msgs/msg/PointCloud2")
         for conn, timestamp, raw in reader.messages(connections=conns):
-            yield timestamp, bytes(raw), reader.deserialize(raw, conn.msgtype)
+            try:
+                msg = reader.deserialize(raw, conn.msgtype)
+            except Exception as exc:  # noqa: BLE001 - rosbags raises many types for bytes that are no message
+                msg, state["error"] = None, f"cannot deserialize ({type(exc).__name__}: {exc})"
+            yield timestamp, bytes(raw), msg
     finally:
         reader.close()
 
@@ -171,7 +183,9 @@ def with_bag_extrinsic(config: NodeConfig, bag: Path, topic: str, grid_frame: st
     ``radar_frame`` parameter, else the first cloud's frame_id; ``grid_frame``: the model's)."""
     radar_frame = config["radar_frame"]
     if not radar_frame:
-        _, _, first = next(iter(radar_messages(bag, topic)))
+        first = next((m for _, _, m in radar_messages(bag, topic) if m is not None), None)
+        if first is None:
+            raise RollsError(f"{bag}: no readable radar cloud on {topic} to take the radar frame from")
         radar_frame = first.header.frame_id
     xyz, rpy = bag_extrinsic(bag, radar_frame, grid_frame)
     return config.replace({"radar_to_grid.xyz": xyz, "radar_to_grid.rpy": rpy})
@@ -226,10 +240,13 @@ def replay_offline(bag: Path, out: Path, config: NodeConfig, topic: str | None =
                    storage: str = "mcap", progress: bool = False, diagnostics_period_s: float | None = None) -> dict:
     """Every radar cloud of ``bag`` through the pipeline; the outputs into the new bag ``out``.
 
-    Returns the latency summary: ``frames``, ``rejected`` (kind -> count), and per stage
-    (``decode``, ``transform``, ``predict``, ``build``, ``total``) ``{"p50_ms", "p99_ms"}``.
+    Returns the latency summary: ``frames``, ``rejected`` (kind -> count), ``skipped`` (one dict
+    per cloud that gave no output: ``topic``, ``index`` in the topic, ``stamp_ns``, ``reason``),
+    ``recovery`` (what a damaged bag gave, or None), ``radar_clouds`` (read from the bag) and per
+    stage (``decode``, ``transform``, ``predict``, ``build``, ``total``) ``{"p50_ms", "p99_ms"}``.
+    A bad cloud is skipped and the replay goes on; it fails only when no cloud gave an output.
     /diagnostics is written once per ``diagnostics_period_s`` of bag time (default: the
-    parameter) and after the last cloud.
+    parameter) and after the last cloud; its windows and rates run on bag time.
     """
     from msg_adapters import rosbags_classes
 
@@ -240,16 +257,35 @@ def replay_offline(bag: Path, out: Path, config: NodeConfig, topic: str | None =
     predictor = predictor if predictor is not None else load_predictor(config)
     pipeline = OccupancyPipeline(predictor, config, classes, rosbags_diagnostic_classes(classes.typestore))
     period_ns = int((diagnostics_period_s or config["diagnostics_period"]) * 1e9)
-    messages = radar_messages(bag, topic)
+    state: dict = {}
+    messages = radar_messages(bag, topic, state)
     recorder = BagRecorder(out, classes.typestore, storage)
     timings: dict[str, list[float]] = {}
-    last_diag, last_stamp, frames = None, 0, 0
+    skipped: list[dict] = []
+    bag_time = [0.0]  # s: the clock of the diagnostics windows
+    last_diag, last_stamp, frames, index = None, 0, 0, -1
     try:
-        for _, _, cloud in messages:
+        for index, (timestamp, _, cloud) in enumerate(messages):
+            bag_time[0] = timestamp / 1e9
+            if index == 0:
+                pipeline.stats.use_clock(lambda: bag_time[0])
+            pipeline.stats.arrival(bag_time[0])
             try:
+                if cloud is None:
+                    raise InputRejected("malformed", state["error"])
                 output = pipeline.process(cloud)
             except InputRejected as exc:
-                print(f"rolls replay: skipped a cloud ({exc.kind}): {exc}", file=sys.stderr)
+                reason = f"{exc.kind}: {exc}"
+            except RollsError as exc:
+                reason = f"predict: {exc}"
+            except Exception as exc:  # noqa: BLE001 - as in the node: one cloud's failure must not end the replay
+                pipeline.stats.error("internal", f"{type(exc).__name__}: {exc}")
+                reason = f"internal: {type(exc).__name__}: {exc}"
+            else:
+                reason = None
+            if reason is not None:
+                stamp = _header_ns(cloud, timestamp)
+                skipped.append({"topic": topic, "index": index, "stamp_ns": stamp, "reason": reason})
                 continue
             for topic_name, msg in output.messages.items():
                 recorder.write(topic_name, msg, output.stamp_ns)
@@ -264,7 +300,8 @@ def replay_offline(bag: Path, out: Path, config: NodeConfig, topic: str | None =
             if progress and frames % 20 == 0:
                 print(f"rolls replay: {frames} clouds", file=sys.stderr)
         if frames == 0:
-            raise RollsError(f"{bag}: no radar cloud on {topic} could be processed")
+            why = f"; first: #{skipped[0]['index']}: {skipped[0]['reason']}" if skipped else ""
+            raise RollsError(f"{bag}: none of the {index + 1} radar clouds on {topic} could be processed{why}")
         recorder.write("/diagnostics", pipeline.diagnostics(last_stamp), last_stamp)
         recorder.commit()
     except BaseException:
@@ -274,16 +311,39 @@ def replay_offline(bag: Path, out: Path, config: NodeConfig, topic: str | None =
         messages.close()
     snap = pipeline.stats.snapshot()
     return {"bag": str(bag), "out": str(out), "frames": frames, "model_id": str(predictor.model_id),
+            "radar_clouds": index + 1, "skipped": skipped, "recovery": state.get("recovery"),
             "rejected": {k.split(".", 1)[1]: v for k, v in snap.items() if k.startswith("errors.")},
             "stages": {k: {"p50_ms": float(np.median(v)), "p99_ms": float(np.percentile(v, 99))}
                        for k, v in timings.items()}}
 
 
-def format_summary(summary: dict) -> str:
-    lines = [f"replayed {summary['frames']} radar clouds of {summary['bag']} with model {summary['model_id']} "
-             f"-> {summary['out']}"]
-    if summary["rejected"]:
-        lines.append("rejected: " + ", ".join(f"{k} {v}" for k, v in summary["rejected"].items()))
+def _header_ns(cloud: Any, fallback: int) -> int:
+    """The header stamp (ns) of a cloud, or ``fallback`` (the bag time) when it has none."""
+    from .pipeline import stamp_ns
+
+    try:
+        return stamp_ns(cloud.header.stamp)
+    except (AttributeError, TypeError, ValueError):
+        return int(fallback)
+
+
+def format_summary(summary: dict, max_skipped: int = 20) -> str:
+    """The replay's summary: frames, the recovery of a damaged bag, each skipped cloud on a line
+    (the first ``max_skipped``), latency per stage."""
+    from rolls_core.data.bags import format_skipped
+    from rolls_core.data.recovery import format_recovery
+
+    lines = [f"replayed {summary['frames']} of {summary['radar_clouds']} radar clouds of {summary['bag']} with model "
+             f"{summary['model_id']} -> {summary['out']}"]
+    if summary.get("recovery"):
+        lines.append("recovery: " + format_recovery(summary["recovery"]))
+    skipped = summary.get("skipped", [])
+    lines.extend(format_skipped(e) for e in skipped[:max_skipped])
+    if len(skipped) > max_skipped:
+        lines.append(f"... and {len(skipped) - max_skipped} more skipped clouds")
+    blind = summary["rejected"].get("blind", 0)
+    if blind:
+        lines.append(f"blind: {blind} clouds without a usable point, published as all-unknown grids")
     lines.append("stage       p50_ms   p99_ms")
     for k, v in summary["stages"].items():
         lines.append(f"{k:<10} {v['p50_ms']:8.2f} {v['p99_ms']:8.2f}")

@@ -201,8 +201,7 @@ def test_truncated_bag_is_named_and_the_good_ones_are_cached(tmp_path):
     good2 = write_bag(tmp_path / "good2.bag", [100 * MS, 200 * MS], [100 * MS, 200 * MS], ros1=True)
     bad = write_bag(tmp_path / "bad", [100 * MS, 200 * MS], [100 * MS, 200 * MS])
     (mcap,) = bad.glob("*.mcap")  # a rosbag2 is a directory: metadata.yaml + the storage file
-    raw = mcap.read_bytes()
-    mcap.write_bytes(raw[: len(raw) // 2])
+    mcap.write_bytes(mcap.read_bytes()[:64])  # cut before the first message: nothing to recover
     logs = []
     man = build_cache([good1, bad, good2], tmp_path / "cache", small_cfg(), progress=False, log=logs.append)
     assert man["frames"] == 3

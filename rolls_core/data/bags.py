@@ -18,7 +18,7 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, Iterator
 
 import numpy as np
 
@@ -62,11 +62,18 @@ class PairedScan:
 
 
 def _open(bag: Path):
-    from rosbags.highlevel import AnyReader
-    from rosbags.typesys import Stores, get_typestore
+    """An unopened reader of ``bag`` that recovers a damaged rosbag2 (:class:`.recovery.BagReader`)."""
+    from .recovery import BagReader
 
-    store = Stores.ROS1_NOETIC if bag.suffix == ".bag" else Stores.ROS2_JAZZY
-    return AnyReader([bag], default_typestore=get_typestore(store))
+    return BagReader(bag)
+
+
+class BadCloud(RollsError):
+    """A cloud of a bag that cannot be read; the others still can. ``reason`` omits the topic."""
+
+    def __init__(self, topic: str, reason: str):
+        super().__init__(f"{topic}: {reason}")
+        self.reason = reason
 
 
 def _header(raw: memoryview | bytes, ros2: bool) -> tuple[int, str]:
@@ -91,11 +98,14 @@ def _features(reader, conn, raw, aliases=None) -> np.ndarray:
 
 
 def _cloud(reader, conn, raw, aliases=None, extra=()):
-    msg = reader.deserialize(raw, conn.msgtype)
+    try:
+        msg = reader.deserialize(raw, conn.msgtype)
+    except Exception as exc:  # noqa: BLE001 - rosbags raises many types for bytes that are no message
+        raise BadCloud(conn.topic, f"cannot deserialize ({type(exc).__name__}: {exc})") from exc
     try:
         return pointcloud2_to_features(msg, aliases, extra)
     except AdapterError as exc:
-        raise RollsError(f"{conn.topic}: {exc}") from exc
+        raise BadCloud(conn.topic, str(exc)) from exc
 
 
 def _lidar(reader, conn, raw, field: str | None, lut) -> tuple[np.ndarray, np.ndarray | None]:
@@ -107,15 +117,19 @@ def _lidar(reader, conn, raw, field: str | None, lut) -> tuple[np.ndarray, np.nd
     try:
         return cloud.features, map_point_labels(raw_labels, lut, field)
     except RollsError as exc:
-        raise RollsError(f"{conn.topic}: {exc}") from exc
+        raise BadCloud(conn.topic, str(exc)) from exc
 
 
-def iter_paired_scans(bag: str | Path, cfg: LabelsConfig, report: dict | None = None) -> Iterator[PairedScan]:
+def iter_paired_scans(bag: str | Path, cfg: LabelsConfig, report: dict | None = None,
+                      on_skip: Callable[[dict], None] | None = None) -> Iterator[PairedScan]:
     """Yield the bag's radar scans that have a LiDAR partner, in the grid frame.
 
     ``report`` (a dict) is filled with topics, counts (``radar_scans``, ``lidar_scans``,
     ``paired``, ``unpaired_radar``, ``gt_frames``, ``lidar_label_scans``: decoded LiDAR scans
-    with the label field), frames and the extrinsic used. Raises
+    with the label field), frames, the extrinsic used, ``recovery`` (None, or what a damaged
+    bag gave: :class:`.recovery.BagReader`) and ``skipped_clouds``: one dict per cloud that
+    could not be read (``topic``, ``index`` in its topic, ``stamp_ns`` or None, ``reason``),
+    also handed to ``on_skip``; the scans that need a skipped cloud are not yielded. Raises
     :class:`RollsError` for a missing topic, a missing extrinsic or an unreadable bag.
     """
     from rosbags.highlevel import AnyReaderError
@@ -127,15 +141,24 @@ def iter_paired_scans(bag: str | Path, cfg: LabelsConfig, report: dict | None = 
         reader.open()
     except (AnyReaderError, OSError, ValueError, KeyError, struct.error) as exc:
         raise RollsError(f"{bag}: cannot open bag, truncated or corrupt? ({type(exc).__name__}: {exc})") from exc
+    report["recovery"] = reader.recovery
+    report["skipped_clouds"] = []
+
+    def skip(topic: str, index: int, stamp: int | None, reason: str) -> None:
+        entry = {"topic": topic, "index": index, "stamp_ns": stamp, "reason": reason}
+        report["skipped_clouds"].append(entry)
+        if on_skip is not None:
+            on_skip(entry)
+
     try:
-        yield from _scans(reader, bag, cfg, report)
+        yield from _scans(reader, bag, cfg, report, skip)
     except (AnyReaderError, struct.error, EOFError) as exc:
         raise RollsError(f"{bag}: bag is truncated or corrupt ({type(exc).__name__}: {exc})") from exc
     finally:
         reader.close()
 
 
-def _scans(reader, bag: Path, cfg: LabelsConfig, report: dict) -> Iterator[PairedScan]:
+def _scans(reader, bag: Path, cfg: LabelsConfig, report: dict, skip: Callable) -> Iterator[PairedScan]:
     d = cfg.data
     ros2 = reader.is2
     by_topic: dict[str, list] = {}
@@ -159,6 +182,9 @@ def _scans(reader, bag: Path, cfg: LabelsConfig, report: dict) -> Iterator[Paire
 
     # ---- pass 1: stamps, frame ids, tf_static ------------------------------------------
     stamps: dict[str, list[int]] = {k: [] for k in cloud_topics}
+    # a cloud's index in its topic, per stamp: a cloud without a readable header has no stamp
+    topic_index: dict[str, list[int]] = {k: [] for k in cloud_topics}
+    seen = {k: 0 for k in cloud_topics}
     frames: dict[str, str] = {}
     tf = StaticTransforms()
     conns = [c for t in list(cloud_topics.values()) + [TF_STATIC] for c in by_topic.get(t, [])]
@@ -167,8 +193,14 @@ def _scans(reader, bag: Path, cfg: LabelsConfig, report: dict) -> Iterator[Paire
             tf.add_tf_message(reader.deserialize(raw, conn.msgtype))
             continue
         kind = kind_of[conn.topic]
-        ns, frame = _header(memoryview(raw), ros2)
+        i, seen[kind] = seen[kind], seen[kind] + 1
+        try:
+            ns, frame = _header(memoryview(raw), ros2)
+        except (struct.error, IndexError) as exc:
+            skip(conn.topic, i, None, f"no readable header ({exc})")
+            continue
         stamps[kind].append(ns)
+        topic_index[kind].append(i)
         if frame and kind not in frames:
             frames[kind] = frame
     radar_ns = np.asarray(stamps["radar"], np.int64)
@@ -214,34 +246,65 @@ def _scans(reader, bag: Path, cfg: LabelsConfig, report: dict) -> Iterator[Paire
     report["lidar_label_scans"] = 0
     uses = {k: {i: len(v) for i, v in need[k].items()} for k in need}
     store: dict[tuple[str, int], np.ndarray] = {}
+
+    def keys_of(r: int) -> tuple:
+        gi = int(gt_of[r]) if t_lidar_gt is not None else -1
+        return (("radar", r), ("lidar", int(pairing.lidar_index[r]))) + ((("gt", gi),) if gi >= 0 else ())
+
+    def release(key: tuple) -> None:  # one scan fewer needs this cloud
+        uses[key[0]][key[1]] -= 1
+        if uses[key[0]][key[1]] == 0:
+            store.pop(key, None)
+            need[key[0]].pop(key[1], None)  # not decoded at all when nothing needs it any more
+
+    dead: set[int] = set()  # radar scans that need a bad cloud
+    position = {k: {n: p for p, n in enumerate(topic_index[k])} for k in cloud_topics}
     counter = {k: -1 for k in cloud_topics}
     conns = [c for t in cloud_topics.values() for c in by_topic[t]]
     for conn, _, raw in reader.messages(connections=conns):
         kind = kind_of[conn.topic]
         counter[kind] += 1
-        i = counter[kind]
+        i = position[kind].get(counter[kind], -1)  # its place among the clouds with a stamp
         if i not in need[kind]:
             continue
-        if kind == "radar":
-            store[kind, i] = transform_points(_features(reader, conn, raw), t_lidar_radar)
-        elif kind == "lidar":
-            store[kind, i] = _lidar(reader, conn, raw, label_field, lut)
-            report["lidar_label_scans"] += store[kind, i][1] is not None
-        else:
-            gt = _features(reader, conn, raw, {"power": ("label",), "doppler": ()})[:, :4]
-            store[kind, i] = transform_points(gt, t_lidar_gt)
+        try:
+            if kind == "radar":  # power and Doppler onto the model's scale by the data.sensor preset
+                radar = _features(reader, conn, raw, d.radar_sensor().aliases())
+                store[kind, i] = transform_points(d.radar_sensor().to_model(radar), t_lidar_radar)
+            elif kind == "lidar":
+                store[kind, i] = _lidar(reader, conn, raw, label_field, lut)
+                report["lidar_label_scans"] += store[kind, i][1] is not None
+            else:
+                gt = _features(reader, conn, raw, {"power": ("label",), "doppler": ()})[:, :4]
+                store[kind, i] = transform_points(gt, t_lidar_gt)
+        except BadCloud as exc:
+            skip(conn.topic, counter[kind], int(stamps[kind][i]), exc.reason)
+            for r in need[kind].pop(i):
+                if r not in dead:
+                    dead.add(r)
+                    for key in keys_of(r):
+                        if key != (kind, i):
+                            release(key)
+            continue
         for r in need[kind][i]:
+            if r in dead:
+                continue
             missing[r] -= 1
             if missing[r]:
                 continue
             li, gi = int(pairing.lidar_index[r]), int(gt_of[r]) if t_lidar_gt is not None else -1
             lidar, labels = store["lidar", li]
-            yield PairedScan(r, store["radar", r], lidar, int(radar_ns[r]), int(lidar_ns[li]),
+            yield PairedScan(topic_index["radar"][r], store["radar", r], lidar, int(radar_ns[r]), int(lidar_ns[li]),
                              store.get(("gt", gi)) if gi >= 0 else None, labels)
-            for key in (("radar", r), ("lidar", li)) + ((("gt", gi),) if gi >= 0 else ()):
-                uses[key[0]][key[1]] -= 1
-                if uses[key[0]][key[1]] == 0:
-                    del store[key]
+            for key in keys_of(r):
+                release(key)
+
+
+def format_skipped(entry: dict) -> str:
+    """One line naming a skipped cloud (an entry of ``skipped_clouds``): topic, index in the topic,
+    header stamp (s) and reason."""
+    stamp = "no stamp" if entry["stamp_ns"] is None else f"stamp {entry['stamp_ns'] / 1e9:.6f}"
+    return f"skipped {entry['topic']} #{entry['index']} ({stamp}): {entry['reason']}"
 
 
 def topic_messages(bag: str | Path, topic: str) -> list[tuple[int, object]]:

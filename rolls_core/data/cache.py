@@ -274,14 +274,15 @@ def build_cache(bags: list[str | Path], out: str | Path, cfg: LabelsConfig | Non
                     if d.name[len(stem) + 1:].isdigit():
                         shutil.rmtree(d)
                 reason = str(exc) if isinstance(exc, RollsError) else f"{type(exc).__name__}: {exc}"
+                reason = reason.removeprefix(f"{bag}: ")  # the bag is named once, by the caller's line
                 report.update(status="failed", error=reason, frames=0)
-                log(f"rolls labels: skipping bag: {reason if str(bag) in reason else f'{bag}: {reason}'}")
+                log(f"rolls labels: {bag}: skipped ({reason})")
             bag_reports.append(report)
         bar.close()
         total = int(sum(s["frames"] for s in shards))
         if total == 0:
             failed = "; ".join(f"{r['path']}: {r.get('error', 'no paired frames')}" for r in bag_reports)
-            raise RollsError(f"rolls labels: no frame could be labelled ({failed})")
+            raise RollsError(f"no frame could be labelled ({failed})")
         manifest = {
             "version": CACHE_VERSION, "key": key, "config_hash": config_hash(cfg), "config": to_dict(cfg),
             "grid": cfg.grid.to_dict(), "num_queries": cfg.queries.num_queries, "frames": total,

@@ -24,7 +24,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..config import apply_overrides, from_dict, load_yaml
+    from .bags import format_skipped
     from .cache import build_cache
+    from .recovery import format_recovery
     from .config import LabelsConfig
 
     data = load_yaml(args.config) if args.config else {}
@@ -43,6 +45,10 @@ def run(args: argparse.Namespace) -> int:
             ext = b.get("extrinsic", {})
             print(f"  {b['path']}: {b['frames']} frames, {b.get('unpaired_radar', 0)} of {b.get('radar_scans', 0)} "
                   f"radar scans unpaired, extrinsic {ext.get('from')}->{ext.get('to')} from {ext.get('source')}")
+            if b.get("recovery"):
+                print(f"    recovery: {format_recovery(b['recovery'])}")
+            for entry in b.get("skipped_clouds", []):
+                print(f"    {format_skipped(entry)}")
         else:
             print(f"  {b['path']}: FAILED: {b.get('error')}")
     return 1 if failed and args.strict else 0
