@@ -211,13 +211,13 @@ def band_grid(grid: GridSpec, cfg: ObstacleConfig, occupancy: np.ndarray, visibl
         out = np.full(grid.bev_shape, -1, dtype=np.int8)
     if radar_points is not None and len(radar_points):
         p = np.asarray(radar_points)
-        keep = grid.in_bounds(p) & (p[:, 2] >= lo) & (p[:, 2] < hi)  # False for NaN rows
-        if keep.any():
-            Y = grid.shape[1]
-            ij = grid.point_to_cell(p[keep])
-            held = np.bincount(ij[:, 0] * Y + ij[:, 1], minlength=out.size) > 0
+        p = p[(p[:, 2] >= lo) & (p[:, 2] < hi)]  # at obstacle height (False for NaN) first: few rows stay
+        p = p[grid.in_bounds(p)]
+        if p.shape[0]:
+            ij = grid.point_to_cell(p)
+            cells = ij[:, 0] * grid.shape[1] + ij[:, 1]  # flat indices; a repeated one gets the same value
             flat = out.reshape(-1)
-            flat[held] = np.maximum(flat[held], cfg.return_floor)
+            flat[cells] = np.maximum(flat[cells], cfg.return_floor)
     out[~visible] = -1
     return out
 
