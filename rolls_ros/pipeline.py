@@ -179,7 +179,7 @@ class PipelineStats:
     def _window(self, now: float) -> dict:
         """``window.*`` values over the last ``window_s`` s (caller holds the lock)."""
         for events in self._recent.values():
-            while events and now - events[0][0] > self.window_s:
+            while events and now - events[0][0] >= self.window_s:  # the window is (now - window_s, now]
                 events.popleft()
         received = sum(n for _, n in self._recent["received"])
         dropped = sum(n for _, n in self._recent["dropped"])
