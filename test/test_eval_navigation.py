@@ -10,7 +10,7 @@ import pytest
 from rolls_core.geometry import from_xyz_rpy, invert
 from rolls_core.eval.baselines import reference_prediction
 from rolls_core.eval.navigation import (NavScene, ObservedTruth, Prediction, expected_calibration_error,
-                                        navigation_metrics, observed_truth, occupancy_height,
+                                        ground_plane_z, navigation_metrics, observed_truth, occupancy_height,
                                         published_grid, radar_height)
 from rolls_core.grid import GridSpec
 from rolls_core.inference import ObstacleConfig
@@ -20,9 +20,10 @@ G = GridSpec.from_dict({"x_range": [0, 4], "y_range": [-2, 2], "z_range": [0, 3]
 BAND_Z1 = ObstacleConfig(reference="grid", band=(1.0, 2.0))  # exactly the middle layer (k = 1)
 
 
-def scene(visible=None, ground_z=0.5, radar=(0.0, 0.5, 1.5)):
+def scene(visible=None, ground_z=0.5, radar=(0.0, 0.5, 1.5), ground=None):
     vis = np.ones(G.bev_shape, bool) if visible is None else visible
-    return NavScene(np.asarray(radar, float), np.zeros(3), vis, ground_z, "test")
+    ground = np.full(G.bev_shape, ground_z) if ground is None else ground
+    return NavScene(np.asarray(radar, float), np.zeros(3), vis, ground, ground_z, "test")
 
 
 def test_a_ray_along_x_marks_the_voxels_before_its_hit_free_and_the_hit_occupied():
@@ -47,6 +48,28 @@ def test_a_hit_wins_over_a_ray_that_crosses_its_voxel():
                        free_margin=0.6)
     assert t.occupied[1, 2, 1] and t.occupied[3, 2, 1] and not t.free[1, 2, 1]
     assert t.free[0, 2, 1] and t.free[2, 2, 1]
+
+
+def test_obstacles_are_hits_at_band_height_over_the_ground_under_their_column():
+    ground = np.repeat((0.25 * np.arange(4))[:, None], 4, axis=1)  # rises 0.25 m per metre of x
+    band = ObstacleConfig(band=(0.25, 2.0))  # above the ground
+    hits = np.array([[3.5, 0.5, 0.9],    # 0.15 m over the ground at x = 3.5 (0.75): road
+                     [1.5, -1.5, 0.9]])  # 0.65 m over the ground at x = 1.5 (0.25): an obstacle
+    t = observed_truth(hits, np.array([0.0, 0.5, 2.5]), G, scene(ground=ground), band, np.random.default_rng(0))
+    assert list(zip(*np.nonzero(t.bev_obstacle))) == [(1, 0)]
+    flat = observed_truth(hits, np.array([0.0, 0.5, 2.5]), G, scene(ground_z=0.0), band, np.random.default_rng(0))
+    assert list(zip(*np.nonzero(flat.bev_obstacle))) == [(1, 0), (3, 2)]  # a flat ground calls the road one
+
+
+def test_the_ground_plane_of_a_pitched_lidar_rises_ahead():
+    # LiDAR 1.85 m over base_link, pitched down by atan(0.1): T_base_lidar = Ry(p), t = (0, 0, 1.85)
+    p = math.atan(0.1)
+    t = from_xyz_rpy([0.0, 0.0, 1.85, 0.0, p, 0.0])
+    z = ground_plane_z(t, np.array([[0.0, 0.0], [10.0, 3.0]]))
+    # z = (sin(p) x - 1.85) / cos(p) = 0.1 x - 1.85 sqrt(1.01)
+    assert z == pytest.approx([-1.85 * math.sqrt(1.01), 1.0 - 1.85 * math.sqrt(1.01)])
+    ground = (t @ np.array([10.0, 3.0, z[1], 1.0]))[2]
+    assert ground == pytest.approx(0.0, abs=1e-12)
 
 
 def truth_by_hand():
@@ -141,11 +164,20 @@ def test_height_maps_of_rows_without_a_height_head():
     occ = np.zeros(G.shape, np.float32)
     occ[1, 1, 0] = occ[1, 1, 1] = 0.8
     occ[2, 2, 0] = 0.4  # below 0.5: not occupied
-    h = occupancy_height(occ, G, ground_z=0.25)
+    h = occupancy_height(occ, G, ground=0.25)
     assert h[1, 1] == 2.0 and h[2, 2] == 0.25 and h[0, 0] == 0.25  # the top face of layer 1
-    r = radar_height(np.array([[1.5, -1.5, 0.1], [1.5, -1.5, 2.2]]), G, ground_z=0.25)
+    r = radar_height(np.array([[1.5, -1.5, 0.1], [1.5, -1.5, 2.2]]), G, ground=0.25)
     assert r[1, 0] == pytest.approx(2.2) and r[3, 3] == 0.25
-    assert radar_height(np.array([[1.5, -1.5, 0.1]]), G, ground_z=0.25)[1, 0] == 0.25  # below the ground
+    assert radar_height(np.array([[1.5, -1.5, 0.1]]), G, ground=0.25)[1, 0] == 0.25  # below the ground
+
+
+def test_the_ground_slab_follows_the_ground_of_each_column():
+    from rolls_core.eval.navigation import ground_slab
+
+    ground = np.repeat(np.array([0.5, 1.0, 2.9, 3.2])[:, None], 4, axis=1)  # x = 3: above the grid
+    slab = ground_slab(G, ground)
+    assert slab[:, 0].tolist() == [[1, 0, 0], [0, 1, 0], [0, 0, 1], [0, 0, 0]]  # 1.0 lies in [1, 2)
+    assert slab.sum() == 12
 
 
 def test_published_grid_of_a_reference_row_is_the_band_inside_the_field_of_view():
@@ -205,16 +237,33 @@ def test_rolls_eval_writes_navigation_metrics_for_every_row(report):
     gp = res["mean"]["ground_prior"]
     assert gp["bev_obstacle_recall"] == 0.0 and gp["bev_obstacle_called_free"] == 1.0
     assert gp["obs_recall"] > 0.0  # the ground layer holds hits
-    # the simulator's base_link sits on the ground: the ground under the radar, by hand from /tf_static
+    sc = res["navigation"]["scenes"][seq]
+    assert sc["ground_source"] == "tf_static"
+    assert sc["ground_z"] == pytest.approx(sc["radar_xyz"][2] - 0.7, abs=0.05)  # the radar 0.7 m above it
+
+
+def test_the_simulators_ground_is_base_link_from_tf_static(report):
+    """base_link sits on the ground in the simulator: the ground under each column is where
+    base_link's z = 0 lands in the LiDAR frame, worked out here from the simulator's mounts."""
+    from rolls_core.config import from_dict
+    from rolls_core.data import LabelsConfig
+    from rolls_core.data.bags import iter_paired_scans
+    from rolls_core.eval.navigation import scene_from_bag
+    from rolls_core.inference import FovConfig
     from simdata import small_config
 
     sim = small_config(frames=3)
-    rad = from_xyz_rpy([*sim.radar_extrinsic.xyz, *np.radians(sim.radar_extrinsic.rpy_deg)])
-    lid = from_xyz_rpy([*sim.lidar_extrinsic.xyz, *np.radians(sim.lidar_extrinsic.rpy_deg)])
-    foot = invert(lid) @ np.array([rad[0, 3], rad[1, 3], 0.0, 1.0])
-    sc = res["navigation"]["scenes"][seq]
-    assert sc["ground_source"] == "tf_static" and sc["ground_z"] == pytest.approx(foot[2], abs=1e-5)
-    assert sc["ground_z"] == pytest.approx(sc["radar_xyz"][2] - 0.7, abs=0.1)  # the radar 0.7 m above it
+    lidar = from_xyz_rpy([*sim.lidar_extrinsic.xyz, *np.radians(sim.lidar_extrinsic.rpy_deg)])  # T_base_lidar
+    cfg = from_dict(LabelsConfig, {})
+    rep = {}
+    next(iter_paired_scans(report["bag"], cfg, rep))
+    sc = scene_from_bag(report["bag"], rep, cfg.grid, FovConfig(), ObstacleConfig())
+    assert sc.ground_source == "tf_static"
+    for i, j in ((0, 0), (100, 20), (127, 127)):
+        x, y = cfg.grid.axis_centers(0)[i], cfg.grid.axis_centers(1)[j]
+        assert (lidar @ np.array([x, y, sc.ground[i, j], 1.0]))[2] == pytest.approx(0.0, abs=1e-9)
+    assert sc.ground[127, 64] > sc.ground[0, 64] + 0.5  # the LiDAR is pitched 1.2 deg: the road rises ahead
+    assert (invert(lidar) @ np.array([*sim.radar_extrinsic.xyz, 1.0]))[:3] == pytest.approx(sc.radar_xyz, abs=1e-5)
 
 
 def test_rolls_eval_report_says_where_a_model_loses(report):

@@ -69,6 +69,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bev-band", nargs=2, type=float, default=None, metavar=("Z_LO", "Z_HI"),
                         help="figures: BEV views show the max over voxel centres with z in [Z_LO, Z_HI) m "
                              "(grid frame; default all z; e.g. -1.4 3 leaves out the road under a 1.85 m LiDAR)")
+    parser.add_argument("--sensor", default=None, metavar="PRESET",
+                        help="radar sensor preset (data.sensor: sim, ti_iwr6843, ... or a YAML path; default: the "
+                             "topic preset's)")
     parser.add_argument("--elevation-smear-deg", type=float, default=5.0, metavar="DEG",
                         help="the raw_radar_smear row's elevation uncertainty, degrees (default 5)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -260,7 +263,7 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
         if pred.obstacle_grid is None:
             pred.obstacle_grid = published_grid(grid, obstacle, pred.occupancy, scene, radar_points)
         if pred.height_map is None:
-            pred.height_map = occupancy_height(pred.occupancy, grid, scene.ground_z)
+            pred.height_map = occupancy_height(pred.occupancy, grid, scene.ground)
         return pred
 
     # rows that do not read the frame: once per bag
@@ -434,7 +437,7 @@ def report_markdown(results: dict, methods: list[Method], frames: dict[str, int]
 def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, methods: list[str] | None = None,
              preset: str = "simulator", eval_topic: str | None = None, stride: int = 1, max_frames: int = 0,
              device: str = "cpu", figures: bool = True, progress: bool = True, bev_band=None,
-             label_table: str | None = None, elevation_smear_deg: float = 5.0) -> dict:
+             label_table: str | None = None, elevation_smear_deg: float = 5.0, sensor: str | None = None) -> dict:
     """Everything ``rolls eval`` does; returns the results dict written to ``metrics.json``.
 
     The navigation metrics use the field of view and obstacle band of the first learned model
@@ -453,6 +456,8 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
 
     if stride < 1 or max_frames < 0:
         raise RollsError(f"--stride must be >= 1 and --max-frames >= 0, got {stride}, {max_frames}")
+    if not 0.0 <= elevation_smear_deg <= 45.0:
+        raise RollsError(f"--elevation-smear-deg must be in [0, 45], got {elevation_smear_deg:g}")
     out = Path(out)
     if out.exists() and not (out.is_dir() and ((out / "metrics.json").is_file() or not any(out.iterdir()))):
         raise RollsError(f"--out {out}: exists and is not an earlier rolls eval report; choose another folder")
@@ -478,7 +483,8 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
     fov = copy.deepcopy(first.fov) if first is not None else FovConfig()
     obstacle = copy.deepcopy(first.obstacle) if first is not None else ObstacleConfig()
     all_methods = loaded + reference_methods(grid, elevation_smear_deg) + [no_input_method(m) for m in loaded]
-    data = {"preset": preset, **({"label_table": label_table} if label_table else {})}
+    data = {"preset": preset, **({"label_table": label_table} if label_table else {}),
+            **({"sensor": sensor} if sensor else {})}
     cfg = from_dict(LabelsConfig, {"data": data, "grid": grid.to_dict()}, "eval")
     per_sequence, figs, frames, gt_source, scenes = {}, {}, {}, {}, {}
     has_iou = False
@@ -516,7 +522,7 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     results = evaluate(args.checkpoint, args.bag, args.out, args.methods, args.preset, args.eval_topic, args.stride,
                        args.max_frames, args.device, not args.no_figures, not args.quiet, args.bev_band,
-                       args.label_table, args.elevation_smear_deg)
+                       args.label_table, args.elevation_smear_deg, args.sensor)
     for name, m in results["mean"].items():
         print(f"rolls eval: {name}: " + ", ".join(f"{k} {m[k]:.4f}" for k in ("CD", "NFCD", "AR", "L2", "obs_iou",
                                                                              "bev_obstacle_called_free", "height_mae")

@@ -20,15 +20,19 @@ bins of p (p = 1 in the last): ``sum_b n_b / N |occupied share_b - mean p_b|``.
 
 BEV, on the published grid (int8 0..100, -1 unknown) at Nav2's thresholds: a cell is published
 occupied at ``>= 65`` and free at ``0..24``. Truth per visible column, with the obstacle band
-of :class:`~rolls_core.inference.ObstacleConfig` above the mounting ground (or in grid z for
-``reference: grid``; a voxel is in the band when its z interval overlaps it, as in
-:func:`~rolls_core.inference.obstacle_band`): *obstacle* when an observed occupied voxel lies
-in the band; *free* when an observed free voxel lies in the band and no observed occupied one
-does; else unknown. ``bev_obstacle_precision`` = published occupied among truth cells that are
-truly obstacles, ``bev_obstacle_recall`` = obstacle cells published occupied,
-``bev_obstacle_f1`` their harmonic mean, ``bev_free_recall`` = free cells published free,
-``bev_obstacle_called_free`` = obstacle cells published free (the dangerous error), and
-``bev_decided`` = truth cells published occupied or free (not 25..64, not -1).
+``[low, high)`` of :class:`~rolls_core.inference.ObstacleConfig` above the mounting ground
+under that column (grid z for ``reference: grid``): *obstacle* when the column holds an
+evaluation hit whose height above the ground lies in the band; *free* when an observed free
+voxel whose centre lies in the band is in the column and no such hit is; else unknown. The
+ground is the base frame's z = 0 plane (``/tf_static``; :class:`NavScene`), tilted in the grid
+frame when the LiDAR sits pitched on its mount, and heights are the hits' own, not their
+voxels': with 0.4 m voxels the voxel holding the road often reaches into the band's lowest
+0.25 m, and a voxel rule would call the road an obstacle. ``bev_obstacle_precision`` =
+obstacle cells among the truth cells published occupied, ``bev_obstacle_recall`` = obstacle
+cells published occupied, ``bev_obstacle_f1`` their harmonic mean, ``bev_free_recall`` = free
+cells published free, ``bev_obstacle_called_free`` = obstacle cells published free (the
+dangerous error), and ``bev_decided`` = truth cells published occupied or free (not 25..64,
+not -1).
 
 ``height_mae`` (m): mean ``|published height - highest evaluation hit z|`` over the visible
 columns holding at least one hit (grid z).
@@ -65,14 +69,17 @@ class NavScene:
     """One bag's geometry for the navigation metrics (grid frame, m, rad).
 
     radar_xyz [3], radar_rpy [3]: the radar's pose; visible [X, Y] bool: the field of view;
-    ground_z: grid-frame z of the mounting ground under the radar; ground_source:
-    ``ground_z`` (set in the obstacle config), ``tf_static`` (a base frame in the bag) or
-    ``radar_height`` (radar z - radar_height_m).
+    ground [X, Y] float64: grid-frame z of the mounting ground under each column's centre (the
+    base frame's z = 0 plane: tilted in the grid frame when the LiDAR is pitched or rolled on its
+    mount); ground_z: that ground under the radar (the obstacle band's mounting ground);
+    ground_source: ``ground_z`` (set in the obstacle config: a flat ground), ``tf_static`` (a
+    base frame in the bag) or ``radar_height`` (flat, at radar z - radar_height_m).
     """
 
     radar_xyz: np.ndarray
     radar_rpy: np.ndarray
     visible: np.ndarray
+    ground: np.ndarray
     ground_z: float
     ground_source: str
 
@@ -104,9 +111,9 @@ class ObservedTruth:
     top_z: np.ndarray
 
 
-def tf_ground_z(bag: str | Path, lidar_frame: str, t_lidar_radar) -> float | None:
-    """Grid-frame (LiDAR-frame) z of the ground under the radar from the bag's ``/tf_static``:
-    the point of the base frame's z = 0 plane below the radar, or None without a base frame."""
+def base_from_tf(bag: str | Path, lidar_frame: str) -> np.ndarray | None:
+    """``T_base_lidar`` (4x4) of the first of :data:`BASE_FRAMES` the bag's ``/tf_static``
+    connects to ``lidar_frame``, or None."""
     from ..data.bags import TF_STATIC, _open
     from ..geometry import StaticTransforms
 
@@ -116,21 +123,27 @@ def tf_ground_z(bag: str | Path, lidar_frame: str, t_lidar_radar) -> float | Non
         for conn, _, raw in reader.messages(connections=conns):
             tf.add_tf_message(reader.deserialize(raw, conn.msgtype))
     for base in BASE_FRAMES:
-        t_lidar_base = tf.lookup(lidar_frame, base)
-        if t_lidar_base is None:
-            continue
-        radar_in_base = np.linalg.inv(t_lidar_base) @ np.asarray(t_lidar_radar, np.float64)[:, 3]
-        foot = np.array([radar_in_base[0], radar_in_base[1], 0.0, 1.0])
-        return float((t_lidar_base @ foot)[2])
+        t = tf.lookup(base, lidar_frame)
+        if t is not None:
+            return t
     return None
+
+
+def ground_plane_z(t_base_grid, xy) -> np.ndarray:
+    """Grid-frame z where the base frame's ground (z = 0) lies under the grid-frame points
+    ``xy [..., 2]``: ``z = -(r20 x + r21 y + t2) / r22`` of ``t_base_grid`` (4x4)."""
+    t = np.asarray(t_base_grid, np.float64)
+    xy = np.asarray(xy, np.float64)
+    return -(t[2, 0] * xy[..., 0] + t[2, 1] * xy[..., 1] + t[2, 3]) / t[2, 2]
 
 
 def scene_from_bag(bag: str | Path, report: dict, grid: GridSpec, fov, obstacle) -> NavScene:
     """The :class:`NavScene` of a bag from ``report`` (filled by
     :func:`rolls_core.data.bags.iter_paired_scans`): radar pose from ``extrinsic.T_lidar_radar``,
-    field of view ``fov`` (FovConfig); ground: ``obstacle.ground_z`` when set, else the base
-    frame's ground from ``/tf_static``, else the radar's z minus ``obstacle.radar_height_m``
-    (:func:`~rolls_core.inference.mounting_ground`, which refuses a band outside the grid)."""
+    field of view ``fov`` (FovConfig); ground: ``obstacle.ground_z`` (flat) when set, else the
+    base frame's ground plane from ``/tf_static``, else flat at the radar's z minus
+    ``obstacle.radar_height_m``; the band over the ground under the radar is checked by
+    :func:`~rolls_core.inference.mounting_ground` (a band outside the grid is refused)."""
     from dataclasses import replace
 
     from ..geometry import matrix_to_rpy
@@ -138,27 +151,32 @@ def scene_from_bag(bag: str | Path, report: dict, grid: GridSpec, fov, obstacle)
 
     t = np.asarray(report["extrinsic"]["T_lidar_radar"], np.float64)
     xyz, rpy = t[:3, 3].copy(), np.asarray(matrix_to_rpy(t[:3, :3]))
-    source = "ground_z"
-    if obstacle.ground_z is None:
-        tf_ground = tf_ground_z(bag, report.get("lidar_frame", ""), t)
-        source = "radar_height" if tf_ground is None else "tf_static"
-        obstacle = replace(obstacle, ground_z=tf_ground)
-    ground = mounting_ground(grid, obstacle, float(xyz[2]))
-    return NavScene(xyz, rpy, visible_cells(grid, fov, xyz, rpy), ground, source)
+    cx, cy = np.meshgrid(grid.axis_centers(0), grid.axis_centers(1), indexing="ij")
+    t_base = None if obstacle.ground_z is not None else base_from_tf(bag, report.get("lidar_frame", ""))
+    if t_base is not None:
+        source, ground = "tf_static", ground_plane_z(t_base, np.stack([cx, cy], axis=-1))
+        obstacle = replace(obstacle, ground_z=float(ground_plane_z(t_base, xyz[:2])))
+    else:
+        source = "ground_z" if obstacle.ground_z is not None else "radar_height"
+    ground_z = mounting_ground(grid, obstacle, float(xyz[2]))
+    if t_base is None:
+        ground = np.full(grid.bev_shape, ground_z)
+    return NavScene(xyz, rpy, visible_cells(grid, fov, xyz, rpy), ground, ground_z, source)
 
 
-def band_layers(grid: GridSpec, obstacle, ground_z: float) -> np.ndarray:
-    """``[Z]`` bool: voxel layers whose z interval overlaps the obstacle band over ``ground_z``."""
-    lo, hi = obstacle.band_z(ground_z)
-    z_lo = grid.z_range[0] + np.arange(grid.shape[2]) * grid.voxel_size[2]
-    return (z_lo + grid.voxel_size[2] > lo) & (z_lo < hi)
+def _in_band(z, ground, obstacle) -> np.ndarray:
+    """Whether grid-frame ``z`` lies in the obstacle band ``[low, high)`` over ``ground`` (same shape)."""
+    lo, hi = obstacle.band
+    h = z - ground if obstacle.reference == "ground" else z
+    return (h >= lo) & (h < hi)
 
 
 def observed_truth(eval_points, origin, grid: GridSpec, scene: NavScene, obstacle, rng: np.random.Generator,
                    max_rays: int = 16384, free_margin: float = 0.4) -> ObservedTruth:
     """:class:`ObservedTruth` of one frame from the evaluation scan ``eval_points [N, >=3]``
     (grid frame, inside the grid) seen from ``origin [3]``; ``max_rays`` / ``free_margin`` as
-    in :func:`~rolls_core.labels.semantic.observed_free`."""
+    in :func:`~rolls_core.labels.semantic.observed_free`. BEV truth (module docstring) over the
+    scene's ground under each column."""
     from ..labels import height_map
     from ..labels.semantic import observed_free
 
@@ -170,9 +188,12 @@ def observed_truth(eval_points, origin, grid: GridSpec, scene: NavScene, obstacl
     vis = scene.visible[:, :, None]
     occupied = hit & vis
     free = observed_free(p, origin, grid, rng, max_rays, free_margin) & ~hit & vis
-    band = band_layers(grid, obstacle, scene.ground_z)
-    bev_obstacle = occupied[:, :, band].any(axis=2)
-    bev_free = free[:, :, band].any(axis=2) & ~bev_obstacle
+    band_hit = _in_band(p[:, 2], scene.ground[idx[:, 0], idx[:, 1]], obstacle)
+    bev_obstacle = np.zeros(grid.bev_shape, bool)
+    bev_obstacle[idx[band_hit, 0], idx[band_hit, 1]] = True
+    bev_obstacle &= scene.visible
+    in_band = _in_band(grid.axis_centers(2)[None, None, :], scene.ground[:, :, None], obstacle)  # [X, Y, Z]
+    bev_free = (free & in_band).any(axis=2) & ~bev_obstacle
     hmap, valid = height_map(p, grid)
     top_z = np.where(valid & scene.visible, hmap + grid.z_range[0], np.nan)
     return ObservedTruth(occupied, free, bev_obstacle, bev_free, top_z)
@@ -188,34 +209,35 @@ def published_grid(grid: GridSpec, obstacle, occupancy, scene: NavScene, radar_p
     return out
 
 
-def occupancy_height(occupancy, grid: GridSpec, ground_z: float, threshold: float = 0.5) -> np.ndarray:
+def occupancy_height(occupancy, grid: GridSpec, ground, threshold: float = 0.5) -> np.ndarray:
     """``[X, Y]`` float32 height map (grid z) of a row without a height head: the top face of
-    the column's highest voxel with ``p >= threshold``, ``ground_z`` where none is."""
+    the column's highest voxel with ``p >= threshold``, ``ground`` (``[X, Y]`` or a number, grid
+    z) where none is."""
     occ = np.asarray(occupancy) >= threshold
     Z = grid.shape[2]
-    any_occ = occ.any(axis=2)
     highest = Z - 1 - np.argmax(occ[:, :, ::-1], axis=2)
     top = grid.z_range[0] + (highest + 1) * grid.voxel_size[2]
-    return np.where(any_occ, top, ground_z).astype(np.float32)
+    return np.where(occ.any(axis=2), top, ground).astype(np.float32)
 
 
-def ground_slab(grid: GridSpec, ground_z: float) -> np.ndarray:
-    """``[X, Y, Z]`` float32: 1 in the voxel layer whose z interval holds ``ground_z``, else 0
-    (all 0 when the ground lies outside the grid)."""
+def ground_slab(grid: GridSpec, ground) -> np.ndarray:
+    """``[X, Y, Z]`` float32: per column, 1 in the voxel whose z interval holds ``ground``
+    (``[X, Y]`` or a number, grid z), else 0 (nothing where the ground lies outside the grid)."""
     occ = np.zeros(grid.shape, np.float32)
-    k = math.floor((ground_z - grid.z_range[0]) / grid.voxel_size[2])
-    if 0 <= k < grid.shape[2]:
-        occ[:, :, k] = 1.0
+    k = np.floor((np.broadcast_to(ground, grid.bev_shape) - grid.z_range[0]) / grid.voxel_size[2]).astype(np.int64)
+    i, j = np.nonzero((k >= 0) & (k < grid.shape[2]))
+    occ[i, j, k[i, j]] = 1.0
     return occ
 
 
-def radar_height(points, grid: GridSpec, ground_z: float) -> np.ndarray:
-    """``[X, Y]`` float32 height map (grid z) of the raw radar rows: ``max(ground_z, highest
-    radar point z)`` per column (points inside the grid)."""
+def radar_height(points, grid: GridSpec, ground) -> np.ndarray:
+    """``[X, Y]`` float32 height map (grid z) of the raw radar rows: ``max(ground, highest radar
+    point z)`` per column (points inside the grid; ``ground`` ``[X, Y]`` or a number, grid z)."""
     from ..labels import height_map
 
     h, valid = height_map(np.asarray(points)[:, :3], grid)
-    return np.where(valid, np.maximum(h + grid.z_range[0], ground_z), ground_z).astype(np.float32)
+    ground = np.broadcast_to(ground, grid.bev_shape)
+    return np.where(valid, np.maximum(h + grid.z_range[0], ground), ground).astype(np.float32)
 
 
 def _ratio(num, den) -> float:
