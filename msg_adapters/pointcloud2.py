@@ -201,11 +201,21 @@ class PointLimits:
         object.__setattr__(self, "power_range", (lo, hi))
 
     def mask(self, features: np.ndarray, origin: Sequence[float] | None = None) -> np.ndarray:
-        """``[N]`` bool: rows of ``features [N, 5]`` (x y z power doppler) within the limits;
-        NaN/Inf rows are False. ``origin``: the sensor's xyz in the points' frame (default 0)."""
-        x, y, z, power, doppler = (features[:, k] for k in range(5))
+        """``[N]`` bool: rows of ``features [N, 5]`` (x y z power doppler) within the limits, compared
+        in the features' float type; NaN/Inf rows are False. ``origin``: the sensor's xyz in the
+        points' frame (default 0)."""
         lo, hi = self.power_range
+        shift = 0.0 if origin is None else max(abs(float(v)) for v in origin)
         with np.errstate(over="ignore", invalid="ignore"):  # a square beyond float32 is inf: out of range
+            if features.shape[0]:
+                # Every value inside one box that lies within all limits: no row to check, two
+                # flat reductions instead of a dozen strided passes (NaN/Inf fail the test).
+                low, high = float(features.min()), float(features.max())
+                box = max(-low, high)  # |every value| <= box; the margin covers float32 rounding of x*x+y*y+z*z
+                if (lo <= low and high <= hi and box <= self.doppler_abs_max
+                        and 3 * (box + shift) ** 2 <= self.max_range_m ** 2 * (1 - 1e-5)):
+                    return np.ones(features.shape[0], bool)
+            x, y, z, power, doppler = (features[:, k] for k in range(5))
             if origin is not None:  # Python floats keep the columns' own type
                 x, y, z = x - float(origin[0]), y - float(origin[1]), z - float(origin[2])
             keep = x * x + y * y + z * z <= self.max_range_m ** 2

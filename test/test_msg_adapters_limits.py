@@ -54,6 +54,20 @@ def test_explicit_limits_and_mask_origin():
     assert limits.mask(pts).tolist() == [False, True]
 
 
+def test_mask_shortcut_and_row_check_agree():
+    """Values all inside one box within every limit take the two-reduction shortcut; one value
+    outside the box sends the cloud through the row check, which must keep the same rows."""
+    limits = PointLimits(max_range_m=100, power_range=(-50, 50), doppler_abs_max=40)
+    rng = np.random.default_rng(5)
+    inside = rng.uniform(-23, 23, (1000, 5)).astype(np.float32)  # 3 * 23**2 < 100**2, |v| <= 40, -50 <= v <= 50
+    assert limits.mask(inside).all() and limits.mask(inside, origin=(0, 0, 10)).all()
+    edge = np.array([[60, 80, 0, -50, 40], [60, 80, 0.1, 0, 0], [0, 0, 0, 50.01, 0]], np.float32)
+    assert limits.mask(np.concatenate([inside, edge])).tolist() == [True] * 1000 + [True, False, False]
+    assert limits.mask(inside, origin=(0, 0, 90)).tolist() == (np.linalg.norm(
+        inside[:, :3].astype(np.float64) - (0, 0, 90), axis=1) <= 100).tolist()
+    assert limits.mask(np.zeros((0, 5), np.float32)).shape == (0,)
+
+
 @pytest.mark.parametrize("kwargs", [dict(max_range_m=0), dict(max_range_m=nan), dict(doppler_abs_max=-1),
                                     dict(power_range=(5, 1)), dict(power_range=(0, float("inf"))),
                                     dict(power_range=3), dict(max_range_m="far")])
