@@ -109,6 +109,14 @@ class Checkpoint:
                        if t.dtype.is_floating_point and not k.endswith(("running_mean", "running_var"))))
 
     @property
+    def input_range(self) -> dict | None:
+        """The radar input range of the training data (``rolls_core.sensors.input_range``:
+        power on the model's scale and points per scan, p5 / p50 / p95), or None when not recorded."""
+        data = self.training.get("data")
+        found = data.get("input_range") if isinstance(data, dict) else None
+        return found if isinstance(found, dict) and "power_db" in found and "points_per_scan" in found else None
+
+    @property
     def size_bytes(self) -> int | None:
         return self.path.stat().st_size if self.path is not None and self.path.exists() else None
 
@@ -138,6 +146,7 @@ class Checkpoint:
                 "feature_order": list(self.feature_order), "num_parameters": self.num_parameters,
                 "heads": {t: to_dict(c) for t, c in self.heads.items()},
                 "size_bytes": self.size_bytes, "training": _jsonable(self.training), "metrics": _jsonable(self.metrics),
+                "input_range": _jsonable(self.input_range),
                 "inference": _jsonable(self.inference)}
 
 
@@ -305,7 +314,11 @@ def model_card_markdown(ckpt: Checkpoint) -> str:
              "## Model config", ""]
     lines += _bullets(to_dict(ckpt.model_config))
     lines += ["", "## Training data", ""]
-    lines += _bullets(ckpt.training) if ckpt.training else ["(not recorded)"]
+    data = ckpt.training.get("data")
+    training = ({**ckpt.training, "data": {k: v for k, v in data.items() if k != "input_range"}}
+                if isinstance(data, dict) else ckpt.training)  # the input range has its own section
+    lines += _bullets(training) if training else ["(not recorded)"]
+    lines += ["", "## Radar input range (training data)", ""] + _input_range_lines(ckpt.input_range)
     lines += ["", "## Validation metrics", ""]
     if ckpt.metrics:
         flat = {k: v for k, v in _jsonable(ckpt.metrics).items() if not isinstance(v, (dict, list))}
@@ -319,6 +332,17 @@ def model_card_markdown(ckpt: Checkpoint) -> str:
     if ckpt.inference:
         lines += ["", "## Inference defaults", ""] + _bullets(ckpt.inference)
     return "\n".join(lines) + "\n"
+
+
+def _input_range_lines(record: dict | None) -> list[str]:
+    if record is None:
+        return ["(not recorded; the node compares clouds with the simulator's typical range, "
+                "see docs/readme/node.md)"]
+    power, points = record["power_db"], record["points_per_scan"]
+    return [f"- power on the model's scale (dB): p5 {_fmt(float(power[0]))}, p50 {_fmt(float(power[1]))}, "
+            f"p95 {_fmt(float(power[2]))}",
+            f"- points per scan inside the grid: p5 {_fmt(float(points[0]))}, p50 {_fmt(float(points[1]))}, "
+            f"p95 {_fmt(float(points[2]))}" + (f" (over {record['scans']} scans)" if "scans" in record else "")]
 
 
 # ---- `rolls info` -------------------------------------------------------------------------------

@@ -64,7 +64,8 @@ class OccupancyNode(Node):
             config = NodeConfig.from_values({s.name: self._param_value(s.name) for s in PARAMS})
             if predictor is None:
                 predictor = load_predictor(config)
-            self.pipeline = OccupancyPipeline(predictor, config, rclpy_classes(), rclpy_diagnostic_classes())
+            self.pipeline = OccupancyPipeline(predictor, config, rclpy_classes(), rclpy_diagnostic_classes(),
+                                              log=self._log_input_notice)
         except RollsError:
             self.destroy_node()
             raise
@@ -102,9 +103,17 @@ class OccupancyNode(Node):
         self.create_subscription(PointCloud2, config["input_topic"], self._on_cloud, qos_profile_sensor_data)
         self.create_timer(config["diagnostics_period"], self._publish_diagnostics)
         self.get_logger().info(
-            f"model {predictor.model_id}: {config['input_topic']} ({config['radar_frame'] or 'any frame'}) -> "
+            f"model {predictor.model_id}: {config['input_topic']} ({config['radar_frame'] or 'any frame'}, sensor "
+            f"{config['sensor']}) -> "
             f"{OCCUPANCY_TOPIC} in frame {predictor.grid.frame_id!r}, grid {predictor.grid.bev_shape} cells of "
             f"{predictor.grid.voxel_size[0]:g} m")
+
+    def _log_input_notice(self, level: str, message: str) -> None:
+        """The pipeline's once-only notices about the input (frame, zero stamp, range)."""
+        if level == "warn":  # one call site per severity: rclpy refuses a severity change at one site
+            self.get_logger().warning(message)
+        else:
+            self.get_logger().info(message)
 
     # ---- parameters -------------------------------------------------------------------------
     def _param_value(self, name: str) -> Any:

@@ -95,7 +95,8 @@ class NodeHarness:
         self.domain = random.randint(100, 200)
         self.context = rclpy.Context()
         rclpy.init(context=self.context, domain_id=self.domain)
-        overrides = [Parameter(k, value=v) for k, v in (parameters or {}).items()]
+        # the harness's clouds carry frame "radar": pinned, so that a wrong frame is rejected
+        overrides = [Parameter(k, value=v) for k, v in {"radar_frame": "radar", **(parameters or {})}.items()]
         self.node = OccupancyNode(predictor=predictor, context=self.context, parameter_overrides=overrides)
         self.client = rclpy.create_node("test_client", context=self.context)
         self.classes = rclpy_classes()

@@ -2,7 +2,7 @@
 
 YAML layout (every key optional)::
 
-    data:    {preset: msc_rad4r, lidar_topic: /os_cloud_node/points, pair_tolerance: 0.05,
+    data:    {preset: msc_rad4r, sensor: oculii_eagle, lidar_topic: /os_cloud_node/points, pair_tolerance: 0.05,
               radar_to_lidar: [x, y, z, roll, pitch, yaw], lidar_label_field: label,
               label_table: semantic_kitti, label_rays: 16384, label_free_margin: 0.4}
     grid:    {x_range: [0, 51.2], y_range: [-25.6, 25.6], z_range: [-3, 3], voxel_size: 0.4}
@@ -25,13 +25,13 @@ from ..labels import QueryConfig
 PRESETS: dict[str, dict[str, str | None]] = {
     "simulator": {"radar_topic": "/radar/points", "lidar_topic": "/lidar/points",
                   "radar_frame": "radar", "lidar_frame": "lidar", "gt_topic": "/eval/occupancy_gt",
-                  "label_table": "rolls"},  # the simulator's LiDAR label field holds rolls class ids
+                  "label_table": "rolls", "sensor": "sim"},  # the simulator's LiDAR label field holds rolls class ids
     "msc_rad4r": {"radar_topic": "/oculii_radar/point_cloud", "lidar_topic": "/os_cloud_node/points",
                   "radar_frame": "oculii_radar", "lidar_frame": "os_sensor", "gt_topic": None,
-                  "label_table": "semantic_kitti"},
+                  "label_table": "semantic_kitti", "sensor": "oculii_eagle"},
     "ntu4dradlm": {"radar_topic": "/radar_enhanced_pcl", "lidar_topic": "/livox/lidar",
                    "radar_frame": "radar", "lidar_frame": "livox_frame", "gt_topic": None,
-                   "label_table": "semantic_kitti"},
+                   "label_table": "semantic_kitti", "sensor": "oculii_eagle"},
 }
 
 
@@ -57,6 +57,10 @@ class DataConfig:
         radar_to_lidar: ``[x, y, z, roll, pitch, yaw]`` (m, rad): the radar's pose in the LiDAR
             frame, used when the bag's ``/tf_static`` cannot connect the two frames.
         extrinsic_source: ``auto`` (tf_static, else config), ``tf_static`` or ``config``.
+        sensor: the radar's sensor preset (:func:`rolls_core.sensors.load_sensor`: ``sim``,
+            ``ti_iwr6843``, ``conti_ars548``, ``oculii_eagle``, ``zf_frgen21`` or a preset YAML):
+            its power / Doppler fields and their mapping onto the model's scale. Default from the
+            preset (``simulator``: sim; ``msc_rad4r``, ``ntu4dradlm``: oculii_eagle).
     """
 
     preset: str = "simulator"
@@ -72,6 +76,7 @@ class DataConfig:
     label_table: str | None = None
     label_rays: int = 16384
     label_free_margin: float = 0.4
+    sensor: str | None = None
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
@@ -97,6 +102,13 @@ class DataConfig:
             raise RollsError(f"data.label_rays must be >= 1 and data.label_free_margin >= 0 m, got "
                              f"{self.label_rays}, {self.label_free_margin}")
         self.label_lut()  # a bad table fails here, naming its file, not mid-bag
+        self.radar_sensor()  # and a bad sensor preset likewise
+
+    def radar_sensor(self):
+        """The :class:`rolls_core.sensors.SensorPreset` named by ``sensor`` (``RollsError`` if none)."""
+        from ..sensors import load_sensor
+
+        return load_sensor(self.sensor)
 
     def label_lut(self):
         """``[65536]`` uint8 raw id -> rolls class of ``label_table`` (:func:`..labels.semantic.table_lut`)."""

@@ -1,6 +1,7 @@
 """Training / validation frames of a run: label caches -> split -> Datasets (rolls_core.data)."""
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -8,6 +9,7 @@ import numpy as np
 from torch.utils.data import ConcatDataset, Dataset
 
 from ..data.dataset import AugmentConfig, RollsDataset, load_manifest, split_frames
+from ..data.shards import ShardReader
 from ..errors import RollsError
 from ..grid import GridSpec
 from .config import DataConfig
@@ -31,7 +33,8 @@ class Splits:
 
     def summary(self) -> dict:
         """What the model was trained on, for the checkpoint's model card:
-        ``{"train_frames", "val_frames", "caches": {cache: {"train_frames", "val_frames", "bags", "config_hash"}}}``."""
+        ``{"train_frames", "val_frames", "caches": {cache: {"train_frames", "val_frames", "bags", "config_hash"}},
+        "input_range"}`` (:attr:`input_range`)."""
         caches: dict[str, dict] = {}
         for role, parts in (("train_frames", self.train), ("val_frames", self.val)):
             for cache, idx in parts:
@@ -42,7 +45,34 @@ class Splits:
                         "train_frames": 0, "val_frames": 0, "config_hash": manifest.get("config_hash"),
                         "bags": [b.get("path", b.get("stem")) for b in manifest.get("bags", []) if b.get("status") == "ok"]}
                 entry[role] += int(len(idx))
-        return {"train_frames": self.n_train, "val_frames": self.n_val, "caches": caches}
+        return {"train_frames": self.n_train, "val_frames": self.n_val, "caches": caches,
+                "input_range": self.input_range}
+
+    @functools.cached_property
+    def input_range(self) -> dict | None:
+        """The training frames' radar as the model sees it (``rolls_core.sensors.input_range``:
+        power on the model's scale, points per scan inside the grid), before augmentation; None
+        when the frames hold no radar point."""
+        from ..sensors import input_range
+
+        powers, counts = [], []
+        for cache, idx in self.train:
+            manifest = load_manifest(cache)
+            first = 0
+            for entry in manifest["shards"]:
+                local = idx[(idx >= first) & (idx < first + entry["frames"])] - first
+                first += entry["frames"]
+                if local.size == 0:
+                    continue
+                arrays = ShardReader(Path(cache) / "shards" / entry["name"]).arrays  # memory-mapped
+                offsets = np.asarray(arrays["radar_offsets"])
+                per_frame = np.diff(offsets)
+                counts.append(per_frame[local])
+                chosen = np.zeros(per_frame.size, bool)
+                chosen[local] = True
+                powers.append(np.asarray(arrays["radar"][:, 3])[np.repeat(chosen, per_frame)])
+        power = np.concatenate(powers)
+        return input_range(power, np.concatenate(counts)) if power.size else None
 
 
 def open_splits(cfg: DataConfig, seed: int) -> Splits:

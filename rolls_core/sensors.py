@@ -1,0 +1,264 @@
+"""Radar sensor presets: which PointCloud2 fields carry power and Doppler, in which unit, and how
+they map onto the feature scale the models were trained on.
+
+The models learn from the simulator (``rolls sim``), whose power is an SNR-like dB. A real
+radar reports power in its own unit (RCS in dBsm, an SNR in dB, a linear amplitude), so a
+preset says how to bring it onto that scale::
+
+    u       = power                 (power_unit db_snr or dbsm)
+            = 10 log10(power)       (power_unit linear)
+    p_model = power_scale * u + power_offset_db
+    doppler_model = doppler_scale * doppler          (m/s, the sign the simulator uses)
+
+Built-ins (:data:`BUILTIN`): ``sim`` (the default), ``ti_iwr6843``, ``conti_ars548``,
+``oculii_eagle``, ``zf_frgen21``; or the path of a YAML file with the fields of
+:class:`SensorPreset` (``yaml.safe_load``, every key checked). The node (parameter ``sensor``),
+``rolls replay --sensor``, ``rolls labels`` and ``rolls eval`` (``data.sensor``) all decode a
+radar cloud through one preset: :meth:`SensorPreset.decode` (a PointCloud2) or
+:meth:`SensorPreset.to_model` (features a bag reader decoded with :meth:`SensorPreset.aliases`).
+
+The input range (:func:`input_range`) is what ``rolls train`` records about its training
+radar (power on the model's scale, points per scan) and what the node compares each cloud
+with (:func:`range_warnings`).
+"""
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from .errors import RollsError
+
+POWER_UNITS = ("db_snr", "dbsm", "linear")
+# A cloud whose median power (model scale) is further than this from the training median is flagged.
+POWER_TOLERANCE_DB = 15.0
+# ... and one with fewer than the training median points per scan divided by this.
+DENSITY_FACTOR = 5.0
+_DEFAULT_POWER_FIELDS = ("power", "Power", "rcs", "RCS", "intensity", "snr", "snr_db")
+_DEFAULT_DOPPLER_FIELDS = ("doppler", "Doppler", "velocity", "v", "v_r", "v_doppler_mps")
+
+
+@dataclass(frozen=True)
+class SensorPreset:
+    """How one radar's PointCloud2 becomes the model's ``[N, 5]`` x y z power doppler.
+
+    Attributes:
+        name: the preset's name (a YAML preset: its file stem unless set).
+        power_fields, doppler_fields: PointField names tried in order (first present wins;
+            none present: the column is 0).
+        power_unit: ``db_snr`` (an SNR-like dB, the simulator's), ``dbsm`` (radar cross
+            section) or ``linear`` (converted by 10 log10 first).
+        power_offset_db, power_scale: ``p_model = power_scale * u + power_offset_db`` (dB).
+        doppler_scale: m/s of the model per unit of the Doppler field (-1 flips the sign).
+        power_range: ``(min, max)`` plausible power in the sensor's own unit; points outside
+            are dropped and counted (``linear``: min must be > 0).
+        elevation_sigma_deg: 1-sigma elevation uncertainty of one detection (degrees).
+        azimuth_half_deg: half the horizontal field of view (degrees).
+        typical_power: ``(p5, p50, p95)`` power per point in the sensor's own unit, measured on
+            recordings, or None where not measured.
+        typical_points: ``(p5, p50, p95)`` points per scan, or None where not measured.
+        description: where the numbers come from.
+    """
+
+    name: str = ""
+    power_fields: tuple[str, ...] = _DEFAULT_POWER_FIELDS
+    doppler_fields: tuple[str, ...] = _DEFAULT_DOPPLER_FIELDS
+    power_unit: str = "db_snr"
+    power_offset_db: float = 0.0
+    power_scale: float = 1.0
+    doppler_scale: float = 1.0
+    power_range: tuple[float, float] = (-100.0, 200.0)
+    elevation_sigma_deg: float = 1.5
+    azimuth_half_deg: float = 56.0
+    typical_power: tuple[float, float, float] | None = None
+    typical_points: tuple[float, float, float] | None = None
+    description: str = ""
+
+    def validate(self) -> None:
+        """Raises :class:`RollsError` naming the first bad key."""
+        if self.power_unit not in POWER_UNITS:
+            raise RollsError(f"power_unit must be one of {', '.join(POWER_UNITS)}, got {self.power_unit!r}")
+        for key in ("power_fields", "doppler_fields"):
+            names = getattr(self, key)
+            if any(not n for n in names):
+                raise RollsError(f"{key}: field names must be non-empty strings, got {list(names)}")
+        numbers = {k: getattr(self, k) for k in ("power_offset_db", "power_scale", "doppler_scale",
+                                                 "elevation_sigma_deg", "azimuth_half_deg")}
+        for key, v in numbers.items():
+            if not np.isfinite(v):
+                raise RollsError(f"{key} must be finite, got {v}")
+        if not self.power_scale > 0 or self.doppler_scale == 0:
+            raise RollsError(f"power_scale must be > 0 and doppler_scale non-zero, got {self.power_scale}, "
+                             f"{self.doppler_scale}")
+        lo, hi = self.power_range
+        if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
+            raise RollsError(f"power_range must be [min, max] with min < max, got {list(self.power_range)}")
+        if self.power_unit == "linear" and not lo > 0:
+            raise RollsError(f"power_range: a linear power needs min > 0 (10 log10 of it), got {lo}")
+        if self.elevation_sigma_deg < 0 or not 0 < self.azimuth_half_deg <= 180:
+            raise RollsError(f"elevation_sigma_deg must be >= 0 and azimuth_half_deg in (0, 180], got "
+                             f"{self.elevation_sigma_deg}, {self.azimuth_half_deg}")
+        for key in ("typical_power", "typical_points"):
+            v = getattr(self, key)
+            if v is not None and not (np.all(np.isfinite(v)) and v[0] <= v[1] <= v[2]):
+                raise RollsError(f"{key} must be [p5, p50, p95] in increasing order, got {list(v)}")
+
+    def aliases(self) -> dict[str, tuple[str, ...]]:
+        """Field names for ``msg_adapters.pointcloud2_to_features(aliases=...)``."""
+        return {"power": tuple(self.power_fields), "doppler": tuple(self.doppler_fields)}
+
+    def limits(self):
+        """``msg_adapters.PointLimits`` with this sensor's :attr:`power_range`."""
+        from msg_adapters import PointLimits
+
+        return PointLimits(power_range=tuple(float(v) for v in self.power_range))
+
+    def to_model_power(self, power: np.ndarray) -> np.ndarray:
+        """Power in the sensor's unit ``[N]`` -> the model's scale (the simulator's dB SNR), float32."""
+        p = np.asarray(power, dtype=np.float32)
+        if self.power_unit == "linear":
+            with np.errstate(divide="ignore", invalid="ignore"):  # decode() never passes <= 0 (power_range)
+                p = np.float32(10.0) * np.log10(p)
+        return (np.float32(self.power_scale) * p + np.float32(self.power_offset_db)).astype(np.float32, copy=False)
+
+    def to_model(self, features: np.ndarray, missing: Sequence[str] = ()) -> np.ndarray:
+        """``[N, 5]`` x y z power doppler in the sensor's units -> ``[M, 5]`` float32 on the
+        model's scale: rows outside :meth:`limits` dropped, power and Doppler converted.
+        ``missing``: features the cloud lacks (their column of 0 is neither checked nor converted)."""
+        f = np.asarray(features, dtype=np.float32)
+        if "power" not in missing:
+            f = f[self.limits().mask(f)]
+            f[:, 3] = self.to_model_power(f[:, 3])
+        if self.doppler_scale != 1.0 and "doppler" not in missing:
+            f[:, 4] *= np.float32(self.doppler_scale)
+        return f
+
+    def decode(self, cloud: Any, aliases: dict[str, Sequence[str]] | None = None):
+        """A radar PointCloud2 -> ``msg_adapters.CloudFeatures`` whose ``features [N, 5]``
+        (cloud frame) carry power and Doppler on the model's scale (:meth:`to_model`); rows
+        outside :meth:`limits` are counted in ``dropped_out_of_range``, NaN/Inf rows in
+        ``dropped_nonfinite``.
+
+        ``aliases`` overrides this preset's field names per key (the node's ``fields.power`` /
+        ``fields.doppler``). Raises ``msg_adapters.AdapterError`` for a cloud it cannot read.
+        """
+        from msg_adapters import pointcloud2_to_features
+
+        table = {**self.aliases(), **{k: tuple(v) for k, v in (aliases or {}).items()}}
+        try:
+            names = {str(f.name) for f in cloud.fields}
+        except (AttributeError, TypeError):
+            names = set()  # a malformed cloud: the adapter names the problem below
+        # a cloud without a power field has a power column of 0, which a linear power_range would drop
+        limits = self.limits() if names & set(table["power"]) else None
+        feats = pointcloud2_to_features(cloud, aliases=table, limits=limits)
+        feats.features = self.to_model(feats.features, feats.missing)  # within the limits already: kept whole
+        return feats
+
+    def typical_range(self) -> dict | None:
+        """:func:`input_range`-style record of :attr:`typical_power` (on the model's scale) and
+        :attr:`typical_points`, or None where the preset has no measured figures."""
+        if self.typical_power is None or self.typical_points is None:
+            return None
+        return {"power_db": [round(float(v), 2) for v in self.to_model_power(np.asarray(self.typical_power))],
+                "points_per_scan": [float(v) for v in self.typical_points]}
+
+
+BUILTIN: dict[str, SensorPreset] = {p.name: p for p in (
+    SensorPreset(
+        name="sim", power_unit="db_snr", elevation_sigma_deg=1.5, azimuth_half_deg=56.0,
+        typical_power=(8.8, 24.0, 34.9), typical_points=(671, 2286, 2557),
+        description="the rolls simulator (rolls sim): power an SNR-like dB; measured on 24 scans of the six "
+                    "scenario/weather bags, points inside the default grid (per-scene medians 15 to 31 dB)"),
+    SensorPreset(
+        name="ti_iwr6843", power_fields=("intensity", "snr"), doppler_fields=("velocity", "doppler"),
+        power_unit="db_snr", elevation_sigma_deg=10.0, azimuth_half_deg=60.0,
+        typical_power=(6.0, 11.0, 26.0), typical_points=(25, 41, 65),
+        description="TI IWR6843 with ti_mmwave_rospkg (intensity in dB); 412 handheld indoor scans: elevation "
+                    "spread -30 to +20 deg (coarse elevation resolution)"),
+    SensorPreset(
+        name="conti_ars548", power_fields=("RCS", "rcs"), doppler_fields=("v", "v_r", "range_rate"),
+        power_unit="dbsm", power_offset_db=28.0, power_range=(-128.0, 127.0), elevation_sigma_deg=1.5,
+        azimuth_half_deg=60.0,
+        description="Continental ARS548 with the ars548_ros driver (RCS int8 dBsm, v radial velocity); RCS "
+                    "shifted like the ZF FRGen21's (not measured on recordings)"),
+    SensorPreset(
+        name="oculii_eagle", power_fields=("snr_db", "Power", "power"), doppler_fields=("doppler", "Doppler"),
+        power_unit="db_snr", elevation_sigma_deg=1.5, azimuth_half_deg=60.0,
+        description="Oculii Eagle (MSC-RAD4R, NTU4DRadLM): an SNR in dB, taken as is (not measured on "
+                    "recordings); 120 x 40 deg field of view"),
+    SensorPreset(
+        name="zf_frgen21", power_fields=("rcs", "RCS"), doppler_fields=("v_r", "vr", "velocity", "doppler"),
+        power_unit="dbsm", power_offset_db=28.0, power_range=(-100.0, 100.0), elevation_sigma_deg=2.0,
+        azimuth_half_deg=60.0, typical_power=(-40.0, -12.5, 9.0), typical_points=(242, 300, 352),
+        description="ZF FRGen21 as in View-of-Delft (RCS in dBsm, v_r uncompensated); 3 urban scans: RCS median "
+                    "-10 to -15 dBsm, +28 dB puts it at 13 to 18 on the simulator's scale"),
+)}
+
+
+def load_sensor(name_or_yaml_path: str) -> SensorPreset:
+    """The built-in preset of that name, or the preset in that YAML file (validated; errors
+    name the file and the key). Raises :class:`RollsError`."""
+    key = str(name_or_yaml_path).strip()
+    if key in BUILTIN:
+        return BUILTIN[key]
+    path = Path(key).expanduser()
+    if not key or not path.is_file():
+        raise RollsError(f"sensor {key!r}: neither a built-in preset ({', '.join(BUILTIN)}) nor a YAML file")
+    stat = path.stat()
+    return _load_yaml_preset(str(path.resolve()), stat.st_mtime_ns, stat.st_size)
+
+
+@functools.lru_cache(maxsize=16)
+def _load_yaml_preset(path: str, mtime_ns: int, size: int) -> SensorPreset:
+    """One YAML preset, cached until the file changes (``mtime_ns``, ``size`` key the cache)."""
+    from .config import from_dict, load_yaml
+
+    preset = from_dict(SensorPreset, load_yaml(path), path)
+    return preset if preset.name else replace(preset, name=Path(path).stem)
+
+
+def input_range(power: np.ndarray, points_per_scan: np.ndarray) -> dict:
+    """The record of a radar input's range: ``{"power_db": [p5, p50, p95], "points_per_scan":
+    [p5, p50, p95], "scans": n}`` from every point's power on the model's scale ``[P]`` and the
+    point count of each scan ``[n]`` (plain floats, for a checkpoint)."""
+    power = np.asarray(power, dtype=np.float64)
+    counts = np.asarray(points_per_scan, dtype=np.float64)
+    if power.size == 0 or counts.size == 0:
+        raise RollsError(f"input range: needs points and scans, got {power.size} points in {counts.size} scans")
+    return {"power_db": [round(float(v), 2) for v in np.percentile(power, [5, 50, 95])],
+            "points_per_scan": [round(float(v), 1) for v in np.percentile(counts, [5, 50, 95])],
+            "scans": int(counts.size)}
+
+
+def reference_range(recorded: dict | None) -> tuple[dict, str]:
+    """``(range, what it is)``: a checkpoint's recorded input range, else the ``sim`` preset's
+    typical range (the simulator the bundled models were trained on)."""
+    if recorded:
+        return recorded, "the model's training data"
+    return BUILTIN["sim"].typical_range(), "the simulator's typical range (the checkpoint records none)"
+
+
+def range_warnings(power: np.ndarray, n_points: int, reference: dict, reference_name: str,
+                   sensor: str) -> dict[str, str]:
+    """Why a cloud lies far outside the ``reference`` range (:func:`input_range`), per kind:
+    ``power`` (median power ``[N]``, model scale, more than :data:`POWER_TOLERANCE_DB` off the
+    reference median) and ``density`` (fewer than the reference median points per scan divided
+    by :data:`DENSITY_FACTOR`). Empty when the cloud fits."""
+    out = {}
+    fix = (f"sensor preset is {sensor!r}; set the sensor parameter (node `sensor`, `rolls replay --sensor`, "
+           f"`data.sensor`) to your radar's: {', '.join(BUILTIN)} or a preset YAML")
+    ref_power, ref_points = float(reference["power_db"][1]), float(reference["points_per_scan"][1])
+    if len(power):
+        median = float(np.median(power))
+        if abs(median - ref_power) > POWER_TOLERANCE_DB:
+            out["power"] = (f"radar power median {median:.1f} dB on the model's scale is {median - ref_power:+.1f} dB "
+                            f"off the {ref_power:.1f} dB of {reference_name}; {fix}")
+    if n_points < ref_points / DENSITY_FACTOR:
+        out["density"] = (f"radar cloud has {n_points} points, fewer than 1/{DENSITY_FACTOR:g} of the "
+                          f"{ref_points:.0f} per scan of {reference_name}: the model may fall back on its "
+                          f"prior; {fix}")
+    return out
