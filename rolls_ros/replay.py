@@ -49,8 +49,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--topic", help="radar topic in the bag (default: the input_topic parameter)")
     parser.add_argument("--sensor", help="radar sensor preset (sim, ti_iwr6843, conti_ars548, oculii_eagle, "
                                          "zf_frgen21) or a preset YAML (default: the sensor parameter)")
-    parser.add_argument("--sensor", help="radar sensor preset (sim, ti_iwr6843, conti_ars548, oculii_eagle, "
-                                         "zf_frgen21) or a preset YAML (default: the sensor parameter)")
     parser.add_argument("--extrinsic-from-bag", action="store_true",
                         help="take radar_to_grid from the bag's /tf_static instead of the params file")
     parser.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap", help="output storage (mcap)")
