@@ -544,3 +544,67 @@ def test_fuzz_structure_classes_many(predictor, capfd):
               f"{len(tally['other_exceptions'])} other exceptions, {len(tally['bad_features'])} bad feature arrays, "
               f"{tally['predicted']} through the predictor, {tally['nonfinite_predictions']} non-finite predictions")
     assert_clean(tally, capfd, 12000, 400)
+
+
+# ---- grid and image entry points on bad input -----------------------------------------------
+
+BAD_NUMBERS = [0, 1, 3, -1, 2**31, 2**32 - 1, 2**40, 2**63, 10**400, 1.5, float("nan"), float("inf"), "a", None]
+
+
+def grid_spec(lower, voxel, bev):
+    return SimpleNamespace(lower=lower, voxel=voxel, bev_shape=bev)
+
+
+def test_fuzz_grid_and_image_entry_points(capfd):
+    """Builders and decoders of OccupancyGrid and Image given random bad arrays, specs,
+    numbers and messages (each argument good or bad at random): a message, an array, or
+    AdapterError; no warning."""
+    c = ma.rosbags_classes()
+    hdr = c.header("grid", (1, 2))
+    arrays = [np.zeros(3, np.int8), np.zeros((3, 4), np.float32), np.full((3, 4), 101), np.zeros((3, 4), bool),
+              np.zeros((3, 4), np.uint64) + 2**63, np.array([[None]]), [[1, 2], [3, "a"]], np.zeros((0, 4), np.int8),
+              np.zeros((3, 4), np.complex64), "abc", None, 5, np.zeros((3, 4, 3), np.uint8),
+              np.zeros((3, 4, 2), np.uint8), np.full((3, 4), np.nan, np.float32), np.full((3, 4), 1e300),
+              np.zeros((3, 4), np.int64) + 2**62, np.zeros((3, 4), ">f4"), np.zeros((3, 4), "U2"),
+              np.zeros((3, 4), "M8[s]")]
+    specs = [5, grid_spec((np.nan, 0), (0.4, 0.4), (3, 4)), grid_spec((0, 0), (0, 0), (3, 4)),
+             grid_spec((0, 0), (np.inf, np.inf), (3, 4)), grid_spec((0, 0), (0.4, 0.4), (float("inf"), 4)),
+             grid_spec((0, 0), (0.4, 0.4), None), grid_spec("ab", (0.4, 0.4), (3, 4)),
+             grid_spec((0, 0), (0.4,), (3, 4)), grid_spec((0, 0), (0.4, 0.5), (3, 4)),
+             grid_spec((10**400, 0), (0.4, 0.4), (3, 4)), grid_spec(([1], [2]), (0.4, 0.4), (3, 4))]
+    origins = [None, (0,), (np.nan, 0), (10**400, 0), "ab", 5, (1, 2, 3, 4), ("a", 1)]
+    data = [bytes(11), None, "abc", np.zeros((3, 4), np.float32), [300] * 12, bytes(3)]
+    rng = np.random.default_rng(17)
+
+    def arg(good, bad):
+        return good if rng.random() < 0.6 else bad[int(rng.integers(len(bad)))]
+
+    def place():
+        return SimpleNamespace(position=SimpleNamespace(x=0.0, y=0.0, z=0.0),
+                               orientation=SimpleNamespace(x=0.0, y=0.0, z=0.0, w=1.0))
+
+    calls = [
+        lambda: ma.numpy_to_occupancy_grid(arg(np.zeros((3, 4), np.int8), arrays),
+                                           arg(grid_spec((0, 0), (0.4, 0.4), (3, 4)), specs), hdr, c),
+        lambda: ma.numpy_to_occupancy_grid(arg(np.zeros((3, 4), np.int8), arrays), None, hdr, c,
+                                           resolution=arg(0.4, BAD_NUMBERS), origin=arg((0, 0, 0), origins)),
+        lambda: ma.numpy_to_image(arg(np.zeros((3, 4), np.float32), arrays), arg("32FC1", ["bad", None, "rgb8"]),
+                                  hdr, c, layout=arg("grid", ["image", "x"])),
+        lambda: ma.occupancy_grid_to_numpy(SimpleNamespace(header=hdr, data=arg(bytes(12), data), info=SimpleNamespace(
+            width=arg(4, BAD_NUMBERS), height=arg(3, BAD_NUMBERS), resolution=arg(0.4, BAD_NUMBERS), origin=place()))),
+        lambda: ma.image_to_numpy(SimpleNamespace(
+            header=hdr, encoding=arg("mono8", ["bad", None, "32FC1", "rgb8"]), height=arg(3, BAD_NUMBERS),
+            width=arg(4, BAD_NUMBERS), step=arg(4, BAD_NUMBERS), is_bigendian=bool(rng.random() < 0.5),
+            data=arg(bytes(12), data)), layout=arg("grid", ["image", "x"])),
+    ]
+    made = refused = 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for k in range(2000):
+            try:
+                calls[k % len(calls)]()
+                made += 1
+            except AdapterError:
+                refused += 1
+    assert capfd.readouterr().err == ""
+    assert made > 400 and refused > 400, (made, refused)
