@@ -88,6 +88,25 @@ def test_data_config_takes_the_sensor_from_the_dataset_preset_and_checks_it():
         from_dict(LabelsConfig, {"data": {"sensor": "vod"}}, "labels.yaml")
 
 
+
+def test_paired_scans_decode_the_radar_through_data_sensor(tmp_path):
+    """``rolls labels`` and ``rolls eval`` read radar scans through ``iter_paired_scans``."""
+    from simdata import make_sim_bag
+
+    from rolls_core.config import from_dict
+    from rolls_core.data import LabelsConfig
+    from rolls_core.data.bags import iter_paired_scans
+
+    bag = make_sim_bag(tmp_path, frames=2)
+    preset = tmp_path / "shifted.yaml"
+    preset.write_text("power_fields: [power]\npower_unit: dbsm\npower_offset_db: 28\n")
+    plain = list(iter_paired_scans(bag, from_dict(LabelsConfig, {})))
+    shifted = list(iter_paired_scans(bag, from_dict(LabelsConfig, {"data": {"sensor": str(preset)}})))
+    assert len(plain) == len(shifted) == 2
+    for a, b in zip(plain, shifted):
+        np.testing.assert_allclose(b.radar[:, 3], a.radar[:, 3] + 28.0, atol=1e-4)
+        np.testing.assert_array_equal(b.radar[:, [0, 1, 2, 4]], a.radar[:, [0, 1, 2, 4]])
+
 # ---- the node pipeline ------------------------------------------------------------------------
 class _Fixed:
     """A Predictor stand-in that records the points it is given (this is about decoding)."""
