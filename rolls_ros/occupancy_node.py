@@ -115,10 +115,6 @@ class OccupancyNode(Node):
         else:
             self.get_logger().info(message)
 
-    def _log_input_notice(self, level: str, message: str) -> None:
-        """The pipeline's once-only notices about the input (frame, zero stamp, range)."""
-        (self.get_logger().warning if level == "warn" else self.get_logger().info)(message)
-
     # ---- parameters -------------------------------------------------------------------------
     def _param_value(self, name: str) -> Any:
         value = self.get_parameter(name).value
