@@ -179,7 +179,8 @@ class PointLimits:
         max_range_m: largest Euclidean distance of x, y, z from the origin of the cloud's frame (m).
         power_range: ``(min, max)`` power in the sensor's own unit (dB SNR, dBsm or linear).
         doppler_abs_max: largest |Doppler| (radial speed, m/s).
-    All bounds are inclusive and must be finite, so a row within them is finite too.
+    All bounds are inclusive and within +-1e18 (the rows are compared in float32, where the
+    square of max_range_m must fit too), so a row within them is finite.
     """
 
     max_range_m: float = 1000.0
@@ -193,9 +194,9 @@ class PointLimits:
         except (TypeError, ValueError, OverflowError) as exc:
             raise AdapterError(f"PointLimits: max_range_m and doppler_abs_max must be numbers, power_range "
                                f"(min, max), got {self!r} ({exc})") from exc
-        if not (np.isfinite([rng, dop, lo, hi]).all() and rng > 0 and dop >= 0 and lo <= hi):
-            raise AdapterError(f"PointLimits: need finite max_range_m > 0, doppler_abs_max >= 0 and "
-                               f"power_range min <= max, got {rng}, {dop}, ({lo}, {hi})")
+        if not (0 < rng <= 1e18 and 0 <= dop <= 1e18 and -1e18 <= lo <= hi <= 1e18):
+            raise AdapterError(f"PointLimits: need 0 < max_range_m, 0 <= doppler_abs_max and power_range "
+                               f"min <= max, all within 1e18, got {rng}, {dop}, ({lo}, {hi})")
         object.__setattr__(self, "max_range_m", rng)  # frozen: normalise once, here
         object.__setattr__(self, "doppler_abs_max", dop)
         object.__setattr__(self, "power_range", (lo, hi))
@@ -206,19 +207,20 @@ class PointLimits:
         points' frame (default 0)."""
         lo, hi = self.power_range
         shift = 0.0 if origin is None else max(abs(float(v)) for v in origin)
+        r2 = self.max_range_m * self.max_range_m
         with np.errstate(over="ignore", invalid="ignore"):  # a square beyond float32 is inf: out of range
             if features.shape[0]:
                 # Every value inside one box that lies within all limits: no row to check, two
                 # flat reductions instead of a dozen strided passes (NaN/Inf fail the test).
                 low, high = float(features.min()), float(features.max())
-                box = max(-low, high)  # |every value| <= box; the margin covers float32 rounding of x*x+y*y+z*z
-                if (lo <= low and high <= hi and box <= self.doppler_abs_max
-                        and 3 * (box + shift) ** 2 <= self.max_range_m ** 2 * (1 - 1e-5)):
+                box = max(-low, high) + shift  # |every value| <= box; the margin covers float32 rounding
+                if (lo <= low and high <= hi and box - shift <= self.doppler_abs_max
+                        and 3 * box * box <= r2 * (1 - 1e-5)):
                     return np.ones(features.shape[0], bool)
             x, y, z, power, doppler = (features[:, k] for k in range(5))
             if origin is not None:  # Python floats keep the columns' own type
                 x, y, z = x - float(origin[0]), y - float(origin[1]), z - float(origin[2])
-            keep = x * x + y * y + z * z <= self.max_range_m ** 2
+            keep = x * x + y * y + z * z <= r2
             keep &= power >= lo
             keep &= power <= hi
             keep &= np.abs(doppler) <= self.doppler_abs_max

@@ -68,8 +68,10 @@ def test_mask_shortcut_and_row_check_agree():
     assert limits.mask(np.zeros((0, 5), np.float32)).shape == (0,)
 
 
-@pytest.mark.parametrize("kwargs", [dict(max_range_m=0), dict(max_range_m=nan), dict(doppler_abs_max=-1),
+@pytest.mark.parametrize("kwargs", [dict(max_range_m=0), dict(max_range_m=nan), dict(max_range_m=1e19),
+                                    dict(doppler_abs_max=-1),
                                     dict(power_range=(5, 1)), dict(power_range=(0, float("inf"))),
+                                    dict(doppler_abs_max=1e300), dict(power_range=(nan, 1)),
                                     dict(power_range=3), dict(max_range_m="far")])
 def test_bad_limits_are_refused(kwargs):
     with pytest.raises(AdapterError, match="PointLimits"):
