@@ -129,8 +129,11 @@ class SensorPreset:
         model's scale: rows outside :meth:`limits` dropped, power and Doppler converted.
         ``missing``: features the cloud lacks (their column of 0 is neither checked nor converted)."""
         f = np.asarray(features, dtype=np.float32)
+        return self._convert(f if "power" in missing else f[self.limits().mask(f)], missing)
+
+    def _convert(self, f: np.ndarray, missing: Sequence[str]) -> np.ndarray:
+        """Power and Doppler columns of ``f [N, 5]`` (within the limits) onto the model's scale, in place."""
         if "power" not in missing:
-            f = f[self.limits().mask(f)]
             f[:, 3] = self.to_model_power(f[:, 3])
         if self.doppler_scale != 1.0 and "doppler" not in missing:
             f[:, 4] *= np.float32(self.doppler_scale)
@@ -138,7 +141,7 @@ class SensorPreset:
 
     def decode(self, cloud: Any, aliases: dict[str, Sequence[str]] | None = None):
         """A radar PointCloud2 -> ``msg_adapters.CloudFeatures`` whose ``features [N, 5]``
-        (cloud frame) carry power and Doppler on the model's scale (:meth:`to_model`); rows
+        (cloud frame) carry power and Doppler on the model's scale (as :meth:`to_model`); rows
         outside :meth:`limits` are counted in ``dropped_out_of_range``, NaN/Inf rows in
         ``dropped_nonfinite``.
 
@@ -155,7 +158,7 @@ class SensorPreset:
         # a cloud without a power field has a power column of 0, which a linear power_range would drop
         limits = self.limits() if names & set(table["power"]) else None
         feats = pointcloud2_to_features(cloud, aliases=table, limits=limits)
-        feats.features = self.to_model(feats.features, feats.missing)  # within the limits already: kept whole
+        feats.features = self._convert(feats.features, feats.missing)  # the adapter applied the limits
         return feats
 
     def typical_range(self) -> dict | None:
