@@ -13,8 +13,10 @@
    stage 2 the hashes of the stage-1 and teacher runs) but not its step budget: a changed
    setting retrains, an unchanged one is reused, an interrupted or shorter run resumes.
 4. ``rolls eval`` all checkpoints on the benchmark bags -> REPORT/metrics.json, report.md, figures/.
-5. The issue's acceptance checks from metrics.json -> REPORT/acceptance.md, and the wall time
-   of each phase -> REPORT/benchmark.json.
+5. The acceptance checks from metrics.json, then the navigation table (every method, the
+   reference rows and each model's no-input row) with the metrics where a learned model loses
+   to ground_prior or raw_radar_smear -> REPORT/acceptance.md; the wall time of each phase ->
+   REPORT/benchmark.json.
 
 ``--ci`` is the same pipeline shrunk to about a minute (small LiDAR, few frames, tiny models,
 a few steps): it tests the plumbing, not the numbers. Profiles are the dicts below.
@@ -149,7 +151,7 @@ def train_all(profile: dict, cache: Path, work: Path) -> dict[str, Path]:
 
 
 def acceptance(results: dict) -> list[tuple[str, bool | None, str]]:
-    """The issue's acceptance checks: ``(check, passed or None if not measurable, numbers)``."""
+    """The benchmark's acceptance checks: ``(check, passed or None if not measurable, numbers)``."""
     mean = results["mean"]
     seqs = results["sequences"]
 
@@ -179,6 +181,19 @@ def acceptance(results: dict) -> list[tuple[str, bool | None, str]]:
         ratios.append(f"{seq}: stage1/also_l {cd('rolls_stage1', seq) / a:.2f}, stage2/also_l {cd('rolls_stage2', seq) / a:.2f}")
     out.append(("gap to also_l in clear weather (CD ratio, reported)", None, "; ".join(ratios)))
     return out
+
+
+def navigation_lines(results: dict) -> list[str]:
+    """The navigation table (mean over sequences, every row) and, per metric, where a learned
+    model loses to ground_prior or raw_radar_smear."""
+    from rolls_core.eval.navigation import NAV_METRICS
+    from rolls_core.eval.report import losses, metric_table
+
+    metrics = NAV_METRICS + (("obs_gt_iou",) if any("obs_gt_iou" in m for m in results["mean"].values()) else ())
+    learned = [name for name, info in results["methods"].items() if "checkpoint" in info]
+    return ["## Navigation (mean over sequences; metrics in report.md)", "", metric_table(results["mean"], metrics),
+            "Where a learned model loses to `ground_prior` or `raw_radar_smear`:", "",
+            *losses(results["mean"], learned, metrics)]
 
 
 def main(argv=None) -> int:
@@ -236,10 +251,11 @@ def main(argv=None) -> int:
     times["total_s"] = sum(times.values())
 
     checks = acceptance(results)
-    lines = ["# Acceptance checks (issue 7)", ""]
+    lines = ["# Acceptance checks", ""]
     for check, ok, numbers in checks:
         mark = "reported" if ok is None else ("PASS" if ok else "FAIL")
         lines.append(f"- **{mark}** {check}: {numbers}")
+    lines += ["", *navigation_lines(results)]
     from rolls_core.eval.report import write_atomic
 
     write_atomic(out / "acceptance.md", "\n".join(lines) + "\n")

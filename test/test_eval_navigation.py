@@ -164,20 +164,18 @@ def test_height_maps_of_rows_without_a_height_head():
     occ = np.zeros(G.shape, np.float32)
     occ[1, 1, 0] = occ[1, 1, 1] = 0.8
     occ[2, 2, 0] = 0.4  # below 0.5: not occupied
-    h = occupancy_height(occ, G, ground=0.25)
+    h = occupancy_height(occ, G, ground_z=0.25)
     assert h[1, 1] == 2.0 and h[2, 2] == 0.25 and h[0, 0] == 0.25  # the top face of layer 1
-    r = radar_height(np.array([[1.5, -1.5, 0.1], [1.5, -1.5, 2.2]]), G, ground=0.25)
+    r = radar_height(np.array([[1.5, -1.5, 0.1], [1.5, -1.5, 2.2]]), G, ground_z=0.25)
     assert r[1, 0] == pytest.approx(2.2) and r[3, 3] == 0.25
-    assert radar_height(np.array([[1.5, -1.5, 0.1]]), G, ground=0.25)[1, 0] == 0.25  # below the ground
+    assert radar_height(np.array([[1.5, -1.5, 0.1]]), G, ground_z=0.25)[1, 0] == 0.25  # below the ground
 
 
-def test_the_ground_slab_follows_the_ground_of_each_column():
+def test_the_ground_slab_is_the_layer_holding_the_ground():
     from rolls_core.eval.navigation import ground_slab
 
-    ground = np.repeat(np.array([0.5, 1.0, 2.9, 3.2])[:, None], 4, axis=1)  # x = 3: above the grid
-    slab = ground_slab(G, ground)
-    assert slab[:, 0].tolist() == [[1, 0, 0], [0, 1, 0], [0, 0, 1], [0, 0, 0]]  # 1.0 lies in [1, 2)
-    assert slab.sum() == 12
+    assert ground_slab(G, 1.0)[:, :, 1].min() == 1.0 and ground_slab(G, 1.0).sum() == 16  # 1.0 lies in [1, 2)
+    assert ground_slab(G, 3.2).sum() == 0 and ground_slab(G, -0.1).sum() == 0  # outside the grid
 
 
 def test_published_grid_of_a_reference_row_is_the_band_inside_the_field_of_view():

@@ -6,12 +6,12 @@ are configurations of the one training loop (``rolls train --config <train_confi
 evaluated through a checkpoint; ``raw_radar`` computes its occupancy directly from the points.
 
 :data:`REFERENCES` are the rows that need no learning (:func:`reference_prediction`), each with
-the height map it publishes (the ground: the mounting ground under each column,
-:class:`~rolls_core.eval.navigation.NavScene`):
+the height map it publishes (the ground: the mounting ground ``NavScene.ground_z``, flat in the
+grid frame, as the node's obstacle band takes it):
 
 - ``all_occupied``: every voxel; height the grid top ``z_max``;
-- ``ground_prior``: the ground slab, in each column the voxel whose z interval holds the
-  ground, and nothing else; height the ground's z;
+- ``ground_prior``: the flat ground slab, the voxel layer whose z interval holds the ground,
+  and nothing else; height the ground's z;
 - ``raw_radar``: the radar points rasterized; height ``max(ground, highest radar point z)``;
 - ``raw_radar_smear``: the raw radar with the sensor's elevation uncertainty smeared from the
   radar's position, plus the ground slab; height as ``raw_radar``.
@@ -130,7 +130,7 @@ METHODS: dict[str, Method] = {m.name: m for m in (
 # name -> (label, input, description); rows whose output does not depend on the frame's points have input "none"
 REFERENCES: dict[str, tuple[str, str, str]] = {
     "all_occupied": ("All occupied", "none", "every voxel occupied (p = 1), no learning"),
-    "ground_prior": ("Ground prior", "none", "the ground slab at the mounting height and nothing else"),
+    "ground_prior": ("Ground prior", "none", "the flat ground slab at the mounting height and nothing else"),
     "raw_radar": ("Raw radar", "radar", METHODS["raw_radar"].description),
     "raw_radar_smear": ("Raw radar + smear", "radar",
                         "raw radar with the sensor's elevation uncertainty smeared, plus the ground slab "
@@ -145,12 +145,12 @@ def reference_prediction(name: str, points, grid: GridSpec, scene, elevation_sme
     ``points [N, >=3]`` (grid frame) in ``scene`` (a :class:`~rolls_core.eval.navigation.NavScene`)."""
     from .navigation import Prediction, ground_slab, radar_height
 
-    g = scene.ground  # [X, Y] grid z of the mounting ground under each column
+    g = scene.ground_z  # the mounting ground, flat: what the node knows
     if name == "all_occupied":
         return Prediction(np.ones(grid.shape, np.float32), None,
                           np.full(grid.bev_shape, grid.z_range[1], np.float32))
     if name == "ground_prior":
-        return Prediction(ground_slab(grid, g), None, g.astype(np.float32))
+        return Prediction(ground_slab(grid, g), None, np.full(grid.bev_shape, g, np.float32))
     if name == "raw_radar":
         return Prediction(raw_radar_occupancy(points, grid), None, radar_height(points, grid, g))
     if name == "raw_radar_smear":

@@ -263,7 +263,7 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
         if pred.obstacle_grid is None:
             pred.obstacle_grid = published_grid(grid, obstacle, pred.occupancy, scene, radar_points)
         if pred.height_map is None:
-            pred.height_map = occupancy_height(pred.occupancy, grid, scene.ground)
+            pred.height_map = occupancy_height(pred.occupancy, grid, scene.ground_z)
         return pred
 
     # rows that do not read the frame: once per bag

@@ -69,9 +69,10 @@ class NavScene:
     """One bag's geometry for the navigation metrics (grid frame, m, rad).
 
     radar_xyz [3], radar_rpy [3]: the radar's pose; visible [X, Y] bool: the field of view;
-    ground [X, Y] float64: grid-frame z of the mounting ground under each column's centre (the
-    base frame's z = 0 plane: tilted in the grid frame when the LiDAR is pitched or rolled on its
-    mount); ground_z: that ground under the radar (the obstacle band's mounting ground);
+    ground [X, Y] float64: grid-frame z of the ground under each column's centre (the base
+    frame's z = 0 plane: tilted in the grid frame when the LiDAR is pitched or rolled on its
+    mount), what the truth is measured from; ground_z: that ground under the radar, the
+    mounting ground the rows know (flat, as the node's obstacle band takes it);
     ground_source: ``ground_z`` (set in the obstacle config: a flat ground), ``tf_static`` (a
     base frame in the bag) or ``radar_height`` (flat, at radar z - radar_height_m).
     """
@@ -209,35 +210,33 @@ def published_grid(grid: GridSpec, obstacle, occupancy, scene: NavScene, radar_p
     return out
 
 
-def occupancy_height(occupancy, grid: GridSpec, ground, threshold: float = 0.5) -> np.ndarray:
+def occupancy_height(occupancy, grid: GridSpec, ground_z: float, threshold: float = 0.5) -> np.ndarray:
     """``[X, Y]`` float32 height map (grid z) of a row without a height head: the top face of
-    the column's highest voxel with ``p >= threshold``, ``ground`` (``[X, Y]`` or a number, grid
-    z) where none is."""
+    the column's highest voxel with ``p >= threshold``, ``ground_z`` where none is."""
     occ = np.asarray(occupancy) >= threshold
     Z = grid.shape[2]
     highest = Z - 1 - np.argmax(occ[:, :, ::-1], axis=2)
     top = grid.z_range[0] + (highest + 1) * grid.voxel_size[2]
-    return np.where(occ.any(axis=2), top, ground).astype(np.float32)
+    return np.where(occ.any(axis=2), top, ground_z).astype(np.float32)
 
 
-def ground_slab(grid: GridSpec, ground) -> np.ndarray:
-    """``[X, Y, Z]`` float32: per column, 1 in the voxel whose z interval holds ``ground``
-    (``[X, Y]`` or a number, grid z), else 0 (nothing where the ground lies outside the grid)."""
+def ground_slab(grid: GridSpec, ground_z: float) -> np.ndarray:
+    """``[X, Y, Z]`` float32: 1 in the voxel layer whose z interval holds ``ground_z`` (grid z),
+    else 0 (all 0 when the ground lies outside the grid)."""
     occ = np.zeros(grid.shape, np.float32)
-    k = np.floor((np.broadcast_to(ground, grid.bev_shape) - grid.z_range[0]) / grid.voxel_size[2]).astype(np.int64)
-    i, j = np.nonzero((k >= 0) & (k < grid.shape[2]))
-    occ[i, j, k[i, j]] = 1.0
+    k = math.floor((ground_z - grid.z_range[0]) / grid.voxel_size[2])
+    if 0 <= k < grid.shape[2]:
+        occ[:, :, k] = 1.0
     return occ
 
 
-def radar_height(points, grid: GridSpec, ground) -> np.ndarray:
-    """``[X, Y]`` float32 height map (grid z) of the raw radar rows: ``max(ground, highest radar
-    point z)`` per column (points inside the grid; ``ground`` ``[X, Y]`` or a number, grid z)."""
+def radar_height(points, grid: GridSpec, ground_z: float) -> np.ndarray:
+    """``[X, Y]`` float32 height map (grid z) of the raw radar rows: ``max(ground_z, highest
+    radar point z)`` per column (points inside the grid)."""
     from ..labels import height_map
 
     h, valid = height_map(np.asarray(points)[:, :3], grid)
-    ground = np.broadcast_to(ground, grid.bev_shape)
-    return np.where(valid, np.maximum(h + grid.z_range[0], ground), ground).astype(np.float32)
+    return np.where(valid, np.maximum(h + grid.z_range[0], ground_z), ground_z).astype(np.float32)
 
 
 def _ratio(num, den) -> float:
