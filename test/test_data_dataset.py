@@ -4,7 +4,8 @@ import pytest
 import torch
 
 from rolls_core.data import AugmentConfig, LabelsConfig, RollsDataset, build_cache, collate, split_frames
-from rolls_core.data.cache import BagFrames, frame_rng, label_frame
+from rolls_core.data.cache import BagFrames
+from rolls_core.labels.frame import frame_rng, label_frame
 from rolls_core.data.dataset import mirror_y, rotate_yaw
 from rolls_core.errors import RollsError
 from rolls_core.grid import GridSpec

@@ -10,7 +10,7 @@ import torch
 from rolls_core.config import from_dict
 from rolls_core.data import LabelsConfig, RollsDataset, build_cache
 from rolls_core.data.bags import iter_paired_scans
-from rolls_core.data.cache import lidar_occupancy_gt, occupancy_gt
+from rolls_core.labels.frame import lidar_occupancy_gt, occupancy_gt
 from rolls_core.data.dataset import rotate_yaw
 from rolls_core.errors import RollsError
 from rolls_core.eval.downstream import DownstreamScores, geometry_counts
@@ -240,7 +240,7 @@ def test_rolls_eval_scores_downstream_heads_against_lidar_labels_without_a_gt_to
 
     from rolls_core import checkpoint
     from rolls_core.cli import main
-    from rolls_core.data.cache import frame_ground_truth, frame_rng
+    from rolls_core.labels.frame import frame_ground_truth, frame_rng
     from test_downstream_eval import GRID as EGRID, SMALL as ESMALL
 
     sim = make_sim_bag(tmp_path / "m", frames=2)

@@ -15,7 +15,8 @@ import torch
 from rolls_core import checkpoint
 from rolls_core.config import from_dict
 from rolls_core.data import LabelsConfig, build_cache
-from rolls_core.data.cache import BagFrames, frame_rng, label_frame
+from rolls_core.data.cache import BagFrames
+from rolls_core.labels.frame import frame_rng, label_frame
 from rolls_core.errors import RollsError
 from rolls_core.eval.downstream import downstream_metrics, evaluate_downstream, iou_from_confusion
 from rolls_core.grid import GridSpec

@@ -10,7 +10,7 @@ from rolls_core.cli import main
 from rolls_core.config import from_dict
 from rolls_core.data import LabelsConfig
 from rolls_core.data.bags import iter_paired_scans
-from rolls_core.data.cache import occupancy_gt
+from rolls_core.labels.frame import occupancy_gt
 from rolls_core.grid import GridSpec
 from rolls_core.model import ModelConfig
 from rolls_core.model.downstream import build_net

@@ -3,7 +3,7 @@ same occ_gt / bev_labels rules as the simulator's ground truth."""
 import numpy as np
 import pytest
 
-from rolls_core.data.cache import occupancy_gt
+from rolls_core.labels.frame import occupancy_gt
 from rolls_core.errors import RollsError
 from rolls_core.grid import GridSpec
 from rolls_core.labels.semantic import label_lut, lidar_label_gt_points, load_label_table, map_point_labels

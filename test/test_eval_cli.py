@@ -15,7 +15,7 @@ from rolls_core.cli import main
 from rolls_core.config import from_dict
 from rolls_core.data import LabelsConfig
 from rolls_core.data.bags import iter_paired_scans
-from rolls_core.data.cache import occupancy_gt
+from rolls_core.labels.frame import occupancy_gt
 from rolls_core.eval.baselines import raw_radar_occupancy
 from rolls_core.eval.metrics import FrameMetrics, evaluate_frame
 from rolls_core.grid import GridSpec

@@ -16,7 +16,8 @@ import torch
 from rolls_core import checkpoint
 from rolls_core.config import from_dict
 from rolls_core.data import LabelsConfig, build_cache
-from rolls_core.data.cache import BagFrames, frame_rng, label_frame
+from rolls_core.data.cache import BagFrames
+from rolls_core.labels.frame import frame_rng, label_frame
 from rolls_core.errors import RollsError
 from rolls_core.train import load_train_config, train
 from rolls_core.train.loop import lr_at

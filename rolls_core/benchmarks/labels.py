@@ -126,7 +126,8 @@ def lidar_label_agreement(gt_cache: Path, lidar_cache: Path) -> dict:
 
 def run(quick: bool = False) -> dict:
     from ..data import AugmentConfig, LabelsConfig, build_cache
-    from ..data.cache import BagFrames, frame_rng, label_frame, lidar_occupancy_gt
+    from ..data.cache import BagFrames
+    from ..labels.frame import frame_rng, label_frame, lidar_occupancy_gt
     from ..labels import height_map, occupancy_queries, radar_mask
 
     cfg = LabelsConfig()

@@ -6,7 +6,8 @@ and the PyTorch Dataset over it.
 * :class:`RollsDataset`, :func:`collate`, :class:`AugmentConfig`, :func:`split_frames`,
   :func:`rank_indices` -- the training side (batch dict of ``docs/contracts.md``).
 """
-from .cache import build_cache, label_frame, occupancy_gt
+from ..labels.frame import label_frame, occupancy_gt
+from .cache import build_cache
 from .config import PRESETS, CacheConfig, DataConfig, LabelsConfig
 
 _TORCH_SIDE = ("AugmentConfig", "RollsDataset", "collate", "load_manifest", "rank_indices", "split_frames")

@@ -11,7 +11,7 @@ Two passes over a bag through ``rosbags.highlevel.AnyReader``:
    and mapped through ``data.label_table`` to rolls classes (:attr:`PairedScan.lidar_labels`).
 
 Ground truth: the bag's ``data.gt_topic`` when present and usable, else the LiDAR labels
-(:func:`.cache.frame_ground_truth`); the bag report's ``gt_source`` says which gave it.
+(:func:`rolls_core.labels.frame.frame_ground_truth`); the bag report's ``gt_source`` says which gave it.
 """
 from __future__ import annotations
 
@@ -25,7 +25,6 @@ import numpy as np
 from msg_adapters import AdapterError, pointcloud2_to_features
 
 from ..errors import RollsError
-from ..labels import inside_grid
 from ..labels.semantic import map_point_labels
 from .config import LabelsConfig
 from ..geometry import StaticTransforms, transform_points
@@ -317,31 +316,3 @@ def topic_messages(bag: str | Path, topic: str) -> list[tuple[int, object]]:
             msg = reader.deserialize(raw, conn.msgtype)
             out.append((msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec, msg))
         return out
-
-
-def read_bag_frames(bag: str | Path, stem: str, cfg: LabelsConfig):
-    """:class:`.cache.BagFrames` of one bag: its paired scans labelled by :func:`.cache.label_frame`.
-
-    The report gains ``gt_source``: ``gt_topic``, ``lidar_labels``, both joined by ``+`` when
-    frames differ (a GT message missing for some scans), or ``none``; and the per-source frame
-    counts ``gt_source_frames``."""
-    from .cache import BagFrames, frame_rng, label_frame
-
-    report: dict = {"skipped_no_lidar_in_grid": 0, "gt_source": "none", "gt_source_frames": {}}
-    origin = np.zeros(3)  # the grid frame is the LiDAR frame: the sensor sits at its origin
-    counts = report["gt_source_frames"]
-
-    def frames():
-        for scan in iter_paired_scans(bag, cfg, report):
-            if not inside_grid(scan.lidar, cfg.grid).any():  # e.g. a blinded LiDAR: no label, skip the frame
-                report["skipped_no_lidar_in_grid"] += 1
-                continue
-            frame = label_frame(scan.radar, scan.lidar, origin, cfg, frame_rng(cfg.cache.seed, stem, scan.index),
-                                f"{stem}:{scan.index}", (scan.radar_ns, scan.lidar_ns), scan.gt, scan.lidar_labels,
-                                gt_rng=frame_rng(cfg.cache.seed, stem, scan.index, stream=1))
-            source = frame.pop("gt_source", "none")
-            counts[source] = counts.get(source, 0) + 1
-            report["gt_source"] = "+".join(sorted(k for k in counts if k != "none")) or "none"
-            yield frame
-
-    return BagFrames(frames(), report)

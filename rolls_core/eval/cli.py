@@ -18,7 +18,7 @@ The UnO / 4D-Occ protocol of DESIGN.md section 6 over bags, for every method giv
   mounting ground; learned models that run through the Predictor are scored on their own
   published grid, every other row on :func:`rolls_core.inference.obstacle_band` of its occupancy;
 * downstream heads are scored against the frame's ground truth by the cache's one code path
-  (``rolls_core.data.cache.frame_ground_truth``): the GT topic, else the LiDAR's per-point
+  (``rolls_core.labels.frame.frame_ground_truth``): the GT topic, else the LiDAR's per-point
   labels (unobserved voxels unknown, not scored). ``metrics.json["gt_source"]`` says which.
 
 Metrics per frame (:func:`rolls_core.eval.metrics.evaluate_frame`,
@@ -143,7 +143,8 @@ def load_method(spec: str, device: str, grid=None) -> Method:
         from ..inference import Predictor
 
         predictor = Predictor(ckpt, device=device, mode="fast")
-        fn = _predictor_fn(predictor)
+        # a LiDAR-input model's own grid would floor its LiDAR returns as radar returns: the band decides
+        fn = _predictor_fn(predictor, published=input_key == "radar")
     scores = None
     if ckpt.heads:  # bev_seg / occ_pred: per-class IoU against the bags' ground truth, over all frames
         from .downstream import DownstreamScores
@@ -217,7 +218,8 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
     from tqdm import tqdm
 
     from ..data.bags import iter_paired_scans
-    from ..data.cache import _unique_stems, frame_ground_truth, frame_rng
+    from ..data.cache import unique_stems
+    from ..labels.frame import frame_ground_truth, frame_rng
     from ..errors import RollsError
     from ..inference import FovConfig, ObstacleConfig
     from ..labels import inside_grid
@@ -255,7 +257,7 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
     sums = {m.name: FrameMetrics() for m in methods}
     figure = None
     origin = np.zeros(3)  # grid frame = LiDAR frame (as the training reader): the sensor sits at 0
-    stem = _unique_stems([bag])[0]  # the cache's name of the bag: the same rays mark the same voxels free
+    stem = unique_stems([bag])[0]  # the cache's name of the bag: the same rays mark the same voxels free
     gt_sources = {} if gt_sources is None else gt_sources
 
     def complete(pred: Prediction, radar_points) -> Prediction:

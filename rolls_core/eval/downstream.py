@@ -3,7 +3,7 @@
 Labels are the ids of :data:`rolls_core.model.downstream.CLASS_NAMES` (0 empty / free, 1 ground,
 2 building, 3 vehicle, 4 pedestrian, 5 vegetation, 6 pole); ground truth 255 (occupied but
 unlabeled) is not scored, and 254 (unknown: not observed by a real bag's LiDAR,
-:func:`rolls_core.data.cache.lidar_occupancy_gt`) is not scored by anything. Scoring:
+:func:`rolls_core.labels.frame.lidar_occupancy_gt`) is not scored by anything. Scoring:
 
 * ``iou_<class>``: ``TP / (TP + FP + FN)`` over all scored cells / voxels of all frames
   (pooled, not averaged per frame); NaN when the class is absent from both prediction and truth.
@@ -78,7 +78,7 @@ class DownstreamScores:
     ``add_batch(batch)`` takes a training batch (docs/contracts.md, with ``bev_labels`` /
     ``occ_gt``); ``add_frame(points, occ_gt, bev_labels)`` one frame of the model's input points
     ``[N, 5]`` (grid frame) with ``occ_gt [X, Y, Z]`` / ``bev_labels [X, Y]`` uint8 (from
-    :func:`rolls_core.data.cache.occupancy_gt`), as ``rolls eval`` reads them from bags.
+    :func:`rolls_core.labels.frame.occupancy_gt`), as ``rolls eval`` reads them from bags.
     ``summary()`` -> ``{task: {"miou", "vehicle_iou", "iou_<class>", "accuracy",
     ["geometry_iou"], "frames", "confusion"}}``.
     """

@@ -6,6 +6,7 @@
 * :func:`rays.ray_samples` -- UnO-style free / occupied samples along LiDAR rays, for the
   ``uno_*`` baselines (``rays.py``, imported on demand as ``rolls_core.labels.rays``).
 * :mod:`semantic` -- per-point LiDAR ``label`` ids (SemanticKITTI) -> the project's classes.
+* :mod:`frame` -- one paired scan -> the fields of one cache frame, and its ground truth.
 """
 from .maps import height_map, inside_grid, radar_mask
 from .queries import QueryConfig, occupancy_queries

@@ -8,13 +8,13 @@ own table as a YAML mapping ``{raw_id: class}`` (:func:`load_label_table`). Ids 
 are 0 (unlabeled).
 
 :func:`lidar_label_gt_points` turns labelled LiDAR points into the simulator's ground-truth
-form (occupied voxel centres + class, ``[M, 4]``), so :func:`rolls_core.data.cache.occupancy_gt`
+form (occupied voxel centres + class, ``[M, 4]``), so :func:`rolls_core.labels.frame.occupancy_gt`
 makes ``occ_gt`` / ``bev_labels`` from either source with the same rules. A voxel's class is
 the majority of its labelled points (unlabeled points vote only where nothing else does: such
 a voxel stays occupied-unlabeled, 255 in ``occ_gt``); ties go to the smaller class id.
 Unlike the simulator's GT, LiDAR only knows what it observed: the voxels it hit and, by
 :func:`observed_free`, the voxels its rays passed through. Everything else is :data:`UNKNOWN`
-(254), which no loss and no metric counts (:func:`rolls_core.data.cache.lidar_occupancy_gt`).
+(254), which no loss and no metric counts (:func:`rolls_core.labels.frame.lidar_occupancy_gt`).
 """
 from __future__ import annotations
 
