@@ -23,7 +23,7 @@ def test_benchmark_ci_end_to_end_and_reuse(tmp_path, capsys):
     assert len(checks) == 6 and checks[-1].startswith("- **reported** gap to also_l")
     assert all(("**PASS**" in c) or ("**FAIL**" in c) for c in checks[:5])
     # the navigation table: every row, and one plain line per metric
-    assert "| Ground prior |" in "\n".join(acc) and "| rolls_stage2_no_input |" in "\n".join(acc)
+    assert "| Ground prior |" in "\n".join(acc) and "| Ours-stage2 (no input) |" in "\n".join(acc)
     plain = [line for line in acc if line.startswith("- obs_iou:") or line.startswith("- bev_obstacle_called_free:")]
     assert len(plain) == 2
     assert all(0.0 <= res["mean"]["rolls_stage1"][k] <= 1.0 for k in ("obs_iou", "bev_decided", "ece"))

@@ -267,7 +267,7 @@ def test_the_simulators_ground_is_base_link_from_tf_static(report):
 def test_rolls_eval_report_says_where_a_model_loses(report):
     md = (report["out"] / "report.md").read_text()
     assert "## Navigation" in md and "| Ground prior |" in md and "| Raw radar + smear |" in md
-    assert "| rolls_stage1_no_input |" in md
+    assert "| Ours-stage1 (no input) |" in md
     plain = [line for line in md.splitlines() if line.startswith("- obs_iou:")]
     assert len(plain) == 1 and ("loses to" in plain[0] or "no learned model loses" in plain[0])
     figs = sorted(p.name for p in (report["out"] / "figures").iterdir())

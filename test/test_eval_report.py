@@ -43,3 +43,26 @@ def test_metrics_json_is_strict_json_with_null_for_nan(tmp_path):
     assert data["sequences"]["urban_clear"]["raw_radar"]["NFCD"] is None
     assert data["mean"]["rolls_stage1"]["CD"] == 2.0
     assert [p.name for p in tmp_path.iterdir()] == ["metrics.json"]
+
+
+def test_navigation_table_and_the_plain_losses_lines():
+    from rolls_core.eval.report import losses, metric_table
+
+    mean = {"rolls_stage1": {"obs_iou": 0.15, "ece": 0.30, "height_mae": 0.5},
+            "ground_prior": {"obs_iou": 0.30, "ece": 0.10, "height_mae": math.nan},
+            "raw_radar_smear": {"obs_iou": 0.10, "ece": 0.20, "height_mae": 0.4},
+            "rolls_stage1_no_input": {"obs_iou": 0.11, "ece": 0.4, "height_mae": 0.9}}
+    keys = ("obs_iou", "ece", "height_mae")
+    table = metric_table(mean, keys).splitlines()
+    # the model, then the reference rows, then the no-input row; higher obs_iou and lower ece win
+    assert [row.split(" | ")[0] for row in table[2:]] == ["| Ours-stage1", "| Ground prior", "| Raw radar + smear",
+                                                         "| Ours-stage1 (no input)"]
+    assert table[3] == "| Ground prior | **0.300** | **0.100** | - |"
+    lines = losses(mean, ["rolls_stage1"], keys)
+    assert lines == ["- obs_iou: `rolls_stage1` (0.150) loses to `ground_prior` (0.300)",
+                     "- ece: `rolls_stage1` (0.300) loses to `ground_prior` (0.100) and `raw_radar_smear` (0.200)",
+                     "- height_mae: `rolls_stage1` (0.500) loses to `raw_radar_smear` (0.400)"]
+    assert losses(mean, ["rolls_stage1_no_input"], ("height_mae",)) == [
+        "- height_mae: `rolls_stage1_no_input` (0.900) loses to `raw_radar_smear` (0.400)"]
+    assert losses({"m": {"ece": 0.0}, "ground_prior": {"ece": 0.1}}, ["m"], ("ece",)) == [
+        "- ece: no learned model loses to `ground_prior` or `raw_radar_smear`"]

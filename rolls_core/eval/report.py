@@ -50,6 +50,8 @@ def _ordered_methods(names) -> list[str]:
 
 
 def _label(m: str) -> str:
+    if m.endswith(NO_INPUT):
+        return f"{_label(m[:-len(NO_INPUT)])} (no input)"
     return METHODS[m].label if m in METHODS else REFERENCES[m][0] if m in REFERENCES else m
 
 
