@@ -45,6 +45,7 @@ from msg_adapters import DEFAULT_LIMITS
 from .checkpoint import Checkpoint, load
 from .config import from_dict
 from .errors import RollsError
+from .geometry import rpy_to_matrix
 from .grid import GridSpec
 
 MODES = ("fast", "naive")
@@ -138,15 +139,6 @@ class OccupancyResult:
     ground_z: float | None = None
     ground_source: str | None = None
     timings: dict[str, float] = field(default_factory=dict)
-
-
-def rpy_to_matrix(rpy) -> np.ndarray:
-    """``[3, 3]`` rotation of fixed-axis roll, pitch, yaw (rad): ``Rz(yaw) Ry(pitch) Rx(roll)`` (REP 103)."""
-    r, p, y = (float(a) for a in rpy)
-    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
-    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-                     [-sp, cp * sr, cp * cr]])
 
 
 def visible_cells(grid: GridSpec, fov: FovConfig, xyz, rpy) -> np.ndarray:

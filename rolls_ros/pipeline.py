@@ -14,7 +14,6 @@ stamp too (tf2 reads 0 as "latest"; warned once). Power and Doppler are decoded 
 """
 from __future__ import annotations
 
-import math
 import sys
 import threading
 import time
@@ -28,6 +27,7 @@ import msg_adapters
 from msg_adapters import AdapterError
 from rolls_core.eval.palette import PALETTE
 from rolls_core.errors import RollsError
+from rolls_core.geometry import rpy_to_matrix
 from rolls_core.sensors import load_sensor, range_warnings, reference_range
 
 from .health import assess
@@ -52,35 +52,6 @@ class InputRejected(RollsError):
     def __init__(self, kind: str, message: str):
         super().__init__(message)
         self.kind = kind
-
-
-def rpy_to_matrix(rpy) -> np.ndarray:
-    """``[3, 3]`` float64 rotation for roll, pitch, yaw (radians): R = Rz(yaw) Ry(pitch) Rx(roll),
-    the fixed-axis XYZ convention of ROS (tf2 ``setRPY``)."""
-    r, p, y = (float(v) for v in rpy)
-    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
-    return np.array([
-        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-        [-sp, cp * sr, cp * cr],
-    ])
-
-
-def matrix_to_rpy(rotation: np.ndarray) -> list[float]:
-    """Roll, pitch, yaw (radians) of a ``[3, 3]`` rotation, inverse of :func:`rpy_to_matrix`."""
-    r = np.asarray(rotation, dtype=np.float64)
-    pitch = -math.asin(max(-1.0, min(1.0, float(r[2, 0]))))
-    return [math.atan2(r[2, 1], r[2, 2]), pitch, math.atan2(r[1, 0], r[0, 0])]
-
-
-def quaternion_to_matrix(q) -> np.ndarray:
-    """``[3, 3]`` rotation of a quaternion ``(x, y, z, w)`` (normalised first)."""
-    x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
 
 
 def stamp_ns(stamp: Any) -> int:

@@ -26,6 +26,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
+from rolls_core.atomic import replace_dir
 from rolls_core.errors import RollsError
 
 from .params import NodeConfig, default_params_file, load_params_file
@@ -136,46 +137,18 @@ def radar_messages(bag: Path, topic: str, state: dict | None = None) -> Iterator
         reader.close()
 
 
-def _transform_matrix(t: Any) -> np.ndarray:
-    from .pipeline import quaternion_to_matrix
-
-    m = np.eye(4)
-    q = t.rotation
-    m[:3, :3] = quaternion_to_matrix((q.x, q.y, q.z, q.w))
-    m[:3, 3] = (t.translation.x, t.translation.y, t.translation.z)
-    return m
-
-
 def bag_extrinsic(bag: Path, source_frame: str, target_frame: str) -> tuple[list[float], list[float]]:
     """Pose of ``source_frame`` in ``target_frame`` from the bag's ``/tf_static``, as
-    ``(xyz metres, rpy radians)``; the two frames must share an ancestor in the tf tree."""
-    from .pipeline import matrix_to_rpy
+    ``(xyz metres, rpy radians)``; the two frames must be connected in the tf tree."""
+    from rolls_core.data.bags import static_transforms
+    from rolls_core.geometry import to_xyz_rpy
 
-    reader = _open_reader(bag)
-    parent: dict[str, tuple[str, np.ndarray]] = {}  # child -> (parent, T_parent_child)
-    try:
-        conns = [c for c in reader.connections if c.topic == "/tf_static"]
-        for conn, _, raw in reader.messages(connections=conns):
-            for tf in reader.deserialize(raw, conn.msgtype).transforms:
-                parent[tf.child_frame_id] = (tf.header.frame_id, _transform_matrix(tf.transform))
-    finally:
-        reader.close()
-
-    def to_root(frame: str) -> dict[str, np.ndarray]:
-        chain, m = {frame: np.eye(4)}, np.eye(4)
-        while frame in parent and len(chain) <= len(parent):
-            frame, t = parent[frame][0], parent[frame][1]
-            m = t @ m
-            chain[frame] = m
-        return chain  # ancestor -> T_ancestor_start
-
-    src, dst = to_root(source_frame), to_root(target_frame)
-    common = next((f for f in src if f in dst), None)
-    if common is None:
+    tf = static_transforms(bag)
+    t = tf.lookup(target_frame, source_frame)
+    if t is None:
         raise RollsError(f"{bag}: /tf_static does not connect {source_frame!r} and {target_frame!r} "
-                         f"(frames: {sorted(set(parent) | {p for p, _ in parent.values()})})")
-    m = np.linalg.inv(dst[common]) @ src[common]
-    return [float(v) for v in m[:3, 3]], matrix_to_rpy(m[:3, :3])
+                         f"(frames: {tf.frames})")
+    return to_xyz_rpy(t)
 
 
 def with_bag_extrinsic(config: NodeConfig, bag: Path, topic: str, grid_frame: str) -> NodeConfig:
@@ -225,7 +198,7 @@ class BagRecorder:
 
     def commit(self) -> None:
         self.writer.close()
-        os.replace(self.tmp, self.out)
+        replace_dir(self.tmp, self.out)
 
     def abort(self) -> None:
         try:

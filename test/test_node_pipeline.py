@@ -11,8 +11,8 @@ import pytest
 from rolls_core.errors import RollsError
 from rolls_core.grid import GridSpec
 from rolls_ros.params import PARAMS, NodeConfig, load_params_file
-from rolls_ros.pipeline import (InputRejected, OccupancyPipeline, matrix_to_rpy, quaternion_to_matrix,
-                                rosbags_diagnostic_classes, rpy_to_matrix)
+from rolls_core.geometry import matrix_to_rpy, quaternion_to_matrix, rpy_to_matrix
+from rolls_ros.pipeline import InputRejected, OccupancyPipeline, rosbags_diagnostic_classes
 
 ROOT = Path(__file__).resolve().parents[1]
 

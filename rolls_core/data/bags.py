@@ -67,6 +67,16 @@ def _open(bag: Path):
     return BagReader(bag)
 
 
+def static_transforms(bag: str | Path) -> StaticTransforms:
+    """The bag's ``/tf_static`` tree (every TFMessage of the topic; empty when it has none)."""
+    tf = StaticTransforms()
+    with _open(Path(bag)) as reader:
+        conns = [c for c in reader.connections if c.topic == TF_STATIC]
+        for conn, _, raw in reader.messages(connections=conns):
+            tf.add_tf_message(reader.deserialize(raw, conn.msgtype))
+    return tf
+
+
 class BadCloud(RollsError):
     """A cloud of a bag that cannot be read; the others still can. ``reason`` omits the topic."""
 

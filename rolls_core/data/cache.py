@@ -19,6 +19,7 @@ from typing import Callable, Iterable
 
 import numpy as np
 
+from ..atomic import replace_dir
 from ..config import config_hash, to_dict
 from ..errors import RollsError
 from ..labels import inside_grid
@@ -192,13 +193,7 @@ def build_cache(bags: list[str | Path], out: str | Path, cfg: LabelsConfig | Non
             "bags": bag_reports, "shards": shards, "build_seconds": round(time.perf_counter() - t0, 3),
         }
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
-        if out.exists():  # swap: the old cache disappears only once the new one is complete
-            old_dir = out.parent / f".{out.name}.old-{os.getpid()}"
-            os.replace(out, old_dir)
-            os.replace(tmp, out)
-            shutil.rmtree(old_dir, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
+        replace_dir(tmp, out)  # the old cache disappears only once the new one is complete
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)

@@ -115,14 +115,9 @@ class ObservedTruth:
 def base_from_tf(bag: str | Path, lidar_frame: str) -> np.ndarray | None:
     """``T_base_lidar`` (4x4) of the first of :data:`BASE_FRAMES` the bag's ``/tf_static``
     connects to ``lidar_frame``, or None."""
-    from ..data.bags import TF_STATIC, _open
-    from ..geometry import StaticTransforms
+    from ..data.bags import static_transforms
 
-    tf = StaticTransforms()
-    with _open(Path(bag)) as reader:
-        conns = [c for c in reader.connections if c.topic == TF_STATIC]
-        for conn, _, raw in reader.messages(connections=conns):
-            tf.add_tf_message(reader.deserialize(raw, conn.msgtype))
+    tf = static_transforms(bag)
     for base in BASE_FRAMES:
         t = tf.lookup(base, lidar_frame)
         if t is not None:
@@ -251,7 +246,6 @@ def expected_calibration_error(p, occupied, bins: int = ECE_BINS) -> float:
     if p.size == 0:
         return math.nan
     b = np.minimum((p * bins).astype(np.int64), bins - 1)
-    n = np.bincount(b, minlength=bins)
     sum_p = np.bincount(b, weights=p, minlength=bins)
     sum_y = np.bincount(b, weights=y.astype(np.float64), minlength=bins)
     return float(np.abs(sum_y - sum_p).sum() / p.size)  # n_b/N |y_b/n_b - p_b/n_b|
