@@ -40,5 +40,8 @@ setup(
             "occupancy_node = rolls_ros.occupancy_node:main",
             "rolls = rolls_core.cli:main",
         ],
+        # commands and benchmark suites of the ROS layer, found by the core without naming it
+        "rolls.commands": ["replay = rolls_ros.replay"],
+        "rolls.bench_suites": ["node = rolls_ros.bench", "node_bev_seg = rolls_ros.bench_bev_seg"],
     },
 )

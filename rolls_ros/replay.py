@@ -31,6 +31,8 @@ from rolls_core.errors import RollsError
 
 from .params import NodeConfig, default_params_file, load_params_file
 
+HELP = "run the node's pipeline over a bag (offline or --live over DDS)"  # rolls --help (rolls.commands entry point)
+
 # Output topic -> message type, in the order they are written.
 OUTPUT_TYPES = {
     "/rolls/occupancy": "nav_msgs/msg/OccupancyGrid",

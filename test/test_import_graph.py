@@ -125,3 +125,24 @@ def test_imports_flow_one_way():
             assert not [d for d in deps if d.startswith("rolls_ros")], mod
         if mod.startswith("msg_adapters"):
             assert not [d for d in deps if d.startswith("rolls_core")], mod
+
+
+def test_the_core_names_no_ros_module_by_string():
+    """rolls_core finds the ROS layer's command and benchmarks through entry points only."""
+    named = []
+    for mod, path in project_modules().items():
+        if not mod.startswith(("rolls_core", "msg_adapters")):
+            continue
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Constant) and isinstance(node.value, str) and node.value.startswith("rolls_ros."):
+                named.append((mod, node.value))
+    assert named == []
+
+
+def test_ros_layer_commands_come_from_entry_points():
+    from rolls_core.benchmarks import suites
+    from rolls_core.cli import commands
+
+    assert commands()["replay"][0] == "rolls_ros.replay"
+    assert commands()["replay"][1].startswith("run the node's pipeline")
+    assert {"node", "node_bev_seg"} <= set(suites()) and "predictor" in suites()

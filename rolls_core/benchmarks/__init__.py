@@ -2,7 +2,7 @@
 
 Benchmarks are commands, never timed unit tests. Each suite is a module
 ``rolls_core.benchmarks.<name>`` exposing ``run(quick: bool) -> dict`` (JSON-able results,
-including a ``"table"`` list of row dicts) and is listed in :data:`SUITES`. Timings use
+including a ``"table"`` list of row dicts) and is listed in :data:`SUITES` (or, above the core, in the ``rolls.bench_suites`` entry-point group). Timings use
 :func:`measure`: warm-up, then median and p99 over many runs, with the thread count and
 device recorded, and where a suite has a reference (naive) path it is timed in the same
 process so the ratio is meaningful on a noisy machine.
@@ -25,9 +25,18 @@ SUITES: dict[str, str] = {
     "adapters": "rolls_core.benchmarks.adapters",
     "sim": "rolls_core.benchmarks.sim",
     "labels": "rolls_core.benchmarks.labels",
-    "node": "rolls_ros.bench",
-    "node_bev_seg": "rolls_ros.bench_bev_seg",
 }
+ENTRY_POINT_GROUP = "rolls.bench_suites"  # suites of the packages above the core: name = module
+
+
+def suites() -> dict[str, str]:
+    """:data:`SUITES` plus the ``rolls.bench_suites`` entry points (the node's suites): name -> module."""
+    import importlib.metadata
+
+    out = dict(SUITES)
+    for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
+        out.setdefault(ep.name, ep.value)
+    return out
 
 
 def measure(fn: Callable[[], object], runs: int = 100, warmup: int = 10, max_seconds: float = 30.0) -> dict:
@@ -78,24 +87,18 @@ def format_table(rows: list[dict]) -> str:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--suite", default="predictor", choices=sorted(SUITES) + ["all"],
+    parser.add_argument("--suite", default="predictor", choices=sorted(suites()) + ["all"],
                         help="which benchmark to run (default: predictor)")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of tables")
     parser.add_argument("--quick", action="store_true", help="fewer runs (smoke test of the benchmark)")
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..errors import RollsError
-
-    names = sorted(SUITES) if args.suite == "all" else [args.suite]
+    table = suites()
+    names = sorted(table) if args.suite == "all" else [args.suite]
     results = {}
     for name in names:
-        try:
-            module = importlib.import_module(SUITES[name])
-        except ModuleNotFoundError as exc:
-            if args.suite == "all":
-                continue
-            raise RollsError(f"benchmark suite {name!r} is not built yet ({exc.name} missing)") from exc
+        module = importlib.import_module(table[name])
         res = module.run(quick=args.quick)
         res.setdefault("environment", environment())
         results[name] = res
