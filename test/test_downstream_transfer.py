@@ -1,4 +1,4 @@
-"""``scripts/downstream_transfer.py --ci``: the pre-trained vs scratch protocol of issue 8 shrunk to
+"""``scripts/downstream_transfer.py --ci``: the pre-trained vs scratch protocol shrunk to
 seconds (simulate, label, pre-train, fine-tune both inits per task and seed, score held-out
 checkpoints, report), and run reuse."""
 import json
