@@ -185,3 +185,13 @@ def test_bag_check_reports_healthy_recoverable_and_unreadable(full_bag, half_bag
     assert rolls(["bag-check", str(cut)]) == 1
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.count(str(cut)) == 1 and "unreadable" in err
+
+
+def test_eval_skips_the_bad_cloud_and_names_it_once(bad_bag, ckpt, tmp_path, capsys):
+    bag, stamp = bad_bag
+    assert rolls(["eval", "--checkpoint", str(ckpt), "--bag", str(bag), "--out", str(tmp_path / "report"),
+                  "--quiet", "--no-figures", "--max-frames", "2"]) == 0
+    lines = [line for line in capsys.readouterr().out.splitlines() if "skipped" in line]
+    assert len(lines) == 1 and f"#{BAD_INDEX} (stamp {stamp / 1e9:.6f})" in lines[0] and "point_step" in lines[0]
+    report = json.loads((tmp_path / "report" / "metrics.json").read_text())
+    assert len(report["skipped_clouds"][bag.name]) == 1

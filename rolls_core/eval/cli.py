@@ -204,7 +204,7 @@ def _sequence_names(bags: list[Path]) -> list[str]:
 
 def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, stride: int, max_frames: int,
                  progress: bool, keep_figure_frame: bool, gt_sources: dict | None = None, fov=None, obstacle=None,
-                 scene_out: dict | None = None) -> tuple[dict, dict | None, int]:
+                 scene_out: dict | None = None, skipped_out: list | None = None) -> tuple[dict, dict | None, int]:
     """Evaluate ``methods`` on one bag. Returns ``({method: FrameMetrics}, figure frame or None,
     frames)``; the figure frame is the middle evaluated frame: ``{"radar", "lidar", "eval",
     "occupancy": {method: [X, Y, Z]}, "obstacle_grid": {method: [X, Y] int8}, "truth":
@@ -247,6 +247,10 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
         chosen = chosen[:: max(1, math.ceil(len(chosen) / max_frames))][:max_frames]
     if not chosen:
         raise RollsError(f"{bag}: no paired frame with evaluation LiDAR points in the grid")
+    if skipped_out is not None:  # bad clouds the reader skipped, one line each (pass 1 reads every cloud)
+        from ..data.bags import format_skipped
+
+        skipped_out.extend(format_skipped(e) for e in report.get("skipped_clouds", []))
     scene = scene_from_bag(bag, report, grid, fov, obstacle)
     if scene_out is not None:
         scene_out.update(radar_xyz=scene.radar_xyz.round(6).tolist(), radar_rpy=scene.radar_rpy.round(6).tolist(),
@@ -488,12 +492,12 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
     data = {"preset": preset, **({"label_table": label_table} if label_table else {}),
             **({"sensor": sensor} if sensor else {})}
     cfg = from_dict(LabelsConfig, {"data": data, "grid": grid.to_dict()}, "eval")
-    per_sequence, figs, frames, gt_source, scenes = {}, {}, {}, {}, {}
+    per_sequence, figs, frames, gt_source, scenes, skipped = {}, {}, {}, {}, {}, {}
     has_iou = False
     for seq, bag in zip(_sequence_names(bag_paths), bag_paths):
-        gt_source[seq], scenes[seq] = {}, {}
+        gt_source[seq], scenes[seq], skipped[seq] = {}, {}, []
         sums, fig, n = evaluate_bag(bag, all_methods, cfg, eval_topic, stride, max_frames, progress, figures,
-                                    gt_source[seq], fov, obstacle, scenes[seq])
+                                    gt_source[seq], fov, obstacle, scenes[seq], skipped[seq])
         per_sequence[seq] = {name: fm.summary() for name, fm in sums.items()}
         has_iou |= any("IoU" in s for s in per_sequence[seq].values())
         figs[seq], frames[seq] = fig, n
@@ -505,6 +509,7 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
                              if m.downstream is not None and m.downstream.frames}
     results["frames"] = frames
     results["gt_source"] = gt_source
+    results["skipped_clouds"] = {seq: lines for seq, lines in skipped.items() if lines}
     from ..atomic import atomic_dir
     from .downstream import downstream_markdown
 
@@ -529,6 +534,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"rolls eval: {name}: " + ", ".join(f"{k} {m[k]:.4f}" for k in ("CD", "NFCD", "AR", "L2", "obs_iou",
                                                                              "bev_obstacle_called_free", "height_mae")
                                                   if isinstance(m.get(k), float) and math.isfinite(m[k])))
+    for seq, lines in results.get("skipped_clouds", {}).items():
+        for line in lines:
+            print(f"rolls eval: {seq}: {line}")
     for name, tasks in results.get("downstream", {}).items():
         for task, sc in tasks.items():
             print(f"rolls eval: {name}: {task} mIoU {sc['miou']:.4f}, vehicle IoU {sc['vehicle_iou']:.4f} "
