@@ -130,17 +130,9 @@ def predictor(tmp_path_factory):
 
 
 def _publish(h, hz: float, seconds: float) -> int:
-    from test_node_support import radar_points
+    from test_node_support import publish_paced, radar_points
 
-    msgs = [h.cloud(radar_points(300, seed=s)) for s in range(4)]
-    t0, i = time.monotonic(), 0
-    while time.monotonic() - t0 < seconds:
-        msg = msgs[i % len(msgs)]
-        msg.header.stamp.sec = 2000 + i
-        h.pub.publish(msg)
-        i += 1
-        time.sleep(max(0.0, t0 + i / hz - time.monotonic()))
-    return i
+    return publish_paced(h, [h.cloud(radar_points(300, seed=s)) for s in range(4)], hz, seconds, 2000)
 
 
 LIVE = {"diagnostics.window": 2.0, "diagnostics.latency_budget_ms": 5000.0, "diagnostics.timeout": 1.0}

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from test_node_support import (NodeHarness, bag_messages, bag_raw, grid_array, gt_obstacle_cells, lidar_ground_cells,
-                               radar_points, random_checkpoint, real_predictor, require_default_model, rss_bytes,
-                               sim_bag)
+                               publish_paced, radar_points, random_checkpoint, real_predictor, require_default_model,
+                               rss_bytes, sim_bag)
 
 pytest.importorskip("rclpy")
 
@@ -249,15 +249,7 @@ def _load_run(harness, seconds: float, rate_hz: float) -> dict:
     stats = harness.node.pipeline.stats
     stats.latency_ms.clear()
     before = stats.snapshot()
-    msgs = [harness.cloud(radar_points(1000, seed=s)) for s in range(8)]
-    t0 = time.monotonic()
-    i = 0
-    while time.monotonic() - t0 < seconds:
-        msg = msgs[i % len(msgs)]
-        msg.header.stamp.sec = 1000 + i
-        harness.pub.publish(msg)
-        i += 1
-        time.sleep(max(0.0, t0 + i / rate_hz - time.monotonic()))
+    i = publish_paced(harness, [harness.cloud(radar_points(1000, seed=s)) for s in range(8)], rate_hz, seconds, 1000)
     time.sleep(1.0)
     after = stats.snapshot()
     lat = np.asarray(stats.latency_ms)

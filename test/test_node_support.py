@@ -168,6 +168,19 @@ class NodeHarness:
         rclpy.try_shutdown(context=self.context)
 
 
+def publish_paced(harness: "NodeHarness", msgs: list, hz: float, seconds: float, first_sec: int) -> int:
+    """Publish ``msgs`` round-robin at ``hz`` for ``seconds`` (stamps ``first_sec``, +1 s each, so
+    every cloud is fresh); returns how many were sent."""
+    t0, i = time.monotonic(), 0
+    while time.monotonic() - t0 < seconds:
+        msg = msgs[i % len(msgs)]
+        msg.header.stamp.sec = first_sec + i
+        harness.pub.publish(msg)
+        i += 1
+        time.sleep(max(0.0, t0 + i / hz - time.monotonic()))
+    return i
+
+
 def _stamp(msg) -> tuple[int, int]:
     return msg.header.stamp.sec, msg.header.stamp.nanosec
 
