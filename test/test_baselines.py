@@ -9,7 +9,7 @@ from rolls_core.errors import RollsError
 from rolls_core.grid import GridSpec
 from rolls_core.labels.rays import RayConfig, ray_samples
 from rolls_core.model import ModelConfig
-from rolls_core.model.baselines import VoxelNetConfig, VoxelOccNet, load_baseline, occupancy_grid
+from rolls_core.model.voxel_net import VoxelNetConfig, VoxelOccNet, load_baseline, occupancy_grid
 from rolls_core.train import load_train_config, train
 from test_train import GRID, make_cache
 

@@ -318,7 +318,7 @@ def test_backbone_lr_scale_sets_the_backbone_groups_rate(gt_cache, tmp_path):
     cfg = small_config(gt_cache, "bev_seg", "objective_options.backbone_lr_scale=0.1", "optim.lr=2e-3",
                        "epochs=1", "batch_size=3", "data.val_fraction=0.0")
     res = train(cfg, tmp_path / "run")
-    from rolls_core.train.checkpoints import load_training_state
+    from rolls_core.train.state import load_training_state
 
     groups = load_training_state(res.checkpoint)["optimizer"]["param_groups"]
     assert [g["lr"] for g in groups] == pytest.approx([2e-4, 2e-3])  # backbone, head

@@ -19,9 +19,8 @@ from rolls_core.labels.frame import occupancy_gt
 from rolls_core.eval.baselines import raw_radar_occupancy
 from rolls_core.eval.metrics import FrameMetrics, evaluate_frame
 from rolls_core.grid import GridSpec
-from rolls_core.labels import inside_grid
 from rolls_core.model import ModelConfig, RollsNet
-from rolls_core.model.baselines import VoxelNetConfig, VoxelOccNet
+from rolls_core.model.voxel_net import VoxelNetConfig, VoxelOccNet
 from simdata import make_sim_bag
 
 REPO = Path(__file__).resolve().parents[1]
@@ -95,7 +94,7 @@ def test_raw_radar_numbers_follow_the_protocol(setup, tmp_path):
     for scan in iter_paired_scans(fog, cfg):
         occ = raw_radar_occupancy(scan.radar, grid)
         rays = clean[scan.index]
-        fm.add(evaluate_frame(occ, grid, np.zeros(3), rays[inside_grid(rays, grid)], occupancy_gt(scan.gt, grid)[0]))
+        fm.add(evaluate_frame(occ, grid, np.zeros(3), rays[grid.in_bounds(rays)], occupancy_gt(scan.gt, grid)[0]))
         fm_fog.add(evaluate_frame(occ, grid, np.zeros(3), scan.lidar))
     want, fog_rays = fm.summary(), fm_fog.summary()
     for k in ("CD", "NFCD", "AR", "L2", "IoU"):

@@ -108,7 +108,7 @@ def test_cycle_finder_finds_a_known_cycle():
 def test_relative_imports_resolve_to_the_submodule():
     node = ast.parse("from . import distributed").body[0]
     assert imported_names("rolls_core.train.loop", False, node) == ["rolls_core.train.distributed", "rolls_core.train"]
-    node = ast.parse("from ..labels import inside_grid").body[0]
+    node = ast.parse("from ..labels import height_map").body[0]
     assert imported_names("rolls_core.data.bags", False, node)[-1] == "rolls_core.labels"
 
 

@@ -91,14 +91,3 @@ def test_radar_mask_marks_exactly_the_cells_with_radar_points():
     expected[0, 0] = expected[3, 3] = True
     np.testing.assert_array_equal(m, expected)
     assert not radar_mask(np.zeros((0, 5)), grid).any()
-
-
-def test_inside_grid_matches_in_bounds_at_the_edges():
-    from rolls_core.labels.maps import inside_grid
-
-    grid = GridSpec(x_range=(0.1, 51.3), y_range=(-25.7, 25.5), z_range=(-3.1, 2.9), voxel_size=0.4)
-    rng = np.random.default_rng(5)
-    edges = np.array([grid.lower, grid.upper])
-    pts64 = edges[rng.integers(0, 2, (4000, 3)), np.arange(3)] + rng.integers(-2, 3, (4000, 3)) * 1e-7
-    for pts in (pts64, pts64.astype(np.float32), rng.uniform(-30, 60, (2000, 5)).astype(np.float32)):
-        np.testing.assert_array_equal(inside_grid(pts, grid), grid.in_bounds(pts))

@@ -1,14 +1,14 @@
 """Training data from bags: reading (rosbag1 / rosbag2), pairing, extrinsics, the label cache
 and the PyTorch Dataset over it.
 
-* :class:`LabelsConfig` / :class:`DataConfig` -- topics (presets), pairing tolerance, extrinsics.
+* :class:`LabelsConfig` / :class:`BagDataConfig` -- topics (presets), pairing tolerance, extrinsics.
 * :func:`build_cache` -- ``rolls labels``: bags -> sharded cache + ``manifest.json``.
 * :class:`RollsDataset`, :func:`collate`, :class:`AugmentConfig`, :func:`split_frames`,
   :func:`rank_indices` -- the training side (batch dict of ``docs/contracts.md``).
 """
 from ..labels.frame import label_frame, occupancy_gt
 from .cache import build_cache
-from .config import PRESETS, CacheConfig, DataConfig, LabelsConfig
+from .config import PRESETS, BagDataConfig, CacheConfig, LabelsConfig
 
 _TORCH_SIDE = ("AugmentConfig", "RollsDataset", "collate", "load_manifest", "rank_indices", "split_frames")
 
@@ -23,6 +23,6 @@ def __getattr__(name: str):
 
 
 __all__ = [
-    "PRESETS", "AugmentConfig", "CacheConfig", "DataConfig", "LabelsConfig", "RollsDataset", "build_cache",
+    "PRESETS", "AugmentConfig", "BagDataConfig", "CacheConfig", "LabelsConfig", "RollsDataset", "build_cache",
     "collate", "label_frame", "load_manifest", "occupancy_gt", "rank_indices", "split_frames",
 ]

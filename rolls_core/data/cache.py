@@ -22,7 +22,6 @@ import numpy as np
 from ..atomic import replace_dir
 from ..config import config_hash, to_dict
 from ..errors import RollsError
-from ..labels import inside_grid
 from ..labels.frame import frame_rng, label_frame
 from ..labels.semantic import load_label_table
 from .bags import iter_paired_scans
@@ -100,7 +99,7 @@ def read_bag_frames(bag: str | Path, stem: str, cfg: LabelsConfig):
 
     def frames():
         for scan in iter_paired_scans(bag, cfg, report):
-            if not inside_grid(scan.lidar, cfg.grid).any():  # e.g. a blinded LiDAR: no label, skip the frame
+            if not cfg.grid.in_bounds(scan.lidar).any():  # e.g. a blinded LiDAR: no label, skip the frame
                 report["skipped_no_lidar_in_grid"] += 1
                 continue
             frame = label_frame(scan.radar, scan.lidar, origin, cfg, frame_rng(cfg.cache.seed, stem, scan.index),

@@ -36,7 +36,7 @@ PRESETS: dict[str, dict[str, str | None]] = {
 
 
 @dataclass
-class DataConfig:
+class BagDataConfig:
     """Where the scans are in a bag and how radar meets LiDAR.
 
     Attributes:
@@ -151,7 +151,7 @@ class CacheConfig:
 class LabelsConfig:
     """Everything ``rolls labels`` depends on; its hash keys the cache."""
 
-    data: DataConfig = field(default_factory=DataConfig)
+    data: BagDataConfig = field(default_factory=BagDataConfig)
     grid: GridSpec = field(default_factory=GridSpec)
     queries: QueryConfig = field(default_factory=QueryConfig)
     cache: CacheConfig = field(default_factory=CacheConfig)

@@ -17,7 +17,7 @@ import torch
 
 from ..errors import RollsError
 from ..grid import GridSpec
-from ..labels import height_map, inside_grid, radar_mask
+from ..labels import height_map, radar_mask
 from ..labels.semantic import UNKNOWN
 from .shards import ShardReader
 
@@ -98,9 +98,9 @@ def rotate_yaw(sample: dict, angle: float, grid: GridSpec, rng: np.random.Genera
     out = dict(sample)
     for key in ("radar", "lidar"):
         p = _rotate_xy(sample[key], c, cos, sin)
-        out[key] = p[inside_grid(p, grid)]
+        out[key] = p[grid.in_bounds(p)]
     q = _rotate_xy(sample["queries"], c, cos, sin)
-    inside = np.flatnonzero(inside_grid(q, grid))
+    inside = np.flatnonzero(grid.in_bounds(q))
     if inside.size == 0:
         return sample  # nothing left to supervise: keep the frame unrotated
     if inside.size < q.shape[0]:  # keep Q fixed so the batch stacks

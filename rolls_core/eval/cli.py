@@ -95,7 +95,7 @@ class Method:
 
 def method_name(stage: str, input_key: str) -> str:
     """Report name of a checkpoint's method (``also`` + ``lidar`` -> ``also_l``)."""
-    from ..model.baselines import BASELINE_STAGES
+    from ..model.voxel_net import BASELINE_STAGES
 
     if stage in BASELINE_STAGES:
         return f"{stage}_{'l' if input_key == 'lidar' else 'r'}"
@@ -125,7 +125,7 @@ def _predictor_fn(predictor, published: bool = True) -> Callable:
 def load_method(spec: str, device: str, grid=None) -> Method:
     """``[NAME=]PATH`` -> :class:`Method` (``RollsError`` for a bad file or another grid)."""
     from ..checkpoint import load
-    from ..model.baselines import BASELINE_STAGES, load_baseline, occupancy_grid
+    from ..model.voxel_net import BASELINE_STAGES, load_baseline, occupancy_grid
     from .navigation import Prediction
 
     name, sep, path = spec.partition("=")
@@ -222,7 +222,6 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
     from ..labels.frame import frame_ground_truth, frame_rng
     from ..errors import RollsError
     from ..inference import FovConfig, ObstacleConfig
-    from ..labels import inside_grid
     from .metrics import FrameMetrics, evaluate_frame
     from .navigation import (Prediction, navigation_metrics, observed_truth, occupancy_height, published_grid,
                              scene_from_bag)
@@ -241,7 +240,7 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
     report: dict = {}
     for scan in iter_paired_scans(bag, ecfg, report):
         if scan.index % stride == 0:
-            evals[scan.index] = scan.lidar[inside_grid(scan.lidar, grid), :3].copy()
+            evals[scan.index] = scan.lidar[grid.in_bounds(scan.lidar), :3].copy()
     chosen = sorted(i for i, e in evals.items() if len(e))
     if max_frames:
         chosen = chosen[:: max(1, math.ceil(len(chosen) / max_frames))][:max_frames]
@@ -289,7 +288,7 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
         observed = observed_truth(eval_pts, origin, grid, scene, obstacle,
                                   frame_rng(cfg.cache.seed, stem, scan.index, stream=2), cfg.data.label_rays,
                                   cfg.data.label_free_margin)
-        lidar_in = scan.lidar[inside_grid(scan.lidar, grid)]
+        lidar_in = scan.lidar[grid.in_bounds(scan.lidar)]
         occs, grids = {}, {}
         for m in methods:
             if m.input == "none":

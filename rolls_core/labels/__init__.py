@@ -8,7 +8,7 @@
 * :mod:`semantic` -- per-point LiDAR ``label`` ids (SemanticKITTI) -> the project's classes.
 * :mod:`frame` -- one paired scan -> the fields of one cache frame, and its ground truth.
 """
-from .maps import height_map, inside_grid, radar_mask
+from .maps import height_map, radar_mask
 from .queries import QueryConfig, occupancy_queries
 
-__all__ = ["QueryConfig", "height_map", "inside_grid", "occupancy_queries", "radar_mask"]
+__all__ = ["QueryConfig", "height_map", "occupancy_queries", "radar_mask"]

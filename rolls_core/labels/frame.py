@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..grid import GridSpec
-from .maps import height_map, inside_grid, radar_mask
+from .maps import height_map, radar_mask
 from .queries import occupancy_queries
 from .semantic import MAX_CLASS, UNKNOWN, lidar_label_gt_points, observed_free
 
@@ -36,7 +36,7 @@ def occupancy_gt(gt_points: np.ndarray, grid: GridSpec) -> tuple[np.ndarray, np.
     p = np.asarray(gt_points, dtype=np.float64)
     if p.size == 0:
         return occ, bev
-    inside = inside_grid(p, grid)
+    inside = grid.in_bounds(p)
     idx = grid.point_to_index(p[inside])
     idx = np.minimum(idx, np.array([nx - 1, ny - 1, nz - 1]))
     lab = p[inside, 3].astype(np.int64)
@@ -112,10 +112,10 @@ def label_frame(radar: np.ndarray, lidar: np.ndarray, origin: np.ndarray, cfg: L
     grid = cfg.grid
     radar = np.asarray(radar, np.float32)
     lidar = np.asarray(lidar, np.float32)
-    lidar_in = lidar[inside_grid(lidar, grid)]
+    lidar_in = lidar[grid.in_bounds(lidar)]
     queries, labels = occupancy_queries(lidar_in, origin, rng, cfg.queries, grid)
     hmap, hvalid = height_map(lidar_in, grid)
-    radar_in = radar[inside_grid(radar, grid)]
+    radar_in = radar[grid.in_bounds(radar)]
     keep = cfg.cache.lidar_max_points
     if keep and lidar_in.shape[0] > keep:
         lidar_in = lidar_in[np.sort(rng.choice(lidar_in.shape[0], keep, replace=False))]

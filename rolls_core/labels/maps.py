@@ -6,15 +6,10 @@ import numpy as np
 from ..grid import GridSpec
 
 
-def inside_grid(points: np.ndarray, grid: GridSpec) -> np.ndarray:
-    """``[N]`` bool: ``grid.in_bounds(points)`` (kept as the labels' name for it)."""
-    return grid.in_bounds(points)
-
-
 def _cells(points: np.ndarray, grid: GridSpec) -> tuple[np.ndarray, np.ndarray]:
     """Flat BEV cell index ``i * Y + j`` and z of the points inside the grid (3D bounds)."""
     p = np.asarray(points)
-    p = p[inside_grid(p, grid)]
+    p = p[grid.in_bounds(p)]
     nx, ny = grid.bev_shape
     (x0, y0, _), (vx, vy, _) = grid.lower, grid.voxel
     # inside the grid the offsets are >= 0, so truncation is floor; float rounding at the upper

@@ -18,7 +18,6 @@ import numpy as np
 
 from ..errors import RollsError
 from ..grid import GridSpec
-from .maps import inside_grid
 
 
 @dataclass
@@ -60,7 +59,7 @@ class QueryConfig:
 
 def _keep_in_grid(q: np.ndarray, grid: GridSpec, n: int, rng: np.random.Generator) -> np.ndarray:
     """``n`` rows of ``q`` inside the grid (resampled with replacement); empty when none is."""
-    inside = q[inside_grid(q, grid)]
+    inside = q[grid.in_bounds(q)]
     if inside.shape[0] == 0 or n == 0:
         return inside[:0]
     if inside.shape[0] >= n:
@@ -92,7 +91,7 @@ def occupancy_queries(points: np.ndarray, origin: np.ndarray, rng: np.random.Gen
         raise RollsError(f"occupancy_queries: points must be [N, >=3], got shape {pts.shape}")
     c = np.asarray(origin, dtype=np.float64).reshape(3)
     # Cheap filters on the whole scan first; rays are built only for the drawn points.
-    use = inside_grid(pts, grid)
+    use = grid.in_bounds(pts)
     d2 = np.zeros(pts.shape[0], dtype=np.float64)
     for axis in range(3):
         d2 += (pts[:, axis] - c[axis]) ** 2

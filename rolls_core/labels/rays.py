@@ -21,7 +21,6 @@ import numpy as np
 
 from ..errors import RollsError
 from ..grid import GridSpec
-from .maps import inside_grid
 from .queries import _keep_in_grid
 
 
@@ -75,7 +74,7 @@ def ray_samples(points: np.ndarray, origin: np.ndarray, rng: np.random.Generator
     if pts.ndim != 2 or pts.shape[1] < 3:
         raise RollsError(f"ray_samples: points must be [N, >=3], got shape {pts.shape}")
     c = np.asarray(origin, dtype=np.float64).reshape(3)
-    p = pts[inside_grid(pts, grid), :3].astype(np.float64)
+    p = pts[grid.in_bounds(pts), :3].astype(np.float64)
     d = np.linalg.norm(p - c, axis=1)
     keep = d > cfg.min_range + cfg.free_margin
     p, d = p[keep], d[keep]

@@ -25,7 +25,7 @@ RESUME_MUTABLE = ("epochs", "max_steps", "num_workers", "device", "threads", "lo
 
 
 @dataclass
-class DataConfig:
+class CacheDataConfig:
     """Which label caches (``rolls labels --out CACHE``) to train and validate on.
 
     Attributes:
@@ -137,7 +137,7 @@ class TrainConfig:
 
     objective: str = "stage1"
     objective_options: dict[str, Any] = field(default_factory=dict)
-    data: DataConfig = field(default_factory=DataConfig)
+    data: CacheDataConfig = field(default_factory=CacheDataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)

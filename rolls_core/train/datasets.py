@@ -12,7 +12,7 @@ from ..data.dataset import AugmentConfig, RollsDataset, load_manifest, split_fra
 from ..data.shards import ShardReader
 from ..errors import RollsError
 from ..grid import GridSpec
-from .config import DataConfig
+from .config import CacheDataConfig
 
 
 @dataclass
@@ -75,7 +75,7 @@ class Splits:
         return input_range(power, np.concatenate(counts)) if power.size else None
 
 
-def open_splits(cfg: DataConfig, seed: int) -> Splits:
+def open_splits(cfg: CacheDataConfig, seed: int) -> Splits:
     """Read the caches' manifests and split their frames (``RollsError`` for a missing cache or
     caches built on different grids). Without ``val_cache``, each cache holds out whole bags
     (a contiguous tail when it has one bag) for validation (``rolls_core.data.split_frames``)."""

@@ -145,7 +145,7 @@ def train(cfg: TrainConfig, out: str | Path, resume: bool = False) -> TrainResul
 def _train(cfg: TrainConfig, out: Path, resume: bool, dist: distributed.Dist) -> TrainResult:
     from tqdm import tqdm
 
-    from .checkpoints import init_weights, load_training_state, save_training_state
+    from .state import init_weights, load_training_state, save_training_state
 
     if cfg.threads:
         torch.set_num_threads(cfg.threads)

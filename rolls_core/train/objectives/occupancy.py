@@ -7,7 +7,7 @@
 * ``stage2``   (:class:`Stage2`): a stage-1 radar model (``init_from``) fine-tuned so its
   occupancy agrees with a frozen teacher's, stage-1 losses kept with the config's weights.
 * ``also``     (:class:`Also`): ALSO-style: BCE on the occupancy queries (around LiDAR surface
-  points) with the generic voxel network (:mod:`rolls_core.model.baselines`).
+  points) with the generic voxel network (:mod:`rolls_core.model.voxel_net`).
 * ``uno``      (:class:`Uno`): UnO-style: BCE on samples along the LiDAR rays (free before the
   return, occupied just behind it; :mod:`rolls_core.labels.rays`), same voxel network.
 
@@ -24,7 +24,7 @@ from torch import nn
 
 from ...errors import RollsError
 from ...labels.rays import RayConfig, ray_samples
-from ...model.baselines import VoxelNetConfig, VoxelOccNet
+from ...model.voxel_net import VoxelNetConfig, VoxelOccNet
 from .base import Objective, model_inputs
 from .stage1 import Stage1
 
