@@ -13,7 +13,14 @@ from .grid_msgs import (
     numpy_to_occupancy_grid,
     occupancy_grid_to_numpy,
 )
-from .message_classes import MessageClasses, rclpy_classes, rosbags_classes
+from .message_classes import (
+    DiagnosticClasses,
+    MessageClasses,
+    rclpy_classes,
+    rclpy_diagnostic_classes,
+    rosbags_classes,
+    rosbags_diagnostic_classes,
+)
 from .pointcloud2 import (
     DATATYPES,
     DEFAULT_ALIASES,
@@ -34,8 +41,9 @@ from .pointcloud2 import (
 
 __all__ = [
     "AdapterError", "DATATYPES", "DEFAULT_ALIASES", "DEFAULT_LIMITS", "FEATURE_NAMES", "IMAGE_ENCODINGS",
-    "MAX_POINT_BYTES", "CloudFeatures", "MessageClasses", "OccupancyGridArray", "PointLimits", "as_byte_buffer",
-    "fill_uint8", "image_to_numpy", "numpy_to_image", "numpy_to_occupancy_grid", "numpy_to_pointcloud2",
-    "occupancy_grid_to_numpy", "pointcloud2_dtype", "pointcloud2_to_features", "rclpy_classes", "read_points",
-    "resolve_feature_fields", "rosbags_classes", "structured_to_fields",
+    "MAX_POINT_BYTES", "CloudFeatures", "DiagnosticClasses", "MessageClasses", "OccupancyGridArray", "PointLimits",
+    "as_byte_buffer", "fill_uint8", "image_to_numpy", "numpy_to_image", "numpy_to_occupancy_grid",
+    "numpy_to_pointcloud2", "occupancy_grid_to_numpy", "pointcloud2_dtype", "pointcloud2_to_features",
+    "rclpy_classes", "rclpy_diagnostic_classes", "read_points", "resolve_feature_fields", "rosbags_classes",
+    "rosbags_diagnostic_classes", "structured_to_fields",
 ]

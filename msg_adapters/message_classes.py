@@ -13,7 +13,9 @@ over DDS) and for bag writing (rosbags, serialized to CDR)::
                                                                classes=bag), bag.OccupancyGrid.__msgtype__)
 
 Decoders (read_points, occupancy_grid_to_numpy, image_to_numpy) need no classes: they
-duck-type on field names.
+duck-type on field names. :class:`DiagnosticClasses` (:func:`rclpy_diagnostic_classes`,
+:func:`rosbags_diagnostic_classes`) are the diagnostic_msgs classes of one flavour, for
+/diagnostics.
 """
 from __future__ import annotations
 
@@ -94,5 +96,49 @@ def rosbags_classes(typestore: Any = None) -> MessageClasses:
             t["builtin_interfaces/msg/Time"], t["nav_msgs/msg/OccupancyGrid"], t["nav_msgs/msg/MapMetaData"],
             t["geometry_msgs/msg/Pose"], t["geometry_msgs/msg/Point"], t["geometry_msgs/msg/Quaternion"],
             t["sensor_msgs/msg/Image"], data_as="ndarray", typestore=typestore)
+    except KeyError as exc:
+        raise AdapterError(f"the typestore lacks message type {exc}") from exc
+
+
+@dataclass(frozen=True)
+class DiagnosticClasses:
+    """diagnostic_msgs classes of one flavour (rclpy or rosbags), beside :class:`MessageClasses`;
+    ``level_as_bytes`` for rclpy, whose ``byte`` fields take ``bytes``."""
+
+    DiagnosticArray: Any
+    DiagnosticStatus: Any
+    KeyValue: Any
+    level_as_bytes: bool
+
+    def array(self, stamp: Any, level: int, name: str, message: str, hardware_id: str, values: dict,
+              classes: MessageClasses) -> Any:
+        """``diagnostic_msgs/DiagnosticArray`` with one status: ``level`` (0 OK, 1 WARN, 2 ERROR),
+        ``values`` as KeyValues (floats with 3 decimals), header stamp ``stamp`` built with
+        ``classes`` of the same flavour (empty frame)."""
+        kvs = [self.KeyValue(key=str(k), value=_fmt(v)) for k, v in values.items()]
+        lvl = bytes([level]) if self.level_as_bytes else int(level)
+        status = self.DiagnosticStatus(level=lvl, name=name, message=message, hardware_id=hardware_id, values=kvs)
+        return self.DiagnosticArray(header=classes.header("", stamp), status=[status])
+
+
+def _fmt(v: Any) -> str:
+    return f"{v:.3f}" if isinstance(v, float) else str(v)
+
+
+def rclpy_diagnostic_classes() -> DiagnosticClasses:
+    """The rclpy diagnostic_msgs classes (needs the ROS 2 Jazzy diagnostic_msgs wheel)."""
+    try:
+        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+    except ImportError as exc:
+        raise AdapterError(f"rclpy message packages are not installed ({exc})") from exc
+    return DiagnosticClasses(DiagnosticArray, DiagnosticStatus, KeyValue, level_as_bytes=True)
+
+
+def rosbags_diagnostic_classes(typestore: Any) -> DiagnosticClasses:
+    """The diagnostic_msgs classes of a rosbags typestore (e.g. ``rosbags_classes().typestore``)."""
+    t = typestore.types
+    try:
+        return DiagnosticClasses(t["diagnostic_msgs/msg/DiagnosticArray"], t["diagnostic_msgs/msg/DiagnosticStatus"],
+                                 t["diagnostic_msgs/msg/KeyValue"], level_as_bytes=False)
     except KeyError as exc:
         raise AdapterError(f"the typestore lacks message type {exc}") from exc

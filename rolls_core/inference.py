@@ -141,6 +141,25 @@ class OccupancyResult:
     timings: dict[str, float] = field(default_factory=dict)
 
 
+class RadarPose:
+    """The radar's pose in the grid frame: ``xyz [3]`` (m) and ``rpy [3]`` (rad, roll pitch yaw),
+    float64, with the float32 transform :meth:`to_grid` applies to radar-frame points."""
+
+    def __init__(self, xyz, rpy):
+        self.xyz = np.asarray(xyz, dtype=np.float64).reshape(3)
+        self.rpy = np.asarray(rpy, dtype=np.float64).reshape(3)
+        # points are rows: p' = p R^T + t, in float32 like the points
+        self._rotation_t = np.ascontiguousarray(rpy_to_matrix(self.rpy).astype(np.float32).T)
+        self._translation = self.xyz.astype(np.float32)
+
+    def to_grid(self, points: np.ndarray) -> np.ndarray:
+        """``points [N, >=3]`` float32, radar frame -> a new array in the grid frame: xyz rotated and
+        shifted, the other columns (power, Doppler: frame-independent scalars) unchanged."""
+        out = points.copy()
+        out[:, :3] = points[:, :3] @ self._rotation_t + self._translation
+        return out
+
+
 def visible_cells(grid: GridSpec, fov: FovConfig, xyz, rpy) -> np.ndarray:
     """``[X, Y]`` bool: BEV cells the radar at pose (``xyz`` m, ``rpy`` rad, in the grid frame) can see."""
     X, Y, _ = grid.shape
@@ -282,7 +301,8 @@ class Predictor:
     """Loaded model + everything per-frame inference needs. Not thread-safe: one per thread.
 
     Build with :meth:`from_checkpoint`. ``predict(points [N, 5] float32, grid frame)`` returns an
-    :class:`OccupancyResult`.
+    :class:`OccupancyResult`; :meth:`to_grid` maps radar-frame points into the grid frame with
+    the radar pose of :meth:`set_radar_pose` (:attr:`radar_pose`).
     """
 
     def __init__(self, ckpt: Checkpoint, device: str = "cpu", threads: int | None = None, mode: str = "fast",
@@ -353,9 +373,23 @@ class Predictor:
         and :attr:`mount_ground_z` (grid-frame z of the ground under the radar, see
         :func:`mounting_ground`, which raises :class:`RollsError` for a band outside the grid)."""
         self.mount_ground_z = self.check_radar_pose(xyz, rpy)
-        self.radar_xyz = np.asarray(xyz, dtype=np.float64).reshape(3)
-        self.radar_rpy = np.asarray(rpy, dtype=np.float64).reshape(3)
+        self.radar_pose = RadarPose(xyz, rpy)
         self.visible = visible_cells(self.grid, self.fov, self.radar_xyz, self.radar_rpy)
+
+    @property
+    def radar_xyz(self) -> np.ndarray:
+        """``[3]`` float64: the radar's position in the grid frame (m)."""
+        return self.radar_pose.xyz
+
+    @property
+    def radar_rpy(self) -> np.ndarray:
+        """``[3]`` float64: the radar's roll, pitch, yaw in the grid frame (rad)."""
+        return self.radar_pose.rpy
+
+    def to_grid(self, points: np.ndarray) -> np.ndarray:
+        """``points [N, 5]`` float32 x y z power doppler in the radar frame -> grid frame, by the
+        radar pose (:meth:`RadarPose.to_grid`); what :meth:`predict` takes."""
+        return self.radar_pose.to_grid(points)
 
     # ---- the per-frame path --------------------------------------------------------------
     def _points(self, points) -> torch.Tensor:

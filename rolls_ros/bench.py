@@ -56,7 +56,8 @@ def run(quick: bool = False, predictor: Any = None) -> dict:
 
     from .occupancy_node import GRID_QOS, OccupancyNode
     from .params import NodeConfig
-    from .pipeline import load_predictor
+    from .predictor import load_predictor
+    from .topics import OCCUPANCY_TOPIC
 
     runs, warmup = (30, 5) if quick else (300, 20)
     predictor = predictor if predictor is not None else load_predictor(NodeConfig())
@@ -81,11 +82,11 @@ def run(quick: bool = False, predictor: Any = None) -> dict:
         received.append(time.perf_counter())
         got.set()
 
-    client.create_subscription(OccupancyGrid, "/rolls/occupancy", on_grid, GRID_QOS)
+    client.create_subscription(OccupancyGrid, OCCUPANCY_TOPIC, on_grid, GRID_QOS)
     pub = client.create_publisher(PointCloud2, "/radar/points", qos_profile_sensor_data)
     try:
         deadline = time.monotonic() + 10.0
-        while (pub.get_subscription_count() == 0 or client.count_publishers("/rolls/occupancy") == 0) \
+        while (pub.get_subscription_count() == 0 or client.count_publishers(OCCUPANCY_TOPIC) == 0) \
                 and time.monotonic() < deadline:
             time.sleep(0.05)
         round_trip = []
@@ -118,11 +119,9 @@ def run(quick: bool = False, predictor: Any = None) -> dict:
     # fresh thread like the node's worker (the main thread's torch/OpenMP state differs).
     # Twice: back to back (warm caches) and at the radar's rate like the node (idle gaps between
     # calls: on this machine one call then takes ~1.3x as long), so the node's own overhead is
-    # the difference to the second.
-    points = node.pipeline.transform(pointcloud2_to_features(cloud).features)
+    # the difference to the second. bev_seg=False as the node calls it: a BEV head finishes after the grid.
+    points = predictor.to_grid(pointcloud2_to_features(cloud).features)
     box: dict = {}
-    # the grid's share of predict, as the node calls it (a BEV head finishes after the grid)
-    grid_kwargs = {"bev_seg": False} if getattr(predictor, "has_bev_seg", False) else {}
 
     def paced() -> None:
         times, due = [], time.perf_counter()
@@ -130,12 +129,12 @@ def run(quick: bool = False, predictor: Any = None) -> dict:
             time.sleep(max(0.0, due - time.perf_counter()))
             due += period
             t = time.perf_counter()
-            predictor.predict(points, **grid_kwargs)
+            predictor.predict(points, bev_seg=False)
             times.append((time.perf_counter() - t) * 1e3)
         box["paced"] = np.asarray(times[warmup:])
 
     ref = threading.Thread(target=lambda: (box.update(
-        direct=measure(lambda: predictor.predict(points, **grid_kwargs), runs=max(20, runs // 3), warmup=5)),
+        direct=measure(lambda: predictor.predict(points, bev_seg=False), runs=max(20, runs // 3), warmup=5)),
         paced()))
     ref.start()
     ref.join()

@@ -22,9 +22,10 @@ TARGET_MS = 10.0
 def run(quick: bool = False, pairs: int | None = None) -> dict:
     from rolls_core import checkpoint
     from rolls_core.benchmarks import environment
-    from rolls_core.inference import Predictor
 
     from . import bench
+    from .params import NodeConfig
+    from .predictor import load_predictor
 
     pairs = pairs or (1 if quick else 4)
     ck = checkpoint.load(None)
@@ -37,7 +38,9 @@ def run(quick: bool = False, pairs: int | None = None) -> dict:
         path = checkpoint.save(Path(tmp) / "plain.pt", plain, stage="stage1", inference=dict(ck.inference))
         for i in range(pairs):
             for name in (("without head", "with head") if i % 2 == 0 else ("with head", "without head")):
-                pred = Predictor.from_checkpoint(path if name == "without head" else None, threads=1)
+                # the node's default parameters (one thread), with or without the head
+                pred = load_predictor(NodeConfig().replace({"checkpoint": str(path) if name == "without head" else "",
+                                                            "threads": 1}))
                 r = bench.run(quick=quick, predictor=pred)
                 runs[name].append((r["p50_ms"], r["p99_ms"]))
     table = []

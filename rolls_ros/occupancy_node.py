@@ -50,9 +50,10 @@ class OccupancyNode(Node):
 
     def __init__(self, predictor: Any = None, **node_kwargs):
         super().__init__(NODE_NAME, **node_kwargs)
-        from msg_adapters import rclpy_classes
+        from msg_adapters import rclpy_classes, rclpy_diagnostic_classes
 
-        from .pipeline import OccupancyPipeline, load_predictor, rclpy_diagnostic_classes
+        from .pipeline import OccupancyPipeline
+        from .predictor import load_predictor
 
         try:
             for spec in PARAMS:
@@ -76,8 +77,8 @@ class OccupancyNode(Node):
         from nav_msgs.msg import OccupancyGrid
         from sensor_msgs.msg import Image, PointCloud2
 
-        from .pipeline import (BEV_SEG_TOPIC, DIAGNOSTICS_TOPIC, HEIGHT_TOPIC, OCCUPANCY_3D_TOPIC,
-                               OCCUPANCY_TOPIC)
+        from .topics import (BEV_SEG_COLOR_TOPIC, BEV_SEG_TOPIC, DIAGNOSTICS_TOPIC, HEIGHT_TOPIC,
+                             OCCUPANCY_3D_TOPIC, OCCUPANCY_TOPIC)
 
         self._occupancy_topic = OCCUPANCY_TOPIC
         self._outputs = {
@@ -87,8 +88,7 @@ class OccupancyNode(Node):
         }
         if predictor.has_bev_seg:
             self._outputs[BEV_SEG_TOPIC] = self.create_publisher(Image, BEV_SEG_TOPIC, OUTPUT_QOS)
-            self._outputs[BEV_SEG_TOPIC + "/color"] = self.create_publisher(Image, BEV_SEG_TOPIC + "/color",
-                                                                               OUTPUT_QOS)
+            self._outputs[BEV_SEG_COLOR_TOPIC] = self.create_publisher(Image, BEV_SEG_COLOR_TOPIC, OUTPUT_QOS)
         else:
             self.get_logger().info(f"model {predictor.model_id} has no BEV segmentation head: "
                                    f"{BEV_SEG_TOPIC} is not published")

@@ -7,8 +7,9 @@ classes (``msg_adapters.rclpy_classes()`` for the node, ``rosbags_classes()`` fo
 Because the node and ``rolls replay`` call the same object, a test of one is a test of the other.
 
 Frames: the cloud is in the radar frame (``radar_frame`` parameter); the extrinsic
-``radar_to_grid.xyz / .rpy`` maps it into the grid frame (``predictor.grid.frame_id``), in
-which every output is expressed. Stamps: every output carries the input cloud's stamp, a zero
+``radar_to_grid.xyz / .rpy`` is the Predictor's radar pose (``set_radar_pose``), whose
+``to_grid`` maps the points into the grid frame (``predictor.grid.frame_id``), in which every
+output is expressed. Stamps: every output carries the input cloud's stamp, a zero
 stamp too (tf2 reads 0 as "latest"; warned once). Power and Doppler are decoded through the
 ``sensor`` preset (:mod:`rolls_core.sensors`) onto the model's scale.
 """
@@ -17,27 +18,21 @@ from __future__ import annotations
 import sys
 import threading
 import time
-from collections import Counter, deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
 
 import msg_adapters
-from msg_adapters import AdapterError
+from msg_adapters import AdapterError, DiagnosticClasses
 from rolls_core.eval.palette import PALETTE
 from rolls_core.errors import RollsError
-from rolls_core.geometry import rpy_to_matrix
 from rolls_core.sensors import load_sensor, range_warnings, reference_range
 
-from .health import assess
+from .health import PipelineStats, assess
 from .params import NodeConfig
+from .topics import BEV_SEG_COLOR_TOPIC, BEV_SEG_TOPIC, HEIGHT_TOPIC, OCCUPANCY_3D_TOPIC, OCCUPANCY_TOPIC
 
-OCCUPANCY_TOPIC = "/rolls/occupancy"
-HEIGHT_TOPIC = "/rolls/height"
-OCCUPANCY_3D_TOPIC = "/rolls/occupancy_3d"
-BEV_SEG_TOPIC = "/rolls/bev_segmentation"
-DIAGNOSTICS_TOPIC = "/diagnostics"
 DIAGNOSTIC_NAME = "rolls occupancy_node"
 
 # x y z prob, float32: the layout of /rolls/occupancy_3d points.
@@ -68,7 +63,6 @@ class PipelineOutput:
         result: the Predictor's ``OccupancyResult`` (arrays in the grid frame).
         messages: output topic -> message (only the enabled outputs).
         timings: stage -> ms: ``decode``, ``transform``, ``predict``, ``build``, ``total``.
-        num_points: radar points given to the predictor.
         blind: why the cloud held no usable point (then ``result`` is None and ``messages`` holds
             only an all-unknown OccupancyGrid), else "".
     """
@@ -77,146 +71,32 @@ class PipelineOutput:
     result: Any
     messages: dict[str, Any]
     timings: dict[str, float]
-    num_points: int
     blind: str = ""
-
-
-@dataclass
-class PipelineStats:
-    """Counters and latency windows shown on /diagnostics (thread-safe).
-
-    Besides the totals, the events of the last ``window_s`` seconds of :attr:`clock` (received,
-    dropped, rejected and published clouds, and the published clouds' latencies) feed the
-    ``window.*`` values of :meth:`snapshot`, from which :func:`rolls_ros.health.assess` sets the
-    /diagnostics level. ``clock``: seconds, ``time.monotonic`` in the node; offline replay uses
-    bag time (:meth:`use_clock`). A ``blind`` error (a published all-unknown grid) is no rejection.
-    """
-
-    window: int = 1000
-    counters: Counter = field(default_factory=Counter)
-    errors: Counter = field(default_factory=Counter)
-    last_error: str = ""
-    window_s: float = 5.0
-    clock: Callable[[], float] = time.monotonic
-
-    def __post_init__(self):
-        self._lock = threading.Lock()
-        self.latency_ms: deque = deque(maxlen=self.window)  # end-to-end, set by the caller
-        self.predict_ms: deque = deque(maxlen=self.window)
-        self.outside_ms: deque = deque(maxlen=self.window)
-        self.wait_ms: deque = deque(maxlen=self.window)  # arrival -> the worker takes the cloud
-        self.arrivals: deque = deque(maxlen=self.window)  # monotonic seconds of received clouds
-        # (clock s, value) of the recent events; bounded so that no snapshot for a while cannot grow them
-        self._recent = {k: deque(maxlen=100 * self.window) for k in ("received", "dropped", "rejected", "published")}
-        self.started = self.clock()
-        self.last_arrival: float | None = None
-
-    def use_clock(self, clock: Callable[[], float]) -> None:
-        """Measure windows, rates and timeouts on ``clock`` (seconds) from now on."""
-        with self._lock:
-            self.clock = clock
-            self.started = clock()
-
-    def count(self, name: str, n: int = 1) -> None:
-        with self._lock:
-            self.counters[name] += n
-            if name == "clouds_dropped":
-                self._recent["dropped"].append((self.clock(), n))
-
-    def error(self, kind: str, message: str) -> None:
-        with self._lock:
-            self.errors[kind] += 1
-            self.last_error = message
-            if kind != "blind":
-                self._recent["rejected"].append((self.clock(), message))
-
-    def arrival(self, t: float) -> None:
-        with self._lock:
-            self.counters["clouds_received"] += 1
-            self.arrivals.append(t)
-            self.last_arrival = t
-            self._recent["received"].append((t, 1))
-
-    def latency(self, total_ms: float, predict_ms: float, wait_ms: float = 0.0) -> None:
-        """One published cloud: end-to-end ms, of which ``predict_ms`` in the Predictor and
-        ``wait_ms`` waiting for the worker (busy with the previous cloud)."""
-        with self._lock:
-            self.wait_ms.append(wait_ms)
-            self.latency_ms.append(total_ms)
-            self.predict_ms.append(predict_ms)
-            self.outside_ms.append(total_ms - predict_ms)
-            self._recent["published"].append((self.clock(), total_ms))
-
-    def _window(self, now: float) -> dict:
-        """``window.*`` values over the last ``window_s`` s (caller holds the lock)."""
-        for events in self._recent.values():
-            while events and now - events[0][0] >= self.window_s:  # the window is (now - window_s, now]
-                events.popleft()
-        received = sum(n for _, n in self._recent["received"])
-        dropped = sum(n for _, n in self._recent["dropped"])
-        lat = np.asarray([ms for _, ms in self._recent["published"]], dtype=np.float64)
-        span = min(self.window_s, now - self.started)
-        return {
-            "window.seconds": float(self.window_s), "window.received": int(received),
-            "window.dropped": int(dropped), "window.rejected": len(self._recent["rejected"]),
-            "window.published": int(lat.size),
-            "window.drop_rate": dropped / received if received else 0.0,
-            "window.rate_hz": received / span if span > 0 else 0.0,
-            "window.latency_p99_ms": float(np.percentile(lat, 99)) if lat.size else float("nan"),
-            "window.last_rejection": self._recent["rejected"][-1][1] if self._recent["rejected"] else "",
-            "seconds_since_start": float(now - self.started),
-            "seconds_since_last_cloud": float(now - self.last_arrival) if self.last_arrival is not None
-            else float("nan"),
-        }
-
-    def snapshot(self, now: float | None = None) -> dict:
-        """Plain numbers: latency p50/p99 (ms), input rate (Hz over the last 5 s), counters, and
-        the ``window.*`` values of the last ``window_s`` s (``now``: on :attr:`clock`)."""
-        with self._lock:
-            lat, pred, out, wait = (np.asarray(d, dtype=np.float64) for d in (self.latency_ms, self.predict_ms,
-                                                                               self.outside_ms, self.wait_ms))
-            now = self.clock() if now is None else now
-            recent = [t for t in self.arrivals if now - t <= 5.0]
-            rate = (len(recent) - 1) / (recent[-1] - recent[0]) if len(recent) > 1 and recent[-1] > recent[0] \
-                else 0.0
-            snap = {
-                "latency_p50_ms": float(np.median(lat)) if lat.size else float("nan"),
-                "latency_p99_ms": float(np.percentile(lat, 99)) if lat.size else float("nan"),
-                "predict_p50_ms": float(np.median(pred)) if pred.size else float("nan"),
-                "outside_predictor_p50_ms": float(np.median(out)) if out.size else float("nan"),
-                "queue_wait_p50_ms": float(np.median(wait)) if wait.size else float("nan"),
-                "input_rate_hz": float(rate),
-                "errors_total": int(sum(self.errors.values())),
-                "last_error": self.last_error,
-            }
-            snap.update({k: int(v) for k, v in self.counters.items()})
-            snap.update({f"errors.{k}": int(v) for k, v in self.errors.items()})
-            snap.update(self._window(now))
-        return snap
 
 
 class OccupancyPipeline:
     """decode -> transform -> predict -> build messages, for one radar cloud at a time.
 
     Args:
-        predictor: a ``rolls_core.inference.Predictor`` (``grid``, ``model_id``, ``has_bev_seg``,
-            ``set_radar_pose``, ``predict``).
+        predictor: a ``rolls_core.inference.Predictor`` (``grid``, ``model_id``, ``ckpt``,
+            ``has_bev_seg``, ``check_radar_pose``, ``set_radar_pose``, ``to_grid``, ``predict``,
+            ``finish_bev_seg``).
         config: the node's parameters (:class:`~rolls_ros.params.NodeConfig`).
         classes: ``msg_adapters.MessageClasses`` to build output messages with.
-        diag_classes: :class:`DiagnosticClasses` of the same flavour (for /diagnostics).
+        diag_classes: ``msg_adapters.DiagnosticClasses`` of the same flavour (for /diagnostics).
         log: ``log(level, message)`` (level ``info`` or ``warn``) for the once-only notices about
             the input (its frame, a zero stamp, power or density far from the model's training
             range); default: one line on stderr.
     """
 
-    def __init__(self, predictor: Any, config: NodeConfig, classes: Any, diag_classes: "DiagnosticClasses",
+    def __init__(self, predictor: Any, config: NodeConfig, classes: Any, diag_classes: DiagnosticClasses,
                  log: Callable[[str, str], None] | None = None):
         self.predictor = predictor
         self.grid = predictor.grid
         vx, vy, _ = self.grid.voxel_size
         if abs(vx - vy) > 1e-9:  # OccupancyGrid has one resolution for both axes
-            raise RollsError(f"grid of {getattr(predictor, 'model_id', 'the model')}: OccupancyGrid needs square "
-                             f"cells, voxel size is {vx:g} x {vy:g} m")
+            raise RollsError(f"grid of {predictor.model_id}: OccupancyGrid needs square cells, voxel size is "
+                             f"{vx:g} x {vy:g} m")
         self.classes = classes
         self.diag_classes = diag_classes
         self._centres = self.grid.voxel_centers()  # [X, Y, Z, 3] float32, for /rolls/occupancy_3d
@@ -226,8 +106,7 @@ class OccupancyPipeline:
         self._errors_at_last_diag = 0
         self.log = log or (lambda level, message: print(f"rolls: {level}: {message}", file=sys.stderr))
         self._noticed: set[str] = set()  # the once-only notices already given
-        ckpt = getattr(predictor, "ckpt", None)
-        self._reference, self._reference_name = reference_range(getattr(ckpt, "input_range", None))
+        self._reference, self._reference_name = reference_range(predictor.ckpt.input_range)
         self.sensor = None
         self.apply_config(config)
         self._sync_predictor()
@@ -235,18 +114,15 @@ class OccupancyPipeline:
     # ---- configuration ----------------------------------------------------------------------
     def apply_config(self, config: NodeConfig) -> None:
         """Take new parameter values (run-time changes included; called from the executor thread
-        while the worker may be mid-cloud). The frame transform is swapped as one tuple; the
-        Predictor, which is not thread-safe, gets the new radar pose from the worker before its
-        next cloud (:meth:`process`). The ``sensor`` preset is loaded here (a bad name or YAML
-        raises :class:`RollsError`); ``fields.power`` / ``fields.doppler`` override its fields."""
+        while the worker may be mid-cloud). The Predictor, which is not thread-safe, gets the new
+        radar pose from the worker before its next cloud (:meth:`process`). The ``sensor`` preset
+        is loaded here (a bad name or YAML raises :class:`RollsError`); ``fields.power`` /
+        ``fields.doppler`` override its fields."""
         xyz, rpy = config.extrinsic
-        rotation = rpy_to_matrix(rpy).astype(np.float32)
         same = self.sensor is not None and config["sensor"] == self.config["sensor"]
         sensor = self.sensor if same else load_sensor(config["sensor"])
         with self._config_lock:
             self.config = config
-            # points are rows: p' = p R^T + t
-            self._transform = (np.ascontiguousarray(rotation.T), np.asarray(xyz, dtype=np.float32))
             self.sensor = sensor
             self._aliases = config.aliases
             self._pending_pose = (list(xyz), list(rpy))
@@ -254,9 +130,7 @@ class OccupancyPipeline:
     def check_pose(self, config: NodeConfig) -> None:
         """Raise :class:`RollsError` when the predictor would refuse ``config``'s radar pose (for
         example an obstacle band outside the grid), before the change is taken."""
-        check = getattr(self.predictor, "check_radar_pose", None)
-        if check is not None:  # stand-ins without it take any pose
-            check(*config.extrinsic)
+        self.predictor.check_radar_pose(*config.extrinsic)
 
     def _sync_predictor(self) -> None:
         with self._config_lock:
@@ -335,14 +209,6 @@ class OccupancyPipeline:
             self._noticed.add(key)
             self.log(level, message)
 
-    def transform(self, points: np.ndarray) -> np.ndarray:
-        """``[N, 5]`` radar-frame features -> grid frame (xyz rotated + shifted; power and Doppler,
-        a radial speed, are frame-independent scalars)."""
-        rotation_t, translation = self._transform
-        out = points.copy()
-        out[:, :3] = points[:, :3] @ rotation_t + translation
-        return out
-
     def process(self, cloud: Any, emit: Callable[[str, Any], None] | None = None) -> PipelineOutput:
         """Run one cloud end to end (``emit``: see :meth:`build_messages`). Raises
         :class:`InputRejected` for a cloud that cannot be decoded (counted in :attr:`stats`) and
@@ -358,15 +224,13 @@ class OccupancyPipeline:
             raise
         t1 = time.perf_counter()
         self._sync_predictor()
-        points = self.transform(points)
+        points = self.predictor.to_grid(points)
         if not self.grid.in_bounds(points).any():
             return self.blind_output(stamp, f"radar cloud ({cloud.header.frame_id!r}): none of its {len(points)} "
                                             "points lies inside the grid (check radar_to_grid)", t0, emit)
         t2 = time.perf_counter()
-        # with a BEV head: occupancy first, the segmentation after the grid is out (build_messages)
-        deferred = bool(self.predictor.has_bev_seg) and hasattr(self.predictor, "finish_bev_seg")
-        try:
-            result = self.predictor.predict(points, bev_seg=False) if deferred else self.predictor.predict(points)
+        try:  # with a BEV head: occupancy first, the segmentation after the grid is out (build_messages)
+            result = self.predictor.predict(points, bev_seg=False)
         except RollsError as exc:
             self.stats.error("predict", str(exc))
             raise
@@ -374,11 +238,11 @@ class OccupancyPipeline:
         messages = self.build_messages(result, stamp, emit)
         t4 = time.perf_counter()
         self.stats.count("clouds_processed")
-        if getattr(result, "ground_source", None):  # which ground the band stood on: "mount" or "frame"
+        if result.ground_source:  # which ground the band stood on: "mount" or "frame"
             self.stats.count(f"ground_from_{result.ground_source}")
         timings = {"decode": (t1 - t0) * 1e3, "transform": (t2 - t1) * 1e3, "predict": (t3 - t2) * 1e3,
                    "build": (t4 - t3) * 1e3, "total": (t4 - t0) * 1e3}
-        return PipelineOutput(stamp_ns(stamp), result, messages, timings, int(points.shape[0]))
+        return PipelineOutput(stamp_ns(stamp), result, messages, timings)
 
     def blind_output(self, stamp: Any, reason: str, t0: float,
                      emit: Callable[[str, Any], None] | None = None) -> PipelineOutput:
@@ -393,7 +257,7 @@ class OccupancyPipeline:
             emit(OCCUPANCY_TOPIC, grid)
         total = (time.perf_counter() - t0) * 1e3
         timings = {"decode": total, "transform": 0.0, "predict": 0.0, "build": 0.0, "total": total}
-        return PipelineOutput(stamp_ns(stamp), None, {OCCUPANCY_TOPIC: grid}, timings, 0, blind=reason)
+        return PipelineOutput(stamp_ns(stamp), None, {OCCUPANCY_TOPIC: grid}, timings, blind=reason)
 
     def build_messages(self, result: Any, stamp: Any, emit: Callable[[str, Any], None] | None = None
                        ) -> dict[str, Any]:
@@ -418,15 +282,14 @@ class OccupancyPipeline:
             put(OCCUPANCY_3D_TOPIC, msg_adapters.numpy_to_pointcloud2(self.occupied_voxels(
                 result.occupancy, config["occupancy_3d.threshold"], config["occupancy_3d.max_points"]),
                 header, classes=c))
-        if self.predictor.has_bev_seg and getattr(result, "bev_seg", None) is None \
-                and hasattr(self.predictor, "finish_bev_seg"):  # deferred by process(): the grid is out
+        if self.predictor.has_bev_seg and result.bev_seg is None:  # deferred by process(): the grid is out
             t = time.perf_counter()
             result.bev_seg = self.predictor.finish_bev_seg()
             result.timings["bev_seg"] = (time.perf_counter() - t) * 1e3
-        if self.predictor.has_bev_seg and getattr(result, "bev_seg", None) is not None:
+        if self.predictor.has_bev_seg and result.bev_seg is not None:
             seg = np.asarray(result.bev_seg, dtype=np.uint8)
             put(BEV_SEG_TOPIC, msg_adapters.numpy_to_image(seg, "mono8", header, classes=c))
-            put(BEV_SEG_TOPIC + "/color", msg_adapters.numpy_to_image(
+            put(BEV_SEG_COLOR_TOPIC, msg_adapters.numpy_to_image(
                 BEV_PALETTE[np.minimum(seg, len(BEV_PALETTE) - 1)], "rgb8", header, classes=c))
         return out
 
@@ -460,67 +323,9 @@ class OccupancyPipeline:
         self._errors_at_last_diag = errors
         assessed, message = assess(snap, self.config, new_errors)
         level = assessed if level is None else level
-        values = {"model_id": str(getattr(self.predictor, "model_id", "")),
+        values = {"model_id": str(self.predictor.model_id),
                   "grid_frame": self.grid.frame_id,
                   "bev_segmentation": "published" if self.predictor.has_bev_seg else "skipped: model has no BEV head",
                   **{k: v for k, v in snap.items() if k not in ("last_error", "window.last_rejection")}}
         return self.diag_classes.array(stamp, level, DIAGNOSTIC_NAME, message, str(values["model_id"]),
                                        values, self.classes)
-
-
-@dataclass(frozen=True)
-class DiagnosticClasses:
-    """diagnostic_msgs classes of one flavour (rclpy or rosbags); ``level_as_bytes`` for rclpy,
-    whose ``byte`` fields take ``bytes``."""
-
-    DiagnosticArray: Any
-    DiagnosticStatus: Any
-    KeyValue: Any
-    level_as_bytes: bool
-
-    def array(self, stamp: Any, level: int, name: str, message: str, hardware_id: str, values: dict,
-              classes: Any) -> Any:
-        kvs = [self.KeyValue(key=str(k), value=_fmt(v)) for k, v in values.items()]
-        lvl = bytes([level]) if self.level_as_bytes else int(level)
-        status = self.DiagnosticStatus(level=lvl, name=name, message=message, hardware_id=hardware_id, values=kvs)
-        return self.DiagnosticArray(header=classes.header("", stamp), status=[status])
-
-
-def _fmt(v: Any) -> str:
-    return f"{v:.3f}" if isinstance(v, float) else str(v)
-
-
-def rclpy_diagnostic_classes() -> DiagnosticClasses:
-    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-
-    return DiagnosticClasses(DiagnosticArray, DiagnosticStatus, KeyValue, level_as_bytes=True)
-
-
-def rosbags_diagnostic_classes(typestore: Any) -> DiagnosticClasses:
-    t = typestore.types
-    return DiagnosticClasses(t["diagnostic_msgs/msg/DiagnosticArray"], t["diagnostic_msgs/msg/DiagnosticStatus"],
-                             t["diagnostic_msgs/msg/KeyValue"], level_as_bytes=False)
-
-
-def load_predictor(config: NodeConfig) -> Any:
-    """The Predictor named by the ``checkpoint``/``device``/``threads`` parameters (empty checkpoint:
-    the bundled default). Raises :class:`RollsError` for a missing or foreign checkpoint."""
-    try:
-        import torch
-
-        from rolls_core.inference import Predictor
-    except ImportError as exc:  # a broken install: say so in one line rather than a traceback
-        raise RollsError(f"the inference module cannot be imported ({exc})") from exc
-    return Predictor.from_checkpoint(config["checkpoint"] or None, device=resolve_device(config["device"], torch),
-                                     threads=config["threads"], obstacle=config.obstacle)
-
-
-def resolve_device(device: str, torch: Any) -> str:
-    """``auto`` -> ``cuda`` when a GPU is usable, else ``cpu``; ``cuda`` without one is an error."""
-    has_cuda = bool(torch.cuda.is_available())
-    if device == "auto":
-        return "cuda" if has_cuda else "cpu"
-    if device == "cuda" and not has_cuda:
-        raise RollsError("parameter 'device': cuda requested but torch sees no CUDA device "
-                         f"(torch {torch.__version__}); use cpu or auto")
-    return device

@@ -30,18 +30,9 @@ from rolls_core.atomic import replace_dir
 from rolls_core.errors import RollsError
 
 from .params import NodeConfig, default_params_file, load_params_file
+from .topics import DIAGNOSTICS_TOPIC, OCCUPANCY_TOPIC, OUTPUT_TYPES
 
 HELP = "run the node's pipeline over a bag (offline or --live over DDS)"  # rolls --help (rolls.commands entry point)
-
-# Output topic -> message type, in the order they are written.
-OUTPUT_TYPES = {
-    "/rolls/occupancy": "nav_msgs/msg/OccupancyGrid",
-    "/rolls/height": "sensor_msgs/msg/Image",
-    "/rolls/occupancy_3d": "sensor_msgs/msg/PointCloud2",
-    "/rolls/bev_segmentation": "sensor_msgs/msg/Image",
-    "/rolls/bev_segmentation/color": "sensor_msgs/msg/Image",
-    "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
-}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -86,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if args.out is None:
         raise RollsError("--out is required for offline replay (or give --live)")
-    from .pipeline import load_predictor
+    from .predictor import load_predictor
 
     predictor = load_predictor(config)
     if args.extrinsic_from_bag:
@@ -223,9 +214,10 @@ def replay_offline(bag: Path, out: Path, config: NodeConfig, topic: str | None =
     /diagnostics is written once per ``diagnostics_period_s`` of bag time (default: the
     parameter) and after the last cloud; its windows and rates run on bag time.
     """
-    from msg_adapters import rosbags_classes
+    from msg_adapters import rosbags_classes, rosbags_diagnostic_classes
 
-    from .pipeline import InputRejected, OccupancyPipeline, load_predictor, rosbags_diagnostic_classes
+    from .pipeline import InputRejected, OccupancyPipeline
+    from .predictor import load_predictor
 
     topic = topic or config["input_topic"]
     classes = rosbags_classes()
@@ -270,14 +262,14 @@ def replay_offline(bag: Path, out: Path, config: NodeConfig, topic: str | None =
             last_stamp = output.stamp_ns
             frames += 1
             if last_diag is None or output.stamp_ns - last_diag >= period_ns:
-                recorder.write("/diagnostics", pipeline.diagnostics(output.stamp_ns), output.stamp_ns)
+                recorder.write(DIAGNOSTICS_TOPIC, pipeline.diagnostics(output.stamp_ns), output.stamp_ns)
                 last_diag = output.stamp_ns
             if progress and frames % 20 == 0:
                 print(f"rolls replay: {frames} clouds", file=sys.stderr)
         if frames == 0:
             why = f"; first: #{skipped[0]['index']}: {skipped[0]['reason']}" if skipped else ""
             raise RollsError(f"{bag}: none of the {index + 1} radar clouds on {topic} could be processed{why}")
-        recorder.write("/diagnostics", pipeline.diagnostics(last_stamp), last_stamp)
+        recorder.write(DIAGNOSTICS_TOPIC, pipeline.diagnostics(last_stamp), last_stamp)
         recorder.commit()
     except BaseException:
         recorder.abort()
@@ -401,7 +393,7 @@ class LiveRecorder:
         self.counts = {t: 0 for t in self.topics}
         for topic, msgtype in self.topics.items():
             qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.TRANSIENT_LOCAL if topic == "/rolls/occupancy"
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL if topic == OCCUPANCY_TOPIC
                              else DurabilityPolicy.VOLATILE)
             node.create_subscription(_rclpy_type(msgtype), topic, self._callback(topic, msgtype), qos, raw=True)
 
@@ -417,7 +409,7 @@ class LiveRecorder:
 
     def wait_for_publishers(self, timeout: float, executor: Any) -> None:
         deadline = time.monotonic() + timeout
-        while self.node.count_publishers("/rolls/occupancy") == 0 and time.monotonic() < deadline:
+        while self.node.count_publishers(OCCUPANCY_TOPIC) == 0 and time.monotonic() < deadline:
             executor.spin_once(timeout_sec=0.05)
 
     def commit(self) -> int:

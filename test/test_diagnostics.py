@@ -8,9 +8,8 @@ import time
 import numpy as np
 import pytest
 
-from rolls_ros.health import ERROR, OK, WARN, assess
+from rolls_ros.health import ERROR, OK, WARN, PipelineStats, assess
 from rolls_ros.params import NodeConfig
-from rolls_ros.pipeline import PipelineStats
 
 CONFIG = NodeConfig().replace({"diagnostics.window": 5.0, "diagnostics.timeout": 3.0,
                                "diagnostics.latency_budget_ms": 100.0, "diagnostics.expected_rate_hz": 10.0})

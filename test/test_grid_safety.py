@@ -10,8 +10,9 @@ from rolls_core.errors import RollsError
 from rolls_core.grid import GridSpec
 from rolls_core.inference import ObstacleConfig, Predictor, obstacle_band
 from rolls_ros.params import NodeConfig
-from rolls_ros.pipeline import (OCCUPANCY_3D_TOPIC, OCCUPANCY_TOPIC, OccupancyPipeline, load_predictor,
-                                rosbags_diagnostic_classes)
+from msg_adapters import rosbags_diagnostic_classes
+from rolls_ros.pipeline import OccupancyPipeline
+from rolls_ros.topics import OCCUPANCY_3D_TOPIC, OCCUPANCY_TOPIC
 
 PAPER = GridSpec()  # 128 x 128 x 15 voxels of 0.4 m, z in [-3, 3): layer k spans [-3 + 0.4 k, -2.6 + 0.4 k)
 XYZ = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("power", "<f4"), ("doppler", "<f4")])
@@ -155,7 +156,7 @@ def _returns_published_free(p, msg, result) -> float | None:
     grid publishes free (< 25); None when no cell holds one."""
     from msg_adapters import pointcloud2_to_features
 
-    pts = p.transform(pointcloud2_to_features(msg).features)
+    pts = p.predictor.to_grid(pointcloud2_to_features(msg).features)
     h = pts[:, 2] - p.predictor.mount_ground_z
     ij = p.grid.point_to_cell(pts[p.grid.in_bounds(pts) & (h >= 0.25) & (h < 2.0)])
     cells = np.zeros(p.grid.bev_shape, bool)

@@ -59,7 +59,7 @@ def test_outputs_equal_the_pipeline_on_the_same_cloud(harness):
     cloud = harness.cloud(radar_points(500, seed=3), stamp=(7, 0))
     live = grid_array(harness.send_and_wait(cloud))
     direct = harness.node.pipeline.predictor.predict(
-        harness.node.pipeline.transform(harness.node.pipeline.decode(cloud)[0]))
+        harness.node.pipeline.predictor.to_grid(harness.node.pipeline.decode(cloud)[0]))
     np.testing.assert_array_equal(live, direct.obstacle_grid)
     probs = direct.occupancy[direct.occupancy >= 0.5]
     cap = harness.node.pipeline.config["occupancy_3d.max_points"]
@@ -214,13 +214,14 @@ def test_runtime_parameters_take_effect_or_are_rejected_with_a_reason(harness):
     res = node.set_parameters([Parameter("radar_to_grid.xyz", value=[1.0, 2.0, 0.5]),
                                Parameter("radar_to_grid.rpy", value=[0.0, 0.0, math.pi / 2])])
     assert all(r.successful for r in res), [r.reason for r in res]
-    # yaw 90 deg: radar x (10 m ahead) is grid +y; then the shift (1, 2, 0.5)
-    np.testing.assert_allclose(pipeline.transform(p)[0, :3], [1.0, 12.0, 0.5], atol=1e-5)
     assert list(node.get_parameter("radar_to_grid.xyz").value) == [1.0, 2.0, 0.5]
 
     assert harness.wait(lambda: any(c.header.stamp.sec == 69 for c in harness.clouds3d), 5)  # on before
     node.set_parameters([Parameter("publish.occupancy_3d", value=False)])
     turned = grid_array(harness.send_and_wait(harness.cloud(radar_points(200), stamp=(70, 0))))
+    # the predictor took the new pose with that cloud. yaw 90 deg: radar x (10 m ahead) is grid +y;
+    # then the shift (1, 2, 0.5)
+    np.testing.assert_allclose(pipeline.predictor.to_grid(p)[0, :3], [1.0, 12.0, 0.5], atol=1e-5)
     # The radar now looks along +y: 40 m ahead of the robot is 87 deg off its axis, unknown.
     assert turned[ahead] == -1 and turned[3, 120] >= 0  # (1.4, 22.2) m: 20 m along its new axis
     assert harness.wait(lambda: any(h.header.stamp.sec == 70 for h in harness.heights), 5)
@@ -241,7 +242,8 @@ def test_runtime_parameters_take_effect_or_are_rejected_with_a_reason(harness):
         assert not res.successful, name
         assert why in res.reason, (name, res.reason)
         assert np.all(np.asarray(node.get_parameter(name).value) == np.asarray(before))
-    np.testing.assert_allclose(pipeline.transform(p)[0, :3], [1.0, 12.0, 0.5], atol=1e-5)  # unchanged
+    assert pipeline.config.extrinsic == ([1.0, 2.0, 0.5], [0.0, 0.0, math.pi / 2])  # unchanged
+    np.testing.assert_allclose(pipeline.predictor.to_grid(p)[0, :3], [1.0, 12.0, 0.5], atol=1e-5)
 
 
 def _load_run(harness, seconds: float, rate_hz: float) -> dict:
@@ -319,7 +321,7 @@ def test_bev_segmentation_is_published_only_by_a_model_with_that_head(tmp_path, 
             time.sleep(0.02)
         assert seg and color
         pipeline = h.node.pipeline
-        expected = seg_predictor.predict(pipeline.transform(pipeline.decode(cloud)[0])).bev_seg
+        expected = seg_predictor.predict(seg_predictor.to_grid(pipeline.decode(cloud)[0])).bev_seg
         assert seg[-1].encoding == "mono8" and seg[-1].header.stamp.sec == 90
         np.testing.assert_array_equal(image_to_numpy(seg[-1]), expected)
         rgb = image_to_numpy(color[-1])

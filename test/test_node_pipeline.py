@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 
 from rolls_core.errors import RollsError
-from rolls_core.grid import GridSpec
 from rolls_ros.params import PARAMS, NodeConfig, load_params_file
 from rolls_core.geometry import matrix_to_rpy, quaternion_to_matrix, rpy_to_matrix
-from rolls_ros.pipeline import InputRejected, OccupancyPipeline, rosbags_diagnostic_classes
+from msg_adapters import rosbags_diagnostic_classes
+from rolls_ros.pipeline import InputRejected, OccupancyPipeline
+from test_node_support import FakePredictor
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -60,28 +61,22 @@ def test_rotations_by_hand():
     np.testing.assert_allclose(quaternion_to_matrix([0, 0, s, s]), rpy_to_matrix([0, 0, math.pi / 2]), atol=1e-12)
 
 
-class _Fixed:
-    """A stand-in with the Predictor's interface returning fixed arrays: these tests are about
-    the pipeline's decode / transform / message layout, which must not depend on a model."""
+def _fixed() -> FakePredictor:
+    """Fixed outputs: these tests are about the pipeline's decode / transform / message layout,
+    which must not depend on a model."""
+    occ = np.zeros((4, 4, 2), np.float32)
+    occ[3, 0, 1] = 0.9  # centre (3.5, -1.5, 1.5)
+    occ[1, 2, 0] = 0.4  # below the 0.5 threshold
+    obstacle = np.full((4, 4), -1, np.int8)
+    obstacle[3, 0] = 90
+    return FakePredictor(occ, obstacle)
 
-    model_id, has_bev_seg = "fixed", False
 
-    def __init__(self):
-        self.grid = GridSpec(x_range=(0, 4), y_range=(-2, 2), z_range=(0, 2), voxel_size=1.0)
-        self.pose, self.seen = None, None
+def test_the_stand_in_has_the_whole_predictor_interface():
+    from rolls_core.inference import Predictor
 
-    def set_radar_pose(self, xyz, rpy):
-        self.pose = (list(xyz), list(rpy))
-
-    def predict(self, points):
-        self.seen = points
-        occ = np.zeros(self.grid.shape, np.float32)
-        occ[3, 0, 1] = 0.9  # centre (3.5, -1.5, 1.5)
-        occ[1, 2, 0] = 0.4  # below the 0.5 threshold
-        obstacle = np.full(self.grid.bev_shape, -1, np.int8)
-        obstacle[3, 0] = 90
-        return SimpleNamespace(occupancy=occ, obstacle_grid=obstacle, height_map=np.zeros(self.grid.bev_shape,
-                               np.float32), visible=obstacle >= 0, bev_seg=None, timings={})
+    public = {n for n in dir(Predictor) if not n.startswith("_")} - {"from_checkpoint"}
+    assert public and public <= set(dir(FakePredictor)), public - set(dir(FakePredictor))
 
 
 @pytest.fixture
@@ -91,7 +86,7 @@ def pipeline():
     c = rosbags_classes()
     cfg = NodeConfig().replace({"radar_to_grid.xyz": [1.0, 0.0, 0.5], "radar_to_grid.rpy": [0.0, 0.0, math.pi],
                                 "radar_frame": "radar"})
-    return OccupancyPipeline(_Fixed(), cfg, c, rosbags_diagnostic_classes(c.typestore)), c
+    return OccupancyPipeline(_fixed(), cfg, c, rosbags_diagnostic_classes(c.typestore)), c
 
 
 def _cloud(c, pts, frame="radar"):
@@ -102,14 +97,15 @@ def _cloud(c, pts, frame="radar"):
 
 def test_pipeline_transforms_into_the_grid_and_builds_outputs(pipeline):
     p, c = pipeline
-    assert p.predictor.pose == ([1.0, 0.0, 0.5], [0.0, 0.0, math.pi])
+    pose = p.predictor.radar_pose
+    assert pose.xyz.tolist() == [1.0, 0.0, 0.5] and pose.rpy.tolist() == [0.0, 0.0, math.pi]
     pts = np.zeros(2, [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("rcs", "<f4"), ("v_r", "<f4")])
     pts["x"], pts["y"], pts["z"], pts["rcs"], pts["v_r"] = [2, 0], [0, 1], [0, 0], [7, 8], [-1, 2]
     out = p.process(_cloud(c, pts))
     # yaw 180 deg then +(1, 0, 0.5): (2, 0, 0) -> (-1, 0, 0.5); (0, 1, 0) -> (1, -1, 0.5). rcs and v_r
     # are found by the default aliases and pass unchanged.
     np.testing.assert_allclose(p.predictor.seen, [[-1, 0, 0.5, 7, -1], [1, -1, 0.5, 8, 2]], atol=1e-6)
-    assert out.stamp_ns == 5_000_000_006 and out.num_points == 2
+    assert out.stamp_ns == 5_000_000_006
     grid = out.messages["/rolls/occupancy"]
     assert (grid.info.width, grid.info.height, grid.info.resolution) == (4, 4, 1.0)
     assert grid.data[0 * 4 + 3] == 90 and (grid.data == -1).sum() == 15  # cell (3, 0): row j=0, column i=3
@@ -136,7 +132,7 @@ def test_pipeline_rejects_bad_clouds_by_kind(pipeline, mutate, kind):
 
 
 def test_device_auto_falls_back_to_cpu_and_cuda_without_a_gpu_is_refused():
-    from rolls_ros.pipeline import resolve_device
+    from rolls_ros.predictor import resolve_device
 
     no_gpu = SimpleNamespace(cuda=SimpleNamespace(is_available=lambda: False), __version__="x")
     gpu = SimpleNamespace(cuda=SimpleNamespace(is_available=lambda: True), __version__="x")

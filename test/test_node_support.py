@@ -1,6 +1,6 @@
-"""Helpers (no tests) for the node and replay tests: a predictor from a real checkpoint, and an
-in-process harness: client publisher -> OccupancyNode -> client subscribers, over real DDS in a
-private ROS domain."""
+"""Helpers (no tests) for the node and replay tests: a predictor from a real checkpoint, a
+stand-in with the Predictor's whole interface and fixed outputs, and an in-process harness:
+client publisher -> OccupancyNode -> client subscribers, over real DDS in a private ROS domain."""
 from __future__ import annotations
 
 import random
@@ -48,6 +48,65 @@ def real_predictor(path: Path | None, threads: int = 1):
     from rolls_core.inference import Predictor
 
     return Predictor.from_checkpoint(path, device="cpu", threads=threads)
+
+
+class FakePredictor:
+    """The Predictor's interface without a model, for tests of the pipeline's decode, frames and
+    message layout. Grid: x 0..4, y -2..2, z 0..2 m in 1 m voxels. The radar pose is the real
+    :class:`rolls_core.inference.RadarPose` (``to_grid`` does the Predictor's arithmetic), checked
+    like the Predictor's with a grid-referenced band; ``predict`` records the points in
+    :attr:`seen` and returns ``occupancy [4, 4, 2]`` and ``obstacle_grid [4, 4]`` as given
+    (default: all 0), visible where the obstacle grid is >= 0."""
+
+    model_id, has_bev_seg = "fixed", False
+
+    def __init__(self, occupancy: np.ndarray | None = None, obstacle_grid: np.ndarray | None = None,
+                 input_range: dict | None = None):
+        from types import SimpleNamespace
+
+        from rolls_core.grid import GridSpec
+        from rolls_core.inference import ObstacleConfig
+
+        self.grid = GridSpec(x_range=(0, 4), y_range=(-2, 2), z_range=(0, 2), voxel_size=1.0)
+        self.obstacle = ObstacleConfig(reference="grid")
+        self.ckpt = SimpleNamespace(input_range=input_range)
+        self.occupancy = np.zeros(self.grid.shape, np.float32) if occupancy is None else occupancy
+        self.obstacle_grid = np.zeros(self.grid.bev_shape, np.int8) if obstacle_grid is None else obstacle_grid
+        self.seen = None
+        self.set_radar_pose((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+
+    def check_radar_pose(self, xyz, rpy) -> float:
+        from rolls_core.inference import mounting_ground
+
+        return mounting_ground(self.grid, self.obstacle, float(np.asarray(xyz, dtype=np.float64)[2]))
+
+    def set_radar_pose(self, xyz, rpy) -> None:
+        from rolls_core.inference import RadarPose
+
+        self.mount_ground_z = self.check_radar_pose(xyz, rpy)
+        self.radar_pose = RadarPose(xyz, rpy)
+
+    @property
+    def radar_xyz(self) -> np.ndarray:
+        return self.radar_pose.xyz
+
+    @property
+    def radar_rpy(self) -> np.ndarray:
+        return self.radar_pose.rpy
+
+    def to_grid(self, points: np.ndarray) -> np.ndarray:
+        return self.radar_pose.to_grid(points)
+
+    def predict(self, points: np.ndarray, bev_seg: bool = True):
+        from rolls_core.inference import OccupancyResult
+
+        self.seen = points
+        return OccupancyResult(occupancy=self.occupancy.copy(), obstacle_grid=self.obstacle_grid.copy(),
+                               height_map=np.zeros(self.grid.bev_shape, np.float32),
+                               visible=self.obstacle_grid >= 0)
+
+    def finish_bev_seg(self) -> None:
+        return None  # no BEV head
 
 
 def require_default_model() -> None:

@@ -3,18 +3,17 @@ handling of real sensors' input (any frame, zero stamps, range warnings); the re
 input range in ``rolls info``."""
 from __future__ import annotations
 
-from types import SimpleNamespace
-
 import numpy as np
 import pytest
 import yaml
 
 from rolls_core.config import to_dict
 from rolls_core.errors import RollsError
-from rolls_core.grid import GridSpec
 from rolls_core.sensors import BUILTIN, POWER_TOLERANCE_DB, POWER_UNITS, SensorPreset, load_sensor
 from rolls_ros.params import NodeConfig
-from rolls_ros.pipeline import InputRejected, OccupancyPipeline, rosbags_diagnostic_classes
+from msg_adapters import rosbags_diagnostic_classes
+from rolls_ros.pipeline import InputRejected, OccupancyPipeline
+from test_node_support import FakePredictor
 
 
 # ---- presets ----------------------------------------------------------------------------------
@@ -108,27 +107,6 @@ def test_paired_scans_decode_the_radar_through_data_sensor(tmp_path):
         np.testing.assert_array_equal(b.radar[:, [0, 1, 2, 4]], a.radar[:, [0, 1, 2, 4]])
 
 # ---- the node pipeline ------------------------------------------------------------------------
-class _Fixed:
-    """A Predictor stand-in that records the points it is given (this is about decoding)."""
-
-    model_id, has_bev_seg = "fixed", False
-
-    def __init__(self, input_range=None):
-        self.grid = GridSpec(x_range=(0, 4), y_range=(-2, 2), z_range=(0, 2), voxel_size=1.0)
-        self.ckpt = SimpleNamespace(input_range=input_range)
-        self.seen = None
-
-    def set_radar_pose(self, xyz, rpy):
-        pass
-
-    def predict(self, points):
-        self.seen = points
-        shape = self.grid.bev_shape
-        return SimpleNamespace(occupancy=np.zeros(self.grid.shape, np.float32), obstacle_grid=np.zeros(shape, np.int8),
-                               height_map=np.zeros(shape, np.float32), visible=np.ones(shape, bool), bev_seg=None,
-                               timings={})
-
-
 def _pipeline(input_range=None, **params):
     from msg_adapters import rosbags_classes
 
@@ -136,7 +114,7 @@ def _pipeline(input_range=None, **params):
     cfg = NodeConfig().replace({"radar_to_grid.xyz": [0.0, 0.0, 0.0], "radar_to_grid.rpy": [0.0, 0.0, 0.0],
                                 **params})
     logs: list[tuple[str, str]] = []
-    p = OccupancyPipeline(_Fixed(input_range), cfg, c, rosbags_diagnostic_classes(c.typestore),
+    p = OccupancyPipeline(FakePredictor(input_range=input_range), cfg, c, rosbags_diagnostic_classes(c.typestore),
                           log=lambda level, message: logs.append((level, message)))
     return p, c, logs
 
@@ -190,8 +168,8 @@ def test_radar_frame_empty_accepts_any_frame_and_logs_the_first_once():
     p, c, logs = _pipeline()
     assert p.config["radar_frame"] == ""
     for frame in ("", "ti_mmwave"):
-        out = p.process(_cloud(c, "power", [20.0] * 3, frame=frame))
-        assert out.num_points == 3
+        p.process(_cloud(c, "power", [20.0] * 3, frame=frame))
+        assert p.predictor.seen.shape == (3, 5)
     frames = [m for level, m in logs if level == "info" and "first radar cloud" in m]
     assert len(frames) == 1 and "frame ''" in frames[0]
     p, c, _ = _pipeline(radar_frame="radar")  # a set frame still rejects the others
