@@ -84,70 +84,34 @@ def log(msg: str) -> None:
     print(f"benchmark: {msg}", file=sys.stderr, flush=True)
 
 
-def simulate(work: Path, sequences, frames: int, lidar: dict, tag: str) -> list[Path]:
-    """Simulated bags (reused when their config hash matches)."""
-    from rolls_core.config import config_hash, from_dict, to_dict
-    from rolls_core.sim import SimConfig, simulate_bag
-
-    bags = []
-    for scenario, weather, seed in sequences:
-        cfg = from_dict(SimConfig, {"scenario": scenario, "weather": weather, "frames": frames, "seed": seed,
-                                    "lidar": lidar}, "sim")
-        out = work / "bags" / f"{tag}_{scenario}_{weather}_{seed}-{config_hash(to_dict(cfg))[:8]}"
-        if not (out / "metadata.yaml").exists():
-            log(f"simulating {out.name} ({frames} frames)")
-            out.parent.mkdir(parents=True, exist_ok=True)
-            simulate_bag(cfg, out, progress=False)
-        bags.append(out)
-    return bags
-
-
 def train_all(profile: dict, cache: Path, work: Path) -> dict[str, Path]:
     """Train (or reuse) every learned method; returns method -> checkpoint."""
-    from rolls_core.config import config_hash, to_dict
-    from rolls_core.train import load_train_config, train
+    from rolls_core.experiments import run_dir_for, train_or_resume
     from rolls_core.train.loop import CHECKPOINT
 
-    ckpts: dict[str, Path] = {}
-    hashes: dict[str, str] = {}
+    runs: dict[str, Path] = {}
     ov = profile["overrides"]
     for method, config in TRAIN_CONFIGS.items():
         steps = profile["steps"][method]
-        over = [f"data.cache=[{cache}]", "data.val_fraction=0.0", f"max_steps={steps}", "epochs=100000",
+        over = [f"data.cache=[{cache}]", "data.val_fraction=0.0", "epochs=100000",
                 "num_workers=0", "threads=0", "progress=false", "device=cpu"]
         if method in ("stage1", "teacher", "stage2"):
             over += [o for o in profile.get("rolls_overrides", []) if method != "stage2" or not o.startswith("optim.")]
         else:
             over += profile.get("baseline_overrides", [])
         if method == "stage2":
-            over += [f"init_from={ckpts['stage1']}", f"objective_options.teacher={ckpts['teacher']}"]
+            over += [f"init_from={runs['stage1'] / CHECKPOINT}",
+                     f"objective_options.teacher={runs['teacher'] / CHECKPOINT}"]
             if "stage2_batch_size" in ov:
                 over.append(f"batch_size={ov['stage2_batch_size']}")
         elif "batch_size" in ov:
             over.append(f"batch_size={ov['batch_size']}")
-        cfg = load_train_config(REPO / config, over)
-        # max_steps is left out of the hash: a larger budget resumes the run instead of restarting it
-        key = {"config": {k: v for k, v in to_dict(cfg).items() if k != "max_steps"},
-               # stage 2 also depends on how far its parents trained: their step budgets count
-               "parents": [(hashes[m], profile["steps"][m]) for m in ("stage1", "teacher")] if method == "stage2" else []}
-        h = config_hash(key)[:10]
-        hashes[method] = h
-        run = work / "runs" / f"{method}-{h}"
-        last = run / CHECKPOINT
-        done = False
-        if last.exists():
-            from rolls_core.checkpoint import load
-
-            done = int(load(last).training.get("step", 0)) >= steps
-        if done:
-            log(f"{method}: reusing {run}")
-        else:
-            t0 = time.perf_counter()
-            log(f"{method}: training {steps} steps into {run}")
-            train(cfg, run, resume=last.exists())
-            log(f"{method}: {time.perf_counter() - t0:.0f} s")
-        ckpts[method] = last
-    return ckpts
+        # stage 2 also depends on how far its parents trained: their config hashes and step budgets count
+        parents = ([(runs[m].name.rsplit("-", 1)[1], profile["steps"][m]) for m in ("stage1", "teacher")]
+                   if method == "stage2" else [])
+        run = run_dir_for(work, method, REPO / config, over, parents)
+        runs[method] = train_or_resume(REPO / config, run, over, steps, log=lambda msg, m=method: log(f"{m}: {msg}"))
+    return {m: run / CHECKPOINT for m, run in runs.items()}
 
 
 def acceptance(results: dict) -> list[tuple[str, bool | None, str]]:
@@ -205,6 +169,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     import torch
 
+    from rolls_core.experiments import ensure_bag, ensure_cache
+
     torch.set_num_threads(args.threads)
     name = "ci" if args.ci else "full"
     profile = PROFILES[name]
@@ -213,17 +179,16 @@ def main(argv=None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     times: dict[str, float] = {}
     t = time.perf_counter()
-    train_bags = simulate(work, profile["train_sequences"], profile["train_frames"], profile["lidar"], "train")
-    eval_bags = simulate(work, EVAL_SEQUENCES, profile["eval_frames"], profile["lidar"], "eval")
+    # bags named by their config hash: another profile's settings simulate other bags
+    sim = {"lidar": profile["lidar"]}
+    train_bags = [ensure_bag(s, work / "bags", profile["train_frames"], sim, prefix="train_", hashed=True, log=log)
+                  for s in profile["train_sequences"]]
+    eval_bags = [ensure_bag(s, work / "bags", profile["eval_frames"], sim, prefix="eval_", hashed=True, log=log)
+                 for s in EVAL_SEQUENCES]
     times["simulate_s"] = time.perf_counter() - t
 
-    from rolls_core.config import from_dict
-    from rolls_core.data import LabelsConfig, build_cache
-
     t = time.perf_counter()
-    cache = work / "cache" / "train"
-    build_cache(train_bags, cache, from_dict(LabelsConfig, {"queries": {"num_queries": profile["queries"]}}),
-                progress=False)
+    cache = ensure_cache(train_bags, work / "cache" / "train", [f"queries.num_queries={profile['queries']}"])
     times["labels_s"] = time.perf_counter() - t
 
     t = time.perf_counter()

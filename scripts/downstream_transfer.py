@@ -34,7 +34,6 @@ import argparse
 import json
 import os
 import statistics
-import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -88,75 +87,18 @@ def log(msg: str) -> None:
     print(f"transfer: {msg}", file=sys.stderr, flush=True)
 
 
-def bags_of(spec, frames: int, sim: dict, where: Path) -> list[Path]:
-    """``where/<scenario>_<weather>_<seed>`` for each sequence, simulated if missing."""
-    from rolls_core.config import from_dict
-    from rolls_core.sim import SimConfig, simulate_bag
-
-    out = []
-    for scenario, weather, seed in spec:
-        bag = where / f"{scenario}_{weather}_{seed}"
-        if not (bag / "metadata.yaml").exists():
-            log(f"simulating {bag} ({frames} LiDAR frames)")
-            where.mkdir(parents=True, exist_ok=True)
-            cfg = from_dict(SimConfig, {"scenario": scenario, "weather": weather, "frames": frames, "seed": seed, **sim},
-                            "sim")
-            simulate_bag(cfg, bag, progress=False)
-        out.append(bag)
-    return out
+# every training run: 1 thread (``--jobs`` of them share the cores), no workers
+FIXED = ["threads=1", "num_workers=0", "device=cpu", "progress=false"]
 
 
-def cache_of(bags: list[Path], out: Path, overrides: list[str]) -> Path:
-    from rolls_core.config import load_config
-    from rolls_core.data import LabelsConfig, build_cache
+def train_run(config: str, name: str, work: Path, overrides: list[str], budget: int) -> Path:
+    """``WORK/runs/<name>-<config hash>`` trained to ``budget`` steps by ``rolls train`` in a
+    subprocess with one thread; reused when it got there, resumed when it has fewer steps."""
+    from rolls_core.experiments import run_dir_for, train_or_resume
 
-    build_cache(bags, out, load_config(LabelsConfig, None, overrides), progress=False)
-    return out
-
-
-def steps_done(run: Path) -> int:
-    last = run / "last.pt"
-    if not last.exists():
-        return -1
-    from rolls_core.checkpoint import load
-
-    return int(load(last).training.get("step", 0))
-
-
-FIXED = ["threads=1", "num_workers=0", "device=cpu", "progress=false"]  # every run: 1 thread, no workers
-
-
-def run_dir(work: Path, name: str, config: str, overrides: list[str]) -> Path:
-    """``WORK/runs/<name>-<hash>``: the hash covers the resolved training config (data, init_from,
-    sizes, options; not ``max_steps``), so a changed setting trains anew instead of reusing a run,
-    and a larger budget resumes it."""
-    from rolls_core.config import config_hash, to_dict
-    from rolls_core.train import load_train_config
-
-    cfg = to_dict(load_train_config(REPO / config, [*overrides, *FIXED]))
-    cfg.pop("max_steps", None)
-    return work / "runs" / f"{name}-{config_hash(cfg)[:10]}"
-
-
-def train_run(config: str, run: Path, overrides: list[str], budget: int) -> Path:
-    """``rolls train`` in a subprocess (1 thread: ``--jobs`` of them share the cores); reused when
-    ``run`` reached ``budget``, resumed when it has fewer steps."""
-    done = steps_done(run)
-    if done >= budget:
-        log(f"reusing {run.name} ({done} steps)")
-        return run
-    cmd = [sys.executable, "-m", "rolls_core.cli", "train", "--config", str(REPO / config), "--out", str(run),
-           *(["--resume"] if done >= 0 else []), *overrides, *FIXED]
-    t0 = time.perf_counter()
-    log(f"training {run.name}")
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    res = subprocess.run(cmd, env=env, capture_output=True, text=True)
-    (run.parent / f"{run.name}.log").write_text(res.stdout + res.stderr)
-    if res.returncode != 0:
-        raise RuntimeError(f"{run.name}: rolls train failed ({res.returncode}); see {run.parent / (run.name + '.log')}:\n"
-                           + res.stderr[-2000:])
-    log(f"{run.name}: {time.perf_counter() - t0:.0f} s")
-    return run
+    ov = [*overrides, *FIXED]
+    return train_or_resume(REPO / config, run_dir_for(work, name, REPO / config, ov), ov, budget,
+                           subprocess_threads=1, log=log)
 
 
 def score_run(run: Path, heldout: Path, every: int) -> dict:
@@ -288,13 +230,15 @@ def main(argv=None) -> int:
     bags_dir = Path(args.bags or (work / "bags" if args.ci else REPO / "runs" / "default" / "bags"))
     out = Path(args.out or work / "report")
     (work / "runs").mkdir(parents=True, exist_ok=True)
+    from rolls_core.experiments import ensure_bag, ensure_cache
+
     times = {}
     t = time.perf_counter()
-    sets = {k: bags_of(prof[k], prof["frames"][k], prof["sim"], bags_dir)
+    sets = {k: [ensure_bag(s, bags_dir, prof["frames"][k], prof["sim"], log=log) for s in prof[k]]
             for k in ("pretrain", "labelled", "heldout")}
     times["simulate_s"] = time.perf_counter() - t
     t = time.perf_counter()
-    caches = {k: cache_of(v, work / "cache" / k, prof["labels"]) for k, v in sets.items()}
+    caches = {k: ensure_cache(v, work / "cache" / k, prof["labels"]) for k, v in sets.items()}
     times["labels_s"] = time.perf_counter() - t
     model = prof.get("model", [])
 
@@ -305,8 +249,7 @@ def main(argv=None) -> int:
         budget = int(next(o for o in prof["pretrain_overrides"] if o.startswith("max_steps=")).split("=")[1])
         ov = [f"data.cache=[{caches['pretrain']}]", f"data.val_cache=[{caches['heldout']}]",
               *prof["pretrain_overrides"], *model]
-        run = train_run("params/train_stage1.yaml", run_dir(work, "stage1", "params/train_stage1.yaml", ov), ov, budget)
-        pretrained = run / "last.pt"
+        pretrained = train_run("params/train_stage1.yaml", "stage1", work, ov, budget) / "last.pt"
     times["pretrain_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -320,18 +263,17 @@ def main(argv=None) -> int:
                     ov = [f"data.cache=[{caches['labelled']}]", "data.val_fraction=0.0", f"seed={seed}",
                           f"init_from={pretrained if init == 'pretrained' else 'null'}", *prof["finetune_overrides"],
                           *extra, *model]
-                    config = f"params/train_{task}.yaml"
-                    jobs.append((config, run_dir(work, f"{task}_{init}_s{seed}", config, ov), ov,
+                    jobs.append((f"params/train_{task}.yaml", f"{task}_{init}_s{seed}", ov,
                                  (variant, task, init, seed)))
     with ThreadPoolExecutor(max(1, args.jobs)) as pool:
-        runs = list(pool.map(lambda j: train_run(j[0], j[1], j[2], budget), jobs))
+        runs = list(pool.map(lambda j: train_run(j[0], j[1], work, j[2], budget), jobs))
     times["finetune_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
     scores: dict = {v: {task: {init: {} for init in INITS} for task in prof["tasks"]} for v in variants}
     with ThreadPoolExecutor(max(1, args.jobs)) as pool:
         pts = list(pool.map(lambda r: score_run(r, caches["heldout"], prof["curve_every"]), runs))
-    for (_, run, _, (variant, task, init, seed)), points in zip(jobs, pts):
+    for (*_, (variant, task, init, seed)), points in zip(jobs, pts):
         scores[variant][task][init][seed] = points
     times["score_s"] = time.perf_counter() - t
 

@@ -13,8 +13,33 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Iterable
 
 import numpy as np
+
+
+def voxel_iou_figures(frames: Iterable[tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]]) -> dict[str, float]:
+    """Voxel IoU of each method over ``frames``, each ``(occ_gt, mask, {method: occupancy})``:
+    ``occ_gt`` ``[X, Y, Z]`` class ids (0 free), ``mask`` ``[X, Y, Z]`` bool (the voxels that count),
+    ``occupancy`` ``[X, Y, Z]`` probabilities, occupied at >= 0.5.
+
+    Returns ``val_voxel_iou_<method>`` pooled over frames (summed intersections over summed
+    unions; NaN when every frame is empty in both) and ``val_voxel_iou_frame_mean_<method>`` the
+    mean of the per-frame IoUs (frames empty in both left out).
+    """
+    from rolls_core.eval.downstream import iou_from_confusion
+    from rolls_core.eval.metrics import confusion_matrix, occupancy_iou
+
+    pooled: dict[str, np.ndarray] = {}
+    per_frame: dict[str, list[float]] = {}
+    for gt, mask, preds in frames:
+        for name, occ in preds.items():
+            per_frame.setdefault(name, []).append(occupancy_iou(occ, gt, 0.5, mask=mask))
+            cm = confusion_matrix(np.asarray(occ) >= 0.5, np.asarray(gt) > 0, 2, mask=mask)
+            pooled[name] = pooled.get(name, 0) + cm
+    val = {f"val_voxel_iou_{k}": float(iou_from_confusion(cm)[1]) for k, cm in pooled.items()}
+    val.update({f"val_voxel_iou_frame_mean_{k}": float(np.nanmean(v)) for k, v in per_frame.items()})
+    return val
 
 
 def main() -> int:
@@ -37,26 +62,18 @@ def main() -> int:
     predictor = Predictor.from_checkpoint(args.checkpoint)
     grid = predictor.grid
     data = RollsDataset(args.val_cache)
-    inter = {"rolls_stage1": 0, "raw_radar": 0}
-    union = dict(inter)
-    per_frame = {k: [] for k in inter}
-    for i in tqdm(range(len(data)), desc="scoring", unit="frame"):
-        f = data.frame(i)
-        if "occ_gt" not in f:
-            raise SystemExit(f"{args.val_cache}: frame {i} has no occ_gt (not a simulated bag?)")
-        res = predictor.predict(np.asarray(f["radar"], np.float32))
-        mask = np.broadcast_to(res.visible[:, :, None], grid.shape)
-        gt = (np.asarray(f["occ_gt"]) > 0) & mask
-        preds = {"rolls_stage1": res.occupancy >= 0.5,
-                 "raw_radar": raw_radar_occupancy(np.asarray(f["radar"]), grid) >= 0.5}
-        for name, p in preds.items():
-            p = p & mask
-            a, b = int(np.count_nonzero(p & gt)), int(np.count_nonzero(p | gt))
-            inter[name] += a
-            union[name] += b
-            per_frame[name].append(a / b if b else np.nan)
-    val = {f"val_voxel_iou_{k}": inter[k] / max(union[k], 1) for k in inter}
-    val.update({f"val_voxel_iou_frame_mean_{k}": float(np.nanmean(v)) for k, v in per_frame.items()})
+
+    def frames():
+        for i in tqdm(range(len(data)), desc="scoring", unit="frame"):
+            f = data.frame(i)
+            if "occ_gt" not in f:
+                raise SystemExit(f"{args.val_cache}: frame {i} has no occ_gt (not a simulated bag?)")
+            radar = np.asarray(f["radar"], np.float32)
+            res = predictor.predict(radar)
+            yield (f["occ_gt"], np.broadcast_to(res.visible[:, :, None], grid.shape),
+                   {"rolls_stage1": res.occupancy, "raw_radar": raw_radar_occupancy(np.asarray(f["radar"]), grid)})
+
+    val = voxel_iou_figures(frames())
     val["val_frames"] = len(data)
     metrics = dict(ckpt.metrics)
     metrics.update(val)

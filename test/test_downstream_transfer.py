@@ -38,13 +38,6 @@ def test_transfer_ci_end_to_end_and_reuse(tmp_path, capsys):
     stage1, pre, scratch = one_run("stage1"), one_run("bev_seg_pretrained_s0"), one_run("bev_seg_scratch_s0")
     assert load_yaml(pre / "config.yaml")["init_from"] == str(stage1 / "last.pt")
     assert load_yaml(scratch / "config.yaml")["init_from"] is None
-    # a run's directory names its resolved config: another setting is another run
-    ov = ["seed=0", "init_from=null"]
-    assert dt.run_dir(work, "x", "params/train_bev_seg.yaml", ov) == dt.run_dir(work, "x", "params/train_bev_seg.yaml", ov)
-    assert dt.run_dir(work, "x", "params/train_bev_seg.yaml", ov) != dt.run_dir(
-        work, "x", "params/train_bev_seg.yaml", [*ov, "objective_options.head.feature_norm=true"])
-    assert dt.run_dir(work, "x", "params/train_bev_seg.yaml", ov) == dt.run_dir(
-        work, "x", "params/train_bev_seg.yaml", [*ov, "max_steps=7"])  # a budget change resumes
     # again: every run is reused (nothing retrains), scores come from their cache files
     before = {p: p.stat().st_mtime_ns for p in (work / "runs").glob("*/last.pt")}
     capsys.readouterr()
