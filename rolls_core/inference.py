@@ -374,17 +374,7 @@ class Predictor:
         :func:`mounting_ground`, which raises :class:`RollsError` for a band outside the grid)."""
         self.mount_ground_z = self.check_radar_pose(xyz, rpy)
         self.radar_pose = RadarPose(xyz, rpy)
-        self.visible = visible_cells(self.grid, self.fov, self.radar_xyz, self.radar_rpy)
-
-    @property
-    def radar_xyz(self) -> np.ndarray:
-        """``[3]`` float64: the radar's position in the grid frame (m)."""
-        return self.radar_pose.xyz
-
-    @property
-    def radar_rpy(self) -> np.ndarray:
-        """``[3]`` float64: the radar's roll, pitch, yaw in the grid frame (rad)."""
-        return self.radar_pose.rpy
+        self.visible = visible_cells(self.grid, self.fov, self.radar_pose.xyz, self.radar_pose.rpy)
 
     def to_grid(self, points: np.ndarray) -> np.ndarray:
         """``points [N, 5]`` float32 x y z power doppler in the radar frame -> grid frame, by the
@@ -403,7 +393,7 @@ class Predictor:
             raise RollsError(f"predict: points must be real numbers, got dtype {a.dtype}")
         with np.errstate(over="ignore", invalid="ignore"):  # float64 beyond float32 -> inf: dropped below
             a = np.ascontiguousarray(a, dtype=np.float32)
-        keep = DEFAULT_LIMITS.mask(a, origin=self.radar_xyz)
+        keep = DEFAULT_LIMITS.mask(a, origin=self.radar_pose.xyz)
         return torch.from_numpy(a if keep.all() else a[keep]).to(self.device)
 
     def _dense_fast(self, planes: dict) -> torch.Tensor:

@@ -86,14 +86,6 @@ class FakePredictor:
         self.mount_ground_z = self.check_radar_pose(xyz, rpy)
         self.radar_pose = RadarPose(xyz, rpy)
 
-    @property
-    def radar_xyz(self) -> np.ndarray:
-        return self.radar_pose.xyz
-
-    @property
-    def radar_rpy(self) -> np.ndarray:
-        return self.radar_pose.rpy
-
     def to_grid(self, points: np.ndarray) -> np.ndarray:
         return self.radar_pose.to_grid(points)
 
