@@ -2,7 +2,7 @@
 
 1. simulate the training bags (urban / loop / rural, clear and fog) and held-out validation
    bags (other seeds), skipping bags that already exist;
-2. ``rolls labels`` them into two caches;
+2. ``rolls labels`` them into caches (training, validation, the BEV head's extra bags);
 3. ``rolls train --config params/train_stage1.yaml`` (stage 1; schedule below), then the BEV
    segmentation head on the frozen network (``params/train_bev_seg.yaml``) on twice the bags
    (the training bags plus six more seeds: semantic ground truth for more scenes; the frozen
@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
 # one sequence per preset and weather (6 bags, 618 paired radar scans at 80 LiDAR frames each)
 TRAIN_BAGS = [(s, w, 100 + i) for i, (s, w) in enumerate(
     [(s, w) for s in ("urban", "loop", "rural") for w in ("clear", "fog")])]
@@ -43,6 +44,10 @@ def sh(*cmd: str) -> None:
     subprocess.run(cmd, check=True)
 
 
+def log(msg: str) -> None:
+    print(f"train-default: {msg}", file=sys.stderr, flush=True)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=ROOT / "runs" / "default")
@@ -52,44 +57,31 @@ def main() -> int:
     ap.add_argument("--weights", type=Path, default=ROOT / "rolls_core" / "weights" / "default.pt")
     ap.add_argument("overrides", nargs="*", help="rolls train overrides, e.g. epochs=1")
     args = ap.parse_args()
-    bindir = Path(sys.executable).parent
-    rolls = str(bindir / "rolls")
+    from rolls_core.experiments import ensure_bag, ensure_cache, train_or_resume
+
     work: Path = args.work
-    (work / "bags").mkdir(parents=True, exist_ok=True)
     t0 = time.time()
 
     def bags(spec, frames):
-        out = []
-        for scenario, weather, seed in spec:
-            bag = work / "bags" / f"{scenario}_{weather}_{seed}"
-            if not bag.exists():
-                sh(rolls, "simulate", "--scenario", scenario, "--weather", weather, "--frames", str(frames),
-                   "--seed", str(seed), "--out", str(bag), "--workers", "2", "--quiet")
-            out.append(bag)
-        return out
+        return [ensure_bag(s, work / "bags", frames, workers=2, log=log) for s in spec]
 
     train_bags, val_bags = bags(TRAIN_BAGS, args.frames), bags(VAL_BAGS, args.val_frames)
     head_bags = bags(HEAD_BAGS, args.frames)
-    for name, group in (("train", train_bags), ("val", val_bags), ("train2", head_bags)):
-        cmd = [rolls, "labels", "--out", str(work / "cache" / name), "--no-progress", "--strict"]
-        for b in group:
-            cmd += ["--bag", str(b)]
-        sh(*cmd)
+    cache = {name: ensure_cache(group, work / "cache" / name, strict=True)
+             for name, group in (("train", train_bags), ("val", val_bags), ("train2", head_bags))}
     t_data = time.time() - t0
-    run = work / "stage1"
-    resume = ["--resume"] if (run / "last.pt").exists() else []
-    sh(rolls, "train", "--config", str(args.config), "--out", str(run), *resume,
-       f"data.cache=[{work / 'cache' / 'train'}]", f"data.val_cache=[{work / 'cache' / 'val'}]",
-       *DEFAULT_OVERRIDES, *args.overrides)
-    # the BEV segmentation head on the frozen stage-1 network (its occupancy stays bit-identical)
-    seg = work / "bev_seg_v2"  # v2: feature_norm head on 12 bags (v1: no norm, 6 bags)
-    resume = ["--resume"] if (seg / "last.pt").exists() else []
-    sh(rolls, "train", "--config", str(ROOT / "params" / "train_bev_seg.yaml"), "--out", str(seg), *resume,
-       f"init_from={run / 'last.pt'}", f"data.cache=[{work / 'cache' / 'train'},{work / 'cache' / 'train2'}]",
-       f"data.val_cache=[{work / 'cache' / 'val'}]", "threads=2", "num_workers=1")
+    # no step budget: each run trains to its config's end (epochs), resumed where it stopped
+    run = train_or_resume(args.config, work / "stage1", [f"data.cache=[{cache['train']}]",
+                                                        f"data.val_cache=[{cache['val']}]",
+                                                        *DEFAULT_OVERRIDES, *args.overrides], log=log)
+    # the BEV segmentation head on the frozen stage-1 network (its occupancy stays bit-identical);
+    # v2: feature_norm head on 12 bags (v1: no norm, 6 bags)
+    seg = train_or_resume(ROOT / "params" / "train_bev_seg.yaml", work / "bev_seg_v2",
+                          [f"init_from={run / 'last.pt'}", f"data.cache=[{cache['train']},{cache['train2']}]",
+                           f"data.val_cache=[{cache['val']}]", "threads=2", "num_workers=1"], log=log)
     t_train = time.time() - t0 - t_data
-    sh(str(bindir / "python"), str(ROOT / "scripts" / "score_default.py"), "--checkpoint", str(seg / "last.pt"),
-       "--val-cache", str(work / "cache" / "val"), "--out", str(args.weights),
+    sh(sys.executable, str(ROOT / "scripts" / "score_default.py"), "--checkpoint", str(seg / "last.pt"),
+       "--val-cache", str(cache["val"]), "--out", str(args.weights),
        "--timing", json.dumps({"data_s": round(t_data), "train_s": round(t_train)}))
     print(f"default model written to {args.weights} in {(time.time() - t0) / 60:.1f} min")
     return 0
