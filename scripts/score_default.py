@@ -1,4 +1,5 @@
-"""Score a trained checkpoint (stage 1, or its BEV-head run) on held-out cached frames and bundle it as the default model.
+"""Score a trained checkpoint (stage 1, or its BEV-head run) on held-out cached frames and bundle
+it as the default model.
 
 For every frame of ``--val-cache`` the Predictor's occupancy (fast mode, threshold 0.5) and the
 raw radar points rasterized into the grid (``raw_radar``, the geometric-costmap reference) are
