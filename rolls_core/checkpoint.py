@@ -10,7 +10,8 @@ and can never run code. Layout (format version 1)::
     stage           "stage1" | "teacher" | "stage2" | ...
     created         ISO 8601 UTC time of saving
     rolls_version   rolls_core.__version__ that wrote it
-    grid            GridSpec.to_dict()
+    grid            GridSpec.to_dict() (a record without ``ground_aligned`` loads as the legacy
+                    sensor frame, see GridSpec.from_dict)
     model_config    ModelConfig as a dict
     feature_order   ["x", "y", "z", "power", "doppler"] (msg_adapters.FEATURE_NAMES)
     training        summary of the training data and run (bags, frames, epochs, ...)
@@ -307,7 +308,7 @@ def model_card_markdown(ckpt: Checkpoint) -> str:
              "- heads: occupancy, height" + "".join(f", {t} ({c.num_classes} classes)" for t, c in ckpt.heads.items()),
              "",
              "## Grid", "",
-             f"- frame: {g.frame_id}",
+             f"- frame: {g.frame_description}",
              f"- x {_fmt(list(g.x_range))} m, y {_fmt(list(g.y_range))} m, z {_fmt(list(g.z_range))} m, "
              f"voxel {_fmt(list(g.voxel_size))} m",
              f"- shape X x Y x Z = {X} x {Y} x {Z} ({g.num_voxels:,} voxels)", "",

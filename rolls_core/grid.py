@@ -1,7 +1,9 @@
 """GridSpec: the one source of truth for the occupancy grid's geometry.
 
-Frame: ``grid_frame`` (by default the LiDAR frame of the training data, as in the paper),
-metric units, x forward, y left, z up (REP 103). Index ``(i, j, k)`` addresses the voxel whose
+Frame: ``frame_id``, metric units, x forward, y left, z up (REP 103). By default a ground-aligned
+base frame (``base_footprint``, REP 105): z = 0 is the ground under the robot, so heights are metres
+above the ground on any robot. A ``ground_aligned=False`` grid is the legacy sensor frame of older
+checkpoints (the training LiDAR's frame, z = 0 at the LiDAR). Index ``(i, j, k)`` addresses the voxel whose
 lower corner is ``(x_min + i*vx, y_min + j*vy, z_min + k*vz)``. Arrays over the grid are laid
 out ``[X, Y, Z]`` (3D) and ``[X, Y]`` (BEV); every shape in the project comes from here.
 """
@@ -33,13 +35,19 @@ class GridSpec:
         x_range, y_range, z_range: ``(min, max)`` bounds in metres, max exclusive.
         voxel_size: edge length in metres, one value or ``(vx, vy, vz)``.
         frame_id: the frame the grid lives in.
+        ground_aligned: True when z = 0 of ``frame_id`` is the ground under the robot (a REP 105
+            base frame); False for the legacy sensor frame (heights above the grid floor).
+
+    The default, x [0, 51.2) y [-25.6, 25.6) z [-0.4, 5.6) at 0.4 m (128 x 128 x 15), covers what
+    a forward radar sees, from one layer below the ground (kerbs, slopes) to 5.6 m above it.
     """
 
     x_range: tuple[float, float] = (0.0, 51.2)
     y_range: tuple[float, float] = (-25.6, 25.6)
-    z_range: tuple[float, float] = (-3.0, 3.0)
+    z_range: tuple[float, float] = (-0.4, 5.6)
     voxel_size: float | tuple[float, float, float] = 0.4
-    frame_id: str = "lidar"
+    frame_id: str = "base_footprint"
+    ground_aligned: bool = True
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "x_range", _pair(self.x_range, "x_range"))
@@ -55,6 +63,11 @@ class GridSpec:
         if len(vs) != 3 or not all(np.isfinite(v) and v > 0 for v in vs):
             raise RollsError(f"grid: voxel_size must be positive, got {self.voxel_size!r}")
         object.__setattr__(self, "voxel_size", vs)
+        if not isinstance(self.frame_id, str) or not self.frame_id:
+            raise RollsError(f"grid: frame_id must be a non-empty string, got {self.frame_id!r}")
+        if not isinstance(self.ground_aligned, (bool, np.bool_)):
+            raise RollsError(f"grid: ground_aligned must be true or false, got {self.ground_aligned!r}")
+        object.__setattr__(self, "ground_aligned", bool(self.ground_aligned))
         for name, (lo, hi), v in zip("xyz", self.ranges, vs):
             n = (hi - lo) / v
             if abs(n - round(n)) > 1e-6 * max(1.0, n):
@@ -89,6 +102,19 @@ class GridSpec:
     def bev_shape(self) -> tuple[int, int]:
         """``(X, Y)`` cell counts of the bird's-eye-view plane."""
         return self.shape[:2]
+
+    @property
+    def height_origin(self) -> float:
+        """The z (metres, grid frame) that height maps and height heads measure from: 0.0 (the
+        ground) for a ground-aligned grid, else ``z_range[0]`` (the legacy grid's floor)."""
+        return 0.0 if self.ground_aligned else self.z_range[0]
+
+    @property
+    def frame_description(self) -> str:
+        """One line naming the frame, e.g. ``base_footprint (ground-aligned: z = 0 on the ground)``."""
+        if self.ground_aligned:
+            return f"{self.frame_id} (ground-aligned: z = 0 on the ground)"
+        return f"{self.frame_id} (legacy sensor frame: z = 0 at the sensor, heights above the grid floor)"
 
     @property
     def num_voxels(self) -> int:
@@ -161,13 +187,22 @@ class GridSpec:
             "z_range": list(self.z_range),
             "voxel_size": list(self.voxel_size),
             "frame_id": self.frame_id,
+            "ground_aligned": self.ground_aligned,
         }
 
     @classmethod
     def from_dict(cls, d: dict) -> "GridSpec":
+        """The grid of a record; one without ``ground_aligned`` (older checkpoints and caches) is
+        the legacy sensor frame, its missing keys taking the legacy defaults (:data:`LEGACY_GRID`)."""
         if not isinstance(d, dict):
             raise RollsError(f"grid: expected a mapping, got {type(d).__name__}")
-        unknown = set(d) - {"x_range", "y_range", "z_range", "voxel_size", "frame_id"}
+        unknown = set(d) - {"x_range", "y_range", "z_range", "voxel_size", "frame_id", "ground_aligned"}
         if unknown:
             raise RollsError(f"grid: unknown keys {sorted(unknown)}")
+        if "ground_aligned" not in d:
+            d = {**LEGACY_GRID, **d}
         return cls(**d)
+
+
+# The grid of records written before grids were ground-aligned: the training LiDAR's frame.
+LEGACY_GRID = {"z_range": (-3.0, 3.0), "frame_id": "lidar", "ground_aligned": False}

@@ -132,3 +132,18 @@ def test_rolls_info_prints_the_model_card(net, tmp_path, capsys):
     assert rolls_main(["info", str(bad)]) == 1
     err = capsys.readouterr().err.strip()
     assert err.startswith("rolls info: error:") and "bad.pt" in err and "\n" not in err
+
+
+def test_checkpoint_without_ground_aligned_loads_as_the_legacy_frame(net, tmp_path, capsys):
+    p = checkpoint.save(tmp_path / "m.pt", net)
+    ckpt = checkpoint.load(p)
+    assert ckpt.grid.ground_aligned and ckpt.grid.frame_id == "base_footprint"
+    assert "- frame: base_footprint (ground-aligned: z = 0 on the ground)" in checkpoint.model_card_markdown(ckpt)
+    old = {k: v for k, v in GRID.to_dict().items() if k != "ground_aligned"} | {"frame_id": "lidar"}
+    _rewrite(p, grid=old)  # a record written before grids knew the ground
+    legacy = checkpoint.load(p)
+    assert not legacy.grid.ground_aligned and legacy.grid.frame_id == "lidar" and legacy.grid.shape == (12, 12, 6)
+    assert rolls_main(["info", str(p)]) == 0
+    assert "- frame: lidar (legacy sensor frame" in capsys.readouterr().out
+    assert rolls_main(["info", "--json", str(p)]) == 0
+    assert '"ground_aligned": false' in capsys.readouterr().out

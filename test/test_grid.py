@@ -12,19 +12,42 @@ def test_paper_default_shape():
     assert g.num_voxels == 245_760
 
 
+def test_default_is_the_ground_aligned_base_frame():
+    g = GridSpec()
+    assert g.frame_id == "base_footprint" and g.ground_aligned
+    assert g.z_range == (-0.4, 5.6) and g.height_origin == 0.0  # heights are metres above the ground
+    # the ground plane z = 0 is the lower edge of layer 1: (0 + 0.4) / 0.4 = 1
+    assert g.point_to_index(np.array([[1.0, 0.0, 0.0]]))[0, 2] == 1
+    assert "ground-aligned" in g.frame_description
+
+
+def test_record_without_ground_aligned_is_the_legacy_sensor_frame():
+    old = {"x_range": [0.0, 51.2], "y_range": [-25.6, 25.6], "z_range": [-3.0, 3.0], "voxel_size": [0.4] * 3,
+           "frame_id": "lidar"}
+    g = GridSpec.from_dict(old)
+    assert not g.ground_aligned and g.frame_id == "lidar" and g.z_range == (-3.0, 3.0)
+    assert g.height_origin == -3.0  # legacy heights are above the grid floor
+    assert "legacy" in g.frame_description
+    # keys missing from an old record take the old defaults, not the new base-frame ones
+    assert GridSpec.from_dict({"voxel_size": 0.4}) == GridSpec(z_range=(-3.0, 3.0), frame_id="lidar",
+                                                                ground_aligned=False)
+    # written again, the record says so and loads as the same legacy grid
+    assert GridSpec.from_dict(g.to_dict()) == g and g.to_dict()["ground_aligned"] is False
+
+
 def test_point_to_index_by_hand():
     g = GridSpec()
-    # (10.2 - 0) / 0.4 = 25.5 -> 25; (-3.0 + 25.6) / 0.4 = 56.5 -> 56; (0.1 + 3) / 0.4 = 7.75 -> 7
+    # (10.2 - 0) / 0.4 = 25.5 -> 25; (-3.0 + 25.6) / 0.4 = 56.5 -> 56; (0.1 + 0.4) / 0.4 = 1.25 -> 1
     idx = g.point_to_index(np.array([[10.2, -3.0, 0.1]]))
-    assert idx.tolist() == [[25, 56, 7]]
+    assert idx.tolist() == [[25, 56, 1]]
     c = g.index_to_center(idx)
-    np.testing.assert_allclose(c, [[10.2, -3.0, -0.0]], atol=1e-9)
+    np.testing.assert_allclose(c, [[10.2, -3.0, 0.2]], atol=1e-9)
 
 
 def test_in_bounds_is_max_exclusive():
     g = GridSpec()
-    pts = np.array([[0.0, -25.6, -3.0], [51.2, 0, 0], [51.19, 25.59, 2.99], [-0.01, 0, 0]])
-    assert g.in_bounds(pts).tolist() == [True, False, True, False]
+    pts = np.array([[0.0, -25.6, -0.4], [51.2, 0, 0], [51.19, 25.59, 5.59], [-0.01, 0, 0], [1.0, 0, 5.6]])
+    assert g.in_bounds(pts).tolist() == [True, False, True, False, False]
 
 
 def test_voxel_centers_round_trip():
@@ -38,7 +61,7 @@ def test_voxel_centers_round_trip():
 
 def test_normalize_edges():
     g = GridSpec()
-    n = g.normalize(np.array([[0.0, -25.6, -3.0], [51.2, 25.6, 3.0]]))
+    n = g.normalize(np.array([[0.0, -25.6, -0.4], [51.2, 25.6, 5.6]]))
     np.testing.assert_allclose(n, [[-1, -1, -1], [1, 1, 1]], atol=1e-6)
 
 
@@ -49,8 +72,13 @@ def test_bad_specs_raise_clear_errors():
         GridSpec(z_range=(3, -3))
     with pytest.raises(RollsError, match="unknown keys"):
         GridSpec.from_dict({"voxel": 0.4})
+    with pytest.raises(RollsError, match="ground_aligned must be true or false"):
+        GridSpec(ground_aligned="yes")
+    with pytest.raises(RollsError, match="frame_id must be a non-empty string"):
+        GridSpec(frame_id="")
 
 
 def test_dict_round_trip():
     g = GridSpec(voxel_size=(0.4, 0.4, 0.2), z_range=(-3, 3))
     assert GridSpec.from_dict(g.to_dict()) == g
+    assert GridSpec.from_dict(GridSpec().to_dict()) == GridSpec()
