@@ -90,8 +90,12 @@ def write_bag(path, radar_stamps, lidar_stamps, tf=TF_CHAIN, ros1=False, radar_p
     return path
 
 
+# these hand-made scenes have no ground: they are labelled in the LiDAR frame (a legacy grid)
+LIDAR_GRID = {"frame_id": "lidar", "ground_aligned": False, "z_range": [-3.0, 3.0]}
+
+
 def small_cfg(**data):
-    return from_dict(LabelsConfig, {"data": data, "queries": {"num_queries": 128}})
+    return from_dict(LabelsConfig, {"data": data, "grid": LIDAR_GRID, "queries": {"num_queries": 128}})
 
 
 MS = 1_000_000
@@ -225,7 +229,8 @@ def test_rolls_labels_command_builds_reuses_and_rebuilds(tmp_path, capsys):
     from rolls_core.cli import main
 
     bag = write_bag(tmp_path / "run", [100 * MS, 200 * MS], [100 * MS, 200 * MS])
-    argv = ["labels", "--bag", str(bag), "--out", str(tmp_path / "cache"), "--no-progress"]
+    argv = ["labels", "--bag", str(bag), "--out", str(tmp_path / "cache"), "--no-progress", "grid.frame_id=lidar",
+            "grid.ground_aligned=false", "grid.z_range=[-3,3]"]
     assert main(argv + ["queries.num_queries=64"]) == 0
     out = capsys.readouterr().out
     assert "wrote" in out and "2 frames from 1 bag(s)" in out and "radar->lidar from tf_static" in out

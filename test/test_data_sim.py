@@ -32,7 +32,7 @@ def sim_cache(tmp_path, capsys):
     return bag, tmp_path / "cache"
 
 
-def test_sim_bag_extrinsic_is_the_simulators_and_radar_lands_in_the_lidar_frame(sim_cache):
+def test_sim_bag_extrinsic_is_the_simulators_and_radar_lands_in_the_base_frame(sim_cache):
     bag, cache = sim_cache
     man = json.loads((cache / "manifest.json").read_text())
     (rep,) = man["bags"]
@@ -43,9 +43,14 @@ def test_sim_bag_extrinsic_is_the_simulators_and_radar_lands_in_the_lidar_frame(
     assert rep["extrinsic"]["source"] == "tf_static" and (rep["extrinsic"]["from"], rep["extrinsic"]["to"]) == ("radar", "lidar")
     np.testing.assert_allclose(T[:3, :3], expected.rot, atol=1e-6)
     np.testing.assert_allclose(T[:3, 3], expected.trans, atol=1e-6)
-    # the cached radar points are the bag's radar scan 0 mapped by that transform, cropped to the grid
+    # the grid frame base_footprint is the simulator's base_link: the LiDAR sits at its mounting pose
+    assert rep["grid_frame"]["frame"] == "base_footprint" and rep["grid_frame"]["source"] == "tf_static"
+    base_lidar = Rigid.from_extrinsic(sim.lidar_extrinsic)
+    np.testing.assert_allclose(np.array(rep["grid_frame"]["T_grid_lidar"])[:3, 3], (1.1, 0.0, 1.85), atol=1e-9)
+    np.testing.assert_allclose(np.array(rep["grid_frame"]["T_grid_lidar"])[:3, :3], base_lidar.rot, atol=1e-9)
+    # the cached radar points are the bag's radar scan 0 mapped by base_link -> radar, cropped to the grid
     raw = read_topic(bag, "/radar/points")[0]
-    mapped = expected.apply(raw[:, :3].astype(np.float64))
+    mapped = (base_lidar @ expected).apply(raw[:, :3].astype(np.float64))
     grid = RollsDataset(cache).grid
     keep = grid.in_bounds(mapped)
     cached = RollsDataset(cache).frame(0)["radar"]
@@ -74,7 +79,8 @@ def test_sim_loader_batch_and_maps_are_consistent(sim_cache):
     loader = torch.utils.data.DataLoader(ds, batch_size=2, num_workers=0, collate_fn=collate)
     batch = next(iter(loader))
     assert batch["queries"].shape == (2, 8192, 3) and batch["occ_gt"].shape == (2, 128, 128, 15)
-    assert torch.all(batch["lidar_origin"] == 0)  # grid frame = LiDAR frame
+    # the LiDAR's mounting position in the base frame (float32 of 1.1, 0, 1.85)
+    assert torch.equal(batch["lidar_origin"], torch.tensor([[1.1, 0.0, 1.85]] * 2))
     # labels are balanced: half occupied (the default), the rest empty
     assert float(batch["query_labels"].mean()) == pytest.approx(0.5)
     # the radar mask and the LiDAR height map overlap where the radar sees the LiDAR's surfaces

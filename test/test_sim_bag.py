@@ -16,7 +16,7 @@ EXPECTED = {
                       [("x", 7), ("y", 7), ("z", 7), ("intensity", 7), ("ring", 4), ("label", 2)]),
     "/lidar/points_clean": ("sensor_msgs/msg/PointCloud2", "lidar",
                             [("x", 7), ("y", 7), ("z", 7), ("intensity", 7), ("ring", 4), ("label", 2)]),
-    "/eval/occupancy_gt": ("sensor_msgs/msg/PointCloud2", "lidar", [("x", 7), ("y", 7), ("z", 7), ("label", 2)]),
+    "/eval/occupancy_gt": ("sensor_msgs/msg/PointCloud2", "base_footprint", [("x", 7), ("y", 7), ("z", 7), ("label", 2)]),
     "/tf_static": ("tf2_msgs/msg/TFMessage", None, None),
     "/odom": ("nav_msgs/msg/Odometry", "odom", None),
 }
@@ -52,10 +52,15 @@ def test_bag_topics_types_frames_stamps(tmp_path):
     assert np.allclose(np.diff(radar), 1e9 / 13, atol=1)  # 13 Hz
     assert len(radar) == 5 and not set(radar) & set(lidar)  # 0.4 s at 13 Hz, never simultaneous
     assert [s for s, _ in msgs["/lidar/points_clean"]] == list(lidar) == [s for s, _ in msgs["/eval/occupancy_gt"]]
-    # tf_static: base_link -> lidar / radar, offsets and small rotations, not identity
+    # tf_static: base_link -> lidar / radar, offsets and small rotations, not identity; base_footprint ->
+    # base_link the identity (the simulator's base_link lies on the ground)
     (_, tf), = msgs["/tf_static"]
     tfs = {t.child_frame_id: t for t in tf.transforms}
-    assert set(tfs) == {"lidar", "radar"}
+    assert set(tfs) == {"lidar", "radar", "base_link"}
+    base = tfs["base_link"]
+    assert base.header.frame_id == "base_footprint"
+    tr, q = base.transform.translation, base.transform.rotation
+    assert (tr.x, tr.y, tr.z, q.x, q.y, q.z, q.w) == (0, 0, 0, 0, 0, 0, 1)
     cfg = SimConfig()
     for child, ext in (("lidar", cfg.lidar_extrinsic), ("radar", cfg.radar_extrinsic)):
         t = tfs[child]
@@ -103,7 +108,7 @@ def test_bag_reads_with_independent_mcap_decoder(tmp_path):
                 assert dec.header.frame_id == ref.header.frame_id and dec.width == ref.width
                 assert bytes(dec.data) == ref.data.tobytes()
     (_, _, tf), = seen["/tf_static"]
-    assert {t.child_frame_id for t in tf.transforms} == {"lidar", "radar"}
+    assert {t.child_frame_id for t in tf.transforms} == {"lidar", "radar", "base_link"}
 
 
 def test_sqlite3_storage_reads_back(tmp_path):

@@ -3,12 +3,19 @@
 Two passes over a bag through ``rosbags.highlevel.AnyReader``:
 
 1. header stamps and frame ids of every cloud, read straight from the serialized bytes (no
-   cloud is decoded), plus ``/tf_static``; then pairing (:func:`.pairing.pair_by_stamp`) and
-   the radar -> LiDAR extrinsic (:func:`.extrinsics.resolve_extrinsic`);
+   cloud is decoded), plus ``/tf_static``; then pairing (:func:`.pairing.pair_by_stamp`), the
+   radar -> LiDAR extrinsic (:func:`.extrinsics.resolve_extrinsic`) and the LiDAR's pose in the
+   grid frame (:func:`_lidar_in_grid`: ``data.base_to_lidar``, ``/tf_static``, or a ground-plane
+   fit of the first paired LiDAR scans, :mod:`.ground`);
 2. the clouds a pair needs, decoded with ``msg_adapters.pointcloud2_to_features`` and joined
    as they stream by, so memory holds only the scans waiting for their partner. The LiDAR's
    per-point ``data.lidar_label_field`` (when the cloud has it) is read in its own integer type
    and mapped through ``data.label_table`` to rolls classes (:attr:`PairedScan.lidar_labels`).
+
+Frames: radar, LiDAR and ground truth are yielded in ``cfg.grid.frame_id``. A ground-aligned
+grid (``base_footprint``) is reached through ``T_grid_lidar`` (the radar through
+``T_grid_lidar @ T_lidar_radar``); a legacy (``ground_aligned: false``) grid is the LiDAR frame
+itself, whatever the LiDAR's frame name, and the LiDAR points pass untouched.
 
 Ground truth: the bag's ``data.gt_topic`` when present and usable, else the LiDAR labels
 (:func:`rolls_core.labels.frame.frame_ground_truth`); the bag report's ``gt_source`` says which gave it.
@@ -16,7 +23,7 @@ Ground truth: the bag's ``data.gt_topic`` when present and usable, else the LiDA
 from __future__ import annotations
 
 import struct
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterator
 
@@ -27,28 +34,31 @@ from msg_adapters import AdapterError, pointcloud2_to_features
 from ..errors import RollsError
 from ..labels.semantic import map_point_labels
 from .config import LabelsConfig
-from ..geometry import StaticTransforms, transform_points
+from ..geometry import StaticTransforms, from_xyz_rpy, transform_points
 from .extrinsics import resolve_extrinsic
+from .ground import fit_ground
 from .pairing import pair_by_stamp
 
 TF_STATIC = "/tf_static"
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 # LiDAR clouds: column 3 is the return intensity; no Doppler.
 LIDAR_ALIASES = {"power": ("intensity", "Intensity", "reflectivity", "i"), "doppler": ()}
+GROUND_FIT_SCANS = 3  # paired LiDAR scans (the first ones) that the ground-plane fit uses
 
 
 @dataclass
 class PairedScan:
-    """One radar scan with its LiDAR partner, both in the grid (= LiDAR) frame.
+    """One radar scan with its LiDAR partner, both in the grid frame (``cfg.grid.frame_id``).
 
     Attributes:
         index: the radar scan's index in the bag's radar topic.
         radar: ``[P, 5]`` float32 x y z power doppler, grid frame.
         lidar: ``[N, 5]`` float32 x y z intensity 0, grid frame.
         radar_ns, lidar_ns: header stamps (ns).
-        gt: ``[M, 4]`` float32 simulator ground-truth voxel centres x y z label, or None.
+        gt: ``[M, 4]`` float32 simulator ground-truth voxel centres x y z label (grid frame), or None.
         lidar_labels: ``[N]`` uint8 rolls classes of ``lidar``'s rows (``data.lidar_label_field``
             mapped through ``data.label_table``), or None when the cloud has no such field.
+        lidar_origin: ``[3]`` float64 LiDAR position in the grid frame (m; zeros for a legacy grid).
     """
 
     index: int
@@ -58,6 +68,7 @@ class PairedScan:
     lidar_ns: int
     gt: np.ndarray | None = None
     lidar_labels: np.ndarray | None = None
+    lidar_origin: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
 
 def _open(bag: Path):
@@ -135,7 +146,9 @@ def iter_paired_scans(bag: str | Path, cfg: LabelsConfig, report: dict | None = 
 
     ``report`` (a dict) is filled with topics, counts (``radar_scans``, ``lidar_scans``,
     ``paired``, ``unpaired_radar``, ``gt_frames``, ``lidar_label_scans``: decoded LiDAR scans
-    with the label field), frames, the extrinsic used, ``recovery`` (None, or what a damaged
+    with the label field), frames, the extrinsic used, ``grid_frame`` (``frame``, ``source``:
+    ``lidar`` for a legacy grid, ``config``, ``tf_static`` or ``ground_fit``, ``T_grid_lidar``),
+    ``ground_fit`` (:meth:`.ground.GroundFit.to_dict`, when the fit gave the frame), ``recovery`` (None, or what a damaged
     bag gave: :class:`.recovery.BagReader`) and ``skipped_clouds``: one dict per cloud that
     could not be read (``topic``, ``index`` in its topic, ``stamp_ns`` or None, ``reason``),
     also handed to ``on_skip``; the scans that need a skipped cloud are not yielded. Raises
@@ -226,11 +239,19 @@ def _scans(reader, bag: Path, cfg: LabelsConfig, report: dict, skip: Callable) -
                                            where=str(bag))
     report["extrinsic"] = {"source": how, "from": radar_frame, "to": lidar_frame,
                            "T_lidar_radar": np.round(t_lidar_radar, 9).tolist()}
+    t_grid_lidar = _lidar_in_grid(reader, by_topic[d.lidar_topic], tf, cfg, lidar_frame, pairing,
+                                  topic_index["lidar"], bag, report)
+    t_grid_radar = t_grid_lidar @ t_lidar_radar
+    moved = cfg.grid.ground_aligned  # a legacy grid is the LiDAR frame: its points pass untouched
     gt_of = np.full(radar_ns.size, -1, np.int64)
-    t_lidar_gt = None
+    t_lidar_gt = None  # GT frame -> grid frame (the name kept from the LiDAR-frame grid)
     if gt_topic:
         gt_frame = frames.get("gt", lidar_frame)
-        t_lidar_gt = tf.lookup(lidar_frame, gt_frame)
+        if moved and gt_frame == cfg.grid.frame_id:
+            t_lidar_gt = np.eye(4)
+        else:
+            t_lidar_gt = tf.lookup(lidar_frame, gt_frame)
+            t_lidar_gt = None if t_lidar_gt is None else t_grid_lidar @ t_lidar_gt
         if t_lidar_gt is None:
             report["gt_skipped"] = f"no /tf_static from GT frame {gt_frame!r} to {lidar_frame!r}"
         else:
@@ -279,9 +300,10 @@ def _scans(reader, bag: Path, cfg: LabelsConfig, report: dict, skip: Callable) -
         try:
             if kind == "radar":  # power and Doppler onto the model's scale by the data.sensor preset
                 radar = _features(reader, conn, raw, d.radar_sensor().aliases())
-                store[kind, i] = transform_points(d.radar_sensor().to_model(radar), t_lidar_radar)
+                store[kind, i] = transform_points(d.radar_sensor().to_model(radar), t_grid_radar)
             elif kind == "lidar":
-                store[kind, i] = _lidar(reader, conn, raw, label_field, lut)
+                lidar, labels = _lidar(reader, conn, raw, label_field, lut)
+                store[kind, i] = (transform_points(lidar, t_grid_lidar) if moved else lidar), labels
                 report["lidar_label_scans"] += store[kind, i][1] is not None
             else:
                 gt = _features(reader, conn, raw, {"power": ("label",), "doppler": ()})[:, :4]
@@ -304,9 +326,44 @@ def _scans(reader, bag: Path, cfg: LabelsConfig, report: dict, skip: Callable) -
             li, gi = int(pairing.lidar_index[r]), int(gt_of[r]) if t_lidar_gt is not None else -1
             lidar, labels = store["lidar", li]
             yield PairedScan(topic_index["radar"][r], store["radar", r], lidar, int(radar_ns[r]), int(lidar_ns[li]),
-                             store.get(("gt", gi)) if gi >= 0 else None, labels)
+                             store.get(("gt", gi)) if gi >= 0 else None, labels, t_grid_lidar[:3, 3].copy())
             for key in keys_of(r):
                 release(key)
+
+
+def _lidar_in_grid(reader, conns: list, tf: StaticTransforms, cfg: LabelsConfig, lidar_frame: str, pairing,
+                   lidar_index: list[int], bag: Path, report: dict) -> np.ndarray:
+    """``T_grid_lidar`` (4x4) of a bag, recorded in ``report["grid_frame"]`` (and ``["ground_fit"]``).
+
+    Legacy grid: the identity. Ground-aligned grid: ``data.base_to_lidar`` when set, else the
+    ``/tf_static`` chain grid frame -> LiDAR, else a ground-plane fit (:func:`.ground.fit_ground`) of
+    the first :data:`GROUND_FIT_SCANS` LiDAR scans that partner a radar scan (an unreadable one is
+    passed over here; the second pass reports it)."""
+    grid_frame = cfg.grid.frame_id
+    if not cfg.grid.ground_aligned:
+        t, source = np.eye(4), "lidar"
+    elif cfg.data.base_to_lidar is not None:
+        t, source = from_xyz_rpy(cfg.data.base_to_lidar), "config"
+    elif (t := tf.lookup(grid_frame, lidar_frame)) is not None:
+        source = "tf_static"
+    else:
+        partners = np.unique(pairing.lidar_index[pairing.paired])
+        wanted = {lidar_index[int(i)] for i in partners[:GROUND_FIT_SCANS]}  # positions in the topic
+        scans = []
+        for n, (conn, _, raw) in enumerate(reader.messages(connections=conns)):
+            if n in wanted:
+                try:
+                    scans.append(_features(reader, conn, raw, LIDAR_ALIASES))
+                except BadCloud:
+                    pass
+                if len(scans) == len(wanted) or n >= max(wanted):
+                    break
+        where = f"{bag}: no /tf_static from grid frame {grid_frame!r} to LiDAR frame {lidar_frame!r}; ground fit"
+        fit = fit_ground(np.concatenate(scans) if scans else np.zeros((0, 3)), len(scans), where=where)
+        t, source = fit.T_base_lidar, "ground_fit"
+        report["ground_fit"] = fit.to_dict()
+    report["grid_frame"] = {"frame": grid_frame, "source": source, "T_grid_lidar": np.round(t, 9).tolist()}
+    return t
 
 
 def format_skipped(entry: dict) -> str:

@@ -92,9 +92,8 @@ def read_bag_frames(bag: str | Path, stem: str, cfg: LabelsConfig):
 
     The report gains ``gt_source``: ``gt_topic``, ``lidar_labels``, both joined by ``+`` when
     frames differ (a GT message missing for some scans), or ``none``; and the per-source frame
-    counts ``gt_source_frames``."""
+    counts ``gt_source_frames``. Labels see the LiDAR from ``PairedScan.lidar_origin`` (grid frame)."""
     report: dict = {"skipped_no_lidar_in_grid": 0, "gt_source": "none", "gt_source_frames": {}}
-    origin = np.zeros(3)  # the grid frame is the LiDAR frame: the sensor sits at its origin
     counts = report["gt_source_frames"]
 
     def frames():
@@ -102,7 +101,7 @@ def read_bag_frames(bag: str | Path, stem: str, cfg: LabelsConfig):
             if not cfg.grid.in_bounds(scan.lidar).any():  # e.g. a blinded LiDAR: no label, skip the frame
                 report["skipped_no_lidar_in_grid"] += 1
                 continue
-            frame = label_frame(scan.radar, scan.lidar, origin, cfg, frame_rng(cfg.cache.seed, stem, scan.index),
+            frame = label_frame(scan.radar, scan.lidar, scan.lidar_origin, cfg, frame_rng(cfg.cache.seed, stem, scan.index),
                                 f"{stem}:{scan.index}", (scan.radar_ns, scan.lidar_ns), scan.gt, scan.lidar_labels,
                                 gt_rng=frame_rng(cfg.cache.seed, stem, scan.index, stream=1))
             source = frame.pop("gt_source", "none")

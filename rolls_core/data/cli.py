@@ -45,6 +45,14 @@ def run(args: argparse.Namespace) -> int:
             ext = b.get("extrinsic", {})
             print(f"  {b['path']}: {b['frames']} frames, {b.get('unpaired_radar', 0)} of {b.get('radar_scans', 0)} "
                   f"radar scans unpaired, extrinsic {ext.get('from')}->{ext.get('to')} from {ext.get('source')}")
+            grid = b.get("grid_frame", {})
+            if grid.get("source") == "ground_fit":
+                fit = b["ground_fit"]
+                print(f"    grid frame {grid['frame']} from a ground-plane fit of {fit['scans']} LiDAR scan(s): LiDAR "
+                      f"{fit['height']:.3f} m above the ground, normal {fit['normal']} (LiDAR frame), "
+                      f"{fit['inlier_share']:.0%} inliers")
+            elif grid:
+                print(f"    grid frame {grid['frame']}: LiDAR pose from {grid['source']}")
             if b.get("recovery"):
                 print(f"    recovery: {format_recovery(b['recovery'])}")
             for entry in b.get("skipped_clouds", []):

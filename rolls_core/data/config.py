@@ -3,9 +3,11 @@
 YAML layout (every key optional)::
 
     data:    {preset: msc_rad4r, sensor: oculii_eagle, lidar_topic: /os_cloud_node/points, pair_tolerance: 0.05,
-              radar_to_lidar: [x, y, z, roll, pitch, yaw], lidar_label_field: label,
+              radar_to_lidar: [x, y, z, roll, pitch, yaw], base_to_lidar: [x, y, z, roll, pitch, yaw],
+              lidar_label_field: label,
               label_table: semantic_kitti, label_rays: 16384, label_free_margin: 0.4}
-    grid:    {x_range: [0, 51.2], y_range: [-25.6, 25.6], z_range: [-3, 3], voxel_size: 0.4}
+    grid:    {x_range: [0, 51.2], y_range: [-25.6, 25.6], z_range: [-0.4, 5.6], voxel_size: 0.4,
+              frame_id: base_footprint, ground_aligned: true}
     queries: {num_queries: 8192, occupied_fraction: 0.5, near_empty_fraction: 0.25, surface_offset: 0.1}
     cache:   {shard_frames: 64, lidar_max_points: 120000, lidar_dtype: float16, seed: 0}
 """
@@ -57,6 +59,10 @@ class BagDataConfig:
         radar_to_lidar: ``[x, y, z, roll, pitch, yaw]`` (m, rad): the radar's pose in the LiDAR
             frame, used when the bag's ``/tf_static`` cannot connect the two frames.
         extrinsic_source: ``auto`` (tf_static, else config), ``tf_static`` or ``config``.
+        base_to_lidar: ``[x, y, z, roll, pitch, yaw]`` (m, rad): the LiDAR's pose in the ground-aligned
+            grid frame (``grid.frame_id``). When set it is used as is; else the bag's ``/tf_static``
+            gives it, else a ground-plane fit of the LiDAR (:mod:`.ground`). Unused by a legacy
+            (``ground_aligned: false``) grid, which is the LiDAR frame itself.
         sensor: the radar's sensor preset (:func:`rolls_core.sensors.load_sensor`: ``sim``,
             ``ti_iwr6843``, ``conti_ars548``, ``oculii_eagle``, ``zf_frgen21`` or a preset YAML):
             its power / Doppler fields and their mapping onto the model's scale. Default from the
@@ -72,6 +78,7 @@ class BagDataConfig:
     pair_tolerance: float = 0.05
     radar_to_lidar: list[float] | None = None
     extrinsic_source: str = "auto"
+    base_to_lidar: list[float] | None = None
     lidar_label_field: str | None = "label"
     label_table: str | None = None
     label_rays: int = 16384
@@ -92,6 +99,8 @@ class BagDataConfig:
             raise RollsError(f"data.pair_tolerance must be > 0 s, got {self.pair_tolerance}")
         if self.radar_to_lidar is not None and len(self.radar_to_lidar) != 6:
             raise RollsError(f"data.radar_to_lidar must be [x, y, z, roll, pitch, yaw], got {self.radar_to_lidar}")
+        if self.base_to_lidar is not None and len(self.base_to_lidar) != 6:
+            raise RollsError(f"data.base_to_lidar must be [x, y, z, roll, pitch, yaw], got {self.base_to_lidar}")
         if self.extrinsic_source not in ("auto", "tf_static", "config"):
             raise RollsError(f"data.extrinsic_source must be auto, tf_static or config, got {self.extrinsic_source!r}")
         if self.extrinsic_source == "config" and self.radar_to_lidar is None:

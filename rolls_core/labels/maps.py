@@ -20,14 +20,16 @@ def _cells(points: np.ndarray, grid: GridSpec) -> tuple[np.ndarray, np.ndarray]:
 
 
 def height_map(points: np.ndarray, grid: GridSpec) -> tuple[np.ndarray, np.ndarray]:
-    """LiDAR height map: max z per xy cell, as height above the grid floor.
+    """LiDAR height map: max z per xy cell, as height above ``grid.height_origin`` (the ground of a
+    ground-aligned grid; the floor ``z_min`` of a legacy sensor-frame grid).
 
     Args:
         points: ``[N, >=3]`` grid frame (m); points outside the grid's 3D bounds are ignored.
         grid: the grid.
 
     Returns:
-        ``height [X, Y]`` float32 ``max z - z_min`` (m, >= 0; 0 where invalid) and
+        ``height [X, Y]`` float32 ``max z - height_origin`` (m, clamped >= 0: a cell whose top lies
+        in the layer below the ground reads 0; 0 where invalid) and
         ``valid [X, Y]`` bool (the cell holds at least one point).
     """
     flat, z = _cells(points, grid)
@@ -35,7 +37,7 @@ def height_map(points: np.ndarray, grid: GridSpec) -> tuple[np.ndarray, np.ndarr
     top = np.full(nx * ny, -np.inf, dtype=np.float64)
     np.maximum.at(top, flat, z.astype(np.float64))
     valid = np.isfinite(top)
-    height = np.where(valid, top - grid.z_range[0], 0.0).astype(np.float32)
+    height = np.where(valid, np.maximum(top - grid.height_origin, 0.0), 0.0).astype(np.float32)
     return height.reshape(nx, ny), valid.reshape(nx, ny)
 
 

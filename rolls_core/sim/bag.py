@@ -86,12 +86,13 @@ class BagWriter:
         x, y, z, w = quaternion_from_matrix(rot)
         return self.t["geometry_msgs/msg/Quaternion"](x=x, y=y, z=z, w=w)
 
-    def tf_static(self, transforms: dict[str, Rigid], stamp_ns: int, parent: str = "base_link"):
+    def tf_static(self, transforms: dict[tuple[str, str], Rigid], stamp_ns: int):
+        """One TFMessage of ``{(parent, child): pose of child in parent}``."""
         t = self.t
         items = [t["geometry_msgs/msg/TransformStamped"](
             header=self.header(stamp_ns, parent), child_frame_id=child,
             transform=t["geometry_msgs/msg/Transform"](translation=self._vec(tf.trans), rotation=self._quat(tf.rot)))
-            for child, tf in transforms.items()]
+            for (parent, child), tf in transforms.items()]
         return t[TFMESSAGE](transforms=items)
 
     def odometry(self, state: EgoState, stamp_ns: int):

@@ -19,6 +19,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", default=None, metavar="YAML", help="SimConfig YAML (sensor models, extrinsics)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a SimConfig value, e.g. --set radar.ghost_rate=0.05 (repeatable)")
+    parser.add_argument("--radar-height", type=float, default=None, metavar="M",
+                        help="radar mount height above the ground (m; default 0.7): radar_extrinsic.xyz z")
+    parser.add_argument("--lidar-height", type=float, default=None, metavar="M",
+                        help="LiDAR mount height above the ground (m; default 1.85): lidar_extrinsic.xyz z")
     parser.add_argument("--workers", type=int, default=1, help="processes computing frames (default: 1)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -34,6 +38,11 @@ def run(args: argparse.Namespace) -> int:
     if args.workers < 1:
         raise RollsError(f"--workers must be >= 1, got {args.workers}")
     cfg = load_sim_config(args.config, overrides)
+    for name, height in (("radar_extrinsic", args.radar_height), ("lidar_extrinsic", args.lidar_height)):
+        if height is not None:
+            mount = getattr(cfg, name)
+            mount.xyz = (mount.xyz[0], mount.xyz[1], height)
+    cfg.validate()
     summary = simulate_bag(cfg, args.out, storage=args.storage, progress=not args.quiet, preview=args.preview,
                            workers=args.workers)
     print(json.dumps(summary))

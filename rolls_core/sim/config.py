@@ -2,7 +2,8 @@
 
 All lengths in metres, angles in degrees (config) / radians (code), rates in Hz, times in
 seconds. Extrinsics are ``base_link -> sensor``: translation ``xyz`` and roll-pitch-yaw ``rpy``
-(degrees, applied as R = Rz(yaw) Ry(pitch) Rx(roll)).
+(degrees, applied as R = Rz(yaw) Ry(pitch) Rx(roll)). base_link lies on the ground under the ego
+(= base_footprint), so an extrinsic's z is the sensor's mount height above the ground.
 """
 from __future__ import annotations
 
@@ -196,6 +197,10 @@ class SimConfig:
         self.lidar.validate()
         self.radar.validate()
         self.ego.validate()
+        for name in ("lidar_extrinsic", "radar_extrinsic"):  # base_link lies on the ground
+            z = float(getattr(self, name).xyz[2])
+            if not (math.isfinite(z) and z > 0):
+                raise RollsError(f"{name}.xyz: the mount height z must be > 0 m above the ground, got {z!r}")
 
     def weather_params(self) -> tuple[float, float, float, float]:
         """``(visibility_m, backscatter_prob, backscatter_scale_m, radar_db_per_km)`` of this run."""

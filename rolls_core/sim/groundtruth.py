@@ -1,4 +1,4 @@
-"""True semantic occupancy of the grid (``/eval/occupancy_gt``), in the grid (LiDAR) frame.
+"""True semantic occupancy of the grid (``/eval/occupancy_gt``), in the grid frame (base_footprint or LiDAR).
 
 A voxel is occupied by a primitive when its centre lies inside the primitive grown by half a
 voxel (so thin walls and poles are not missed), and by the ground when the ground surface

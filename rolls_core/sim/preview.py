@@ -17,9 +17,9 @@ LABEL_COLORS = np.array([[0.5, 0.5, 0.5], [0.75, 0.7, 0.6], [0.35, 0.45, 0.75], 
 
 def draw_preview(path: Path, lidar: np.ndarray, radar_xyz: np.ndarray, radar: np.ndarray, gt: np.ndarray,
                  grid: GridSpec, title: str) -> Path:
-    """Write a PNG with three BEV panels in the grid (LiDAR) frame: radar points coloured by
-    Doppler, LiDAR points (with weather) coloured by height, ground-truth occupied voxels coloured
-    by class. ``radar_xyz [N, 3]`` is the radar scan moved into the LiDAR frame."""
+    """Write a PNG with three BEV panels in the grid frame: radar points coloured by
+    Doppler, LiDAR points (with weather, moved into the grid frame) coloured by height, ground-truth
+    occupied voxels coloured by class. ``radar_xyz [N, 3]`` is the radar scan moved into the grid frame."""
     import matplotlib
 
     matplotlib.use("Agg")

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import RollsError
 from ..grid import GridSpec
 from .config import SimConfig
 from .ego import EgoTrajectory, Rigid
@@ -23,6 +24,10 @@ from .radar import GHOST, RadarScan, simulate_radar
 from .scenarios import EGO_START, make_world
 
 _EGO, _LIDAR, _RADAR = 2, 3, 4
+# REP 105: the simulator's base_link already lies on the ground (z = ground height, z axis along the
+# ground normal, see ego.py), so base_footprint -> base_link is the identity
+BASE_FOOTPRINT = "base_footprint"
+IDENTITY = Rigid(np.eye(3), np.zeros(3))
 
 
 def _rng(seed: int, stream: int, index: int = 0) -> np.random.Generator:
@@ -57,6 +62,11 @@ class Simulator:
         self.base_radar = Rigid.from_extrinsic(cfg.radar_extrinsic)
         self.lidar_rays = lidar_grid(cfg.lidar)
         self.grid = grid or GridSpec()
+        if self.grid.frame_id not in (BASE_FOOTPRINT, "base_link", "lidar"):
+            raise RollsError(f"simulator grid: frame_id must be {BASE_FOOTPRINT}, base_link or lidar, "
+                             f"got {self.grid.frame_id!r}")
+        # the ground truth's grid sits at the pose of its frame: the ego (base_link on the ground) or the LiDAR
+        self.base_grid = self.base_lidar if self.grid.frame_id == "lidar" else IDENTITY
         self.weather = cfg.weather_params()
         self.start_ns = int(round(cfg.start_time_s * 1e9))
 
@@ -82,7 +92,9 @@ class Simulator:
         scene = self.world.snapshot(t)
         scan = simulate_lidar(scene, pose.trans, pose.rot, self.cfg.lidar, self.lidar_rays, self.weather,
                               _rng(self.cfg.seed, _LIDAR, k))
-        occ = occupancy_labels(scene, pose.trans, pose.rot, self.grid) if with_occupancy else None
+        # the ground truth's grid sits at the pose of its frame: the ego (base_link on the ground) or the LiDAR
+        grid_pose = state.pose @ self.base_grid
+        occ = occupancy_labels(scene, grid_pose.trans, grid_pose.rot, self.grid) if with_occupancy else None
         return LidarFrame(self.stamp(t), scan, occ, pose)
 
     def radar_frame(self, m: int) -> RadarFrame:
@@ -166,8 +178,10 @@ def simulate_bag(cfg: SimConfig, out_path: str | Path, storage: str = "mcap", pr
     keep_preview: dict = {}
     n_lidar, n_clean, n_radar, n_ghost, n_occ = [], [], [], 0, []
     try:
-        writer.write("/tf_static", writer.tf_static({"lidar": sim.base_lidar, "radar": sim.base_radar},
-                                                    sim.start_ns), sim.start_ns)
+        writer.write("/tf_static", writer.tf_static({("base_link", "lidar"): sim.base_lidar,
+                                                     ("base_link", "radar"): sim.base_radar,
+                                                     (BASE_FOOTPRINT, "base_link"): IDENTITY}, sim.start_ns),
+                     sim.start_ns)
         bar = tqdm(total=cfg.frames, desc=f"simulate {cfg.scenario}/{cfg.weather}", unit="frame",
                    disable=not progress, leave=False)
         frames = _frames(sim, [(k, i) for _, k, i in events if k != 0], workers)
@@ -217,10 +231,15 @@ def simulate_bag(cfg: SimConfig, out_path: str | Path, storage: str = "mcap", pr
 
         lidar_scan, lidar_pose = keep_preview["lidar"]
         _, radar_scan, radar_pose = keep_preview["radar"]
-        lidar_from_radar = lidar_pose.inverse() @ radar_pose  # the ego moved between the two stamps
-        radar_xyz = lidar_from_radar.apply(np.column_stack([radar_scan.points[c] for c in "xyz"]).astype(np.float64))
+        grid_pose = lidar_pose @ sim.base_lidar.inverse() @ sim.base_grid
+        grid_from_radar = grid_pose.inverse() @ radar_pose  # the ego moved between the two stamps
+        radar_xyz = grid_from_radar.apply(np.column_stack([radar_scan.points[c] for c in "xyz"]).astype(np.float64))
+        lidar_pts = lidar_scan.weather.copy()
+        lidar_xyz = (grid_pose.inverse() @ lidar_pose).apply(np.column_stack([lidar_pts[c] for c in "xyz"]))
+        for axis, c in enumerate("xyz"):
+            lidar_pts[c] = lidar_xyz[:, axis]
         title = f"{cfg.scenario} / {cfg.weather} / seed {cfg.seed}, frame {mid}"
-        summary["preview"] = str(draw_preview(Path(preview), lidar_scan.weather, radar_xyz, radar_scan.points,
+        summary["preview"] = str(draw_preview(Path(preview), lidar_pts, radar_xyz, radar_scan.points,
                                               keep_preview["gt"], sim.grid, title))
     return summary
 
