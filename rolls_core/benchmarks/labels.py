@@ -29,20 +29,24 @@ import numpy as np
 from . import environment, measure
 
 
+SENSOR_HEIGHT = 1.8  # m: the street scan's LiDAR above the ground
+
+
 def street_scan(beams: int = 128, steps: int = 1024, seed: int = 0) -> np.ndarray:
-    """``[beams * steps, 5]`` float32 LiDAR scan (x y z intensity 0) of an analytic street, sensor frame."""
+    """``[beams * steps, 5]`` float32 LiDAR scan (x y z intensity 0) of an analytic street, in a
+    ground-aligned base frame (the ground at z = 0) with the LiDAR at ``(0, 0, SENSOR_HEIGHT)``."""
     rng = np.random.default_rng(seed)
     el = np.radians(np.linspace(-22.5, 22.5, beams))[:, None]
     az = np.linspace(-np.pi, np.pi, steps, endpoint=False)[None, :]
     d = np.stack(np.broadcast_arrays(np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)), -1).reshape(-1, 3)
     t = np.full(d.shape[0], np.inf)
     down = d[:, 2] < -1e-6
-    t[down] = -1.8 / d[down, 2]  # ground plane z = -1.8
+    t[down] = -SENSOR_HEIGHT / d[down, 2]  # ground plane, SENSOR_HEIGHT below the LiDAR
     for side, dist in ((1, rng.uniform(6, 14)), (-1, rng.uniform(6, 14))):  # facades y = +-dist
         hit = d[:, 1] * side > 1e-6
         t = np.where(hit, np.minimum(t, dist / np.abs(np.where(hit, d[:, 1], 1.0))), t)
     for _ in range(30):  # boxes (cars, kiosks): slab test
-        lo = np.array([rng.uniform(-40, 60), rng.uniform(-8, 8), -1.8])
+        lo = np.array([rng.uniform(-40, 60), rng.uniform(-8, 8), -SENSOR_HEIGHT])
         hi = lo + [rng.uniform(2, 5), rng.uniform(1.5, 2.5), rng.uniform(1.2, 3)]
         with np.errstate(divide="ignore", invalid="ignore"):
             t1, t2 = lo / d, hi / d
@@ -51,7 +55,7 @@ def street_scan(beams: int = 128, steps: int = 1024, seed: int = 0) -> np.ndarra
         hit = (tn <= tf) & (tn > 0)
         t = np.where(hit, np.minimum(t, tn), t)
     ok = np.isfinite(t) & (t < 120)
-    p = d[ok] * (t[ok] + rng.normal(0, 0.02, ok.sum()))[:, None]
+    p = d[ok] * (t[ok] + rng.normal(0, 0.02, ok.sum()))[:, None] + [0.0, 0.0, SENSOR_HEIGHT]
     return np.concatenate([p, rng.uniform(0, 255, (p.shape[0], 1)), np.zeros((p.shape[0], 1))], 1).astype(np.float32)
 
 
@@ -134,7 +138,7 @@ def run(quick: bool = False) -> dict:
     grid = cfg.grid
     scan = street_scan()
     radar = radar_scan(scan)
-    origin = np.zeros(3)
+    origin = np.array([0.0, 0.0, SENSOR_HEIGHT])
     in_grid = scan[grid.in_bounds(scan)]
     runs = 10 if quick else 100
     rows = []
@@ -146,7 +150,7 @@ def run(quick: bool = False) -> dict:
     rng = np.random.default_rng(0)
     full = measure(lambda: label_frame(radar, scan, origin, cfg, rng, "bench:0"), runs=runs, warmup=3)
     row("label_frame (all of it)", full, scan.shape[0], "target >= 50/s, goal 200/s")
-    classes = np.where(scan[:, 2] < -1.7, 1, 2).astype(np.uint8)  # ground / building
+    classes = np.where(scan[:, 2] < 0.1, 1, 2).astype(np.uint8)  # ground / building
     d = cfg.data
     row("label_frame + LiDAR-label GT", measure(lambda: label_frame(radar, scan, origin, cfg, rng, "bench:0",
                                                                     lidar_labels=classes), runs=runs, warmup=3),

@@ -146,7 +146,8 @@ def iter_paired_scans(bag: str | Path, cfg: LabelsConfig, report: dict | None = 
 
     ``report`` (a dict) is filled with topics, counts (``radar_scans``, ``lidar_scans``,
     ``paired``, ``unpaired_radar``, ``gt_frames``, ``lidar_label_scans``: decoded LiDAR scans
-    with the label field), frames, the extrinsic used, ``grid_frame`` (``frame``, ``source``:
+    with the label field), frames, the extrinsic used (``T_lidar_radar`` and the radar's pose in the
+    grid frame ``T_grid_radar``), ``grid_frame`` (``frame``, ``source``:
     ``lidar`` for a legacy grid, ``config``, ``tf_static`` or ``ground_fit``, ``T_grid_lidar``),
     ``ground_fit`` (:meth:`.ground.GroundFit.to_dict`, when the fit gave the frame), ``recovery`` (None, or what a damaged
     bag gave: :class:`.recovery.BagReader`) and ``skipped_clouds``: one dict per cloud that
@@ -242,6 +243,7 @@ def _scans(reader, bag: Path, cfg: LabelsConfig, report: dict, skip: Callable) -
     t_grid_lidar = _lidar_in_grid(reader, by_topic[d.lidar_topic], tf, cfg, lidar_frame, pairing,
                                   topic_index["lidar"], bag, report)
     t_grid_radar = t_grid_lidar @ t_lidar_radar
+    report["extrinsic"]["T_grid_radar"] = np.round(t_grid_radar, 9).tolist()
     moved = cfg.grid.ground_aligned  # a legacy grid is the LiDAR frame: its points pass untouched
     gt_of = np.full(radar_ns.size, -1, np.int64)
     t_lidar_gt = None  # GT frame -> grid frame (the name kept from the LiDAR-frame grid)

@@ -6,7 +6,7 @@ The UnO / 4D-Occ protocol of DESIGN.md section 6 over bags, for every method giv
   training reader: same topics, pairing and extrinsics) is one frame;
 * evaluation rays: the scan of ``--eval-topic`` (default ``/lidar/points_clean`` when the
   bag has it, as simulated bags do, else the LiDAR topic itself), from the LiDAR origin (the
-  grid frame is the LiDAR frame, so the origin is 0);
+  LiDAR's position in the grid frame, ``PairedScan.lidar_origin``);
 * radar-input methods get the frame's radar scan (in the grid frame); LiDAR-input methods get
   the LiDAR topic's scan (``/lidar/points``: in simulated fog or smoke, the degraded one);
 * the reference rows are always included (``all_occupied``, ``ground_prior``, ``raw_radar``,
@@ -238,9 +238,11 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
     ecfg.data.lidar_topic, ecfg.data.gt_topic, ecfg.data.lidar_label_field = topic, None, None
     evals = {}
     report: dict = {}
+    origin = np.zeros(3)
     for scan in iter_paired_scans(bag, ecfg, report):
         if scan.index % stride == 0:
             evals[scan.index] = scan.lidar[grid.in_bounds(scan.lidar), :3].copy()
+            origin = scan.lidar_origin  # the LiDAR's position in the grid frame: one pose per bag
     chosen = sorted(i for i, e in evals.items() if len(e))
     if max_frames:
         chosen = chosen[:: max(1, math.ceil(len(chosen) / max_frames))][:max_frames]
@@ -250,7 +252,8 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
         from ..data.bags import format_skipped
 
         skipped_out.extend(format_skipped(e) for e in report.get("skipped_clouds", []))
-    scene = scene_from_bag(bag, report, grid, fov, obstacle)
+    ground_scans = [evals[i] for i in chosen[:3]]  # a legacy grid without a base frame fits its ground on them
+    scene = scene_from_bag(bag, report, grid, fov, obstacle, np.concatenate(ground_scans))
     if scene_out is not None:
         scene_out.update(radar_xyz=scene.radar_xyz.round(6).tolist(), radar_rpy=scene.radar_rpy.round(6).tolist(),
                          ground_z=round(scene.ground_z, 6), ground_source=scene.ground_source,
@@ -259,7 +262,6 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
     figure_index = chosen[len(chosen) // 2] if keep_figure_frame else None
     sums = {m.name: FrameMetrics() for m in methods}
     figure = None
-    origin = np.zeros(3)  # grid frame = LiDAR frame (as the training reader): the sensor sits at 0
     stem = unique_stems([bag])[0]  # the cache's name of the bag: the same rays mark the same voxels free
     gt_sources = {} if gt_sources is None else gt_sources
 

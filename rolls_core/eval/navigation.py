@@ -1,6 +1,6 @@
 """Navigation metrics: what a robot feels, scored only where the evaluation LiDAR observed.
 
-Per frame (grid frame = LiDAR frame, the LiDAR at ``origin``), inside the radar's field of
+Per frame (grid frame, the LiDAR at ``origin``: its position in the grid frame), inside the radar's field of
 view (:func:`rolls_core.inference.visible_cells` of the Predictor's ``FovConfig`` at the bag's
 radar pose):
 
@@ -24,8 +24,8 @@ occupied at ``>= 65`` and free at ``0..24``. Truth per visible column, with the 
 under that column (grid z for ``reference: grid``): *obstacle* when the column holds an
 evaluation hit whose height above the ground lies in the band; *free* when an observed free
 voxel whose centre lies in the band is in the column and no such hit is; else unknown. The
-ground is the base frame's z = 0 plane (``/tf_static``; :class:`NavScene`), tilted in the grid
-frame when the LiDAR sits pitched on its mount, and heights are the hits' own, not their
+ground is the base frame's z = 0 plane (:class:`NavScene`): z = 0 itself on a ground-aligned
+grid; on a legacy LiDAR-frame grid, tilted in the grid frame when the LiDAR sits pitched on its mount, and heights are the hits' own, not their
 voxels': with 0.4 m voxels the voxel holding the road often reaches into the band's lowest
 0.25 m, and a voxel rule would call the road an obstacle. ``bev_obstacle_precision`` =
 obstacle cells among the truth cells published occupied, ``bev_obstacle_recall`` = obstacle
@@ -73,8 +73,9 @@ class NavScene:
     frame's z = 0 plane: tilted in the grid frame when the LiDAR is pitched or rolled on its
     mount), what the truth is measured from; ground_z: that ground under the radar, the
     mounting ground the rows know (flat, as the node's obstacle band takes it);
-    ground_source: ``ground_z`` (set in the obstacle config: a flat ground), ``tf_static`` (a
-    base frame in the bag) or ``radar_height`` (flat, at radar z - radar_height_m).
+    ground_source: ``ground_z`` (set in the obstacle config: a flat ground), ``grid`` (a
+    ground-aligned grid: z = 0), and for a legacy LiDAR-frame grid ``tf_static`` (a base frame in
+    the bag) or ``ground_fit`` (:func:`rolls_core.data.ground.fit_ground` of the evaluation scans).
     """
 
     radar_xyz: np.ndarray
@@ -133,30 +134,38 @@ def ground_plane_z(t_base_grid, xy) -> np.ndarray:
     return -(t[2, 0] * xy[..., 0] + t[2, 1] * xy[..., 1] + t[2, 3]) / t[2, 2]
 
 
-def scene_from_bag(bag: str | Path, report: dict, grid: GridSpec, fov, obstacle) -> NavScene:
+def scene_from_bag(bag: str | Path, report: dict, grid: GridSpec, fov, obstacle,
+                   lidar_points: np.ndarray | None = None) -> NavScene:
     """The :class:`NavScene` of a bag from ``report`` (filled by
-    :func:`rolls_core.data.bags.iter_paired_scans`): radar pose from ``extrinsic.T_lidar_radar``,
-    field of view ``fov`` (FovConfig); ground: ``obstacle.ground_z`` (flat) when set, else the
-    base frame's ground plane from ``/tf_static``, else flat at the radar's z minus
-    ``obstacle.radar_height_m``; the band over the ground under the radar is checked by
+    :func:`rolls_core.data.bags.iter_paired_scans`): radar pose from ``extrinsic.T_grid_radar``,
+    field of view ``fov`` (FovConfig); ground: ``obstacle.ground_z`` (flat) when set, else z = 0
+    on a ground-aligned grid, else (legacy LiDAR-frame grid) the base frame's ground plane from
+    ``/tf_static``, else from a ground-plane fit of ``lidar_points [N, >=3]`` (grid frame);
+    the band over the ground under the radar is checked by
     :func:`~rolls_core.inference.mounting_ground` (a band outside the grid is refused)."""
-    from dataclasses import replace
-
+    from ..data.ground import fit_ground
     from ..geometry import matrix_to_rpy
     from ..inference import mounting_ground, visible_cells
 
-    t = np.asarray(report["extrinsic"]["T_lidar_radar"], np.float64)
+    t = np.asarray(report["extrinsic"]["T_grid_radar"], np.float64)
     xyz, rpy = t[:3, 3].copy(), np.asarray(matrix_to_rpy(t[:3, :3]))
     cx, cy = np.meshgrid(grid.axis_centers(0), grid.axis_centers(1), indexing="ij")
-    t_base = None if obstacle.ground_z is not None else base_from_tf(bag, report.get("lidar_frame", ""))
-    if t_base is not None:
-        source, ground = "tf_static", ground_plane_z(t_base, np.stack([cx, cy], axis=-1))
-        obstacle = replace(obstacle, ground_z=float(ground_plane_z(t_base, xyz[:2])))
+    if obstacle.ground_z is not None:
+        t_base, source = None, "ground_z"
+    elif grid.ground_aligned:
+        t_base, source = np.eye(4), "grid"
     else:
-        source = "ground_z" if obstacle.ground_z is not None else "radar_height"
-    ground_z = mounting_ground(grid, obstacle, float(xyz[2]))
+        t_base, source = base_from_tf(bag, report.get("lidar_frame", "")), "tf_static"
+        if t_base is None:
+            pts = np.zeros((0, 3)) if lidar_points is None else lidar_points
+            t_base = fit_ground(pts, where=f"{bag}: no base frame in /tf_static for the ground; ground fit").T_base_lidar
+            source = "ground_fit"
     if t_base is None:
+        ground_z = mounting_ground(grid, obstacle, float(xyz[2]))
         ground = np.full(grid.bev_shape, ground_z)
+    else:
+        ground = ground_plane_z(t_base, np.stack([cx, cy], axis=-1))
+        ground_z = mounting_ground(grid, obstacle, float(xyz[2]), float(ground_plane_z(t_base, xyz[:2])))
     return NavScene(xyz, rpy, visible_cells(grid, fov, xyz, rpy), ground, ground_z, source)
 
 
@@ -191,7 +200,7 @@ def observed_truth(eval_points, origin, grid: GridSpec, scene: NavScene, obstacl
     in_band = _in_band(grid.axis_centers(2)[None, None, :], scene.ground[:, :, None], obstacle)  # [X, Y, Z]
     bev_free = (free & in_band).any(axis=2) & ~bev_obstacle
     hmap, valid = height_map(p, grid)
-    top_z = np.where(valid & scene.visible, hmap + grid.z_range[0], np.nan)
+    top_z = np.where(valid & scene.visible, hmap + grid.height_origin, np.nan)
     return ObservedTruth(occupied, free, bev_obstacle, bev_free, top_z)
 
 
@@ -231,7 +240,7 @@ def radar_height(points, grid: GridSpec, ground_z: float) -> np.ndarray:
     from ..labels import height_map
 
     h, valid = height_map(np.asarray(points)[:, :3], grid)
-    return np.where(valid, np.maximum(h + grid.z_range[0], ground_z), ground_z).astype(np.float32)
+    return np.where(valid, np.maximum(h + grid.height_origin, ground_z), ground_z).astype(np.float32)
 
 
 def _ratio(num, den) -> float:
