@@ -8,12 +8,19 @@ occupancy_node:
     checkpoint: ""                    # * model checkpoint (.pt); "" = bundled rolls_core/weights/default.pt
     device: cpu                       # * cpu | cuda | auto
     threads: 1                        # * torch intra-op threads (see docs/readme/node.md)
-    # Radar pose in the grid frame (the LiDAR frame of the training data). These values are the
-    # simulator's default rig (rolls_core/sim: radar and LiDAR on base_link); put your robot's here,
-    # or compute them from a bag: `rolls replay --extrinsic-from-bag` reads /tf_static.
+    # The radar's mounting pose in the robot's ground-aligned base frame (base_footprint, REP 105:
+    # x forward, z = 0 on the ground): your URDF's base -> radar numbers. These are the simulator's
+    # rig (0.7 m above the ground, facing forward); `rolls replay --extrinsic-from-bag` reads a bag's
+    # /tf_static instead. Outputs are published in the model's grid frame (rolls info: "frame").
     radar_to_grid:
-      xyz: [2.521828, 0.168506, -1.098631]     # metres
-      rpy: [-0.012735, -0.046946, 0.024782]    # radians, R = Rz(yaw) Ry(pitch) Rx(roll)
+      xyz: [3.6, 0.15, 0.7]                    # metres
+      rpy: [-0.005235987755982988, -0.026179938779914945, 0.013962634015954637]  # radians (-0.3 -1.5 0.8 deg), R = Rz Ry Rx
+    # Legacy sensor-frame models only (rolls info: "legacy sensor frame"), whose checkpoint does not
+    # record it: the pose of the model's grid frame (its training LiDAR) in the base frame.
+    # legacy:
+    #   grid_in_base:
+    #     xyz: [1.1, 0.0, 1.85]                # * the simulator's LiDAR mount
+    #     rpy: [0.006981317007977318, 0.020943951023931952, -0.010471975511965976]  # * (0.4 1.2 -0.6 deg)
     fields:                           # PointField names, comma-separated; "" = the sensor preset's
       power: ""                       #   (sim: power, Power, rcs, RCS, intensity, snr, snr_db)
       doppler: ""                     #   (sim: doppler, Doppler, velocity, v, v_r, v_doppler_mps)
@@ -25,7 +32,7 @@ occupancy_node:
       threshold: 0.65                 # voxels with p >= threshold go to /rolls/occupancy_3d (Nav2 occupied_thresh)
       max_points: 20000               # at most this many per message: the most probable
     obstacle:                         # the /rolls/occupancy band (docs/readme/node.md)
-      radar_height: 0.7               # * radar above the ground, m: band ground = radar_to_grid z - this
+      ground_estimate: auto           # * auto | on | off: the frame's own ground (auto: legacy grids only)
       max_ground_deviation: 0.4       # * m: a per-frame ground estimate further off is ignored
       return_floor: 50                # * least value of a cell holding a radar return at obstacle height
     diagnostics_period: 1.0           # * seconds between /diagnostics messages

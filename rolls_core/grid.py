@@ -16,6 +16,10 @@ import numpy as np
 
 from .errors import RollsError
 
+# REP 105's ground-aligned base frame: the default grid frame, and the frame in which a radar's
+# mounting pose and a legacy grid's pose are given
+BASE_FRAME = "base_footprint"
+
 
 def _pair(v: Sequence[float], name: str) -> tuple[float, float]:
     try:
@@ -46,7 +50,7 @@ class GridSpec:
     y_range: tuple[float, float] = (-25.6, 25.6)
     z_range: tuple[float, float] = (-0.4, 5.6)
     voxel_size: float | tuple[float, float, float] = 0.4
-    frame_id: str = "base_footprint"
+    frame_id: str = BASE_FRAME
     ground_aligned: bool = True
 
     def __post_init__(self) -> None:

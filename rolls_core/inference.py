@@ -9,13 +9,24 @@ per voxel, in X-slabs that stay in cache, into buffers allocated once. BatchNorm
 into the convolutions. The naive mode is the straightforward reference: bilinear sampling of
 the three planes at every voxel centre and the full MLP per voxel, through the same weights.
 
+Frames: :meth:`Predictor.set_radar_pose` takes the radar's mounting pose in the robot's
+ground-aligned base frame (REP 105 ``base_footprint``: z = 0 on the ground, the numbers of a URDF).
+For a ground-aligned grid that frame is the grid frame. For a legacy sensor-frame grid
+(``GridSpec.ground_aligned`` False: older checkpoints, the training LiDAR's frame) the pose is
+converted into the grid frame with the pose of the grid frame in the base frame: the checkpoint's
+``inference["grid_in_base"]`` record (``{"xyz": [3] m, "rpy": [3] rad}``), else the ``grid_in_base``
+argument (the node's ``legacy.grid_in_base.*``); with neither, the pose is refused. A mounting
+that puts the radar on or below the ground, or outside the grid, is refused (``RollsError``).
+
 The obstacle grid (int8 0..100, -1 unknown) is the maximum occupancy probability over a band
 of z per BEV cell, -1 outside the radar's field of view and range. The band is given in
 metres either relative to the ground (``reference: ground``, default) or in grid-frame z
 (``reference: grid``). A voxel belongs to the band when its z interval overlaps the band.
-The ground is the mounting ground (:attr:`Predictor.mount_ground_z`: the radar's z in the grid
-frame minus ``radar_height_m``, or an explicit ``ground_z``) unless the frame's own estimate
-agrees with it within ``max_ground_deviation_m``. The per-frame estimate is the median, over
+The ground is the mounting ground (:attr:`Predictor.mount_ground_z`, grid-frame z: 0 for a
+ground-aligned grid; for a legacy grid the base frame's z = 0 plane in the grid frame at the
+radar's xy; or an explicit ``ground_z``). With ``ground_estimate`` on (``auto``: on for legacy
+grids only) the frame's own estimate replaces it when within ``max_ground_deviation_m``. The
+per-frame estimate is the median, over
 visible columns, of the top face of each column's lowest run of voxels with p >= ``occupied``
 (a flat-ground assumption). A visible cell holding a radar return at obstacle height (the
 return's z inside the band) is published at least ``return_floor`` (default 50: above Nav2's
@@ -45,7 +56,8 @@ from msg_adapters import DEFAULT_LIMITS
 from .checkpoint import Checkpoint, load
 from .config import from_dict
 from .errors import RollsError
-from .geometry import rpy_to_matrix
+from .frames import DEFAULT_RADAR_MOUNT, GROUND_ESTIMATES, grid_pose_in_base, ground_plane_z
+from .geometry import from_xyz_rpy, invert, rpy_to_matrix, to_xyz_rpy
 from .grid import GridSpec
 
 MODES = ("fast", "naive")
@@ -75,17 +87,18 @@ class ObstacleConfig:
     """Which z band of the occupancy makes the BEV obstacle grid (see the module docstring).
 
     ``band``: (low, high) metres, above the ground (``reference: ground``) or grid-frame z
-    (``reference: grid``). ``radar_height_m``: the radar's height above the ground (m), which
-    puts the mounting ground at the radar's grid-frame z minus this. ``ground_z``: grid-frame
-    ground height that replaces the mounting ground when set. ``max_ground_deviation_m``: a
-    per-frame ground estimate (needs >= ``min_ground_cells`` visible columns showing an occupied
-    voxel) is used only within this distance of the mounting ground. ``occupied``: probability at
-    which a voxel counts as occupied for that estimate. ``return_floor``: the least value (0..100)
-    of a visible cell holding a radar return at obstacle height."""
+    (``reference: grid``). ``ground_z``: grid-frame ground height that replaces the mounting
+    ground when set. ``ground_estimate``: ``on`` takes a per-frame ground estimate (needs >=
+    ``min_ground_cells`` visible columns showing an occupied voxel) when it lies within
+    ``max_ground_deviation_m`` of the mounting ground, ``off`` always uses the mounting ground,
+    ``auto`` is off for a ground-aligned grid (its ground is z = 0) and on for a legacy grid.
+    ``occupied``: probability at which a voxel counts as occupied for that estimate.
+    ``return_floor``: the least value (0..100) of a visible cell holding a radar return at
+    obstacle height."""
 
     reference: str = "ground"
     band: tuple[float, float] = (0.25, 2.0)
-    radar_height_m: float = 0.7
+    ground_estimate: str = "auto"
     max_ground_deviation_m: float = 0.4
     ground_z: float | None = None
     occupied: float = 0.5
@@ -99,14 +112,18 @@ class ObstacleConfig:
             raise RollsError(f"obstacle.band must be (low, high) with low < high, got {self.band!r}")
         if not 0.0 < self.occupied < 1.0:
             raise RollsError(f"obstacle.occupied must be in (0, 1), got {self.occupied}")
-        if not (math.isfinite(self.radar_height_m) and self.radar_height_m > 0.0):
-            raise RollsError(f"obstacle.radar_height_m must be > 0 (the radar above the ground), "
-                             f"got {self.radar_height_m}")
+        if self.ground_estimate not in GROUND_ESTIMATES:
+            raise RollsError(f"obstacle.ground_estimate must be one of {', '.join(GROUND_ESTIMATES)}, "
+                             f"got {self.ground_estimate!r}")
         if not self.max_ground_deviation_m >= 0.0:
             raise RollsError(f"obstacle.max_ground_deviation_m must be >= 0, got {self.max_ground_deviation_m}")
         if not FREE_BELOW <= self.return_floor <= 100:
             raise RollsError(f"obstacle.return_floor must be in {FREE_BELOW}..100 (below {FREE_BELOW} "
                              f"is free to Nav2), got {self.return_floor}")
+
+    def estimates_ground(self, grid: GridSpec) -> bool:
+        """Whether the band may stand on the frame's own ground estimate over ``grid``."""
+        return self.ground_estimate == "on" or (self.ground_estimate == "auto" and not grid.ground_aligned)
 
     def band_z(self, ground_z: float | None) -> tuple[float, float]:
         """The band as grid-frame z ``(low, high)`` (m) over the ground ``ground_z``."""
@@ -181,9 +198,12 @@ def band_ground(grid: GridSpec, cfg: ObstacleConfig, occupancy: np.ndarray, visi
     """``(ground_z, source)`` the band is measured from (module docstring): this frame's estimate
     from ``occupancy [X, Y, Z]`` when it lies within ``max_ground_deviation_m`` of
     ``mount_ground_z`` (grid-frame z, m) and its band overlaps the grid (``"frame"``), else the
-    mounting ground (``"mount"``); ``(None, None)`` for ``reference: grid``."""
+    mounting ground (``"mount"``, also whenever ``cfg.estimates_ground(grid)`` is False);
+    ``(None, None)`` for ``reference: grid``."""
     if cfg.reference == "grid":
         return None, None
+    if not cfg.estimates_ground(grid):
+        return float(mount_ground_z), "mount"
     # top of each column's lowest occupied run (what lies under the surface is occupied too:
     # occupied queries sit behind the LiDAR hits); layer by layer, [X, Y] at a time
     Z = grid.shape[2]
@@ -243,15 +263,24 @@ def obstacle_band(grid: GridSpec, cfg: ObstacleConfig, occupancy: np.ndarray, vi
     return band_grid(grid, cfg, occupancy, visible, ground, radar_points), ground
 
 
-def mounting_ground(grid: GridSpec, cfg: ObstacleConfig, radar_z: float) -> float:
-    """Grid-frame z (m) of the ground under a radar at grid-frame height ``radar_z``: ``ground_z``
-    when set, else ``radar_z - radar_height_m``. Raises :class:`RollsError` when the radar lies
-    outside the grid's z range or not above that ground, or the band over it misses the grid."""
+def mounting_ground(grid: GridSpec, cfg: ObstacleConfig, radar_z: float, ground_z: float | None = None) -> float:
+    """Grid-frame z (m) of the band's ground under a radar at grid-frame height ``radar_z``:
+    ``cfg.ground_z`` when set, else ``ground_z`` (the mount's ground, :func:`radar_mount`), else
+    0.0 on a ground-aligned grid. Raises :class:`RollsError` when the radar lies outside the
+    grid's z range or not above that ground, the band over it misses the grid, or a legacy grid
+    has no ground."""
     z0, z1 = grid.z_range
     if not z0 <= radar_z <= z1:
         raise RollsError(f"radar pose: z {radar_z:g} m lies outside the grid's z range [{z0:g}, {z1:g}] m "
                          "(check radar_to_grid.xyz)")
-    ground = float(radar_z - cfg.radar_height_m if cfg.ground_z is None else cfg.ground_z)
+    ground = cfg.ground_z if cfg.ground_z is not None else ground_z
+    if ground is None and grid.ground_aligned:
+        ground = 0.0
+    if ground is None:
+        raise RollsError(f"radar pose: the ground under the radar is unknown in the legacy grid frame "
+                         f"{grid.frame_id!r} (give the grid's pose in the base frame, legacy.grid_in_base, "
+                         "or obstacle.ground_z)")
+    ground = float(ground)
     if cfg.reference == "ground" and not radar_z > ground:
         raise RollsError(f"radar pose: the radar (z {radar_z:g} m) is not above the ground (z {ground:g} m, "
                          "obstacle.ground_z)")
@@ -259,9 +288,41 @@ def mounting_ground(grid: GridSpec, cfg: ObstacleConfig, radar_z: float) -> floa
     if not _bands_overlap_grid(grid, lo, hi):
         where = f"over the ground at z {ground:g} m " if cfg.reference == "ground" else ""
         raise RollsError(f"obstacle band: z [{lo:g}, {hi:g}] m {where}lies outside the grid's z range "
-                         f"[{z0:g}, {z1:g}] m: every cell would be free (check radar_to_grid.xyz, "
-                         "obstacle.radar_height and obstacle.band)")
+                         f"[{z0:g}, {z1:g}] m: every cell would be free (check radar_to_grid.xyz "
+                         "and obstacle.band)")
     return ground
+
+
+def _unknown_grid_pose(grid: GridSpec) -> RollsError:
+    return RollsError(f"radar pose: the model's grid is the legacy sensor frame {grid.frame_id!r} and the checkpoint "
+                      "does not record that frame's pose in the base frame: set legacy.grid_in_base.xyz and .rpy "
+                      "(the pose of that frame in base_footprint: the training LiDAR's mount)")
+
+
+def radar_mount(grid: GridSpec, cfg: ObstacleConfig, t_base_grid: np.ndarray | None, xyz, rpy
+                ) -> tuple["RadarPose", float]:
+    """``(grid-frame RadarPose, mounting ground z)`` of the radar mounted at ``xyz`` (m), ``rpy``
+    (rad) in the base frame, with the grid pose ``t_base_grid`` of :func:`grid_pose_in_base`. Raises
+    :class:`RollsError` for a non-finite pose, a radar not above the ground (base z <= 0), outside
+    the grid, a legacy grid without ``t_base_grid``, or a band outside the grid
+    (:func:`mounting_ground`)."""
+    xyz, rpy = np.asarray(xyz, dtype=np.float64).reshape(-1), np.asarray(rpy, dtype=np.float64).reshape(-1)
+    if xyz.shape != (3,) or rpy.shape != (3,) or not (np.isfinite(xyz).all() and np.isfinite(rpy).all()):
+        raise RollsError(f"radar pose: need finite xyz (3) and rpy (3), got {xyz.tolist()}, {rpy.tolist()}")
+    if t_base_grid is None:
+        raise _unknown_grid_pose(grid)
+    if not xyz[2] > 0.0:
+        raise RollsError(f"radar pose: z {xyz[2]:g} m puts the radar on or below the ground (radar_to_grid is the "
+                         "mounting pose in the ground-aligned base frame: z is the height above the ground)")
+    t = invert(t_base_grid) @ from_xyz_rpy([*xyz, *rpy])
+    pose = RadarPose(*to_xyz_rpy(t)) if not grid.ground_aligned else RadarPose(xyz, rpy)
+    if not grid.in_bounds(pose.xyz[None])[0]:
+        lo, hi = grid.lower, grid.upper
+        raise RollsError(f"radar pose: the radar at {np.round(pose.xyz, 3).tolist()} m (grid frame "
+                         f"{grid.frame_id!r}) lies outside the grid x [{lo[0]:g}, {hi[0]:g}) y [{lo[1]:g}, "
+                         f"{hi[1]:g}) z [{lo[2]:g}, {hi[2]:g}) m (check radar_to_grid.xyz)")
+    ground = None if grid.ground_aligned else float(ground_plane_z(t_base_grid, pose.xyz[:2]))
+    return pose, mounting_ground(grid, cfg, float(pose.xyz[2]), ground)
 
 
 def fold_batchnorm(model: nn.Module) -> nn.Module:
@@ -302,12 +363,19 @@ class Predictor:
 
     Build with :meth:`from_checkpoint`. ``predict(points [N, 5] float32, grid frame)`` returns an
     :class:`OccupancyResult`; :meth:`to_grid` maps radar-frame points into the grid frame with
-    the radar pose of :meth:`set_radar_pose` (:attr:`radar_pose`).
+    the radar pose of :meth:`set_radar_pose` (:attr:`radar_pose`, grid frame).
+
+    ``grid_in_base``: ``{"xyz": [3] m, "rpy": [3] rad}``, the pose of a legacy grid's frame in the
+    base frame when the checkpoint does not record it (:func:`grid_pose_in_base`). ``radar_mount``:
+    ``(xyz, rpy)`` base-frame mounting pose to start with (default: the checkpoint's
+    ``inference["radar_pose"]``, else :data:`DEFAULT_RADAR_MOUNT`). A legacy grid whose pose in
+    the base frame is unknown starts without a radar pose: :meth:`set_radar_pose` then raises
+    :class:`RollsError` naming the fix, and only :meth:`set_radar_pose_in_grid` works.
     """
 
     def __init__(self, ckpt: Checkpoint, device: str = "cpu", threads: int | None = None, mode: str = "fast",
                  fov: FovConfig | dict | None = None, obstacle: ObstacleConfig | dict | None = None,
-                 chunk_voxels: int = 8192):
+                 chunk_voxels: int = 8192, grid_in_base: dict | None = None, radar_mount=None):
         if mode not in MODES:
             raise RollsError(f"predictor: mode must be one of {MODES}, got {mode!r}")
         if threads is not None:
@@ -325,6 +393,8 @@ class Predictor:
         self.obstacle = (obstacle if isinstance(obstacle, ObstacleConfig) else
                          from_dict(ObstacleConfig, {**(inf.get("obstacle") or {}), **(obstacle or {})}, "obstacle"))
         self.obstacle.validate()
+        self.grid_in_base = grid_pose_in_base(self.grid, inf.get("grid_in_base"), grid_in_base,
+                                              f"checkpoint {ckpt.model_id}")
         model = ckpt.build_model(self.device)
         self.model = fold_batchnorm(model) if mode == "fast" else model
         for p in self.model.parameters():
@@ -351,8 +421,14 @@ class Predictor:
         if self.has_bev_seg:  # occupancy features [X', Y', Z, H] of the head's columns (every bev_stride-th
             st = self._seg.stride  # in x and y), gathered slab by slab and pooled once per frame (few large ops)
             self._columns = torch.empty(-(-X // st), -(-Y // st), Z, widths[0], device=self.device)
-        pose = inf.get("radar_pose") or {}
-        self.set_radar_pose(pose.get("xyz", (0.0, 0.0, 0.0)), pose.get("rpy", (0.0, 0.0, 0.0)))
+        self.radar_pose: RadarPose | None = None
+        self.mount_ground_z: float | None = None
+        self.visible: np.ndarray | None = None
+        if radar_mount is None:
+            pose = inf.get("radar_pose") or {}
+            radar_mount = (pose.get("xyz", DEFAULT_RADAR_MOUNT[0]), pose.get("rpy", DEFAULT_RADAR_MOUNT[1]))
+        if self.grid_in_base is not None:
+            self.set_radar_pose(*radar_mount)
 
     @classmethod
     def from_checkpoint(cls, path: str | Path | None, device: str = "cpu", threads: int | None = None,
@@ -361,25 +437,41 @@ class Predictor:
         return cls(load(path, map_location="cpu"), device=device, threads=threads, mode=mode, **kwargs)
 
     def check_radar_pose(self, xyz, rpy) -> float:
-        """The mounting ground (grid-frame z, m) of the radar at pose ``xyz`` (m), ``rpy`` (rad) in
-        the grid frame, changing nothing; :class:`RollsError` for a pose :meth:`set_radar_pose` refuses."""
+        """The mounting ground (grid-frame z, m) of the radar mounted at ``xyz`` (m), ``rpy`` (rad)
+        in the base frame, changing nothing; :class:`RollsError` for a pose :meth:`set_radar_pose`
+        refuses (:func:`radar_mount`)."""
+        return radar_mount(self.grid, self.obstacle, self.grid_in_base, xyz, rpy)[1]
+
+    def set_radar_pose(self, xyz, rpy) -> None:
+        """The radar's mounting pose in the ground-aligned base frame (metres, radians roll pitch
+        yaw: a URDF's numbers), for a ground-aligned and a legacy grid alike; :attr:`radar_pose` is
+        it in the grid frame (:func:`radar_mount`). Recomputes ``visible`` and :attr:`mount_ground_z`
+        (grid-frame z of the ground under the radar). Raises :class:`RollsError` (module docstring)."""
+        pose, ground = radar_mount(self.grid, self.obstacle, self.grid_in_base, xyz, rpy)
+        self._take_pose(pose, ground)
+
+    def set_radar_pose_in_grid(self, xyz, rpy) -> None:
+        """The radar's pose already in the grid frame (m, rad), for callers that read it from a
+        bag in that frame (evaluation); the mounting ground is ``obstacle.ground_z`` when set, else
+        0.0 on a ground-aligned grid (:func:`mounting_ground`, which raises :class:`RollsError`)."""
         xyz, rpy = np.asarray(xyz, dtype=np.float64).reshape(-1), np.asarray(rpy, dtype=np.float64).reshape(-1)
         if xyz.shape != (3,) or rpy.shape != (3,) or not (np.isfinite(xyz).all() and np.isfinite(rpy).all()):
             raise RollsError(f"radar pose: need finite xyz (3) and rpy (3), got {xyz.tolist()}, {rpy.tolist()}")
-        return mounting_ground(self.grid, self.obstacle, float(xyz[2]))
+        self._take_pose(RadarPose(xyz, rpy), mounting_ground(self.grid, self.obstacle, float(xyz[2])))
 
-    def set_radar_pose(self, xyz, rpy) -> None:
-        """The radar's pose in the grid frame (metres, radians roll pitch yaw); recomputes ``visible``
-        and :attr:`mount_ground_z` (grid-frame z of the ground under the radar, see
-        :func:`mounting_ground`, which raises :class:`RollsError` for a band outside the grid)."""
-        self.mount_ground_z = self.check_radar_pose(xyz, rpy)
-        self.radar_pose = RadarPose(xyz, rpy)
-        self.visible = visible_cells(self.grid, self.fov, self.radar_pose.xyz, self.radar_pose.rpy)
+    def _take_pose(self, pose: "RadarPose", ground: float) -> None:
+        self.radar_pose, self.mount_ground_z = pose, ground
+        self.visible = visible_cells(self.grid, self.fov, pose.xyz, pose.rpy)
+
+    def _require_pose(self) -> "RadarPose":
+        if self.radar_pose is None:  # only a legacy grid of unknown pose starts without one
+            raise _unknown_grid_pose(self.grid)
+        return self.radar_pose
 
     def to_grid(self, points: np.ndarray) -> np.ndarray:
         """``points [N, 5]`` float32 x y z power doppler in the radar frame -> grid frame, by the
         radar pose (:meth:`RadarPose.to_grid`); what :meth:`predict` takes."""
-        return self.radar_pose.to_grid(points)
+        return self._require_pose().to_grid(points)
 
     # ---- the per-frame path --------------------------------------------------------------
     def _points(self, points) -> torch.Tensor:
@@ -393,7 +485,7 @@ class Predictor:
             raise RollsError(f"predict: points must be real numbers, got dtype {a.dtype}")
         with np.errstate(over="ignore", invalid="ignore"):  # float64 beyond float32 -> inf: dropped below
             a = np.ascontiguousarray(a, dtype=np.float32)
-        keep = DEFAULT_LIMITS.mask(a, origin=self.radar_pose.xyz)
+        keep = DEFAULT_LIMITS.mask(a, origin=self._require_pose().xyz)
         return torch.from_numpy(a if keep.all() else a[keep]).to(self.device)
 
     def _dense_fast(self, planes: dict) -> torch.Tensor:
@@ -480,7 +572,7 @@ class Predictor:
             enc = m.encoder(pts, bidx, 1)
             t1 = time.perf_counter()
             planes = {p: m.backbones[p](enc[p]) for p in enc}
-            height = m.height2(planes["bev"])[0] + float(self.grid.z_range[0])  # above floor -> grid z
+            height = m.height2(planes["bev"])[0] + float(self.grid.height_origin)  # above the origin -> grid z
             t2 = time.perf_counter()
             if self.mode == "fast":
                 prob = self._dense_fast(planes).sigmoid_().permute(0, 2, 1)  # [X, Z, Y] -> [X, Y, Z] view

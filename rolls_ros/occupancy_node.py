@@ -35,7 +35,9 @@ OUTPUT_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=Re
 
 def _descriptor(spec: ParamSpec) -> ParameterDescriptor:
     d = ParameterDescriptor(name=spec.name, description=spec.description, read_only=not spec.runtime,
-                            additional_constraints=spec.constraint_text())
+                            additional_constraints=spec.constraint_text(),
+                            # [] (not set) declares as a byte array: let a file's 3 doubles replace it
+                            dynamic_typing=spec.kind == "float3_or_empty")
     if spec.kind == "int":
         d.integer_range = [IntegerRange(from_value=int(spec.low), to_value=int(spec.high), step=1)]
     elif spec.kind == "float":
@@ -118,10 +120,10 @@ class OccupancyNode(Node):
     # ---- parameters -------------------------------------------------------------------------
     def _param_value(self, name: str) -> Any:
         value = self.get_parameter(name).value
-        return list(value) if SPECS[name].kind == "float3" else value
+        return list(value) if SPECS[name].kind.startswith("float3") else value
 
     def _changes(self, parameters) -> dict:
-        return {p.name: (list(p.value) if p.name in SPECS and SPECS[p.name].kind == "float3" else p.value)
+        return {p.name: (list(p.value) if p.name in SPECS and SPECS[p.name].kind.startswith("float3") else p.value)
                 for p in parameters}
 
     def _validate_parameters(self, parameters) -> SetParametersResult:

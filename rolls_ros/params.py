@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from rolls_core.errors import RollsError
+from rolls_core.frames import DEFAULT_RADAR_MOUNT, GROUND_ESTIMATES
 
 NODE_NAME = "occupancy_node"
 DEVICES = ("cpu", "cuda", "auto")
@@ -21,7 +22,8 @@ DEVICES = ("cpu", "cuda", "auto")
 
 @dataclass(frozen=True)
 class ParamSpec:
-    """One parameter: ``kind`` is ``str | int | float | bool | float3`` (3 doubles)."""
+    """One parameter: ``kind`` is ``str | int | float | bool | float3`` (3 doubles) or
+    ``float3_or_empty`` (3 doubles, or ``[]`` for not set)."""
 
     name: str
     default: Any
@@ -36,7 +38,7 @@ class ParamSpec:
         if self.choices:
             return "one of " + ", ".join(self.choices)
         if self.low is not None:
-            return f"{self.low:g} <= value <= {self.high:g}" + (" (each of 3)" if self.kind == "float3" else "")
+            return f"{self.low:g} <= value <= {self.high:g}" + (" (each of 3)" if self.kind.startswith("float3") else "")
         return ""
 
 
@@ -54,11 +56,20 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("device", "cpu", "str", "inference device", choices=DEVICES, runtime=False),
     ParamSpec("threads", 1, "int", "torch intra-op threads for inference (1 was fastest and steadiest on a "
               "shared 2-core machine)", low=1, high=64, runtime=False),
-    ParamSpec("radar_to_grid.xyz", [2.521828, 0.168506, -1.098631], "float3",
-              "radar origin in the grid frame, metres (x y z)", low=-100.0, high=100.0),
-    ParamSpec("radar_to_grid.rpy", [-0.012735, -0.046946, 0.024782], "float3",
-              "radar orientation in the grid frame, radians (roll pitch yaw, R = Rz Ry Rx)",
+    ParamSpec("radar_to_grid.xyz", list(DEFAULT_RADAR_MOUNT[0]), "float3",
+              "radar mounting position in the robot's ground-aligned base frame (base_footprint: x forward, "
+              "z = 0 on the ground), metres (x y z): the URDF's numbers; default the simulator's rig",
+              low=-100.0, high=100.0),
+    ParamSpec("radar_to_grid.rpy", list(DEFAULT_RADAR_MOUNT[1]), "float3",
+              "radar mounting orientation in the base frame, radians (roll pitch yaw, R = Rz Ry Rx)",
               low=-math.pi, high=math.pi),
+    ParamSpec("legacy.grid_in_base.xyz", [], "float3_or_empty",
+              "legacy sensor-frame models only, when the checkpoint does not record it: position of the model's "
+              "grid frame (its training LiDAR) in the base frame, metres; [] = not set", low=-100.0, high=100.0,
+              runtime=False),
+    ParamSpec("legacy.grid_in_base.rpy", [], "float3_or_empty",
+              "legacy models only: orientation of the model's grid frame in the base frame, radians (roll pitch "
+              "yaw); [] = not set", low=-math.pi, high=math.pi, runtime=False),
     ParamSpec("fields.power", "", "str",
               "comma-separated PointField names tried for radar power; empty = the sensor preset's"),
     ParamSpec("fields.doppler", "", "str",
@@ -71,8 +82,10 @@ PARAMS: tuple[ParamSpec, ...] = (
               "/rolls/occupancy_3d (0.65: Nav2's occupied_thresh)", low=0.0, high=1.0),
     ParamSpec("occupancy_3d.max_points", 20000, "int", "most voxels per /rolls/occupancy_3d message: the most "
               "probable are kept, the rest counted (occupancy_3d_voxels_cut)", low=1, high=10_000_000),
-    ParamSpec("obstacle.radar_height", 0.7, "float", "the radar's height above the ground, metres: the obstacle "
-              "band's ground is radar_to_grid z minus this", low=0.01, high=100.0, runtime=False),
+    ParamSpec("obstacle.ground_estimate", "auto", "str", "the obstacle band's ground: off = the mounting ground "
+              "(z = 0 of a ground-aligned grid), on = this frame's estimate when within "
+              "obstacle.max_ground_deviation of it; auto = off for a ground-aligned grid, on for a legacy one",
+              choices=GROUND_ESTIMATES, runtime=False),
     ParamSpec("obstacle.max_ground_deviation", 0.4, "float", "metres: a per-frame ground estimate further than "
               "this from the mounting ground is ignored (the mounting ground is used)", low=0.0, high=10.0,
               runtime=False),
@@ -118,7 +131,9 @@ def check_value(spec: ParamSpec, value: Any) -> Any:
             raise RollsError(f"{where}: expected a number, got {value!r}")
         value = float(value)
         values = [value]
-    elif spec.kind == "float3":
+    elif spec.kind == "float3_or_empty" and isinstance(value, (list, tuple)) and len(value) == 0:
+        return []
+    elif spec.kind in ("float3", "float3_or_empty"):
         try:
             values = [float(v) for v in value]
         except (TypeError, ValueError):
@@ -174,13 +189,24 @@ class NodeConfig:
     # ---- typed views used by the pipeline --------------------------------------------------
     @property
     def extrinsic(self) -> tuple[list[float], list[float]]:
-        """``(xyz metres, rpy radians)`` of the radar in the grid frame."""
+        """``(xyz metres, rpy radians)``: the radar's mounting pose in the base frame."""
         return list(self.values["radar_to_grid.xyz"]), list(self.values["radar_to_grid.rpy"])
+
+    @property
+    def grid_in_base(self) -> dict | None:
+        """``{"xyz", "rpy"}`` of the ``legacy.grid_in_base.*`` parameters (the Predictor's
+        ``grid_in_base``), None when both are empty; one set without the other is an error."""
+        xyz, rpy = self.values["legacy.grid_in_base.xyz"], self.values["legacy.grid_in_base.rpy"]
+        if not xyz and not rpy:
+            return None
+        if not xyz or not rpy:
+            raise RollsError("parameters 'legacy.grid_in_base.xyz' and 'legacy.grid_in_base.rpy': set both or neither")
+        return {"xyz": list(xyz), "rpy": list(rpy)}
 
     @property
     def obstacle(self) -> dict:
         """``rolls_core.inference.ObstacleConfig`` fields set by the ``obstacle.*`` parameters."""
-        return {"radar_height_m": self.values["obstacle.radar_height"],
+        return {"ground_estimate": self.values["obstacle.ground_estimate"],
                 "max_ground_deviation_m": self.values["obstacle.max_ground_deviation"],
                 "return_floor": self.values["obstacle.return_floor"]}
 

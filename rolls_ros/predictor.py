@@ -1,4 +1,5 @@
-"""The Predictor the node's parameters name (``checkpoint``, ``device``, ``threads``, ``obstacle.*``):
+"""The Predictor the node's parameters name (``checkpoint``, ``device``, ``threads``, ``obstacle.*``,
+``legacy.grid_in_base.*``):
 how the node, ``rolls replay`` and the node benchmarks load the model."""
 from __future__ import annotations
 
@@ -20,7 +21,8 @@ def load_predictor(config: NodeConfig) -> Any:
     except ImportError as exc:  # a broken install: say so in one line rather than a traceback
         raise RollsError(f"the inference module cannot be imported ({exc})") from exc
     return Predictor.from_checkpoint(config["checkpoint"] or None, device=resolve_device(config["device"], torch),
-                                     threads=config["threads"], obstacle=config.obstacle)
+                                     threads=config["threads"], obstacle=config.obstacle,
+                                     grid_in_base=config.grid_in_base, radar_mount=config.extrinsic)
 
 
 def resolve_device(device: str, torch: Any) -> str:

@@ -28,6 +28,7 @@ import numpy as np
 
 from rolls_core.atomic import replace_dir
 from rolls_core.errors import RollsError
+from rolls_core.grid import BASE_FRAME
 
 from .params import NodeConfig, default_params_file, load_params_file
 from .topics import DIAGNOSTICS_TOPIC, OCCUPANCY_TOPIC, OUTPUT_TYPES
@@ -44,7 +45,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sensor", help="radar sensor preset (sim, ti_iwr6843, conti_ars548, oculii_eagle, "
                                          "zf_frgen21) or a preset YAML (default: the sensor parameter)")
     parser.add_argument("--extrinsic-from-bag", action="store_true",
-                        help="take radar_to_grid from the bag's /tf_static instead of the params file")
+                        help="take radar_to_grid (the radar's pose in the base frame) from the bag's /tf_static "
+                             "instead of the params file")
     parser.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap", help="output storage (mcap)")
     parser.add_argument("--live", action="store_true", help="play the radar topic over DDS for a running node")
     parser.add_argument("--rate", type=float, default=1.0, help="--live: playback speed factor (1.0 = recorded)")
@@ -81,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
 
     predictor = load_predictor(config)
     if args.extrinsic_from_bag:
-        config = with_bag_extrinsic(config, args.bag, topic, predictor.grid.frame_id)
+        config = with_bag_extrinsic(config, args.bag, topic, base_frame(predictor.grid))
     summary = replay_offline(args.bag, args.out, config, topic, predictor=predictor, storage=args.storage,
                              progress=True)
     print(format_summary(summary))
@@ -144,16 +146,23 @@ def bag_extrinsic(bag: Path, source_frame: str, target_frame: str) -> tuple[list
     return to_xyz_rpy(t)
 
 
-def with_bag_extrinsic(config: NodeConfig, bag: Path, topic: str, grid_frame: str) -> NodeConfig:
-    """``config`` with ``radar_to_grid`` taken from the bag's ``/tf_static`` (radar frame: the
-    ``radar_frame`` parameter, else the first cloud's frame_id; ``grid_frame``: the model's)."""
+def base_frame(grid: Any) -> str:
+    """The ground-aligned base frame ``radar_to_grid`` is given in: a ground-aligned grid's own
+    frame, else (a legacy sensor-frame grid) ``base_footprint``."""
+    return grid.frame_id if grid.ground_aligned else BASE_FRAME
+
+
+def with_bag_extrinsic(config: NodeConfig, bag: Path, topic: str, base: str) -> NodeConfig:
+    """``config`` with ``radar_to_grid`` taken from the bag's ``/tf_static``: the pose of the radar
+    frame (the ``radar_frame`` parameter, else the first cloud's frame_id) in the base frame
+    ``base`` (:func:`base_frame`)."""
     radar_frame = config["radar_frame"]
     if not radar_frame:
         first = next((m for _, _, m in radar_messages(bag, topic) if m is not None), None)
         if first is None:
             raise RollsError(f"{bag}: no readable radar cloud on {topic} to take the radar frame from")
         radar_frame = first.header.frame_id
-    xyz, rpy = bag_extrinsic(bag, radar_frame, grid_frame)
+    xyz, rpy = bag_extrinsic(bag, radar_frame, base)
     return config.replace({"radar_to_grid.xyz": xyz, "radar_to_grid.rpy": rpy})
 
 

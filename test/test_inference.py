@@ -8,11 +8,13 @@ import torch
 from rolls_core import checkpoint
 from rolls_core.errors import RollsError
 from rolls_core.grid import GridSpec
-from rolls_core.inference import (FovConfig, ObstacleConfig, OccupancyResult, Predictor, obstacle_band,
-                                  visible_cells)
+from rolls_core.inference import (DEFAULT_RADAR_MOUNT, FovConfig, ObstacleConfig, OccupancyResult, Predictor,
+                                  obstacle_band, visible_cells)
 from rolls_core.model import ModelConfig, RollsNet
 
-PAPER = GridSpec()
+PAPER = GridSpec()  # the ground-aligned base frame: z [-0.4, 5.6)
+# the legacy sensor frame (z = 0 at the LiDAR, z [-3, 3)): the per-frame ground estimate is on
+LEGACY = GridSpec(z_range=(-3.0, 3.0), frame_id="lidar", ground_aligned=False)
 SMALL_GRID = GridSpec(x_range=(0.0, 8.0), y_range=(-3.2, 3.2), z_range=(-2.0, 1.2), voxel_size=0.4)  # 20 x 16 x 8
 SMALL = ModelConfig(point_channels=(16, 16), plane_channels=8, backbone_channels=(8, 16), tpv_channels=8,
                     occ_hidden=(16,))
@@ -67,7 +69,7 @@ def test_result_fields(tmp_path):
     assert r.obstacle_grid.shape == (20, 16) and r.obstacle_grid.dtype == np.int8
     assert r.obstacle_grid.min() >= -1 and r.obstacle_grid.max() <= 100
     assert r.height_map.shape == (20, 16) and r.height_map.dtype == np.float32
-    assert (r.height_map >= SMALL_GRID.z_range[0]).all()  # above the floor: ReLU head + z_min
+    assert (r.height_map >= 0.0).all()  # above the ground: ReLU head + height_origin 0 of a ground-aligned grid
     assert r.visible.shape == (20, 16) and r.visible.dtype == bool
     assert ((r.obstacle_grid == -1) == ~r.visible).all()
     assert r.bev_seg is None
@@ -115,9 +117,9 @@ def test_field_of_view_by_hand():
 
 
 def _scene():
-    """Paper grid, flat ground at z = -1.8 m (voxel layer k = 2 spans [-2.2, -1.8)), and a box
+    """Legacy grid, flat ground at z = -1.8 m (voxel layer k = 2 spans [-2.2, -1.8)), and a box
     0.5 m tall standing on it at x in [10, 11.2), y in [0, 1.2): layers k = 3, 4 ([-1.8, -1.0))."""
-    X, Y, Z = PAPER.shape
+    X, Y, Z = LEGACY.shape
     occ = np.full((X, Y, Z), 0.02, np.float32)
     occ[:, :, 2] = 0.9  # ground
     occ[:, :, :2] = 0.6  # below the ground surface: unobserved, whatever the net says
@@ -127,43 +129,45 @@ def _scene():
 
 def test_flat_ground_is_not_an_obstacle_but_a_half_metre_box_is():
     occ = _scene()
-    vis = np.ones(PAPER.bev_shape, bool)
+    vis = np.ones(LEGACY.bev_shape, bool)
     vis[:, :10] = False
-    grid_, ground = obstacle_band(PAPER, ObstacleConfig(), occ, vis, -1.7)  # band 0.25 .. 2.0 m above ground
+    grid_, ground = obstacle_band(LEGACY, ObstacleConfig(), occ, vis, -1.7)  # band 0.25 .. 2.0 m above ground
     assert ground == pytest.approx(-1.8)  # top face of the lowest occupied run (layers 0..2), 0.1 m off the mount
     assert (grid_[25:28, 64:67] == 95).all()
-    box = np.zeros(PAPER.bev_shape, bool)
+    box = np.zeros(LEGACY.bev_shape, bool)
     box[25:28, 64:67] = True
     assert (grid_[~box & vis] == 2).all()  # ground cells: only the free-space 0.02 shows
     assert (grid_[~vis] == -1).all()
     # a box lower than the band's bottom is not an obstacle: raise the band above 0.4 m
-    high, _ = obstacle_band(PAPER, ObstacleConfig(band=(0.45, 2.0)), occ, vis, -1.8)
+    high, _ = obstacle_band(LEGACY, ObstacleConfig(band=(0.45, 2.0)), occ, vis, -1.8)
     assert (high[25:28, 64:67] == 95).all()  # layer 4 ([-1.4, -1.0)) still overlaps [-1.35, 0.2)
     low_box = occ.copy()
     low_box[25:28, 64:67, 4] = 0.02  # now the box is 0.4 m tall: layer 3 only
-    high, _ = obstacle_band(PAPER, ObstacleConfig(band=(0.45, 2.0)), low_box, vis, -1.8)
+    high, _ = obstacle_band(LEGACY, ObstacleConfig(band=(0.45, 2.0)), low_box, vis, -1.8)
     assert (high[25:28, 64:67] == 2).all()
 
 
 def test_obstacle_band_in_grid_z_and_ground_fallback():
     occ = _scene()
-    vis = np.ones(PAPER.bev_shape, bool)
+    vis = np.ones(LEGACY.bev_shape, bool)
     # absolute band [-1.5, 0.0) in grid z: layers 3..7 ([-1.8, 0.2)) overlap it
-    g, ground = obstacle_band(PAPER, ObstacleConfig(reference="grid", band=(-1.5, 0.0)), occ, vis, -1.8)
+    g, ground = obstacle_band(LEGACY, ObstacleConfig(reference="grid", band=(-1.5, 0.0)), occ, vis, -1.8)
     assert ground is None and (g[25:28, 64:67] == 95).all() and g[0, 0] == 2
     # a band that includes the ground layer marks the ground (90) everywhere
-    g, _ = obstacle_band(PAPER, ObstacleConfig(reference="grid", band=(-2.0, 0.0)), occ, vis, -1.8)
+    g, _ = obstacle_band(LEGACY, ObstacleConfig(reference="grid", band=(-2.0, 0.0)), occ, vis, -1.8)
     assert g[0, 0] == 90
     # nothing occupied: too few columns for an estimate, the mounting ground is used
     empty = np.zeros_like(occ)
-    g, ground = obstacle_band(PAPER, ObstacleConfig(), empty, vis, -1.7)
+    g, ground = obstacle_band(LEGACY, ObstacleConfig(), empty, vis, -1.7)
     assert ground == -1.7 and (g == 0).all()
 
 
 def test_predictor_uses_the_pose_for_visible(tmp_path):
     pred = Predictor.from_checkpoint(random_checkpoint(tmp_path), fov={"azimuth_half_deg": 30.0, "max_range_m": 100.0})
+    assert pred.radar_pose.xyz.tolist() == list(DEFAULT_RADAR_MOUNT[0])  # the simulator's mount to start with
+    pred.set_radar_pose((0.0, 0.0, 0.5), (0.0, 0.0, 0.0))  # at the grid's back edge, 0.5 m up
     ahead = pred.predict(np.zeros((0, 5), np.float32)).visible
-    pred.set_radar_pose((4.0, 0.0, 0.0), (0.0, 0.0, math.pi))  # in the middle, looking back
+    pred.set_radar_pose((4.0, 0.0, 0.5), (0.0, 0.0, math.pi))  # in the middle, looking back
     back = pred.predict(np.zeros((0, 5), np.float32)).visible
     np.testing.assert_array_equal(ahead, visible_cells(SMALL_GRID, pred.fov, (0, 0, 0), (0, 0, 0)))
     assert ahead[15, 8] and not back[15, 8]  # x = 6.2 m, y = 0.2 m: in front of the origin, behind x = 4
