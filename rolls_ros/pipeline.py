@@ -7,9 +7,10 @@ classes (``msg_adapters.rclpy_classes()`` for the node, ``rosbags_classes()`` fo
 Because the node and ``rolls replay`` call the same object, a test of one is a test of the other.
 
 Frames: the cloud is in the radar frame (``radar_frame`` parameter); the extrinsic
-``radar_to_grid.xyz / .rpy`` is the Predictor's radar pose (``set_radar_pose``), whose
-``to_grid`` maps the points into the grid frame (``predictor.grid.frame_id``), in which every
-output is expressed. Stamps: every output carries the input cloud's stamp, a zero
+``radar_to_grid.xyz / .rpy`` is the radar's mounting pose in the ground-aligned base frame, given
+to the Predictor (``set_radar_pose``), which converts it for a legacy sensor-frame grid; its
+``to_grid`` maps the points into the grid frame (``predictor.grid.frame_id``: ``base_footprint``
+by default), in which every output is expressed and published. Stamps: every output carries the input cloud's stamp, a zero
 stamp too (tf2 reads 0 as "latest"; warned once). Power and Doppler are decoded through the
 ``sensor`` preset (:mod:`rolls_core.sensors`) onto the model's scale.
 """
@@ -160,7 +161,7 @@ class OccupancyPipeline:
                                                "(parameter radar_frame)")
         self._notice("frame", "info", f"first radar cloud: frame {frame!r}, {n} points, sensor preset "
                      f"{config['sensor']!r}" + ("" if expected else " (radar_frame is empty: any frame is accepted; "
-                                                "radar_to_grid must be this frame's pose)"))
+                                                "radar_to_grid must be this frame's mounting pose in the base frame)"))
         if ns == 0:
             self._notice("zero_stamp", "warn", f"radar cloud ({frame!r}) has a zero header stamp: the outputs keep it "
                          "(tf2 reads 0 as 'latest'), diagnostics rates use arrival time")

@@ -13,8 +13,11 @@ from rolls_ros.params import NodeConfig
 from msg_adapters import rosbags_diagnostic_classes
 from rolls_ros.pipeline import OccupancyPipeline
 from rolls_ros.topics import OCCUPANCY_3D_TOPIC, OCCUPANCY_TOPIC
+from test_node_support import SIM_LIDAR_IN_BASE, SIM_LIDAR_PARAMS
 
-PAPER = GridSpec()  # 128 x 128 x 15 voxels of 0.4 m, z in [-3, 3): layer k spans [-3 + 0.4 k, -2.6 + 0.4 k)
+# the bundled model's legacy LiDAR-frame grid: 128 x 128 x 15 voxels of 0.4 m, z in [-3, 3): layer k spans
+# [-3 + 0.4 k, -2.6 + 0.4 k)
+PAPER = GridSpec(z_range=(-3.0, 3.0), frame_id="lidar", ground_aligned=False)
 XYZ = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("power", "<f4"), ("doppler", "<f4")])
 
 
@@ -27,8 +30,8 @@ def _pipeline(ckpt, values: dict | None = None):
     from msg_adapters import rosbags_classes
 
     c = rosbags_classes()
-    cfg = NodeConfig().replace(values or {})
-    pred = Predictor(ckpt, threads=1, obstacle=cfg.obstacle)
+    cfg = NodeConfig().replace({**SIM_LIDAR_PARAMS, **(values or {})})
+    pred = Predictor(ckpt, threads=1, obstacle=cfg.obstacle, grid_in_base=cfg.grid_in_base)
     return OccupancyPipeline(pred, cfg, c, rosbags_diagnostic_classes(c.typestore)), c
 
 
@@ -69,28 +72,27 @@ def test_blind_scans_publish_unknown_in_every_cell(bundled):
 
 
 def test_a_band_outside_the_grid_is_refused_at_start(bundled):
-    # radar at grid z -1.0, 4 m above the ground: ground -5.0, band -4.75 .. -3.0, the grid starts at -3.0
-    with pytest.raises(RollsError, match=r"obstacle band: z \[-4\.75, -3\] m over the ground at z -5 m lies "
-                                         r"outside the grid's z range \[-3, 3\] m"):
-        _pipeline(bundled, {"radar_to_grid.xyz": [2.5, 0.2, -1.0], "obstacle.radar_height": 4.0})
-    with pytest.raises(RollsError, match=r"radar pose: z 3\.5 m lies outside the grid's z range \[-3, 3\] m"):
-        _pipeline(bundled, {"radar_to_grid.xyz": [2.5, 0.2, 3.5]})
+    # the bundled grid: the LiDAR frame, 1.85 m above the ground. A radar mounted 4.5 m up sits at
+    # LiDAR z 2.65 (inside), but 5 m up at 3.15 m: above the grid's top, 3 m
+    with pytest.raises(RollsError, match=r"radar pose: the radar at .* lies outside the grid .* z \[-3, 3\) m"):
+        _pipeline(bundled, {"radar_to_grid.xyz": [3.6, 0.15, 5.0]})
+    # a grid-referenced band above the grid's top, 3 m
     with pytest.raises(RollsError, match=r"obstacle band: z \[5, 6\] m lies outside"):
-        Predictor(bundled, obstacle={"reference": "grid", "band": [5.0, 6.0]})
+        Predictor(bundled, obstacle={"reference": "grid", "band": [5.0, 6.0]}, grid_in_base=SIM_LIDAR_IN_BASE)
     with pytest.raises(RollsError, match="not above the ground"):
-        Predictor(bundled, obstacle={"ground_z": 0.5})  # radar at z 0 (no pose in the checkpoint)
+        Predictor(bundled, obstacle={"ground_z": 0.5}, grid_in_base=SIM_LIDAR_IN_BASE)  # above the radar
     with pytest.raises(RollsError, match="return_floor must be in 25..100"):
         Predictor(bundled, obstacle={"return_floor": 20})
     # at run time: the pose is checked before the parameter is taken; a refused pose changes nothing
     p, _ = _pipeline(bundled)
-    assert p.predictor.mount_ground_z == pytest.approx(-1.098631 - 0.7)
-    with pytest.raises(RollsError, match="outside the grid's z range"):
-        p.check_pose(p.config.replace({"radar_to_grid.xyz": [2.5, 0.2, 3.5]}))
+    # the default mount, 0.7 m above the ground: the base ground plane under the radar in the LiDAR frame
+    assert p.predictor.mount_ground_z == pytest.approx(-1.098631 - 0.7, abs=1e-3)
+    before = p.predictor.mount_ground_z
+    with pytest.raises(RollsError, match="on or below the ground"):
+        p.check_pose(p.config.replace({"radar_to_grid.xyz": [3.6, 0.15, -0.1]}))
     with pytest.raises(RollsError):
-        p.predictor.set_radar_pose([2.5, 0.2, 3.5], [0, 0, 0])
-    assert p.predictor.mount_ground_z == pytest.approx(-1.798631)
-    p.predictor.set_radar_pose([2.5, 0.2, -1.0], [0, 0, 0])
-    assert p.predictor.mount_ground_z == pytest.approx(-1.7)
+        p.predictor.set_radar_pose([3.6, 0.15, 5.0], [0, 0, 0])
+    assert p.predictor.mount_ground_z == before
 
 
 def _street():
@@ -118,13 +120,13 @@ def test_the_mounting_ground_is_used_when_the_frame_estimate_is_off():
 
 
 def test_the_predictor_reports_which_ground_it_used(bundled):
-    pred = Predictor(bundled, threads=1)
-    pred.set_radar_pose([2.5, 0.2, -1.0], [0, 0, 0])
+    pred = Predictor(bundled, threads=1, grid_in_base=SIM_LIDAR_IN_BASE)
+    mount = pred.mount_ground_z
     r = pred.predict(np.zeros((0, 5), np.float32))
-    assert r.ground_source in ("mount", "frame")
-    assert abs(r.ground_z - (-1.7)) <= 0.4 + 1e-9 and (r.ground_source == "mount") == (r.ground_z == -1.7)
-    r = Predictor(bundled, threads=1, obstacle={"reference": "grid", "band": [-1.5, 0.0]}).predict(
-        np.zeros((0, 5), np.float32))
+    assert r.ground_source in ("mount", "frame")  # a legacy grid: the frame's estimate may be taken
+    assert abs(r.ground_z - mount) <= 0.4 + 1e-9 and (r.ground_source == "mount") == (r.ground_z == mount)
+    r = Predictor(bundled, threads=1, obstacle={"reference": "grid", "band": [-1.5, 0.0]},
+                  grid_in_base=SIM_LIDAR_IN_BASE).predict(np.zeros((0, 5), np.float32))
     assert r.ground_z is None and r.ground_source is None
 
 

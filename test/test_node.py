@@ -33,7 +33,7 @@ def test_grid_geometry_frame_and_stamp(harness, predictor):
     X, Y, _ = grid.shape
     msg = harness.send_and_wait(harness.cloud(radar_points(800), stamp=(1234, 567_000_000)))
     assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (1234, 567_000_000)
-    assert msg.header.frame_id == grid.frame_id == "lidar"
+    assert msg.header.frame_id == grid.frame_id == "base_footprint"
     assert (msg.info.width, msg.info.height) == (X, Y) == (128, 128)
     assert msg.info.resolution == pytest.approx(0.4)
     # origin = corner of cell (0, 0): x_min, y_min of the default grid
@@ -87,7 +87,7 @@ def test_simulated_bag_grids_have_the_grid_geometry_and_input_stamps(harness, pr
     pairs = _through_node(harness, sim_bag(tmp_path, frames=4, seed=5))
     assert len(pairs) >= 4
     for cloud, grid in pairs:
-        assert grid.header.stamp == cloud.header.stamp and grid.header.frame_id == "lidar"
+        assert grid.header.stamp == cloud.header.stamp and grid.header.frame_id == "base_footprint"
         assert (grid.info.width, grid.info.height, grid.info.resolution) == (128, 128, pytest.approx(0.4))
         assert (grid.info.origin.position.x, grid.info.origin.position.y) == pytest.approx((0.0, -25.6))
         g = grid_array(grid)

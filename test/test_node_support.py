@@ -3,6 +3,7 @@ stand-in with the Predictor's whole interface and fixed outputs, and an in-proce
 client publisher -> OccupancyNode -> client subscribers, over real DDS in a private ROS domain."""
 from __future__ import annotations
 
+import math
 import random
 import threading
 import time
@@ -12,6 +13,8 @@ from typing import Any
 
 import numpy as np
 import pytest
+
+from rolls_core.inference import DEFAULT_RADAR_MOUNT, RadarPose, mounting_ground, radar_mount
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_MODEL = ROOT / "rolls_core" / "weights" / "default.pt"
@@ -44,17 +47,28 @@ def random_bev_seg_checkpoint(path: Path) -> Path:
                            model_id="random-bev-seg")
 
 
+# The simulator's LiDAR mount in its base frame (xyz m; roll pitch yaw 0.4 1.2 -0.6 deg in rad): the grid
+# frame of the bundled legacy model, for a checkpoint that does not record it
+SIM_LIDAR_IN_BASE = {"xyz": [1.1, 0.0, 1.85], "rpy": [math.radians(a) for a in (0.4, 1.2, -0.6)]}
+# the same as node parameters
+SIM_LIDAR_PARAMS = {"legacy.grid_in_base.xyz": SIM_LIDAR_IN_BASE["xyz"],
+                    "legacy.grid_in_base.rpy": SIM_LIDAR_IN_BASE["rpy"]}
+
+
 def real_predictor(path: Path | None, threads: int = 1):
+    """The Predictor of checkpoint ``path`` (None: the bundled model, its legacy grid placed at the
+    simulator's LiDAR mount when the checkpoint does not say)."""
     from rolls_core.inference import Predictor
 
-    return Predictor.from_checkpoint(path, device="cpu", threads=threads)
+    return Predictor.from_checkpoint(path, device="cpu", threads=threads,
+                                     grid_in_base=SIM_LIDAR_IN_BASE if path is None else None)
 
 
 class FakePredictor:
     """The Predictor's interface without a model, for tests of the pipeline's decode, frames and
-    message layout. Grid: x 0..4, y -2..2, z 0..2 m in 1 m voxels. The radar pose is the real
-    :class:`rolls_core.inference.RadarPose` (``to_grid`` does the Predictor's arithmetic), checked
-    like the Predictor's with a grid-referenced band; ``predict`` records the points in
+    message layout. Grid: x 0..4, y -2..2, z 0..2 m in 1 m voxels, ground-aligned. The radar pose
+    is the real :func:`rolls_core.inference.radar_mount` (``to_grid`` does the Predictor's
+    arithmetic, the same checks) with a grid-referenced band; ``predict`` records the points in
     :attr:`seen` and returns ``occupancy [4, 4, 2]`` and ``obstacle_grid [4, 4]`` as given
     (default: all 0), visible where the obstacle grid is >= 0."""
 
@@ -73,18 +87,17 @@ class FakePredictor:
         self.occupancy = np.zeros(self.grid.shape, np.float32) if occupancy is None else occupancy
         self.obstacle_grid = np.zeros(self.grid.bev_shape, np.int8) if obstacle_grid is None else obstacle_grid
         self.seen = None
-        self.set_radar_pose((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        self.set_radar_pose(*DEFAULT_RADAR_MOUNT)
 
     def check_radar_pose(self, xyz, rpy) -> float:
-        from rolls_core.inference import mounting_ground
-
-        return mounting_ground(self.grid, self.obstacle, float(np.asarray(xyz, dtype=np.float64)[2]))
+        return radar_mount(self.grid, self.obstacle, np.eye(4), xyz, rpy)[1]
 
     def set_radar_pose(self, xyz, rpy) -> None:
-        from rolls_core.inference import RadarPose
+        self.radar_pose, self.mount_ground_z = radar_mount(self.grid, self.obstacle, np.eye(4), xyz, rpy)
 
-        self.mount_ground_z = self.check_radar_pose(xyz, rpy)
+    def set_radar_pose_in_grid(self, xyz, rpy) -> None:
         self.radar_pose = RadarPose(xyz, rpy)
+        self.mount_ground_z = mounting_ground(self.grid, self.obstacle, float(self.radar_pose.xyz[2]))
 
     def to_grid(self, points: np.ndarray) -> np.ndarray:
         return self.radar_pose.to_grid(points)

@@ -12,6 +12,7 @@ from test_node_support import (NodeHarness, bag_messages, bag_raw, grid_array, r
                                sim_bag)
 
 from rolls_core.cli import main as rolls
+from rolls_core.grid import GridSpec
 
 
 @pytest.fixture(scope="module")
@@ -42,7 +43,7 @@ def test_offline_replay_writes_the_node_topics_at_the_input_stamps(replayed, bag
     assert [t for t, _ in bag_raw(replayed, "/rolls/occupancy")] == stamps  # bag time = input stamp
     for _, msg in grids:
         g = occupancy_grid_to_numpy(msg)
-        assert g.grid.shape == (128, 128) and g.frame_id == "lidar"
+        assert g.grid.shape == (128, 128) and g.frame_id == "base_footprint"
         assert g.resolution == pytest.approx(0.4) and g.origin[:2] == pytest.approx((0.0, -25.6))
     heights = bag_messages(replayed, "/rolls/height")
     assert [s for s, _ in heights] == stamps
@@ -70,15 +71,19 @@ def test_replay_refuses_bad_arguments_with_one_line(ckpt, bag, replayed, tmp_pat
 
 
 def test_extrinsic_from_bag_is_the_simulator_rig(bag):
-    """/tf_static holds base_link->lidar and base_link->radar; radar->lidar = inv(L) R, which is
-    what params/occupancy_node.yaml ships for the simulator's rig."""
+    """/tf_static holds base_footprint->base_link (identity: the simulator's base_link is on the
+    ground) and base_link->radar; the radar's pose in base_footprint is what
+    params/occupancy_node.yaml ships for the simulator's rig (xyz 3.6 0.15 0.7, rpy -0.3 -1.5 0.8 deg)."""
     from rolls_ros.params import load_params_file
-    from rolls_ros.replay import bag_extrinsic
+    from rolls_ros.replay import bag_extrinsic, base_frame
 
-    xyz, rpy = bag_extrinsic(bag, "radar", "lidar")
+    assert base_frame(GridSpec()) == "base_footprint"
+    assert base_frame(GridSpec(frame_id="lidar", ground_aligned=False)) == "base_footprint"
+    xyz, rpy = bag_extrinsic(bag, "radar", "base_footprint")
     shipped_xyz, shipped_rpy = load_params_file(Path(__file__).parents[1] / "params" / "occupancy_node.yaml").extrinsic
-    np.testing.assert_allclose(xyz, shipped_xyz, atol=1e-5)
-    np.testing.assert_allclose(rpy, shipped_rpy, atol=1e-5)
+    np.testing.assert_allclose(xyz, [3.6, 0.15, 0.7], atol=1e-9)
+    np.testing.assert_allclose(xyz, shipped_xyz, atol=1e-9)
+    np.testing.assert_allclose(rpy, shipped_rpy, atol=1e-9)
 
 
 def test_offline_replay_and_live_node_give_identical_grids(ckpt, bag, replayed):
@@ -121,9 +126,9 @@ def test_extrinsic_from_bag_replays_like_the_shipped_params(ckpt, bag, replayed,
     assert "replayed" in capsys.readouterr().out
     a = [grid_array(m) for _, m in bag_messages(replayed, "/rolls/occupancy")]
     b = [grid_array(m) for _, m in bag_messages(out, "/rolls/occupancy")]
-    # The shipped values are the bag's rounded to 1e-6 (m, rad): a point within a micrometre of a
-    # voxel face may land in the neighbour, so nearly all, not all, cells must agree.
-    assert len(a) == len(b) and np.mean([np.mean(x == y) for x, y in zip(a, b)]) >= 0.99
+    # The shipped values are the bag's up to the float rounding of its quaternion (1e-9 m, rad): a
+    # point within that of a voxel face may land in the neighbour, so nearly all cells must agree.
+    assert len(a) == len(b) and np.mean([np.mean(x == y) for x, y in zip(a, b)]) >= 0.999
 
 
 def test_live_arguments_are_checked(bag, capsys):
