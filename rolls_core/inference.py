@@ -369,8 +369,9 @@ class Predictor:
     base frame when the checkpoint does not record it (:func:`grid_pose_in_base`). ``radar_mount``:
     ``(xyz, rpy)`` base-frame mounting pose to start with (default: the checkpoint's
     ``inference["radar_pose"]``, else :data:`DEFAULT_RADAR_MOUNT`). A legacy grid whose pose in
-    the base frame is unknown starts without a radar pose: :meth:`set_radar_pose` then raises
-    :class:`RollsError` naming the fix, and only :meth:`set_radar_pose_in_grid` works.
+    the base frame is unknown starts without a radar pose (with a ``radar_mount`` given, it raises
+    :class:`RollsError` naming the fix, as :meth:`set_radar_pose` does); only
+    :meth:`set_radar_pose_in_grid` works there.
     """
 
     def __init__(self, ckpt: Checkpoint, device: str = "cpu", threads: int | None = None, mode: str = "fast",
@@ -424,11 +425,10 @@ class Predictor:
         self.radar_pose: RadarPose | None = None
         self.mount_ground_z: float | None = None
         self.visible: np.ndarray | None = None
-        if radar_mount is None:
+        if radar_mount is not None or self.grid_in_base is not None:  # a mount given here must convert
             pose = inf.get("radar_pose") or {}
-            radar_mount = (pose.get("xyz", DEFAULT_RADAR_MOUNT[0]), pose.get("rpy", DEFAULT_RADAR_MOUNT[1]))
-        if self.grid_in_base is not None:
-            self.set_radar_pose(*radar_mount)
+            self.set_radar_pose(*(radar_mount or (pose.get("xyz", DEFAULT_RADAR_MOUNT[0]),
+                                                  pose.get("rpy", DEFAULT_RADAR_MOUNT[1]))))
 
     @classmethod
     def from_checkpoint(cls, path: str | Path | None, device: str = "cpu", threads: int | None = None,
