@@ -9,7 +9,7 @@ from rolls_core.eval.baselines import METHODS, get_method, raw_radar_occupancy
 from rolls_core.eval.render import render_depth
 from rolls_core.grid import GridSpec
 
-GRID = GridSpec()
+GRID = GridSpec(z_range=(-3.0, 3.0))  # 128 x 128 x 15, z from -3 m
 
 
 def test_raw_radar_marks_the_voxel_of_each_point():

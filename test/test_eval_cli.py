@@ -94,8 +94,10 @@ def test_raw_radar_numbers_follow_the_protocol(setup, tmp_path):
     for scan in iter_paired_scans(fog, cfg):
         occ = raw_radar_occupancy(scan.radar, grid)
         rays = clean[scan.index]
-        fm.add(evaluate_frame(occ, grid, np.zeros(3), rays[grid.in_bounds(rays)], occupancy_gt(scan.gt, grid)[0]))
-        fm_fog.add(evaluate_frame(occ, grid, np.zeros(3), scan.lidar))
+        # rays from the LiDAR's mounting position in the base frame (the default grid's frame)
+        np.testing.assert_allclose(scan.lidar_origin, [1.1, 0.0, 1.85], atol=1e-9)
+        fm.add(evaluate_frame(occ, grid, scan.lidar_origin, rays[grid.in_bounds(rays)], occupancy_gt(scan.gt, grid)[0]))
+        fm_fog.add(evaluate_frame(occ, grid, scan.lidar_origin, scan.lidar))
     want, fog_rays = fm.summary(), fm_fog.summary()
     for k in ("CD", "NFCD", "AR", "L2", "IoU"):
         assert math.isclose(got[k], want[k], rel_tol=1e-9), k

@@ -174,7 +174,8 @@ def test_height_maps_of_rows_without_a_height_head():
 def test_the_ground_slab_is_the_layer_holding_the_ground():
     from rolls_core.eval.navigation import ground_slab
 
-    assert ground_slab(G, 1.0)[:, :, 1].min() == 1.0 and ground_slab(G, 1.0).sum() == 16  # 1.0 lies in [1, 2)
+    assert ground_slab(G, 1.5)[:, :, 1].min() == 1.0 and ground_slab(G, 1.5).sum() == 16  # 1.5 lies in (1, 2]
+    assert ground_slab(G, 1.0)[:, :, 0].min() == 1.0 and ground_slab(G, 1.0).sum() == 16  # on a boundary: below
     assert ground_slab(G, 3.2).sum() == 0 and ground_slab(G, -0.1).sum() == 0  # outside the grid
 
 
@@ -205,7 +206,8 @@ def report(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("nav")
     bag = make_sim_bag(root, frames=3)
-    grid = GridSpec.from_dict({"x_range": [0, 12.8], "y_range": [-6.4, 6.4], "z_range": [-3, 3], "voxel_size": 0.4})
+    grid = GridSpec.from_dict({"x_range": [0, 16.0], "y_range": [-6.4, 6.4], "z_range": [-0.4, 5.6], "voxel_size": 0.4,
+                               "frame_id": "base_footprint", "ground_aligned": True})
     torch.manual_seed(0)
     small = ModelConfig(point_channels=(8,), pool_groups=(2, 2, 2), plane_channels=8, backbone_channels=(8, 16),
                         tpv_channels=8, occ_hidden=(16,))
@@ -236,13 +238,15 @@ def test_rolls_eval_writes_navigation_metrics_for_every_row(report):
     assert gp["bev_obstacle_recall"] == 0.0 and gp["bev_obstacle_called_free"] == 1.0
     assert gp["obs_recall"] > 0.0  # the ground layer holds hits
     sc = res["navigation"]["scenes"][seq]
-    assert sc["ground_source"] == "tf_static"
-    assert sc["ground_z"] == pytest.approx(sc["radar_xyz"][2] - 0.7, abs=0.05)  # the radar 0.7 m above it
+    assert sc["ground_source"] == "grid" and sc["ground_z"] == 0.0  # the base frame's ground
+    np.testing.assert_allclose(sc["radar_xyz"], [3.6, 0.15, 0.7], atol=1e-6)  # the simulator's radar mount
 
 
-def test_the_simulators_ground_is_base_link_from_tf_static(report):
-    """base_link sits on the ground in the simulator: the ground under each column is where
-    base_link's z = 0 lands in the LiDAR frame, worked out here from the simulator's mounts."""
+@pytest.mark.parametrize("with_tf", [True, False])
+def test_a_lidar_frame_grid_finds_the_simulators_ground(report, tmp_path, with_tf):
+    """base_link sits on the ground in the simulator: on a legacy LiDAR-frame grid the ground under
+    each column is where base_link's z = 0 lands in the LiDAR frame, worked out here from the
+    simulator's mounts; from /tf_static, or within 5 cm by the ground fit where the bag has no base frame."""
     from rolls_core.config import from_dict
     from rolls_core.data import LabelsConfig
     from rolls_core.data.bags import iter_paired_scans
@@ -252,14 +256,21 @@ def test_the_simulators_ground_is_base_link_from_tf_static(report):
 
     sim = small_config(frames=3)
     lidar = from_xyz_rpy([*sim.lidar_extrinsic.xyz, *np.radians(sim.lidar_extrinsic.rpy_deg)])  # T_base_lidar
-    cfg = from_dict(LabelsConfig, {})
+    cfg = from_dict(LabelsConfig, {"grid": {"frame_id": "lidar", "ground_aligned": False, "z_range": [-3, 3]}})
+    bag = report["bag"]
+    if not with_tf:
+        from rolls_core.sim.ego import Rigid
+        from test_data_base_frame import rewrite_tf_static
+
+        t_lidar_radar = Rigid.from_extrinsic(sim.lidar_extrinsic).inverse() @ Rigid.from_extrinsic(sim.radar_extrinsic)
+        bag = rewrite_tf_static(bag, tmp_path / "bare", [("lidar", "radar", t_lidar_radar)])
     rep = {}
-    next(iter_paired_scans(report["bag"], cfg, rep))
-    sc = scene_from_bag(report["bag"], rep, cfg.grid, FovConfig(), ObstacleConfig())
-    assert sc.ground_source == "tf_static"
+    scan = next(iter_paired_scans(bag, cfg, rep))
+    sc = scene_from_bag(bag, rep, cfg.grid, FovConfig(), ObstacleConfig(), scan.lidar)
+    assert sc.ground_source == ("tf_static" if with_tf else "ground_fit")
     for i, j in ((0, 0), (100, 20), (127, 127)):
         x, y = cfg.grid.axis_centers(0)[i], cfg.grid.axis_centers(1)[j]
-        assert (lidar @ np.array([x, y, sc.ground[i, j], 1.0]))[2] == pytest.approx(0.0, abs=1e-9)
+        assert (lidar @ np.array([x, y, sc.ground[i, j], 1.0]))[2] == pytest.approx(0.0, abs=1e-9 if with_tf else 0.05)
     assert sc.ground[127, 64] > sc.ground[0, 64] + 0.5  # the LiDAR is pitched 1.2 deg: the road rises ahead
     assert (invert(lidar) @ np.array([*sim.radar_extrinsic.xyz, 1.0]))[:3] == pytest.approx(sc.radar_xyz, abs=1e-5)
 

@@ -8,7 +8,7 @@ from rolls_core.errors import RollsError
 from rolls_core.eval.render import BISECT_ITERS, ray_box_intersection, render_depth, trilinear
 from rolls_core.grid import GridSpec
 
-GRID = GridSpec()  # x [0, 51.2), y [-25.6, 25.6), z [-3, 3), 0.4 m: 128 x 128 x 15
+GRID = GridSpec(z_range=(-3.0, 3.0))  # x [0, 51.2), y [-25.6, 25.6), z [-3, 3), 0.4 m: 128 x 128 x 15
 TOL = 0.2 / 2**BISECT_ITERS  # bisection of one 0.2 m step
 
 

@@ -59,8 +59,9 @@ def test_queries_without_points_in_the_grid_fail_clearly():
         QueryConfig(occupied_fraction=0.8, near_empty_fraction=0.5).validate()
 
 
-def test_height_map_matches_a_brute_force_loop():
-    grid = GridSpec(x_range=(0, 8), y_range=(-4, 4), z_range=(-2, 2), voxel_size=0.5)
+@pytest.mark.parametrize("ground_aligned", [True, False])
+def test_height_map_matches_a_brute_force_loop(ground_aligned):
+    grid = GridSpec(x_range=(0, 8), y_range=(-4, 4), z_range=(-2, 2), voxel_size=0.5, ground_aligned=ground_aligned)
     rng = np.random.default_rng(4)
     pts = rng.uniform([-1, -5, -3], [9, 5, 3], size=(3000, 3))
     h, v = height_map(pts, grid)
@@ -71,15 +72,18 @@ def test_height_map_matches_a_brute_force_loop():
             i, j = int(np.floor(x / 0.5)), int(np.floor((y + 4) / 0.5))
             ref[i, j] = max(ref[i, j], z)
     np.testing.assert_array_equal(v, np.isfinite(ref))
-    np.testing.assert_allclose(h[v], ref[v] + 2.0, atol=1e-5)  # height above z_min = -2
+    if ground_aligned:  # metres above the ground z = 0; a top below the ground reads 0
+        np.testing.assert_allclose(h[v], np.maximum(ref[v], 0.0), atol=1e-5)
+    else:  # legacy: height above z_min = -2
+        np.testing.assert_allclose(h[v], ref[v] + 2.0, atol=1e-5)
     assert np.all(h[~v] == 0) and np.all(h >= 0)
 
 
 def test_height_map_single_point_by_hand():
-    grid = GridSpec()  # 0.4 m cells from (0, -25.6, -3)
-    h, v = height_map(np.array([[10.1, 0.1, 1.25], [10.3, 0.3, -0.5]]), grid)
+    grid = GridSpec()  # 0.4 m cells from (0, -25.6, -0.4), ground-aligned
+    h, v = height_map(np.array([[10.1, 0.1, 1.25], [10.3, 0.3, -0.5]]), grid)  # the second below the grid
     assert v.sum() == 1 and v[25, 64]
-    assert h[25, 64] == pytest.approx(4.25)  # 1.25 - (-3)
+    assert h[25, 64] == pytest.approx(1.25)  # 1.25 m above the ground
 
 
 def test_radar_mask_marks_exactly_the_cells_with_radar_points():

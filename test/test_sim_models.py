@@ -322,8 +322,8 @@ def test_occupancy_ground_truth_by_hand():
     b.boxes([[20.3, 0.0]], [0.2, 1.9, 1.0], 0.0, BUILDING)  # x 20.1..20.5, |y| <= 1.9, z 0..2
     b.cylinders([[10.0, 5.0]], 6.0, 0.15, POLE)
     scene = b.build("gt").snapshot(0.0)
-    grid = GridSpec()
-    # grid frame 1.7 m above flat ground: voxel centres at world z = -1.1 + 0.4 k
+    grid = GridSpec(z_range=(-3.0, 3.0), frame_id="lidar", ground_aligned=False)
+    # a LiDAR-frame grid 1.7 m above flat ground: voxel centres at world z = -1.1 + 0.4 k
     occ = occupancy_labels(scene, np.array([0.0, 0.0, 1.7]), np.eye(3), grid)
     assert occ.shape == grid.shape
     ground = np.argwhere(occ == GROUND)

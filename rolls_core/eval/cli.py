@@ -114,7 +114,7 @@ def _predictor_fn(predictor, published: bool = True) -> Callable:
     def predict(points, scene):
         if current.get("scene") is not scene:
             predictor.obstacle = replace(predictor.obstacle, ground_z=scene.ground_z)
-            predictor.set_radar_pose(scene.radar_xyz, scene.radar_rpy)
+            predictor.set_radar_pose_in_grid(scene.radar_xyz, scene.radar_rpy)  # the scene is in the grid frame
             current["scene"] = scene
         r = predictor.predict(points)
         return Prediction(r.occupancy, r.obstacle_grid if published else None, r.height_map)

@@ -225,10 +225,12 @@ def occupancy_height(occupancy, grid: GridSpec, ground_z: float, threshold: floa
 
 
 def ground_slab(grid: GridSpec, ground_z: float) -> np.ndarray:
-    """``[X, Y, Z]`` float32: 1 in the voxel layer whose z interval holds ``ground_z`` (grid z),
-    else 0 (all 0 when the ground lies outside the grid)."""
+    """``[X, Y, Z]`` float32: 1 in the voxel layer ``(bottom, top]`` that holds ``ground_z`` (grid z):
+    a ground on a layer boundary (z = 0 of a ground-aligned grid whose floor is a whole number of
+    voxels below it) fills the layer under it, the solid under the surface; else 0 (all 0 when
+    the ground lies outside the grid)."""
     occ = np.zeros(grid.shape, np.float32)
-    k = math.floor((ground_z - grid.z_range[0]) / grid.voxel_size[2])
+    k = math.ceil((ground_z - grid.z_range[0]) / grid.voxel_size[2]) - 1
     if 0 <= k < grid.shape[2]:
         occ[:, :, k] = 1.0
     return occ
