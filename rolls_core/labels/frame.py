@@ -99,8 +99,9 @@ def label_frame(radar: np.ndarray, lidar: np.ndarray, origin: np.ndarray, cfg: L
 
     Args:
         radar: ``[P, 5]`` radar points already in the grid frame.
-        lidar: ``[N, 5]`` LiDAR points (x y z intensity 0), grid frame (= LiDAR frame).
-        origin: ``[3]`` LiDAR sensor position, grid frame (zeros when grid frame = LiDAR frame).
+        lidar: ``[N, 5]`` LiDAR points (x y z intensity 0), grid frame.
+        origin: ``[3]`` LiDAR sensor position, grid frame (``PairedScan.lidar_origin``: its mount in
+            the base frame; zeros for a legacy LiDAR-frame grid).
         rng: the frame's randomness (query sampling, subsampling).
         gt_points: ``[M, 4]`` simulator ground truth voxel centres + label, or None.
         lidar_labels: ``[N]`` uint8 rolls classes of ``lidar``'s rows, or None; used for the
