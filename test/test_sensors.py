@@ -111,7 +111,8 @@ def _pipeline(input_range=None, **params):
     from msg_adapters import rosbags_classes
 
     c = rosbags_classes()
-    cfg = NodeConfig().replace({"radar_to_grid.xyz": [0.0, 0.0, 0.0], "radar_to_grid.rpy": [0.0, 0.0, 0.0],
+    # the radar half a metre above the ground: a mount on (or below) the ground is refused
+    cfg = NodeConfig().replace({"radar_to_grid.xyz": [0.0, 0.0, 0.5], "radar_to_grid.rpy": [0.0, 0.0, 0.0],
                                 **params})
     logs: list[tuple[str, str]] = []
     p = OccupancyPipeline(FakePredictor(input_range=input_range), cfg, c, rosbags_diagnostic_classes(c.typestore),
