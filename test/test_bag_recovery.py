@@ -114,7 +114,8 @@ def full_bag(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def half_bag(full_bag, tmp_path_factory):
-    return truncated(full_bag, tmp_path_factory.mktemp("half") / full_bag.name, 0.5)  # same name: same frame ids
+    # just past half: at exactly half the cut falls inside a chunk holding one ground-truth cloud only
+    return truncated(full_bag, tmp_path_factory.mktemp("half") / full_bag.name, 0.55)  # same name: same frame ids
 
 
 def test_truncated_mcap_gives_the_messages_before_the_cut(full_bag, half_bag):
