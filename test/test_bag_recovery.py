@@ -114,7 +114,7 @@ def full_bag(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def half_bag(full_bag, tmp_path_factory):
-    # just past half: at exactly half the cut falls inside a chunk holding one ground-truth cloud only
+    # just past half: at exactly half the cut keeps no whole record of the chunk it splits
     return truncated(full_bag, tmp_path_factory.mktemp("half") / full_bag.name, 0.55)  # same name: same frame ids
 
 
