@@ -42,13 +42,15 @@ class GridSpec:
         ground_aligned: True when z = 0 of ``frame_id`` is the ground under the robot (a REP 105
             base frame); False for the legacy sensor frame (heights above the grid floor).
 
-    The default, x [0, 51.2) y [-25.6, 25.6) z [-0.4, 5.6) at 0.4 m (128 x 128 x 15), covers what
-    a forward radar sees, from one layer below the ground (kerbs, slopes) to 5.6 m above it.
+    The default, x [0, 51.2) y [-25.6, 25.6) z [-0.2, 5.8) at 0.4 m (128 x 128 x 15), covers what
+    a forward radar sees, up to 5.8 m above the ground. The ground (z = 0) lies in the middle of
+    the lowest layer [-0.2, 0.2), not on a layer boundary: road hits fall into that one layer, and
+    the obstacle band (0.25 m and up) starts at the next one, so the road is never in the band.
     """
 
     x_range: tuple[float, float] = (0.0, 51.2)
     y_range: tuple[float, float] = (-25.6, 25.6)
-    z_range: tuple[float, float] = (-0.4, 5.6)
+    z_range: tuple[float, float] = (-0.2, 5.8)
     voxel_size: float | tuple[float, float, float] = 0.4
     frame_id: str = BASE_FRAME
     ground_aligned: bool = True

@@ -1,7 +1,9 @@
 """Train the bundled default model: ``make train-default``.
 
 1. simulate the training bags (urban / loop / rural, clear and fog) and held-out validation
-   bags (other seeds), skipping bags that already exist;
+   bags (other seeds), skipping bags that already exist; the radar's mounting height varies from
+   bag to bag (0.4 to 1.5 m, :data:`RADAR_HEIGHTS`) so that one model in the ground-aligned grid
+   serves any mounting;
 2. ``rolls labels`` them into caches (training, validation, the BEV head's extra bags);
 3. ``rolls train --config params/train_stage1.yaml`` (stage 1; schedule below), then the BEV
    segmentation head on the frozen network (``params/train_bev_seg.yaml``) on twice the bags
@@ -31,6 +33,9 @@ TRAIN_BAGS = [(s, w, 100 + i) for i, (s, w) in enumerate(
 HEAD_BAGS = [(s, w, 106 + i) for i, (s, w) in enumerate([(s, w) for s in ("urban", "loop", "rural")
                                                          for w in ("clear", "fog")])]
 VAL_BAGS = [("urban", "clear", 200), ("loop", "clear", 201), ("rural", "clear", 202), ("urban", "fog", 203)]
+# radar mounting height (m above the ground) of each training bag, spread over 0.4-1.5 m; the
+# held-out bags keep the simulator's rig (0.7 m)
+RADAR_HEIGHTS = (0.4, 1.5, 0.7, 1.2, 0.55, 1.0)
 # The paper's schedule (AdamW, lr 4e-4, batch 16, 7 epochs: 266 steps here). Longer schedules
 # were tried and not kept: batch 8 x 12 epochs (924 steps) on the same bags, and on twice the bags
 # (1,848 steps), reached the same held-out voxel IoU (0.178, 0.171 vs 0.176) while the validation
@@ -62,11 +67,14 @@ def main() -> int:
     work: Path = args.work
     t0 = time.time()
 
-    def bags(spec, frames):
-        return [ensure_bag(s, work / "bags", frames, workers=2, log=log) for s in spec]
+    def bags(spec, frames, heights=None):
+        mounts = [None] * len(spec) if heights is None else [
+            {"radar_extrinsic": {"xyz": [3.6, 0.15, h], "rpy_deg": [-0.3, -1.5, 0.8]}} for h in heights]
+        return [ensure_bag(s, work / "bags", frames, sim=m, hashed=m is not None, workers=2, log=log)
+                for s, m in zip(spec, mounts)]
 
-    train_bags, val_bags = bags(TRAIN_BAGS, args.frames), bags(VAL_BAGS, args.val_frames)
-    head_bags = bags(HEAD_BAGS, args.frames)
+    train_bags, val_bags = bags(TRAIN_BAGS, args.frames, RADAR_HEIGHTS), bags(VAL_BAGS, args.val_frames)
+    head_bags = bags(HEAD_BAGS, args.frames, RADAR_HEIGHTS)
     cache = {name: ensure_cache(group, work / "cache" / name, strict=True)
              for name, group in (("train", train_bags), ("val", val_bags), ("train2", head_bags))}
     t_data = time.time() - t0

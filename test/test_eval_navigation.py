@@ -206,7 +206,7 @@ def report(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("nav")
     bag = make_sim_bag(root, frames=3)
-    grid = GridSpec.from_dict({"x_range": [0, 16.0], "y_range": [-6.4, 6.4], "z_range": [-0.4, 5.6], "voxel_size": 0.4,
+    grid = GridSpec.from_dict({"x_range": [0, 16.0], "y_range": [-6.4, 6.4], "z_range": [-0.2, 5.8], "voxel_size": 0.4,
                                "frame_id": "base_footprint", "ground_aligned": True})
     torch.manual_seed(0)
     small = ModelConfig(point_channels=(8,), pool_groups=(2, 2, 2), plane_channels=8, backbone_channels=(8, 16),

@@ -15,9 +15,9 @@ def test_paper_default_shape():
 def test_default_is_the_ground_aligned_base_frame():
     g = GridSpec()
     assert g.frame_id == "base_footprint" and g.ground_aligned
-    assert g.z_range == (-0.4, 5.6) and g.height_origin == 0.0  # heights are metres above the ground
-    # the ground plane z = 0 is the lower edge of layer 1: (0 + 0.4) / 0.4 = 1
-    assert g.point_to_index(np.array([[1.0, 0.0, 0.0]]))[0, 2] == 1
+    assert g.z_range == (-0.2, 5.8) and g.height_origin == 0.0  # heights are metres above the ground
+    # the ground plane z = 0 lies mid-layer 0, [-0.2, 0.2): (0 + 0.2) / 0.4 = 0.5 -> 0; 0.25 m up: 1.125 -> 1
+    assert g.point_to_index(np.array([[1.0, 0.0, 0.0], [1.0, 0.0, 0.25]]))[:, 2].tolist() == [0, 1]
     assert "ground-aligned" in g.frame_description
 
 
@@ -37,16 +37,16 @@ def test_record_without_ground_aligned_is_the_legacy_sensor_frame():
 
 def test_point_to_index_by_hand():
     g = GridSpec()
-    # (10.2 - 0) / 0.4 = 25.5 -> 25; (-3.0 + 25.6) / 0.4 = 56.5 -> 56; (0.1 + 0.4) / 0.4 = 1.25 -> 1
-    idx = g.point_to_index(np.array([[10.2, -3.0, 0.1]]))
+    # (10.2 - 0) / 0.4 = 25.5 -> 25; (-3.0 + 25.6) / 0.4 = 56.5 -> 56; (0.3 + 0.2) / 0.4 = 1.25 -> 1
+    idx = g.point_to_index(np.array([[10.2, -3.0, 0.3]]))
     assert idx.tolist() == [[25, 56, 1]]
     c = g.index_to_center(idx)
-    np.testing.assert_allclose(c, [[10.2, -3.0, 0.2]], atol=1e-9)
+    np.testing.assert_allclose(c, [[10.2, -3.0, 0.4]], atol=1e-9)
 
 
 def test_in_bounds_is_max_exclusive():
     g = GridSpec()
-    pts = np.array([[0.0, -25.6, -0.4], [51.2, 0, 0], [51.19, 25.59, 5.59], [-0.01, 0, 0], [1.0, 0, 5.6]])
+    pts = np.array([[0.0, -25.6, -0.2], [51.2, 0, 0], [51.19, 25.59, 5.79], [-0.01, 0, 0], [1.0, 0, 5.8]])
     assert g.in_bounds(pts).tolist() == [True, False, True, False, False]
 
 
@@ -61,7 +61,7 @@ def test_voxel_centers_round_trip():
 
 def test_normalize_edges():
     g = GridSpec()
-    n = g.normalize(np.array([[0.0, -25.6, -0.4], [51.2, 25.6, 5.6]]))
+    n = g.normalize(np.array([[0.0, -25.6, -0.2], [51.2, 25.6, 5.8]]))
     np.testing.assert_allclose(n, [[-1, -1, -1], [1, 1, 1]], atol=1e-6)
 
 

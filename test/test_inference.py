@@ -12,7 +12,7 @@ from rolls_core.inference import (DEFAULT_RADAR_MOUNT, FovConfig, ObstacleConfig
                                   obstacle_band, visible_cells)
 from rolls_core.model import ModelConfig, RollsNet
 
-PAPER = GridSpec()  # the ground-aligned base frame: z [-0.4, 5.6)
+PAPER = GridSpec()  # the ground-aligned base frame: z [-0.2, 5.8)
 # the legacy sensor frame (z = 0 at the LiDAR, z [-3, 3)): the per-frame ground estimate is on
 LEGACY = GridSpec(z_range=(-3.0, 3.0), frame_id="lidar", ground_aligned=False)
 SMALL_GRID = GridSpec(x_range=(0.0, 8.0), y_range=(-3.2, 3.2), z_range=(-2.0, 1.2), voxel_size=0.4)  # 20 x 16 x 8
