@@ -1,0 +1,57 @@
+"""One model serves any radar mounting height: one simulated world seen from a radar mounted
+0.5 m and 1.0 m above the ground gives obstacle grids that agree (each one's occupied cells lie
+within one cell of the other's) and height maps within one voxel, through `rolls replay` with
+the mounting pose read from each bag's /tf_static."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.ndimage import binary_dilation
+
+from rolls_core.checkpoint import load
+from rolls_core.cli import main as rolls
+from rolls_core.sim import simulate_bag
+from simdata import small_config
+from test_node_support import bag_messages, grid_array, require_default_model
+
+OCCUPIED = 65
+
+
+def _replay(tmp_path, height: float):
+    cfg = small_config("urban", frames=4, seed=41, small=True)
+    cfg.radar_extrinsic.xyz = (cfg.radar_extrinsic.xyz[0], cfg.radar_extrinsic.xyz[1], height)
+    bag = tmp_path / f"radar_{height:g}"
+    simulate_bag(cfg, bag, progress=False)
+    out = tmp_path / f"out_{height:g}"
+    assert rolls(["replay", "--bag", str(bag), "--out", str(out), "--extrinsic-from-bag"]) == 0
+    grids = [grid_array(m) for _, m in bag_messages(out, "/rolls/occupancy")]
+    heights = [np.frombuffer(bytes(m.data), np.float32).reshape(m.height, m.width).T
+               for _, m in bag_messages(out, "/rolls/height")]
+    return grids, heights
+
+
+def _within_one_cell(a: np.ndarray, b: np.ndarray) -> float:
+    """Share of ``a``'s cells that lie within one cell (8-neighbourhood) of a cell of ``b``."""
+    return float((a & binary_dilation(b, np.ones((3, 3), bool))).sum() / max(int(a.sum()), 1))
+
+
+def test_grids_from_two_mounting_heights_agree(tmp_path):
+    require_default_model()
+    if not load(None).grid.ground_aligned:
+        pytest.skip("the bundled model is a legacy sensor-frame model: trained for one mounting")
+    low, low_h = _replay(tmp_path, 0.5)
+    high, high_h = _replay(tmp_path, 1.0)
+    assert len(low) == len(high) > 0
+    voxel = load(None).grid.voxel_size[2]
+    agree, occupied, dh = [], 0, []
+    for a, b, ha, hb in zip(low, high, low_h, high_h):
+        oa, ob = a >= OCCUPIED, b >= OCCUPIED
+        occupied += int(oa.sum() + ob.sum())
+        agree += [_within_one_cell(oa, ob), _within_one_cell(ob, oa)]
+        both = (a >= 0) & (b >= 0)
+        dh.append(np.median(np.abs(ha - hb)[both]))
+    print(f"obstacle agreement {np.mean(agree):.3f} (min {min(agree):.3f}) over {occupied} occupied cells; "
+          f"height median |diff| {np.median(dh):.3f} m")
+    assert occupied > 0
+    assert np.mean(agree) >= 0.8
+    assert np.median(dh) <= voxel
