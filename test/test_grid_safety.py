@@ -26,6 +26,20 @@ def bundled():
     return checkpoint.load(None, map_location="cpu")
 
 
+@pytest.fixture(scope="module")
+def legacy(tmp_path_factory):
+    """A random-weights model on the legacy LiDAR-frame grid (:data:`PAPER`), placed at the
+    simulator's LiDAR mount: the geometry checks need no trained weights."""
+    import torch
+
+    from rolls_core.model import ModelConfig, RollsNet
+
+    torch.manual_seed(0)
+    path = checkpoint.save(tmp_path_factory.mktemp("legacy") / "legacy.pt", RollsNet(ModelConfig(), PAPER),
+                           model_id="legacy-test")
+    return checkpoint.load(path, map_location="cpu")
+
+
 def _pipeline(ckpt, values: dict | None = None):
     from msg_adapters import rosbags_classes
 
@@ -71,20 +85,20 @@ def test_blind_scans_publish_unknown_in_every_cell(bundled):
     assert not out.blind and (grid >= 0).sum() == out.result.visible.sum() > 1000
 
 
-def test_a_band_outside_the_grid_is_refused_at_start(bundled):
-    # the bundled grid: the LiDAR frame, 1.85 m above the ground. A radar mounted 4.5 m up sits at
+def test_a_band_outside_the_grid_is_refused_at_start(legacy):
+    # the legacy grid: the LiDAR frame, 1.85 m above the ground. A radar mounted 4.5 m up sits at
     # LiDAR z 2.65 (inside), but 5 m up at 3.15 m: above the grid's top, 3 m
     with pytest.raises(RollsError, match=r"radar pose: the radar at .* lies outside the grid .* z \[-3, 3\) m"):
-        _pipeline(bundled, {"radar_to_grid.xyz": [3.6, 0.15, 5.0]})
+        _pipeline(legacy, {"radar_to_grid.xyz": [3.6, 0.15, 5.0]})
     # a grid-referenced band above the grid's top, 3 m
     with pytest.raises(RollsError, match=r"obstacle band: z \[5, 6\] m lies outside"):
-        Predictor(bundled, obstacle={"reference": "grid", "band": [5.0, 6.0]}, grid_in_base=SIM_LIDAR_IN_BASE)
+        Predictor(legacy, obstacle={"reference": "grid", "band": [5.0, 6.0]}, grid_in_base=SIM_LIDAR_IN_BASE)
     with pytest.raises(RollsError, match="not above the ground"):
-        Predictor(bundled, obstacle={"ground_z": 0.5}, grid_in_base=SIM_LIDAR_IN_BASE)  # above the radar
+        Predictor(legacy, obstacle={"ground_z": 0.5}, grid_in_base=SIM_LIDAR_IN_BASE)  # above the radar
     with pytest.raises(RollsError, match="return_floor must be in 25..100"):
-        Predictor(bundled, obstacle={"return_floor": 20})
+        Predictor(legacy, obstacle={"return_floor": 20})
     # at run time: the pose is checked before the parameter is taken; a refused pose changes nothing
-    p, _ = _pipeline(bundled)
+    p, _ = _pipeline(legacy)
     # the default mount, 0.7 m above the ground: the base ground plane under the radar in the LiDAR frame
     assert p.predictor.mount_ground_z == pytest.approx(-1.098631 - 0.7, abs=1e-3)
     before = p.predictor.mount_ground_z

@@ -105,11 +105,10 @@ def test_occupied_cells_fall_on_the_simulators_obstacles(tmp_path):
     object, about 0.35 in this scene); and free space: of the visible cells where the clean LiDAR
     scan hit the ground and no object is within two cells, the share the node leaves free.
     Measured on the same 10 frames (hit / chance / free): rasterised raw radar points
-    0.89 / 0.35 / 0.93; the bundled default model with the obstacle band measured from the
-    mounting pose's ground 0.45 / 0.35 / 0.79 (with the band on its own per-frame ground estimate,
-    which sat about 0.8 m too high, it was 0.58 / 0.35 / 0.96: the true ground puts the band where
-    the model over-predicts); a random model marks nothing (fails). The bars, 1.2x chance and 0.7
-    of the free space, are what the bundled model clears; raw radar's 2x chance is not reached."""
+    0.89 / 0.35 / 0.93; the bundled model (ground-aligned base frame, radar mounts 0.4-1.5 m)
+    0.55 / 0.35 / 0.985; the earlier LiDAR-frame model, with the band on the mounting ground,
+    0.45 / 0.35 / 0.79; a random model marks nothing (fails). The bars, 1.2x chance and 0.7 of
+    the free space, are what both trained models clear; raw radar's 2x chance is not reached."""
     require_default_model()
     from scipy.ndimage import binary_dilation
 
@@ -123,13 +122,16 @@ def test_occupied_cells_fall_on_the_simulators_obstacles(tmp_path):
     lidar = dict(bag_messages(bag, "/lidar/points_clean"))  # same stamps as the ground truth
     gt_stamps = np.array([s for s, _ in gts])
     grid = h.node.pipeline.grid
+    from rolls_core.data.bags import static_transforms
+
+    t_grid_lidar = static_transforms(bag).lookup(grid.frame_id, "lidar")  # the clean scan is in the LiDAR frame
     ring = np.ones((3, 3), bool)
     hits = occupied = near_visible = visible = free_kept = free = 0
     for cloud, msg in pairs:
         stamp = cloud.header.stamp.sec * 1_000_000_000 + cloud.header.stamp.nanosec
         gt_stamp, gt = gts[int(np.argmin(np.abs(gt_stamps - stamp)))]  # the LiDAR scan nearest the radar's
         near = binary_dilation(gt_obstacle_cells(gt, grid), ring)
-        far = ~binary_dilation(near, ring) & lidar_ground_cells(lidar[gt_stamp], grid)
+        far = ~binary_dilation(near, ring) & lidar_ground_cells(lidar[gt_stamp], grid, t_grid_lidar)
         g = grid_array(msg)
         occ, vis = g >= OCCUPIED, g >= 0
         hits += int((near & occ).sum())

@@ -292,13 +292,16 @@ def gt_obstacle_cells(gt_msg: Any, grid: Any) -> np.ndarray:
     return out
 
 
-def lidar_ground_cells(lidar_msg: Any, grid: Any) -> np.ndarray:
+def lidar_ground_cells(lidar_msg: Any, grid: Any, t_grid_lidar: np.ndarray | None = None) -> np.ndarray:
     """``[X, Y]`` bool: BEV cells where the LiDAR scan has a ground return (label 1), i.e. where
-    the LiDAR saw that nothing stands between it and the ground (LiDAR frame = grid frame)."""
+    the LiDAR saw that nothing stands between it and the ground; ``t_grid_lidar`` (4x4) maps the
+    scan into the grid frame (None: the grid frame is the LiDAR frame)."""
     from msg_adapters import read_points
 
     pts = read_points(lidar_msg)
     xyz = np.stack([pts["x"], pts["y"], pts["z"]], axis=1).astype(np.float64)
+    if t_grid_lidar is not None:
+        xyz = xyz @ t_grid_lidar[:3, :3].T + t_grid_lidar[:3, 3]
     keep = (pts["label"] == 1) & grid.in_bounds(xyz)
     cells = grid.point_to_cell(xyz[keep])
     out = np.zeros(grid.bev_shape, bool)

@@ -47,6 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..frames import ground_plane_z
 from ..grid import GridSpec
 from ..inference import FREE_BELOW as NAV2_FREE
 
@@ -124,14 +125,6 @@ def base_from_tf(bag: str | Path, lidar_frame: str) -> np.ndarray | None:
         if t is not None:
             return t
     return None
-
-
-def ground_plane_z(t_base_grid, xy) -> np.ndarray:
-    """Grid-frame z where the base frame's ground (z = 0) lies under the grid-frame points
-    ``xy [..., 2]``: ``z = -(r20 x + r21 y + t2) / r22`` of ``t_base_grid`` (4x4)."""
-    t = np.asarray(t_base_grid, np.float64)
-    xy = np.asarray(xy, np.float64)
-    return -(t[2, 0] * xy[..., 0] + t[2, 1] * xy[..., 1] + t[2, 3]) / t[2, 2]
 
 
 def scene_from_bag(bag: str | Path, report: dict, grid: GridSpec, fov, obstacle,
