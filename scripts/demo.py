@@ -155,9 +155,15 @@ def figures(input_bag: Path, outputs: Path, out: Path) -> list[Path]:
         obj = gt["label"] >= 2
         ax.scatter(gt["y"][obj], gt["x"][obj], s=0.4, c="tab:red", alpha=0.25, label="ground-truth objects")
     if avail["/lidar/points_clean"]:
-        lid = read_points(_nearest(avail["/lidar/points_clean"], stamp))
-        keep = (lid["x"] >= extent[0]) & (lid["x"] < extent[1]) & (np.abs(lid["y"]) < extent[3])
-        ax.scatter(lid["y"][keep][::3], lid["x"][keep][::3], s=0.3, c="tab:blue", alpha=0.3, label="LiDAR (clean)")
+        from rolls_core.data.bags import static_transforms
+
+        msg = _nearest(avail["/lidar/points_clean"], stamp)
+        lid = read_points(msg)
+        xyz = np.stack([lid["x"], lid["y"], lid["z"]], axis=1).astype(np.float64)
+        t = static_transforms(input_bag).lookup(g.frame_id, msg.header.frame_id)  # the scan into the grid frame
+        xyz = xyz if t is None else xyz @ t[:3, :3].T + t[:3, 3]
+        keep = (xyz[:, 0] >= extent[0]) & (xyz[:, 0] < extent[1]) & (np.abs(xyz[:, 1]) < extent[3])
+        ax.scatter(xyz[keep, 1][::3], xyz[keep, 0][::3], s=0.3, c="tab:blue", alpha=0.3, label="LiDAR (clean)")
     ax.set_xlim(extent[3], extent[2])
     ax.set_ylim(extent[0], extent[1])
     ax.set_xlabel("y (m, left)")
