@@ -36,11 +36,25 @@ class AugmentConfig:
             outside the grid are 0, or unknown where the GT has unknown cells). Points leaving the grid are dropped,
             queries leaving it are replaced by copies of the remaining ones (Q stays fixed).
         radar_dropout: each radar point is dropped with this probability (mask recomputed).
+        keep_min: radar density randomisation: each frame draws a kept fraction k log-uniform in
+            [keep_min, 1] and keeps each radar point with probability k (a sparse sensor's ~5% of
+            the points is ``0.05``); 1 turns it off.
+        power_offset_db: a per-frame offset drawn from U(-a, a) dB added to the radar power
+            (column 3); 0 turns it off.
+        elevation_noise_deg: per-point elevation noise about the radar: each frame draws a sigma
+            in U(0, a) degrees, each point's elevation seen from the radar (its bag's
+            ``T_grid_radar`` in the cache manifest; the LiDAR origin for a cache without it)
+            moves by N(0, sigma), its range and azimuth kept; 0 turns it off.
+        The three radar randomisations run first, in the cached (unmirrored, unrotated) frame;
+        points they move out of the grid are dropped.
     """
 
     mirror_y_prob: float = 0.5
     yaw_max_deg: float = 5.0
     radar_dropout: float = 0.1
+    keep_min: float = 1.0
+    power_offset_db: float = 0.0
+    elevation_noise_deg: float = 0.0
 
     def validate(self) -> None:
         if not 0.0 <= self.mirror_y_prob <= 1.0:
@@ -49,6 +63,12 @@ class AugmentConfig:
             raise RollsError(f"augment.yaw_max_deg must be in [0, 45], got {self.yaw_max_deg}")
         if not 0.0 <= self.radar_dropout < 1.0:
             raise RollsError(f"augment.radar_dropout must be in [0, 1), got {self.radar_dropout}")
+        if not 0.0 < self.keep_min <= 1.0:
+            raise RollsError(f"augment.keep_min must be in (0, 1], got {self.keep_min}")
+        if not 0.0 <= self.power_offset_db <= 40.0:
+            raise RollsError(f"augment.power_offset_db must be in [0, 40] dB, got {self.power_offset_db}")
+        if not 0.0 <= self.elevation_noise_deg <= 30.0:
+            raise RollsError(f"augment.elevation_noise_deg must be in [0, 30] degrees, got {self.elevation_noise_deg}")
 
 
 def load_manifest(cache: str | Path) -> dict:
@@ -126,8 +146,61 @@ def rotate_yaw(sample: dict, angle: float, grid: GridSpec, rng: np.random.Genera
     return out
 
 
+def radar_origins(manifest: dict) -> np.ndarray:
+    """``[N, 3]`` float64 radar position in the grid frame of each of the cache's N frames (in
+    shard order): the translation of its bag's ``extrinsic.T_grid_radar``, else (a cache whose
+    bag report lacks it) NaN, which :func:`augment_sample` replaces by the frame's LiDAR origin."""
+    pose = {b.get("stem"): b.get("extrinsic", {}).get("T_grid_radar") for b in manifest.get("bags", [])}
+    rows = []
+    for entry in manifest["shards"]:
+        t = pose.get(entry.get("bag"))
+        xyz = np.asarray(t, np.float64)[:3, 3] if t is not None else np.full(3, np.nan)
+        rows.append(np.broadcast_to(xyz, (entry["frames"], 3)))
+    return np.concatenate(rows) if rows else np.zeros((0, 3))
+
+
+def perturb_elevation(points: np.ndarray, origin: np.ndarray, noise_rad: np.ndarray) -> np.ndarray:
+    """Rotate each point's elevation, seen from ``origin``, by ``noise_rad``, keeping its range and azimuth.
+
+    Args:
+        points: ``[P, >=3]`` x y z ... (grid frame, m); columns past 3 are copied.
+        origin: ``[3]`` the sensor position, grid frame (m).
+        noise_rad: ``[P]`` elevation change (radians; elevation is measured from the grid's xy plane).
+    Returns: the moved points, same shape and dtype.
+    """
+    v = points[:, :3].astype(np.float64) - origin
+    r = np.linalg.norm(v, axis=1)
+    az = np.arctan2(v[:, 1], v[:, 0])
+    el = np.arcsin(np.clip(v[:, 2] / np.maximum(r, 1e-12), -1.0, 1.0)) + noise_rad
+    out = points.copy()
+    out[:, :3] = origin + r[:, None] * np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], 1)
+    return out
+
+
+def _randomise_radar(sample: dict, cfg: AugmentConfig, grid: GridSpec, rng: np.random.Generator) -> dict:
+    """Density / power / elevation randomisation of the radar points (draws nothing when all are off)."""
+    radar = sample["radar"]
+    if cfg.keep_min < 1.0:
+        k = math.exp(rng.uniform(math.log(cfg.keep_min), 0.0))  # log-uniform kept fraction
+        radar = radar[rng.random(radar.shape[0]) < k]
+    if cfg.power_offset_db > 0:
+        radar = radar.copy()
+        radar[:, 3] += np.float32(rng.uniform(-cfg.power_offset_db, cfg.power_offset_db))
+    if cfg.elevation_noise_deg > 0:
+        origin = np.asarray(sample.get("radar_origin", np.full(3, np.nan)), np.float64)
+        if not np.isfinite(origin).all():
+            origin = np.asarray(sample["lidar_origin"], np.float64)  # a cache without the radar mount
+        sigma = math.radians(rng.uniform(0.0, cfg.elevation_noise_deg))
+        radar = perturb_elevation(radar, origin, rng.normal(0.0, sigma, radar.shape[0]))
+        radar = radar[grid.in_bounds(radar)]
+    return dict(sample, radar=radar)
+
+
 def augment_sample(sample: dict, cfg: AugmentConfig, grid: GridSpec, rng: np.random.Generator) -> dict:
-    """Apply mirror / yaw / radar dropout to one sample and recompute its radar mask."""
+    """Apply radar density / power / elevation randomisation, then mirror / yaw / radar dropout,
+    to one sample and recompute its radar mask."""
+    if cfg.keep_min < 1.0 or cfg.power_offset_db > 0 or cfg.elevation_noise_deg > 0:
+        sample = _randomise_radar(sample, cfg, grid, rng)
     if cfg.mirror_y_prob > 0 and rng.random() < cfg.mirror_y_prob:
         sample = mirror_y(sample)
     if cfg.yaw_max_deg > 0:
@@ -171,6 +244,7 @@ class RollsDataset(torch.utils.data.Dataset):
                 raise RollsError(f"augment.mirror_y_prob > 0 needs a grid symmetric in y, got y_range "
                                  f"{list(self.grid.y_range)}; set mirror_y_prob: 0")
         self.augment = augment
+        self._radar_origin = radar_origins(self.manifest)  # [N, 3], per global frame
         self.seed = seed
         self._readers: dict[int, ShardReader] = {}
         self._draws = 0
@@ -184,12 +258,13 @@ class RollsDataset(torch.utils.data.Dataset):
         return int(self.indices.size)
 
     def frame(self, i: int) -> dict:
-        """Frame ``indices[i]`` as numpy arrays, unaugmented (cache field names)."""
+        """Frame ``indices[i]`` as numpy arrays, unaugmented (cache field names, plus ``radar_origin``
+        ``[3]``: the radar position in the grid frame, NaN where the cache does not record it)."""
         g = int(self.indices[i])
         s = int(self._shard_of[g])
         if s not in self._readers:
             self._readers[s] = ShardReader(self.cache / "shards" / self.manifest["shards"][s]["name"])
-        return self._readers[s].frame(int(self._local[g]))
+        return dict(self._readers[s].frame(int(self._local[g])), radar_origin=self._radar_origin[g].copy())
 
     def __getitem__(self, i: int) -> dict:
         sample = self.frame(i)
