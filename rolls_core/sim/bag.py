@@ -111,6 +111,15 @@ class BagWriter:
                            twist=t["geometry_msgs/msg/TwistWithCovariance"](twist=twist, covariance=cov.copy()))
 
     # ---- writing ------------------------------------------------------------------------
+    def set_radar_sensor(self, preset: str) -> None:
+        """Name the simulated radar in the bag's metadata (``custom_data``): ``rolls.radar_preset``
+        (the simulator's preset), ``rolls.sensor`` (the input-side preset that decodes
+        ``/radar/points``: ``data.sensor`` / ``--sensor``)."""
+        from .presets import radar_preset
+
+        self.writer.set_custom_data("rolls.radar_preset", preset)
+        self.writer.set_custom_data("rolls.sensor", radar_preset(preset).sensor)
+
     def write(self, topic: str, msg, stamp_ns: int) -> None:
         data = self.ts.serialize_cdr(msg, TOPICS[topic])
         self.writer.write(self.conns[topic], int(stamp_ns), data)
@@ -128,3 +137,17 @@ class BagWriter:
         except Exception:  # the writer may be half-open; the directory goes either way
             pass
         shutil.rmtree(self.staging, ignore_errors=True)
+
+
+def bag_radar_sensor(bag: str | Path) -> str | None:
+    """The input-side sensor preset a simulated rosbag2 directory names for its ``/radar/points``
+    (metadata ``custom_data`` ``rolls.sensor``), or None (a bag of the default radar, or not
+    from the simulator): what ``data.sensor`` / ``--sensor`` should be."""
+    import yaml
+
+    meta = Path(bag) / "metadata.yaml"
+    if not meta.is_file():
+        raise RollsError(f"{bag}: no metadata.yaml; not a rosbag2 directory")
+    info = (yaml.safe_load(meta.read_text()) or {}).get("rosbag2_bagfile_information", {})
+    return (info.get("custom_data") or {}).get("rolls.sensor")
+

@@ -5,12 +5,16 @@ import argparse
 import json
 
 SCENARIOS = ("urban", "loop", "rural")
+RADAR_PRESET_NAMES = ("default", "ti_iwr6843", "conti_ars548", "oculii_eagle", "zf_frgen21")
 WEATHERS = ("clear", "fog", "smoke")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", choices=SCENARIOS, default=None, help="world preset (default: urban)")
     parser.add_argument("--weather", choices=WEATHERS, default=None, help="weather (default: clear)")
+    parser.add_argument("--radar", dest="radar_preset", choices=RADAR_PRESET_NAMES, default=None,
+                        help="simulated radar after a real sensor (SimConfig radar_preset; default: default, the "
+                             "simulator's own); decode its bag with data.sensor / --sensor of the same name")
     parser.add_argument("--frames", type=int, default=None, help="number of LiDAR scans at 10 Hz (default: 100)")
     parser.add_argument("--seed", type=int, default=None, help="random seed: same seed, same bag (default: 0)")
     parser.add_argument("--out", required=True, help="output rosbag2 directory")
@@ -31,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
     from . import load_sim_config, simulate_bag
 
     # flags given on the command line win over --config, which wins over the SimConfig defaults
-    overrides = [f"{k}={getattr(args, k)}" for k in ("scenario", "weather", "frames", "seed")
+    overrides = [f"{k}={getattr(args, k)}" for k in ("scenario", "weather", "frames", "seed", "radar_preset")
                  if getattr(args, k) is not None] + list(args.overrides)
     from ..errors import RollsError
 

@@ -184,6 +184,7 @@ class SimConfig:
     radar_extrinsic: Extrinsic = field(default_factory=lambda: Extrinsic((3.6, 0.15, 0.7), (-0.3, -1.5, 0.8)))
     moving_objects: bool = True
     start_time_s: float = 1.7e9
+    radar_preset: str = "default"  # a simulated real sensor (presets.RADAR_PRESETS); default: the sim's own radar
 
     def validate(self) -> None:
         if self.scenario not in SCENARIOS:
@@ -196,6 +197,9 @@ class SimConfig:
             raise RollsError(f"seed must be a non-negative integer, got {self.seed!r}")
         self.lidar.validate()
         self.radar.validate()
+        from .presets import preset_radar_config
+
+        preset_radar_config(self.radar_preset, self.radar)  # an unknown preset names the known ones
         self.ego.validate()
         for name in ("lidar_extrinsic", "radar_extrinsic"):  # base_link lies on the ground
             z = float(getattr(self, name).xyz[2])

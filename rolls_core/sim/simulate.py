@@ -20,6 +20,7 @@ from .config import SimConfig
 from .ego import EgoTrajectory, Rigid
 from .groundtruth import occupancy_labels, occupancy_points
 from .lidar import LidarScan, lidar_grid, simulate_lidar
+from .presets import preset_radar_config, to_sensor_cloud
 from .radar import GHOST, RadarScan, simulate_radar
 from .scenarios import EGO_START, make_world
 
@@ -60,6 +61,7 @@ class Simulator:
         self.ego = EgoTrajectory(self.world, cfg.ego, _rng(cfg.seed, _EGO), s0=EGO_START[cfg.scenario])
         self.base_lidar = Rigid.from_extrinsic(cfg.lidar_extrinsic)
         self.base_radar = Rigid.from_extrinsic(cfg.radar_extrinsic)
+        self.radar = preset_radar_config(cfg.radar_preset, cfg.radar)  # the radar actually simulated
         self.lidar_rays = lidar_grid(cfg.lidar)
         self.grid = grid or GridSpec()
         if self.grid.frame_id not in (BASE_FOOTPRINT, "base_link", "lidar"):
@@ -77,7 +79,7 @@ class Simulator:
         return np.arange(self.cfg.frames) / self.cfg.lidar.rate_hz
 
     def radar_times(self) -> np.ndarray:
-        r = self.cfg.radar
+        r = self.radar
         n = int(np.ceil((self.duration - r.time_offset) * r.rate_hz))
         t = r.time_offset + np.arange(max(n, 0)) / r.rate_hz
         return t[t < self.duration]
@@ -103,7 +105,7 @@ class Simulator:
         pose = state.pose @ self.base_radar
         v_radar = state.point_velocity(pose.trans - state.pose.trans)
         scene = self.world.snapshot(t)
-        scan = simulate_radar(scene, pose.trans, pose.rot, v_radar, self.cfg.radar, self.weather[3],
+        scan = simulate_radar(scene, pose.trans, pose.rot, v_radar, self.radar, self.weather[3],
                               _rng(self.cfg.seed, _RADAR, m))
         return RadarFrame(self.stamp(t), scan, pose)
 
@@ -173,6 +175,8 @@ def simulate_bag(cfg: SimConfig, out_path: str | Path, storage: str = "mcap", pr
     events += [(t, 2, i) for i, t in enumerate(sim.radar_times())]
     events.sort()
     writer = BagWriter(Path(out_path), storage)
+    if cfg.radar_preset != "default":  # the bag names its radar for the readers (data.sensor)
+        writer.set_radar_sensor(cfg.radar_preset)
     mid = cfg.frames // 2
     t_mid = float(sim.lidar_times()[mid])
     keep_preview: dict = {}
@@ -202,7 +206,8 @@ def simulate_bag(cfg: SimConfig, out_path: str | Path, storage: str = "mcap", pr
                     keep_preview.update(lidar=(scan, pose), gt=gt)
                 bar.update(1)
             else:
-                writer.write("/radar/points", writer.cloud(scan.points, stamp, "radar"), stamp)
+                writer.write("/radar/points", writer.cloud(to_sensor_cloud(scan.points, cfg.radar_preset), stamp,
+                                                           "radar"), stamp)
                 n_radar.append(len(scan.points))
                 n_ghost += int(np.count_nonzero(scan.kind == GHOST))
                 best = keep_preview.get("radar")
@@ -218,10 +223,11 @@ def simulate_bag(cfg: SimConfig, out_path: str | Path, storage: str = "mcap", pr
     radar = np.asarray(n_radar) if n_radar else np.zeros(1)
     summary = {
         "bag": str(bag), "storage": storage, "scenario": cfg.scenario, "weather": cfg.weather, "seed": cfg.seed,
-        "frames": cfg.frames, "radar_scans": len(n_radar), "duration_s": sim.duration, "messages": counts,
+        "frames": cfg.frames, "radar_preset": cfg.radar_preset, "radar_scans": len(n_radar),
+        "duration_s": sim.duration, "messages": counts,
         "lidar_points_mean": float(np.mean(n_lidar)), "lidar_clean_points_mean": float(np.mean(n_clean)),
         "radar_points_mean": float(radar.mean()), "radar_points_min": int(radar.min()),
-        "radar_points_max": int(radar.max()),
+        "radar_points_max": int(radar.max()), "radar_points_p50": float(np.median(radar)),
         "radar_ghost_fraction": float(n_ghost / max(int(radar.sum()), 1)),
         "occupied_voxels_mean": float(np.mean(n_occ)), "wall_s": wall, "frames_per_s": cfg.frames / wall,
         "workers": workers,
