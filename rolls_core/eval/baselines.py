@@ -14,7 +14,7 @@ grid frame, as the node's obstacle band takes it):
   and nothing else; height the ground's z;
 - ``raw_radar``: the radar points rasterized; height ``max(ground, highest radar point z)``;
 - ``raw_radar_smear``: the raw radar with the sensor's elevation uncertainty smeared from the
-  radar's position, plus the ground slab; height as ``raw_radar``.
+  radar's position (:func:`smear_deg`), plus the ground slab; height as ``raw_radar``.
 
 Each learned model also gets ``<model>_no_input``: its own output on an empty scan.
 """
@@ -137,12 +137,24 @@ REFERENCES: dict[str, tuple[str, str, str]] = {
                         "(what a costmap would do with the points)"),
 }
 NO_INPUT = "_no_input"  # suffix of a learned model's row on an empty scan
+# raw_radar_smear's half-angle in elevation sigmas: 2 sigma (~95% of the detections' true elevations)
+# scored the best observed IoU and BEV obstacle F1 of 0-10 degrees on simulated worlds (docs/readme/eval.md)
+SMEAR_SIGMAS = 2.0
 
 
-def reference_prediction(name: str, points, grid: GridSpec, scene, elevation_smear_deg: float = 5.0):
+def smear_deg(sensor) -> float:
+    """The ``raw_radar_smear`` row's elevation half-angle (degrees) for a
+    :class:`~rolls_core.sensors.SensorPreset`: :data:`SMEAR_SIGMAS` x its ``elevation_sigma_deg``,
+    at most 45."""
+    return min(45.0, SMEAR_SIGMAS * float(sensor.elevation_sigma_deg))
+
+
+def reference_prediction(name: str, points, grid: GridSpec, scene, elevation_smear_deg: float | None = None):
     """The :class:`~rolls_core.eval.navigation.Prediction` (occupancy and height map; the
     obstacle grid is left to the band) of the reference row ``name`` (:data:`REFERENCES`) on
-    ``points [N, >=3]`` (grid frame) in ``scene`` (a :class:`~rolls_core.eval.navigation.NavScene`)."""
+    ``points [N, >=3]`` (grid frame) in ``scene`` (a :class:`~rolls_core.eval.navigation.NavScene`);
+    ``elevation_smear_deg``: ``raw_radar_smear``'s half-angle (default :func:`smear_deg` of the
+    simulator's ``sim`` sensor preset)."""
     from .navigation import Prediction, ground_slab, radar_height
 
     g = scene.ground_z  # the mounting ground, flat: what the node knows
@@ -154,6 +166,10 @@ def reference_prediction(name: str, points, grid: GridSpec, scene, elevation_sme
     if name == "raw_radar":
         return Prediction(raw_radar_occupancy(points, grid), None, radar_height(points, grid, g))
     if name == "raw_radar_smear":
+        if elevation_smear_deg is None:
+            from ..sensors import load_sensor
+
+            elevation_smear_deg = smear_deg(load_sensor("sim"))
         occ = np.maximum(raw_radar_occupancy(points, grid, elevation_smear_deg, scene.radar_xyz), ground_slab(grid, g))
         return Prediction(occ, None, radar_height(points, grid, g))
     raise RollsError(f"unknown reference row {name!r}; known: {', '.join(REFERENCES)}")

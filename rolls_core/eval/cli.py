@@ -19,12 +19,18 @@ The UnO / 4D-Occ protocol of DESIGN.md section 6 over bags, for every method giv
   published grid, every other row on :func:`rolls_core.inference.obstacle_band` of its occupancy;
 * downstream heads are scored against the frame's ground truth by the cache's one code path
   (``rolls_core.labels.frame.frame_ground_truth``): the GT topic, else the LiDAR's per-point
-  labels (unobserved voxels unknown, not scored). ``metrics.json["gt_source"]`` says which.
+  labels (unobserved voxels unknown, not scored). ``metrics.json["gt_source"]`` says which;
+* ``--radar-keep F[,F2,...]`` (:mod:`rolls_core.eval.density`): every radar row, learned or
+  reference, reads the same seeded random fraction F of each scan's points; several fractions
+  are scored in one run (``metrics.json["by_radar_keep"]``, the top level being the first);
+* the acceptance verdict of each learned model (:mod:`rolls_core.eval.acceptance`) is
+  ``metrics.json["acceptance"]`` and a table in ``report.md``.
 
 Metrics per frame (:func:`rolls_core.eval.metrics.evaluate_frame`,
 :func:`rolls_core.eval.navigation.navigation_metrics`), averaged per sequence (= bag) and over
 sequences. Writes ``REPORT/metrics.json`` (``{"sequences": {seq: {method: {...}}}, "mean":
-{method: {...}}, "methods": {...}, "navigation": {fov, obstacle, scenes}}``), ``REPORT/report.md``
+{method: {...}}, "radar_keep": F, "acceptance": {...}, "radar_points_per_frame": {F: {seq: [n]}},
+"methods": {...}, "navigation": {fov, obstacle, scenes}}``), ``REPORT/report.md``
 (the paper's table layout, then the navigation tables) and ``REPORT/figures/<method>.png`` (one
 row per sequence: input, LiDAR ground truth, predicted BEV, side slice; not for the rows that
 ignore the frame), ``figures/<model>_grid.png`` per learned model (its published grid over the
@@ -72,8 +78,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sensor", default=None, metavar="PRESET",
                         help="radar sensor preset (data.sensor: sim, ti_iwr6843, ... or a YAML path; default: the "
                              "topic preset's)")
-    parser.add_argument("--elevation-smear-deg", type=float, default=5.0, metavar="DEG",
-                        help="the raw_radar_smear row's elevation uncertainty, degrees (default 5)")
+    parser.add_argument("--elevation-smear-deg", type=float, default=None, metavar="DEG",
+                        help="the raw_radar_smear row's elevation half-angle, degrees (default: the sensor "
+                             "preset's elevation_sigma_deg x SMEAR_SIGMAS, at least SMEAR_MIN_DEG; docs/readme/eval.md)")
+    parser.add_argument("--radar-keep", default="1", metavar="F[,F2,...]",
+                        help="keep a seeded random fraction F in (0, 1] of each radar scan's points for every radar "
+                             "row (models and raw radar alike; the LiDAR untouched); a list (0.05,0.25,1) scores "
+                             "each density in one run (default 1: all points)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -204,14 +215,18 @@ def _sequence_names(bags: list[Path]) -> list[str]:
 
 def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, stride: int, max_frames: int,
                  progress: bool, keep_figure_frame: bool, gt_sources: dict | None = None, fov=None, obstacle=None,
-                 scene_out: dict | None = None, skipped_out: list | None = None) -> tuple[dict, dict | None, int]:
-    """Evaluate ``methods`` on one bag. Returns ``({method: FrameMetrics}, figure frame or None,
-    frames)``; the figure frame is the middle evaluated frame: ``{"radar", "lidar", "eval",
+                 scene_out: dict | None = None, skipped_out: list | None = None,
+                 radar_keep: tuple[float, ...] = (1.0,), points_out: dict | None = None) -> tuple[dict, dict | None, int]:
+    """Evaluate ``methods`` on one bag at each radar density of ``radar_keep``
+    (:mod:`rolls_core.eval.density`). Returns ``({keep: {method: FrameMetrics}}, figure frame or
+    None, frames)``; rows that do not read the radar are scored once and shared by every density;
+    downstream heads and the figure frame use the first density. The figure frame is the middle evaluated frame: ``{"radar", "lidar", "eval",
     "occupancy": {method: [X, Y, Z]}, "obstacle_grid": {method: [X, Y] int8}, "truth":
     navigation.ObservedTruth, "index"}``. ``gt_sources`` (a dict) counts the frames per
     ground-truth source (``gt_topic`` / ``lidar_labels`` / ``none``). ``fov`` / ``obstacle``:
     the field of view and obstacle band of the navigation metrics (default the dataclasses');
-    ``scene_out`` (a dict) gets the bag's radar pose and mounting ground."""
+    ``scene_out`` (a dict) gets the bag's radar pose and mounting ground; ``points_out`` (a dict)
+    gets ``{keep: [radar points per evaluated frame]}``."""
     import copy
 
     import numpy as np
@@ -222,6 +237,7 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
     from ..labels.frame import frame_ground_truth, frame_rng
     from ..errors import RollsError
     from ..inference import FovConfig, ObstacleConfig
+    from .density import keep_order, thin
     from .metrics import FrameMetrics, evaluate_frame
     from .navigation import (Prediction, navigation_metrics, observed_truth, occupancy_height, published_grid,
                              scene_from_bag)
@@ -260,7 +276,8 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
                          visible_cells=int(scene.visible.sum()))
     chosen_set = set(chosen)
     figure_index = chosen[len(chosen) // 2] if keep_figure_frame else None
-    sums = {m.name: FrameMetrics() for m in methods}
+    once = {m.name: FrameMetrics() for m in methods if m.input != "radar"}  # shared by every density
+    sums = {k: {m.name: once[m.name] if m.name in once else FrameMetrics() for m in methods} for k in radar_keep}
     figure = None
     stem = unique_stems([bag])[0]  # the cache's name of the bag: the same rays mark the same voxels free
     gt_sources = {} if gt_sources is None else gt_sources
@@ -291,23 +308,31 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
                                   frame_rng(cfg.cache.seed, stem, scan.index, stream=2), cfg.data.label_rays,
                                   cfg.data.label_free_margin)
         lidar_in = scan.lidar[grid.in_bounds(scan.lidar)]
+        # one order per frame (its own stream): every row and density thins the scan the same way
+        order = keep_order(len(scan.radar), frame_rng(cfg.cache.seed, stem, scan.index, stream=3))
         occs, grids = {}, {}
-        for m in methods:
-            if m.input == "none":
-                pred = fixed[m.name]
-            else:
-                points = scan.radar if m.input == "radar" else lidar_in
-                pred = complete(m.predict(points, scene), scan.radar if m.input == "radar" else None)
-            frame = evaluate_frame(pred.occupancy, grid, origin, eval_pts, iou_gt)
-            frame.update(navigation_metrics(pred, observed, iou_gt))
-            sums[m.name].add(frame)
-            if m.downstream is not None and gt is not None:
-                m.downstream.add_frame(scan.radar if m.input == "radar" else lidar_in, gt, bev)
-            if scan.index == figure_index:
-                occs[m.name], grids[m.name] = pred.occupancy, pred.obstacle_grid
-        if scan.index == figure_index:
-            figure = {"index": scan.index, "radar": scan.radar, "lidar": lidar_in, "eval": eval_pts, "occupancy": occs,
-                      "obstacle_grid": grids, "truth": observed}
+        for ki, keep in enumerate(radar_keep):
+            radar = thin(scan.radar, keep, order)  # every radar row of this density reads these points
+            if points_out is not None:
+                points_out.setdefault(keep, []).append(len(radar))
+            for m in methods:
+                if m.input != "radar" and ki:  # reads no radar: scored once, shared by every density
+                    continue
+                if m.input == "none":
+                    pred = fixed[m.name]
+                else:
+                    points = radar if m.input == "radar" else lidar_in
+                    pred = complete(m.predict(points, scene), radar if m.input == "radar" else None)
+                frame = evaluate_frame(pred.occupancy, grid, origin, eval_pts, iou_gt)
+                frame.update(navigation_metrics(pred, observed, iou_gt))
+                sums[keep][m.name].add(frame)
+                if ki == 0 and m.downstream is not None and gt is not None:
+                    m.downstream.add_frame(radar if m.input == "radar" else lidar_in, gt, bev)
+                if ki == 0 and scan.index == figure_index:
+                    occs[m.name], grids[m.name] = pred.occupancy, pred.obstacle_grid
+            if ki == 0 and scan.index == figure_index:
+                figure = {"index": scan.index, "radar": radar, "lidar": lidar_in, "eval": eval_pts, "occupancy": occs,
+                          "obstacle_grid": grids, "truth": observed}
         bar.update(1)
     bar.close()
     return sums, figure, len(chosen)
@@ -412,6 +437,40 @@ def navigation_markdown(results: dict, methods: list[Method], has_iou: bool) -> 
     return "\n".join(lines) + "\n"
 
 
+def keep_line(keep: float, by_keep: dict | None = None) -> str:
+    """The report's line on the radar density (``by_keep``: every density of the run, when several)."""
+    from .density import percent
+
+    line = (f"Radar points kept: {percent(keep)} of each scan (a seeded random subset per frame; every radar row, "
+            "learned or not, reads the same points; the LiDAR is not thinned)." if keep < 1 else
+            "Radar points kept: 100% (every point of each scan).")
+    if by_keep:
+        line += (" Tables below are at this density; the section *Radar density* has each of "
+                 + ", ".join(percent(v["radar_keep"]) for v in by_keep.values()) + ".")
+    return line
+
+
+def density_markdown(by_keep: dict, has_iou: bool) -> str:
+    """The report's *Radar density* section when several densities were scored: per density, the
+    navigation table over the mean of the sequences and the acceptance table (empty for one)."""
+    from .acceptance import acceptance_markdown
+    from .density import percent
+    from .navigation import NAV_METRICS
+    from .report import metric_table
+
+    if len(by_keep) < 2:
+        return ""
+    metrics = ("CD",) + NAV_METRICS + (("obs_gt_iou",) if has_iou else ())
+    lines = ["## Radar density", "",
+             "The same frames with a seeded random fraction of each radar scan's points kept (nested: the "
+             "points of a smaller fraction are among those of a larger one); rows that read no radar are "
+             "the same at every density.", ""]
+    for k, r in by_keep.items():
+        lines += [f"### Radar points kept: {percent(k)}", "", metric_table(r["mean"], metrics),
+                  acceptance_markdown(r["acceptance"], f"Acceptance at {percent(k)}:")]
+    return "\n".join(lines) + "\n"
+
+
 def report_markdown(results: dict, methods: list[Method], frames: dict[str, int], has_iou: bool) -> str:
     from .baselines import METHODS, REFERENCES
     from .metrics import DEPTH_METRICS
@@ -421,6 +480,7 @@ def report_markdown(results: dict, methods: list[Method], frames: dict[str, int]
              "UnO / 4D-Occ protocol (DESIGN.md section 6): rendered depth along the evaluation LiDAR rays "
              "from the LiDAR origin, occupancy >= 0.5; CD and NFCD in m^2, L2 in m, AR unitless; lower is "
              "better. Columns: sequence x metric, last group the mean over sequences; best in bold.", "",
+             keep_line(results["radar_keep"], results.get("by_radar_keep")), "",
              markdown_table(results, DEPTH_METRICS)]
     if has_iou:
         lines += ["Occupancy IoU (voxels >= 0.5 vs `/eval/occupancy_gt`; higher is better):", "",
@@ -444,12 +504,16 @@ def report_markdown(results: dict, methods: list[Method], frames: dict[str, int]
 def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, methods: list[str] | None = None,
              preset: str = "simulator", eval_topic: str | None = None, stride: int = 1, max_frames: int = 0,
              device: str = "cpu", figures: bool = True, progress: bool = True, bev_band=None,
-             label_table: str | None = None, elevation_smear_deg: float = 5.0, sensor: str | None = None) -> dict:
+             label_table: str | None = None, elevation_smear_deg: float | None = None, sensor: str | None = None,
+             radar_keep="1") -> dict:
     """Everything ``rolls eval`` does; returns the results dict written to ``metrics.json``.
 
     The navigation metrics use the field of view and obstacle band of the first learned model
     that runs through the Predictor (its checkpoint's inference settings), else the defaults;
-    ``elevation_smear_deg``: the ``raw_radar_smear`` row's elevation uncertainty (degrees)."""
+    ``elevation_smear_deg``: the ``raw_radar_smear`` row's elevation uncertainty (degrees; None:
+    :func:`~rolls_core.eval.baselines.smear_deg` of the sensor preset). ``radar_keep``: the
+    radar densities (:func:`~rolls_core.eval.density.parse_keep`); the top-level ``sequences`` /
+    ``mean`` / ``acceptance`` are the first one's, ``by_radar_keep`` holds each when several are given."""
     import copy
 
     from ..config import from_dict, to_dict
@@ -457,12 +521,21 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
     from ..errors import RollsError
     from ..grid import GridSpec
     from ..inference import FovConfig, ObstacleConfig
+    from .acceptance import acceptance, acceptance_markdown
+    from .baselines import smear_deg
+    from .density import parse_keep
     from .metrics import DEPTH_METRICS
     from .navigation import NAV_METRICS
     from .report import build_results, write_atomic, write_metrics_json
 
     if stride < 1 or max_frames < 0:
         raise RollsError(f"--stride must be >= 1 and --max-frames >= 0, got {stride}, {max_frames}")
+    keeps = parse_keep(radar_keep)
+    data = {"preset": preset, **({"label_table": label_table} if label_table else {}),
+            **({"sensor": sensor} if sensor else {})}
+    cfg = from_dict(LabelsConfig, {"data": data}, "eval")  # the grid comes from the checkpoints, below
+    if elevation_smear_deg is None:
+        elevation_smear_deg = smear_deg(cfg.data.radar_sensor())
     if not 0.0 <= elevation_smear_deg <= 45.0:
         raise RollsError(f"--elevation-smear-deg must be in [0, 45], got {elevation_smear_deg:g}")
     out = Path(out)
@@ -490,20 +563,29 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
     fov = copy.deepcopy(first.fov) if first is not None else FovConfig()
     obstacle = copy.deepcopy(first.obstacle) if first is not None else ObstacleConfig()
     all_methods = loaded + reference_methods(grid, elevation_smear_deg) + [no_input_method(m) for m in loaded]
-    data = {"preset": preset, **({"label_table": label_table} if label_table else {}),
-            **({"sensor": sensor} if sensor else {})}
     cfg = from_dict(LabelsConfig, {"data": data, "grid": grid.to_dict()}, "eval")
-    per_sequence, figs, frames, gt_source, scenes, skipped = {}, {}, {}, {}, {}, {}
+    per_keep = {k: {} for k in keeps}  # keep -> {seq: {method: summary}}
+    figs, frames, gt_source, scenes, skipped, points = {}, {}, {}, {}, {}, {k: {} for k in keeps}
     has_iou = False
     for seq, bag in zip(_sequence_names(bag_paths), bag_paths):
-        gt_source[seq], scenes[seq], skipped[seq] = {}, {}, []
+        gt_source[seq], scenes[seq], skipped[seq], counts = {}, {}, [], {}
         sums, fig, n = evaluate_bag(bag, all_methods, cfg, eval_topic, stride, max_frames, progress, figures,
-                                    gt_source[seq], fov, obstacle, scenes[seq], skipped[seq])
-        per_sequence[seq] = {name: fm.summary() for name, fm in sums.items()}
-        has_iou |= any("IoU" in s for s in per_sequence[seq].values())
+                                    gt_source[seq], fov, obstacle, scenes[seq], skipped[seq], keeps, counts)
+        for k in keeps:
+            per_keep[k][seq] = {name: fm.summary() for name, fm in sums[k].items()}
+            points[k][seq] = counts[k]
+        has_iou |= any("IoU" in s for s in per_keep[keeps[0]][seq].values())
         figs[seq], frames[seq] = fig, n
     metrics = DEPTH_METRICS + (("IoU",) if has_iou else ()) + NAV_METRICS + (("obs_gt_iou",) if has_iou else ())
-    results = build_results(per_sequence, metrics)
+    learned = [m.name for m in loaded]
+    by_keep = {}
+    for k in keeps:
+        r = build_results(per_keep[k], metrics)
+        by_keep[k] = {"radar_keep": k, **r, "acceptance": acceptance(r["mean"], learned)}
+    results = dict(by_keep[keeps[0]])
+    if len(keeps) > 1:
+        results["by_radar_keep"] = {f"{k:g}": v for k, v in by_keep.items()}
+    results["radar_points_per_frame"] = {f"{k:g}": v for k, v in points.items()}
     results["methods"] = {m.name: m.info for m in all_methods}
     results["navigation"] = {"fov": to_dict(fov), "obstacle": to_dict(obstacle), "scenes": scenes}
     results["downstream"] = {m.name: m.downstream.summary() for m in all_methods
@@ -517,6 +599,7 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
     with atomic_dir(out) as tmp:
         write_metrics_json(tmp / "metrics.json", results)
         write_atomic(tmp / "report.md", report_markdown(results, all_methods, frames, has_iou)
+                     + acceptance_markdown(results["acceptance"]) + density_markdown(by_keep, has_iou)
                      + downstream_markdown(results["downstream"]))
         if figures:
             write_figures(tmp / "figures", figs, all_methods, grid, tuple(bev_band) if bev_band else None)
@@ -530,7 +613,7 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     results = evaluate(args.checkpoint, args.bag, args.out, args.methods, args.preset, args.eval_topic, args.stride,
                        args.max_frames, args.device, not args.no_figures, not args.quiet, args.bev_band,
-                       args.label_table, args.elevation_smear_deg, args.sensor)
+                       args.label_table, args.elevation_smear_deg, args.sensor, args.radar_keep)
     for name, m in results["mean"].items():
         print(f"rolls eval: {name}: " + ", ".join(f"{k} {m[k]:.4f}" for k in ("CD", "NFCD", "AR", "L2", "obs_iou",
                                                                              "bev_obstacle_called_free", "height_mae")
