@@ -12,6 +12,7 @@ data:
     mirror_y_prob: 0.5       # mirror in y (grid must be symmetric in y)
     yaw_max_deg: 5.0         # yaw about the LiDAR origin, U(-a, a)
     radar_dropout: 0.1       # drop each radar point with this probability
+  resample_queries: false   # paper: the queries drawn once by `rolls labels`; true: fresh ones every visit
 model:                       # rolls_core.model.ModelConfig (sizes are ours; the paper gives none)
   input_key: radar           # radar (stage 1/2) or lidar (teacher)
   point_channels: [32, 32]
@@ -21,7 +22,7 @@ model:                       # rolls_core.model.ModelConfig (sizes are ours; the
   backbone_channels: [16, 32, 64]
   tpv_channels: 32
   occ_hidden: [32]
-loss: {w1: 1.0, w2: 1.0, w3: 1.0}   # L = w1 L_height^1 + w2 L_height^2 + w3 L_occ (weights: ours)
+loss: {w1: 1.0, w2: 1.0, w3: 1.0, supervision: paper}   # L = w1 L_height^1 + w2 L_height^2 + w3 L_occ (weights: ours); paper | rays
 optim:
   lr: 4.0e-4                 # paper
   weight_decay: 0.01         # paper

@@ -28,7 +28,7 @@ from .bags import iter_paired_scans
 from .config import LabelsConfig
 from .shards import write_shard
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: frames carry ray_labels; an older cache is rebuilt by the next `rolls labels`
 
 
 def bag_fingerprint(path: Path) -> dict:

@@ -15,9 +15,11 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from ..config import from_dict
 from ..errors import RollsError
 from ..grid import GridSpec
-from ..labels import height_map, radar_mask
+from ..labels import QueryConfig, height_map, occupancy_queries, radar_mask
+from ..labels.rays import RAY_UNKNOWN
 from ..labels.semantic import UNKNOWN
 from .shards import ShardReader
 
@@ -96,7 +98,7 @@ def mirror_y(sample: dict) -> dict:
     o = sample["lidar_origin"].copy()
     o[1] = -o[1]
     out["lidar_origin"] = o
-    for key in ("height_map", "height_valid", "radar_mask", "occ_gt", "bev_labels"):
+    for key in ("height_map", "height_valid", "radar_mask", "occ_gt", "bev_labels", "ray_labels"):
         if key in sample:
             out[key] = np.ascontiguousarray(sample[key][:, ::-1])
     return out
@@ -128,7 +130,7 @@ def rotate_yaw(sample: dict, angle: float, grid: GridSpec, rng: np.random.Genera
     out["queries"] = q[inside]
     out["query_labels"] = sample["query_labels"][inside]
     out["height_map"], out["height_valid"] = height_map(out["lidar"], grid)
-    if "occ_gt" in sample or "bev_labels" in sample:
+    if any(k in sample for k in ("occ_gt", "bev_labels", "ray_labels")):
         # Nearest-neighbour resampling: the source cell of each target cell is its centre rotated back.
         nx, ny = grid.bev_shape
         ij = np.stack(np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij"), -1).reshape(-1, 2)
@@ -143,6 +145,11 @@ def rotate_yaw(sample: dict, angle: float, grid: GridSpec, rng: np.random.Genera
                 res = np.full_like(m, UNKNOWN if (m == UNKNOWN).any() else 0).reshape(nx * ny, *m.shape[2:])
                 res[ok] = m[sij[ok, 0], sij[ok, 1]]
                 out[key] = res.reshape(m.shape)
+        if "ray_labels" in sample:  # no ray observed what rotates in from outside the grid
+            m = sample["ray_labels"]
+            res = np.full((nx * ny, *m.shape[2:]), RAY_UNKNOWN, m.dtype)
+            res[ok] = m[sij[ok, 0], sij[ok, 1]]
+            out["ray_labels"] = res.reshape(m.shape)
     return out
 
 
@@ -219,12 +226,15 @@ class RollsDataset(torch.utils.data.Dataset):
         indices: global frame indices to expose (a split, or a DDP rank's share); all when None.
         augment: augmentation config, or None for none (validation).
         seed: base seed of the augmentation draws.
+        resample_queries: draw each item's occupancy queries afresh from its cached LiDAR
+            points (:func:`rolls_core.labels.occupancy_queries`, the cache's ``queries`` config:
+            same counts and offsets), so no epoch reuses a fixed set; False serves the cached ones.
 
     Shards are memory-mapped lazily in each worker process, so the dataset pickles cheaply.
     """
 
     def __init__(self, cache: str | Path, indices: Sequence[int] | None = None,
-                 augment: AugmentConfig | None = None, seed: int = 0):
+                 augment: AugmentConfig | None = None, seed: int = 0, resample_queries: bool = False):
         self.cache = Path(cache)
         self.manifest = load_manifest(self.cache)
         self.grid = GridSpec.from_dict(self.manifest["grid"])
@@ -244,6 +254,8 @@ class RollsDataset(torch.utils.data.Dataset):
                 raise RollsError(f"augment.mirror_y_prob > 0 needs a grid symmetric in y, got y_range "
                                  f"{list(self.grid.y_range)}; set mirror_y_prob: 0")
         self.augment = augment
+        self.resample_queries = resample_queries
+        self._query_cfg = from_dict(QueryConfig, self.manifest.get("config", {}).get("queries", {}), "queries")
         self._radar_origin = radar_origins(self.manifest)  # [N, 3], per global frame
         self.seed = seed
         self._readers: dict[int, ShardReader] = {}
@@ -268,9 +280,13 @@ class RollsDataset(torch.utils.data.Dataset):
 
     def __getitem__(self, i: int) -> dict:
         sample = self.frame(i)
-        if self.augment is not None:
+        if self.augment is not None or self.resample_queries:
             self._draws += 1
             rng = np.random.default_rng([self.seed, torch.initial_seed() % (2 ** 32), int(i), self._draws])
+        if self.resample_queries:  # before the augmentation, which moves them with the points
+            q, lab = occupancy_queries(sample["lidar"], sample["lidar_origin"], rng, self._query_cfg, self.grid)
+            sample = dict(sample, queries=q, query_labels=lab.astype(np.uint8))
+        if self.augment is not None:
             sample = augment_sample(sample, self.augment, self.grid, rng)
         out = {
             "radar_points": torch.from_numpy(np.ascontiguousarray(sample["radar"], dtype=np.float32)),
@@ -283,7 +299,7 @@ class RollsDataset(torch.utils.data.Dataset):
             "lidar_origin": torch.from_numpy(np.asarray(sample["lidar_origin"], dtype=np.float32)),
             "frame_id": sample["frame_id"],
         }
-        for key in ("occ_gt", "bev_labels"):
+        for key in ("occ_gt", "bev_labels", "ray_labels"):
             if key in sample:
                 out[key] = torch.from_numpy(np.ascontiguousarray(sample[key], dtype=np.uint8))
         return out
@@ -304,7 +320,7 @@ def collate(samples: list[dict]) -> dict:
             [torch.full((s[key].shape[0],), b, dtype=torch.int64) for b, s in enumerate(samples)])
     for key in ("queries", "query_labels", "height_map", "height_valid", "radar_mask", "lidar_origin"):
         batch[key] = torch.stack([s[key] for s in samples])
-    for key in ("occ_gt", "bev_labels"):
+    for key in ("occ_gt", "bev_labels", "ray_labels"):
         if all(key in s for s in samples):
             batch[key] = torch.stack([s[key] for s in samples])
     batch["frame_ids"] = [s["frame_id"] for s in samples]

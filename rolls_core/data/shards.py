@@ -16,6 +16,7 @@ DDP ranks or DataLoader workers):
 | ``lidar_origin.npy`` | ``[N, 3]`` f32 | LiDAR position, grid frame |
 | ``stamps.npy`` | ``[N, 2]`` i64 | radar and LiDAR header stamps (ns) |
 | ``occ_gt.npy``, ``bev_labels.npy`` | ``[N, X, Y, Z]`` / ``[N, X, Y]`` u8 | simulator ground truth (optional) |
+| ``ray_labels.npy`` | ``[N, X, Y, Z]`` u8 | LiDAR ray labels: 0 free, 1 occupied, 255 unknown (``labels.rays``) |
 | ``frame_ids.json`` | list[str] | ``"<bag stem>:<radar index>"`` |
 """
 from __future__ import annotations
@@ -30,7 +31,7 @@ from ..errors import RollsError
 
 RAGGED = ("radar", "lidar")
 FIXED = ("queries", "query_labels", "height_map", "height_valid", "radar_mask", "lidar_origin", "stamps")
-OPTIONAL = ("occ_gt", "bev_labels")
+OPTIONAL = ("occ_gt", "bev_labels", "ray_labels")  # ray_labels: absent from caches built before it existed
 
 
 def _save(path: Path, array: np.ndarray) -> None:

@@ -13,6 +13,7 @@ import numpy as np
 from ..grid import GridSpec
 from .maps import height_map, radar_mask
 from .queries import occupancy_queries
+from .rays import ground_flags, ray_voxel_labels
 from .semantic import MAX_CLASS, UNKNOWN, lidar_label_gt_points, observed_free
 
 if TYPE_CHECKING:  # the config imports the label settings of this package: annotation only
@@ -108,7 +109,10 @@ def label_frame(radar: np.ndarray, lidar: np.ndarray, origin: np.ndarray, cfg: L
             ground truth when ``gt_points`` is None (:func:`frame_ground_truth`).
         gt_rng: randomness of the ground truth's ray subset (default ``rng``);
             :func:`frame_rng` ``stream=1`` lets ``rolls eval`` draw the same rays.
-    Sets ``frame["gt_source"]`` (not stored in the cache) when there is ground truth.
+    ``frame["ray_labels"]``: the scan's voxel ray labels (:func:`.rays.ray_voxel_labels`, with
+    ``data.label_rays`` rays and ``data.label_free_margin``; ground from ``lidar_labels``, else
+    from the height on a ground-aligned grid). Sets ``frame["gt_source"]`` (not stored in the
+    cache) when there is ground truth.
     """
     grid = cfg.grid
     radar = np.asarray(radar, np.float32)
@@ -134,6 +138,9 @@ def label_frame(radar: np.ndarray, lidar: np.ndarray, origin: np.ndarray, cfg: L
     gt = frame_ground_truth(lidar, origin, cfg, rng if gt_rng is None else gt_rng, gt_points, lidar_labels)
     if gt is not None:
         frame["occ_gt"], frame["bev_labels"], frame["gt_source"] = gt
+    # every return, also those outside the grid: their rays still cross it
+    frame["ray_labels"] = ray_voxel_labels(lidar, origin, grid, rng, cfg.data.label_rays, cfg.data.label_free_margin,
+                                           ground_flags(lidar, grid, lidar_labels), cfg.queries.min_range)
     return frame
 
 

@@ -1,4 +1,13 @@
-"""UnO-style ray samples from one LiDAR scan (the ``uno_l`` / ``uno_r`` baselines).
+"""What the LiDAR rays of one scan say about space: per-voxel ray labels, and UnO-style ray samples.
+
+Voxel ray labels (:func:`ray_voxel_labels`, stored in the cache as ``ray_labels``): a voxel
+holding a LiDAR return is occupied (:data:`RAY_OCC`), a voxel a ray crossed before its return
+is free (:data:`RAY_FREE`, the observed-free walk of
+:func:`rolls_core.labels.semantic.observed_free`), everything else is unknown
+(:data:`RAY_UNKNOWN`). Occupied wins over free: a ray grazing a voxel that holds another return
+does not clear it.
+
+UnO-style ray samples (:func:`ray_samples`, the ``uno_l`` / ``uno_r`` baselines):
 
 UnO (Agro et al., CVPR 2024) supervises an occupancy field with points sampled along LiDAR
 rays: space between the sensor and a return is free, a thin layer just behind the return is
@@ -22,6 +31,58 @@ import numpy as np
 from ..errors import RollsError
 from ..grid import GridSpec
 from .queries import _keep_in_grid
+from .semantic import observed_free
+
+RAY_FREE = 0  # ray_labels: a LiDAR ray crossed the voxel before its return
+RAY_OCC = 1  # ray_labels: the voxel holds a LiDAR return
+RAY_UNKNOWN = 255  # ray_labels: no ray observed the voxel
+
+
+def ground_flags(points: np.ndarray, grid: GridSpec, classes: np.ndarray | None = None) -> np.ndarray | None:
+    """``[N]`` bool: which returns lie on the ground, for the ground handling of
+    :func:`~rolls_core.labels.semantic.observed_free`. From the per-point rolls ``classes``
+    (1 = ground) when given; else, on a ground-aligned grid, the returns within half a voxel
+    height of z = 0; else None (a legacy sensor-frame grid does not know where the ground is)."""
+    if classes is not None:
+        return np.asarray(classes).reshape(-1) == 1
+    if grid.ground_aligned:
+        return np.abs(np.asarray(points)[:, 2] - grid.height_origin) < grid.voxel[2] / 2
+    return None
+
+
+def ray_voxel_labels(points: np.ndarray, origin: np.ndarray, grid: GridSpec, rng: np.random.Generator,
+                     max_rays: int = 16384, free_margin: float = 0.4, ground: np.ndarray | None = None,
+                     min_range: float = 0.5) -> np.ndarray:
+    """``[X, Y, Z]`` uint8 ray labels of one LiDAR scan (module docstring).
+
+    Args:
+        points: ``[N, >=3]`` LiDAR returns, grid frame (m).
+        origin: ``[3]`` LiDAR position, grid frame (m).
+        grid: the voxel grid.
+        rng: picks the ``max_rays`` rays walked for free space (every return marks its voxel).
+        max_rays, free_margin, ground: as :func:`~rolls_core.labels.semantic.observed_free`
+            (``ground [N]`` bool, e.g. :func:`ground_flags`).
+        min_range: returns closer than this to the origin (m) are neither occupied nor rays
+            (ego-vehicle returns).
+
+    Returns:
+        :data:`RAY_OCC` where a return lies, :data:`RAY_FREE` where a ray passed before its
+        return, :data:`RAY_UNKNOWN` elsewhere.
+    """
+    p = np.asarray(points)
+    if p.ndim != 2 or p.shape[1] < 3:
+        raise RollsError(f"ray_voxel_labels: points must be [N, >=3], got shape {p.shape}")
+    c = np.asarray(origin, np.float64).reshape(3)
+    d2 = ((p[:, :3].astype(np.float64) - c) ** 2).sum(1)
+    keep = d2 > min_range ** 2
+    p = p[keep, :3]
+    g = None if ground is None else np.asarray(ground, bool).reshape(-1)[keep]
+    labels = np.where(observed_free(p, c, grid, rng, max_rays, free_margin, ground=g), RAY_FREE, RAY_UNKNOWN
+                      ).astype(np.uint8)
+    hit = p[grid.in_bounds(p)]
+    ijk = np.minimum(grid.point_to_index(hit), np.array(grid.shape) - 1)  # a return on the upper face
+    labels[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = RAY_OCC  # after the free walk: occupied wins
+    return labels
 
 
 @dataclass

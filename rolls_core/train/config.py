@@ -16,6 +16,7 @@ from ..config import load_config
 from ..data.dataset import AugmentConfig
 from ..errors import RollsError
 from ..model import ModelConfig
+from ..model.ray_loss import RayLossConfig
 
 SCHEDULES = ("none", "cosine", "onecycle")
 DEVICES = ("auto", "cpu", "cuda")
@@ -36,12 +37,16 @@ class CacheDataConfig:
         val_fraction: share of frames held out when ``val_cache`` is empty; 0 disables validation.
         augment: augmentation of the training split (never of validation): mirror in y, small
             yaw, radar point dropout (``rolls_core.data.dataset.AugmentConfig``); ``null`` for none.
+        resample_queries: draw the training frames' occupancy queries afresh from their cached
+            LiDAR points at every visit (same counts and offsets as the cache's); false (the
+            paper) reuses the queries drawn once by ``rolls labels``. Validation keeps the cached ones.
     """
 
     cache: list[str] = field(default_factory=list)
     val_cache: list[str] = field(default_factory=list)
     val_fraction: float = 0.1
     augment: AugmentConfig | None = field(default_factory=AugmentConfig)
+    resample_queries: bool = False
 
     def validate(self) -> None:
         if not self.cache:
@@ -50,18 +55,36 @@ class CacheDataConfig:
             raise RollsError(f"data.val_fraction must be in [0, 1), got {self.val_fraction}")
 
 
+SUPERVISIONS = ("paper", "rays")
+
+
 @dataclass
 class LossConfig:
-    """Stage-1 loss weights: L = w1 L_height^1 + w2 L_height^2 + w3 L_occ (paper eq. for stage 1)."""
+    """Stage-1 loss: L = w1 L_height^1 + w2 L_height^2 + w3 L_occ (paper eq. for stage 1)
+    [+ w_rays L_rays].
+
+    Attributes:
+        supervision: ``paper`` (the paper's terms only) or ``rays`` (adds the dense ray term
+            L_rays: importance-weighted BCE at voxels the LiDAR observed, drawn every step from
+            the batch's ``ray_labels``; :mod:`rolls_core.model.ray_loss`).
+        w_rays: weight of L_rays (``rays`` only).
+        rays: its sampling (:class:`rolls_core.model.ray_loss.RayLossConfig`).
+    """
 
     w1: float = 1.0
     w2: float = 1.0
     w3: float = 1.0
+    supervision: str = "paper"
+    w_rays: float = 1.0
+    rays: RayLossConfig = field(default_factory=RayLossConfig)
 
     def validate(self) -> None:
-        for k in ("w1", "w2", "w3"):
+        for k in ("w1", "w2", "w3", "w_rays"):
             if getattr(self, k) < 0:
                 raise RollsError(f"loss.{k} must be >= 0, got {getattr(self, k)}")
+        if self.supervision not in SUPERVISIONS:
+            raise RollsError(f"loss.supervision must be one of {list(SUPERVISIONS)}, got {self.supervision!r}")
+        self.rays.validate()
 
 
 @dataclass

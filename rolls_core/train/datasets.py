@@ -106,7 +106,10 @@ def open_splits(cfg: CacheDataConfig, seed: int) -> Splits:
     return splits
 
 
-def make_dataset(parts: list[tuple[Path, np.ndarray]], augment: AugmentConfig | None, seed: int) -> Dataset:
-    """One Dataset over the given frames of several caches (in order)."""
-    sets = [RollsDataset(cache, idx, augment=augment, seed=seed) for cache, idx in parts if len(idx)]
+def make_dataset(parts: list[tuple[Path, np.ndarray]], augment: AugmentConfig | None, seed: int,
+                 resample_queries: bool = False) -> Dataset:
+    """One Dataset over the given frames of several caches (in order); ``resample_queries`` as
+    :class:`~rolls_core.data.dataset.RollsDataset`."""
+    sets = [RollsDataset(cache, idx, augment=augment, seed=seed, resample_queries=resample_queries)
+            for cache, idx in parts if len(idx)]
     return sets[0] if len(sets) == 1 else ConcatDataset(sets)

@@ -180,7 +180,7 @@ def _train(cfg: TrainConfig, out: Path, resume: bool, dist: distributed.Dist) ->
         # A fresh Dataset per epoch: its augmentation draws then depend on (seed, epoch, rank, index) only.
         from ..data.dataset import collate
 
-        ds = make_dataset(splits.train, cfg.data.augment, cfg.seed)
+        ds = make_dataset(splits.train, cfg.data.augment, cfg.seed, cfg.data.resample_queries)
         sampler = DistributedSampler(ds, num_replicas=dist.world, rank=dist.rank, shuffle=True,
                                      seed=cfg.seed, drop_last=True)
         sampler.set_epoch(epoch)

@@ -147,14 +147,17 @@ class Stage2(Stage1):
         voxel = torch.tensor(self.grid.voxel, dtype=torch.float64)
         return (lower + (idx + 0.5) * voxel).float().to(device)
 
-    def forward(self, model: nn.Module, batch: dict) -> dict:
-        """Student on the radar input at the queries and the voxel samples; the teacher on the
-        LiDAR input at the same points. ``occ_logits`` keeps only the queries (stage-1 loss)."""
+    def forward(self, model: nn.Module, batch: dict, rays: bool = True) -> dict:
+        """Student on the radar input at the queries and the voxel samples (and, with ray
+        supervision, this step's ray samples); the teacher on the LiDAR input at the queries and
+        voxel samples. ``occ_logits`` keeps only the queries (stage-1 loss)."""
         points, bidx, B = model_inputs(batch, "radar")
         queries = batch["queries"]
         Q = queries.shape[1]
         at = torch.cat([queries, self.voxel_samples(B, queries.device)], dim=1) if self.options.voxel_samples else queries
-        out = model(points, bidx, B, at)
+        extra = self.ray_targets(batch) if rays and self.rays else None
+        student_at = at if extra is None else torch.cat([at, extra[0].to(at.device)], 1)
+        out = self.split_rays(model(points, bidx, B, student_at), at.shape[1], extra)
         with torch.no_grad():
             lp, lidx, _ = model_inputs(batch, "lidar")
             teacher = self.teacher(lp, lidx, B, at)["occ_logits"]

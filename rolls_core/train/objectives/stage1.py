@@ -1,11 +1,15 @@
-"""The paper's stage 1 objective, and the one function that computes its loss terms."""
+"""The paper's stage 1 objective (with the optional dense ray term), and the one function that
+computes its loss terms."""
 from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ...errors import RollsError
+from ...labels.rays import RAY_OCC, RAY_UNKNOWN
 from ...model import RollsNet, stage1_losses, weighted_loss
+from ...model.ray_loss import ray_voxel_samples, weighted_bce
 from .base import Objective, model_inputs
 
 
@@ -24,12 +28,16 @@ def stage1_terms(out: dict, batch: dict, mask: torch.Tensor, dist) -> dict[str, 
 
 
 class Stage1(Objective):
-    """The paper's stage 1: L = w1 L_height^1 + w2 L_height^2 + w3 L_occ on LiDAR pseudo labels.
+    """The paper's stage 1: L = w1 L_height^1 + w2 L_height^2 + w3 L_occ on LiDAR pseudo labels;
+    with ``loss.supervision: rays`` also ``+ w_rays L_rays``, the importance-weighted BCE at
+    voxels sampled every step from the batch's ``ray_labels`` (:mod:`rolls_core.model.ray_loss`).
 
     Validation figures (held-out frames): ``loss`` and its terms (global means), ``query_acc``
     (occupancy queries classified right at p = 0.5), ``occ_iou`` (IoU of occupied queries:
     TP / (TP + FP + FN)), ``height_mae`` / ``height1_mae`` (mean |height - LiDAR height| in m of
-    head 2 / head 1 over the masked cells ``radar_mask & height_valid``).
+    head 2 / head 1 over the masked cells ``radar_mask & height_valid``); when the frames have
+    ``ray_labels`` (either supervision), ``ray_bce`` (mean BCE over every observed voxel centre,
+    the quantity L_rays estimates) and ``ray_iou`` (IoU of occupied at p = 0.5 over them).
 
     A subclass changes what is trained by overriding :meth:`terms` (more terms) and
     :meth:`loss_weights` (their weights); :meth:`loss` applies the weights, in one place.
@@ -42,16 +50,47 @@ class Stage1(Objective):
         """``[B, X, Y]`` bool: the cells the height losses average over (paper's M)."""
         return batch["radar_mask"] & batch["height_valid"]
 
-    def forward(self, model: nn.Module, batch: dict) -> dict:
+    @property
+    def rays(self) -> bool:
+        """``loss.supervision`` is ``rays``: the dense ray term is trained."""
+        return self.cfg.loss.supervision == "rays"
+
+    def ray_targets(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """This step's ``(points [B, S, 3], labels [B, S], weights [B, S])`` of the ray term,
+        drawn afresh from ``batch["ray_labels"]`` (global torch RNG, seeded by the loop)."""
+        if "ray_labels" not in batch:
+            raise RollsError("loss.supervision rays: the batch has no ray_labels (a cache built before "
+                             "ray labels existed); rebuild the cache with `rolls labels`")
+        return ray_voxel_samples(batch["ray_labels"], self.grid.lower, self.grid.voxel, self.cfg.loss.rays)
+
+    @staticmethod
+    def split_rays(out: dict, n: int, rays) -> dict:
+        """``out`` of a model run at ``n`` points followed by the ray samples: ``occ_logits`` keeps
+        the first ``n``; ``ray_logits`` / ``ray_targets`` the rest (nothing when ``rays`` is None)."""
+        if rays is None:
+            return out
+        logits = out["occ_logits"]
+        return {**out, "occ_logits": logits[:, :n], "ray_logits": logits[:, n:], "ray_targets": rays}
+
+    def forward(self, model: nn.Module, batch: dict, rays: bool = True) -> dict:
+        """The model at the queries (and, with ``rays`` and ray supervision, this step's ray samples)."""
         points, bidx, B = model_inputs(batch, self.cfg.model.input_key)
-        return model(points, bidx, B, batch["queries"])
+        queries = batch["queries"]
+        extra = self.ray_targets(batch) if rays and self.rays else None
+        at = queries if extra is None else torch.cat([queries, extra[0].to(queries.device)], 1)
+        return self.split_rays(model(points, bidx, B, at), queries.shape[1], extra)
 
     def loss_weights(self) -> dict[str, float]:
-        return stage1_weights(self.cfg.loss)
+        return {**stage1_weights(self.cfg.loss), **({"rays": self.cfg.loss.w_rays} if self.rays else {})}
 
     def terms(self, out: dict, batch: dict) -> dict[str, torch.Tensor]:
         """Unweighted loss terms of one batch from the :meth:`forward` output."""
-        return stage1_terms(out, batch, self.height_mask(batch), self.dist)
+        t = stage1_terms(out, batch, self.height_mask(batch), self.dist)
+        if "ray_logits" in out:
+            _, labels, weights = out["ray_targets"]
+            t["rays"] = weighted_bce(out["ray_logits"], labels.to(out["ray_logits"].device),
+                                     weights.to(out["ray_logits"].device))
+        return t
 
     def loss(self, model: nn.Module, batch: dict) -> dict[str, torch.Tensor]:
         t = self.terms(self.forward(model, batch), batch)
@@ -59,7 +98,7 @@ class Stage1(Objective):
 
     @torch.no_grad()
     def val_sums(self, model: nn.Module, batch: dict) -> dict[str, torch.Tensor]:
-        out = self.forward(model, batch)
+        out = self.forward(model, batch, rays=False)  # fixed queries: comparable across runs
         logits, labels = out["occ_logits"], batch["query_labels"] > 0.5
         pred = logits > 0
         m = self.height_mask(batch)
@@ -67,14 +106,37 @@ class Stage1(Objective):
         e1 = (out["height1"] - target)[m]
         e2 = (out["height2"] - target)[m]
         bce = F.binary_cross_entropy_with_logits(logits, labels.to(logits.dtype), reduction="sum")
-        return {"queries": torch.tensor(float(labels.numel())), "cells": m.sum().to(torch.float64),
+        sums = {"queries": torch.tensor(float(labels.numel())), "cells": m.sum().to(torch.float64),
                 "tp": (pred & labels).sum(), "fp": (pred & ~labels).sum(), "fn": (~pred & labels).sum(),
                 "correct": (pred == labels).sum(), "bce": bce, "sq1": (e1 * e1).sum(), "sq2": (e2 * e2).sum(),
                 "abs1": e1.abs().sum(), "abs2": e2.abs().sum()}
+        if "ray_labels" in batch:
+            sums.update(ray_sums(getattr(model, "module", model).dense_logits(out["planes"]), batch["ray_labels"]))
+        return sums
 
     def val_metrics(self, s: dict[str, float]) -> dict[str, float]:
         cells, q = max(s["cells"], 1.0), max(s["queries"], 1.0)
         t = {"height1": s["sq1"] / cells, "height2": s["sq2"] / cells, "occ": s["bce"] / q}
-        return {"loss": weighted_loss(t, stage1_weights(self.cfg.loss)), **t,
+        weights = stage1_weights(self.cfg.loss)
+        rays = {}
+        if s.get("ray_voxels", 0) > 0:
+            rays = {"ray_bce": s["ray_bce"] / s["ray_voxels"],
+                    "ray_iou": s["ray_tp"] / max(s["ray_tp"] + s["ray_fp"] + s["ray_fn"], 1.0)}
+            if self.rays:
+                t["rays"], weights = rays["ray_bce"], {**weights, "rays": self.cfg.loss.w_rays}
+        return {"loss": weighted_loss(t, weights), **t,
                 "query_acc": s["correct"] / q, "occ_iou": s["tp"] / max(s["tp"] + s["fp"] + s["fn"], 1.0),
-                "height_mae": s["abs2"] / cells, "height1_mae": s["abs1"] / cells}
+                "height_mae": s["abs2"] / cells, "height1_mae": s["abs1"] / cells, **rays}
+
+
+def ray_sums(dense_logits: torch.Tensor, ray_labels: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Validation sums of ``dense_logits [B, X, Y, Z]`` (every voxel centre) over the observed
+    voxels of ``ray_labels [B, X, Y, Z]``: their count, BCE sum and TP / FP / FN at p = 0.5."""
+    lab = ray_labels.to(dense_logits.device)
+    obs = lab != RAY_UNKNOWN
+    occ = (lab == RAY_OCC)[obs]
+    logits = dense_logits[obs]
+    pred = logits > 0
+    return {"ray_voxels": obs.sum().to(torch.float64),
+            "ray_bce": F.binary_cross_entropy_with_logits(logits, occ.to(logits.dtype), reduction="sum"),
+            "ray_tp": (pred & occ).sum(), "ray_fp": (pred & ~occ).sum(), "ray_fn": (~pred & occ).sum()}
