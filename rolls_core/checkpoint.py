@@ -22,6 +22,8 @@ and can never run code. Layout (format version 1)::
                     {"bev_seg": {...}}); with heads the model is a RollsDownstreamNet
                     (rolls_core.model.downstream) whose head weights are ``heads.<task>.*``
     extra           anything else the trainer needs (optimizer state, RNG states, ...)
+    calibration     optional: {"temperature": T, "bias": b, "fitted_on": {...}}; the Predictor
+                    publishes p = sigmoid(logit / T + b) (``rolls calibrate``); absent: T = 1, b = 0
 
 Saving is atomic (:func:`rolls_core.atomic.atomic_file`: a temp file in the same folder, then a rename); every way a file can
 be wrong (missing, truncated, another project's pickle, a plain state_dict, a newer format,
@@ -103,6 +105,13 @@ class Checkpoint:
     inference: dict = field(default_factory=dict)
     extra: dict = field(default_factory=dict)
     heads: dict = field(default_factory=dict)  # task -> DownstreamConfig
+    calibration: dict = field(default_factory=dict)  # {"temperature", "bias", "fitted_on"}, or {} (identity)
+
+    @property
+    def temperature_bias(self) -> tuple[float, float]:
+        """``(T, b)`` of the published ``p = sigmoid(logit / T + b)``; ``(1.0, 0.0)`` when uncalibrated."""
+        c = self.calibration
+        return (float(c["temperature"]), float(c["bias"])) if c else (1.0, 0.0)
 
     @property
     def num_parameters(self) -> int:
@@ -148,7 +157,7 @@ class Checkpoint:
                 "heads": {t: to_dict(c) for t, c in self.heads.items()},
                 "size_bytes": self.size_bytes, "training": _jsonable(self.training), "metrics": _jsonable(self.metrics),
                 "input_range": _jsonable(self.input_range),
-                "inference": _jsonable(self.inference)}
+                "inference": _jsonable(self.inference), "calibration": _jsonable(self.calibration)}
 
 
 def _jsonable(v: Any) -> Any:
@@ -195,6 +204,38 @@ def save(path: str | Path, model, *, stage: str = "stage1", training: dict | Non
     with atomic_file(path, "wb", fsync=True) as fh:
         torch.save(payload, fh)
     return path
+
+
+def check_calibration(record: Any, where: str) -> dict:
+    """``record`` as a calibration dict (see the module docstring); RollsError naming ``where``
+    for anything else (a temperature that is not a positive finite number, a non-finite bias)."""
+    import math
+
+    from .errors import RollsError
+
+    if not isinstance(record, dict) or "temperature" not in record or "bias" not in record:
+        raise RollsError(f"{where}: calibration must be a mapping with temperature and bias, got {record!r}")
+    t, b = record["temperature"], record["bias"]
+    if not (isinstance(t, (int, float)) and isinstance(b, (int, float)) and math.isfinite(t) and t > 0
+            and math.isfinite(b)):
+        raise RollsError(f"{where}: calibration needs a positive finite temperature and a finite bias, got {t!r}, {b!r}")
+    return dict(record)
+
+
+def with_calibration(src: str | Path, record: dict, out: str | Path) -> Path:
+    """Write checkpoint ``src`` again as ``out`` (may be ``src``), atomically, with its
+    ``calibration`` replaced by ``record``; everything else is kept as stored."""
+    import torch
+
+    from .atomic import atomic_file
+
+    load(src)  # refuses anything that is not a readable rolls checkpoint
+    payload = torch.load(src, map_location="cpu", weights_only=True)
+    payload["calibration"] = check_calibration(record, str(out))
+    _check_plain(payload["calibration"], "calibration")
+    with atomic_file(out, "wb", fsync=True) as fh:
+        torch.save(payload, fh)
+    return Path(out)
 
 
 def load(path: str | Path | None, expected_grid=None, map_location: str = "cpu") -> Checkpoint:
@@ -268,7 +309,9 @@ def load(path: str | Path | None, expected_grid=None, map_location: str = "cpu")
                       rolls_version=str(payload.get("rolls_version", "")), grid=grid, model_config=model_config,
                       feature_order=tuple(payload["feature_order"]), state_dict=state,
                       training=payload.get("training") or {}, metrics=payload.get("metrics") or {},
-                      inference=payload.get("inference") or {}, extra=payload.get("extra") or {}, heads=heads)
+                      inference=payload.get("inference") or {}, extra=payload.get("extra") or {}, heads=heads,
+                      calibration=(check_calibration(payload["calibration"], str(path))
+                                   if payload.get("calibration") is not None else {}))
 
 
 # ---- the model card ---------------------------------------------------------------------------
@@ -332,7 +375,17 @@ def model_card_markdown(ckpt: Checkpoint) -> str:
         lines.append("(none recorded)")
     if ckpt.inference:
         lines += ["", "## Inference defaults", ""] + _bullets(ckpt.inference)
+    lines += ["", "## Calibration", ""] + _calibration_lines(ckpt.calibration)
     return "\n".join(lines) + "\n"
+
+
+def _calibration_lines(record: dict) -> list[str]:
+    if not record:
+        return ["(none: published p = sigmoid(logit); fit one with `rolls calibrate`)"]
+    t, b = float(record["temperature"]), float(record["bias"])
+    lines = [f"- published p = sigmoid(logit / {_fmt(t)} + {_fmt(b)})"]
+    fitted = record.get("fitted_on")
+    return lines + (_bullets({"fitted_on": fitted}) if isinstance(fitted, dict) and fitted else [])
 
 
 def _input_range_lines(record: dict | None) -> list[str]:

@@ -27,6 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("rolls_core.eval.cli", "evaluate checkpoints on bags: navigation metrics, reference rows, CD / NFCD / AR / L2"),
     "bench": ("rolls_core.benchmarks", "latency benchmarks against a naive reference (--suite all: every suite)"),
     "info": ("rolls_core.checkpoint", "print a checkpoint's model card"),
+    "calibrate": ("rolls_core.calibration", "fit a temperature and bias that calibrate a checkpoint's occupancy"),
 }
 
 

@@ -388,6 +388,9 @@ class Predictor:
         self.ckpt, self.mode, self.device = ckpt, mode, torch.device(device)
         self.grid: GridSpec = ckpt.grid
         self.model_id: str = ckpt.model_id
+        # published p = sigmoid(logit / T + b) (the checkpoint's calibration); identity skips both ops
+        self.temperature, self.bias = ckpt.temperature_bias
+        self._calibrated = (self.temperature, self.bias) != (1.0, 0.0)
         inf = ckpt.inference or {}
         # given here, else the checkpoint's defaults, else the dataclass defaults (obstacle: key by key)
         self.fov = fov if isinstance(fov, FovConfig) else from_dict(FovConfig, inf.get("fov") if fov is None else fov, "fov")
@@ -530,6 +533,22 @@ class Predictor:
         m = self.model
         return m.occ_head(planes, m.normalize(self._centres))[0]
 
+    def _dense_logits(self, planes: dict) -> torch.Tensor:
+        """Uncalibrated occupancy logits ``[X, Y, Z]`` (a view of the reused buffer in fast mode)."""
+        if self.mode == "fast":
+            return self._dense_fast(planes).permute(0, 2, 1)  # [X, Z, Y] -> [X, Y, Z] view
+        return self._dense_naive(planes).view(*self.grid.shape)
+
+    def logits(self, points) -> np.ndarray:
+        """``points [N, 5]`` (grid frame, as :meth:`predict`) -> ``[X, Y, Z]`` float32 occupancy logits
+        before calibration (what ``rolls calibrate`` fits on)."""
+        pts = self._points(points)
+        m = self.model
+        with torch.inference_mode():
+            enc = m.encoder(pts, self._batch0.new_zeros(pts.shape[0]) if pts.shape[0] else self._batch0, 1)
+            planes = {p: m.backbones[p](enc[p]) for p in enc}
+            return self._dense_logits(planes).cpu().numpy().copy(order="C")
+
     def finish_bev_seg(self) -> np.ndarray | None:
         """``[X, Y]`` uint8 BEV segmentation of the last ``predict(points, bev_seg=False)``
         (identical to what ``predict(points)`` returns); None when nothing is pending."""
@@ -565,7 +584,6 @@ class Predictor:
         path stays inside this call)."""
         t0 = time.perf_counter()
         pts = self._points(points)
-        X, Y, Z = self.grid.shape
         m = self.model
         with torch.inference_mode():
             bidx = self._batch0.new_zeros(pts.shape[0]) if pts.shape[0] else self._batch0
@@ -574,10 +592,10 @@ class Predictor:
             planes = {p: m.backbones[p](enc[p]) for p in enc}
             height = m.height2(planes["bev"])[0] + float(self.grid.height_origin)  # above the origin -> grid z
             t2 = time.perf_counter()
-            if self.mode == "fast":
-                prob = self._dense_fast(planes).sigmoid_().permute(0, 2, 1)  # [X, Z, Y] -> [X, Y, Z] view
-            else:
-                prob = self._dense_naive(planes).view(X, Y, Z).sigmoid()
+            logit = self._dense_logits(planes)
+            if self._calibrated:  # every published probability (grid, 3D cloud) derives from this one
+                logit = logit.div_(self.temperature).add_(self.bias)
+            prob = logit.sigmoid_()
             occupancy = prob.cpu().numpy().copy(order="C")  # always a fresh array: buffers are reused
             height_map = height.cpu().numpy().astype(np.float32, copy=True)
             t3 = time.perf_counter()
