@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 import json
 
-SCENARIOS = ("urban", "loop", "rural")
+SCENARIOS = ("urban", "loop", "rural", "suburb", "parking", "industrial", "open", "mixed")
 RADAR_PRESET_NAMES = ("default", "ti_iwr6843", "conti_ars548", "oculii_eagle", "zf_frgen21")
 WEATHERS = ("clear", "fog", "smoke")
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 from ..errors import RollsError
 
-SCENARIOS = ("urban", "loop", "rural")
+SCENARIOS = ("urban", "loop", "rural", "suburb", "parking", "industrial", "open", "mixed")
 WEATHERS = ("clear", "fog", "smoke")
 
 

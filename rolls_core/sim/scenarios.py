@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import RollsError
-from .world import (BUILDING, FOLLOW_PATH, LINEAR, PEDESTRIAN, POLE, VEHICLE, Ground, Path, World,
+from .world import (BUILDING, FOLLOW_PATH, LINEAR, PEDESTRIAN, POLE, VEGETATION, VEHICLE, Ground, Path, World,
                     WorldBuilder)
 
 LANE = 3.5
@@ -261,9 +261,239 @@ def _rural(rng: np.random.Generator, chunk_rng, length: float, moving: bool) -> 
     return b.build("rural")
 
 
+# ---- layouts of the varied worlds: one CHUNK-long stretch each, both sides of the road ----------
+# ``p``: "density" (x object counts and chances), "setback" (x distances from the road),
+# "kerb" (m from the centreline to the kerbside objects): fixed per scenario, drawn per chunk by ``mixed``
+
+
+def _trucks(rng: np.random.Generator, n: int) -> np.ndarray:
+    """``[n, 3]`` half extents of lorries and articulated trucks."""
+    return np.column_stack([rng.uniform(3.5, 8.0, n), rng.uniform(1.2, 1.3, n), rng.uniform(1.5, 1.9, n)])
+
+
+def _walkers(b: WorldBuilder, rng: np.random.Generator, xy: np.ndarray, moving: bool, speed=(0.7, 1.6)) -> None:
+    """Pedestrians at ``xy [N, 2]`` walking in random directions (standing still when not ``moving``)."""
+    n = len(xy)
+    head = rng.uniform(0, 2 * np.pi, n)
+    v = rng.uniform(*speed, n) * (1.0 if moving else 0.0)
+    _pedestrians(b, rng, xy, np.column_stack([np.cos(head) * v, np.sin(head) * v]))
+
+
+def _two_way_traffic(b: WorldBuilder, rng: np.random.Generator, lo: float, hi: float, density: float,
+                     moving: bool) -> None:
+    """Oncoming cars in the left lane; cars faster than the ego ahead of it in its own lane."""
+    _traffic(b, rng, lo, hi, LANE / 2, (6, 13), density / 60, -1, moving)
+    _traffic(b, rng, max(lo, 225.0), hi, -LANE / 2, (12.5, 14), density / 120, 1, moving)
+
+
+def _suburb_chunk(b: WorldBuilder, rng: np.random.Generator, lo: float, hi: float, p: dict, moving: bool) -> None:
+    road, dens, back, kerb = b.road, p["density"], p["setback"], p["kerb"]
+    for side in (-1, 1):
+        # plots of 14-26 m: a detached house set back behind a front garden, gaps between houses
+        lot = rng.uniform(14, 26, 20)
+        start = lo + np.cumsum(lot) - lot
+        keep = (start + lot <= hi) & (rng.random(20) < min(0.9 * dens, 1.0))
+        start, lot = start[keep], lot[keep]
+        n = len(lot)
+        width = lot * rng.uniform(0.45, 0.7, n)
+        depth = rng.uniform(8, 12, n)
+        off = kerb + back * rng.uniform(6, 12, n) + depth / 2
+        xy, yaw = road.place(start + lot / 2, side * off)
+        b.boxes(xy, np.column_stack([width / 2, depth / 2, rng.uniform(2.8, 4.5, n)]), yaw, BUILDING, sink=0.3,
+                facade=True)
+        # hedges along the plot front, broken by a 3-4 m driveway (radar-penetrable, LiDAR-porous)
+        gate = rng.uniform(3, 4, n)
+        hedge = lot - gate - 1.0
+        hx, hyaw = road.place(start + 0.5 + hedge / 2, np.full(n, side * (kerb + 1.5)))
+        tall = rng.uniform(0.4, 0.9, n)
+        has = rng.random(n) < 0.7
+        b.boxes(hx[has], np.column_stack([hedge / 2, rng.uniform(0.3, 0.5, n), tall])[has], hyaw[has], VEGETATION,
+                lidar_pass=0.3, radar_loss_db=4.0)
+        # a car on the driveway, nose to the house
+        car = rng.random(n) < 0.55
+        dx, dyaw = road.place(start + lot - 0.5 - gate / 2, side * (kerb + 1.5 + back * rng.uniform(3.0, 5.0, n)))
+        b.boxes(dx[car], _vehicles(rng, int(car.sum())), dyaw[car] + np.pi / 2, VEHICLE, lift=0.1)
+        # garden trees, parked cars at the kerb, street lights
+        m = rng.poisson(6 * dens)
+        xy, _ = road.place(rng.uniform(lo, hi, m), side * (kerb + back * rng.uniform(3, 25, m)))
+        b.trees(xy, rng, scale=rng.uniform(0.6, 1.0))
+        s = _spaced(rng, lo, hi, (6.0, 14.0))
+        s = s[rng.random(len(s)) < 0.3 * dens]
+        xy, yaw = road.place(s, np.full(len(s), side * (kerb - 1.1)))
+        b.boxes(xy, _vehicles(rng, len(s)), yaw, VEHICLE, lift=0.1)
+        s = _spaced(rng, lo, hi, (28.0, 40.0))
+        xy, _ = road.place(s, np.full(len(s), side * (kerb + 0.4)))
+        b.cylinders(xy, rng.uniform(5, 7, len(s)), 0.1, POLE)
+        s = _spaced(rng, lo, hi, (15.0, 60.0))
+        xy, _ = road.place(s, side * (kerb + rng.uniform(0.3, 1.2, len(s))))
+        _walkers(b, rng, xy, moving, (0.8, 1.4))
+    _two_way_traffic(b, rng, lo, hi, dens, moving)
+
+
+def _parking_chunk(b: WorldBuilder, rng: np.random.Generator, lo: float, hi: float, p: dict, moving: bool) -> None:
+    road, dens, back, kerb = b.road, p["density"], p["setback"], p["kerb"]
+    fill = np.clip(rng.uniform(0.3, 0.9) * dens, 0.05, 0.95)  # share of the bays taken
+    for side in (-1, 1):
+        # double rows of perpendicular bays (2.6 m wide, 5 m deep) behind aisles of 6.5 m
+        rows = int(rng.integers(2, 6))
+        for r in range(rows):
+            pair_centre = kerb + 5.0 + r * (2 * 5.0 + 6.5) * back
+            s = np.arange(lo + rng.uniform(0, 2.6), hi, 2.6)
+            for half_row in (-1, 1):
+                take = rng.random(len(s)) < fill
+                xy, yaw = road.place(s[take], np.full(int(take.sum()), side * (pair_centre + half_row * 2.5)))
+                b.boxes(xy, _vehicles(rng, int(take.sum())), yaw + np.pi / 2 + rng.normal(0, 0.04, len(xy)),
+                        VEHICLE, lift=0.1)
+            # lamp posts on the island between the two rows, and a tree now and then
+            s = _spaced(rng, lo, hi, (25.0, 40.0))
+            xy, _ = road.place(s, np.full(len(s), side * pair_centre))
+            b.cylinders(xy, rng.uniform(8, 10, len(s)), 0.13, POLE)
+            m = rng.poisson(2 * dens)
+            xy, _ = road.place(rng.uniform(lo, hi, m), np.full(m, side * pair_centre))
+            b.trees(xy, rng, scale=0.8)
+            # people walking down the aisles to and from their cars
+            m = rng.poisson(3 * dens)
+            xy, _ = road.place(rng.uniform(lo, hi, m), side * (pair_centre - 5.0 - 3.25 * back + rng.normal(0, 1, m)))
+            _walkers(b, rng, xy, moving, (0.6, 1.4))
+        # the lot's edge: a low wall, sometimes a store front
+        edge = kerb + 5.0 + rows * (2 * 5.0 + 6.5) * back + 2.0
+        if rng.random() < 0.6:
+            xy, yaw = road.place(np.array([(lo + hi) / 2]), np.array([side * edge]))
+            b.boxes(xy, [[CHUNK / 2 * rng.uniform(0.5, 1.0), 0.15, rng.uniform(0.4, 1.0)]], yaw, BUILDING, sink=0.05)
+        if rng.random() < 0.4:
+            w = rng.uniform(20, 60)
+            xy, yaw = road.place(np.array([rng.uniform(lo + w / 2, hi - w / 2)]), np.array([side * (edge + 12)]))
+            b.boxes(xy, [[w / 2, 10.0, rng.uniform(4, 8)]], yaw, BUILDING, sink=0.3, facade=True)
+    # cars driving down the main aisle both ways, slowly
+    _traffic(b, rng, lo, hi, LANE / 2, (3, 7), dens / 50, -1, moving)
+    _traffic(b, rng, max(lo, 225.0), hi, -LANE / 2, (12.5, 14), dens / 150, 1, moving)
+
+
+def _industrial_chunk(b: WorldBuilder, rng: np.random.Generator, lo: float, hi: float, p: dict,
+                      moving: bool) -> None:
+    road, dens, back, kerb = b.road, p["density"], p["setback"], p["kerb"]
+    for side in (-1, 1):
+        fence = kerb + rng.uniform(1.5, 3.5)
+        # chain-link fence along the plots (LiDAR-porous, radar-penetrable, weak), gaps for the gates
+        s = np.arange(lo, hi, 5.0)
+        s = s[rng.random(len(s)) < 0.85]
+        xy, yaw = road.place(s + 2.5, np.full(len(s), side * fence))
+        b.boxes(xy, [2.5, 0.03, 1.0], yaw, BUILDING, lidar_pass=0.6, radar_loss_db=2.0, rcs_db=-15.0)
+        xy, _ = road.place(s, np.full(len(s), side * fence))
+        b.cylinders(xy, 2.0, 0.05, POLE)
+        # large sheds set far back
+        length = rng.uniform(30, 80, 6)
+        start = lo + np.cumsum(length + rng.uniform(8, 30, 6)) - length
+        keep = start + length <= hi + 20.0
+        start, length = start[keep], length[keep]
+        n = len(start)
+        depth = rng.uniform(20, 45, n)
+        xy, yaw = road.place(start + length / 2, side * (fence + back * rng.uniform(15, 40, n) + depth / 2))
+        b.boxes(xy, np.column_stack([length / 2, depth / 2, rng.uniform(3.5, 6.5, n)]), yaw, BUILDING, sink=0.3,
+                facade=True)
+        # shipping containers (20 / 40 ft, metal), some stacked two high, in the yards
+        m = rng.poisson(10 * dens)
+        xy, yaw = road.place(rng.uniform(lo, hi, m), side * (fence + back * rng.uniform(3, 14, m)))
+        yaw = yaw + rng.choice([0.0, np.pi / 2], m)
+        half = np.column_stack([np.where(rng.random(m) < 0.5, 3.05, 6.1), np.full(m, 1.22), np.full(m, 1.3)])
+        b.boxes(xy, half, yaw, BUILDING, rcs_db=-3.0)
+        two = rng.random(m) < 0.35
+        b.boxes(xy[two], half[two], yaw[two], BUILDING, lift=2.6, rcs_db=-3.0)
+        # trucks parked in the yards and at the kerb
+        m = rng.poisson(3 * dens)
+        xy, yaw = road.place(rng.uniform(lo, hi, m), side * (fence + back * rng.uniform(4, 12, m)))
+        b.boxes(xy, _trucks(rng, m), yaw + rng.choice([0.0, np.pi / 2], m), VEHICLE, lift=0.3)
+        s = _spaced(rng, lo, hi, (20.0, 60.0))
+        xy, yaw = road.place(s, np.full(len(s), side * (kerb - 1.4)))
+        b.boxes(xy, _trucks(rng, len(s)), yaw, VEHICLE, lift=0.3)
+        s = _spaced(rng, lo, hi, (35.0, 50.0))
+        xy, _ = road.place(s, np.full(len(s), side * (kerb + 0.5)))
+        b.cylinders(xy, rng.uniform(8, 11, len(s)), 0.14, POLE)
+        m = rng.poisson(2 * dens)
+        xy, _ = road.place(rng.uniform(lo, hi, m), side * (fence + rng.uniform(1, 10, m)))
+        _walkers(b, rng, xy, moving)
+    # lorries and vans on the road
+    s0 = _spaced(rng, lo, hi, (60.0 / dens, 180.0 / dens))
+    xy, yaw = road.place(s0, np.full(len(s0), LANE / 2))
+    v = rng.uniform(6, 11, len(s0)) * -1 * (1.0 if moving else 0.0)
+    b.boxes(xy, _trucks(rng, len(s0)), yaw + np.pi, VEHICLE, lift=0.3, motion=FOLLOW_PATH if moving else 0,
+            path_s0=s0, path_speed=v, path_offset=LANE / 2)
+    _two_way_traffic(b, rng, lo, hi, 0.6 * dens, moving)
+
+
+def _open_chunk(b: WorldBuilder, rng: np.random.Generator, lo: float, hi: float, p: dict, moving: bool) -> None:
+    road, dens, back, kerb = b.road, p["density"], p["setback"], p["kerb"]
+    for side in (-1, 1):
+        def scatter(count, near=0.0, far=70.0):
+            """``count`` random spots on this side, ``near``-``far`` m beyond the kerb."""
+            m = rng.poisson(count * dens)
+            return road.place(rng.uniform(lo, hi, m), side * (kerb + near + back * rng.uniform(0, far - near, m)))
+
+        xy, _ = scatter(8, 0.5, 60)  # lamp posts, sign posts
+        b.cylinders(xy, rng.uniform(2.5, 9, len(xy)), rng.uniform(0.05, 0.14, len(xy)), POLE)
+        xy, _ = scatter(10, 0.5, 40)  # bollards
+        b.cylinders(xy, rng.uniform(0.8, 1.1, len(xy)), 0.1, POLE)
+        xy, _ = scatter(5, 0.5, 50)  # bins
+        b.cylinders(xy, rng.uniform(0.9, 1.2, len(xy)), rng.uniform(0.25, 0.4, len(xy)), BUILDING)
+        xy, yaw = scatter(5, 1.0, 50)  # concrete barriers and benches
+        m = len(xy)
+        bench = rng.random(m) < 0.4
+        half = np.where(bench[:, None], [0.9, 0.3, 0.23], [1.0, 0.3, 0.4]) * rng.uniform(0.9, 1.3, (m, 1))
+        b.boxes(xy, half, yaw + rng.uniform(-0.5, 0.5, m), BUILDING)
+        xy, _ = scatter(7, 2.0, 80)  # trees
+        b.trees(xy, rng, scale=rng.uniform(0.7, 1.2))
+        xy, _ = scatter(12, 0.5, 60)  # people crossing the open space
+        _walkers(b, rng, xy, moving)
+        xy, yaw = scatter(1.5, 3.0, 50)  # a car parked on the square now and then
+        b.boxes(xy, _vehicles(rng, len(xy)), yaw + rng.uniform(0, np.pi, len(xy)), VEHICLE, lift=0.1)
+        if rng.random() < 0.5:  # buildings far away at the edge of the open area
+            m = int(rng.integers(1, 4))
+            xy, yaw = road.place(rng.uniform(lo, hi, m), side * (kerb + back * rng.uniform(60, 90, m)))
+            b.boxes(xy, np.column_stack([rng.uniform(8, 25, m), rng.uniform(6, 12, m), rng.uniform(4, 15, m)]), yaw,
+                    BUILDING, sink=0.3, facade=True)
+    _two_way_traffic(b, rng, lo, hi, 0.5 * dens, moving)
+
+
+LAYOUTS = {"suburb": _suburb_chunk, "parking": _parking_chunk, "industrial": _industrial_chunk, "open": _open_chunk}
+# per layout: (kerb offset m, ground sigma0 dB, ground albedo)
+_LAYOUT_GROUND = {"suburb": (7.5, -23.0, 0.14), "parking": (3.8, -24.0, 0.11), "industrial": (8.0, -24.0, 0.12),
+                  "open": (5.5, -22.0, 0.16)}
+
+
+def _varied_road(rng: np.random.Generator, length: float, amplitude: float) -> Path:
+    """An open road from 200 m behind the start along x, bending by up to ``amplitude`` m."""
+    x = np.arange(-200.0, _world_end(length) + 200.0, 1.0)
+    amp, wl = rng.uniform(0, amplitude), rng.uniform(250, 500)
+    return Path(np.column_stack([x, amp * np.sin(2 * np.pi * x / wl)]))
+
+
+def _layout_world(layout: str | None, bend: float):
+    """A builder for one layout on every chunk (``layout`` None: ``mixed``, each chunk draws a
+    layout, a density, a setback and a road width of its own)."""
+    def build(rng: np.random.Generator, chunk_rng, length: float, moving: bool) -> World:
+        kerb, rcs, albedo = _LAYOUT_GROUND[layout or "open"]
+        road = _varied_road(rng, length, bend)
+        b = WorldBuilder(_ground(rng, rng.uniform(0.0, 0.02), 0.15, (60, 140), 2, albedo, rcs), road, -LANE / 2)
+        for c, lo, hi in _chunks(200.0 - 100.0, _world_end(length)):
+            crng = chunk_rng(c)  # each stretch of road from its own stream: longer runs only append
+            if layout is None:
+                name = str(crng.choice(list(LAYOUTS)))
+                p = {"density": crng.uniform(0.4, 1.6), "setback": crng.uniform(0.7, 1.5),
+                     "kerb": _LAYOUT_GROUND[name][0] * crng.uniform(0.8, 1.3)}
+            else:
+                name, p = layout, {"density": 1.0, "setback": 1.0, "kerb": kerb}
+            LAYOUTS[name](b, crng, lo, hi, p, moving)
+        return b.build(layout or "mixed")
+
+    return build
+
+
 # ego start arc length along the road per scenario
-EGO_START = {"urban": 200.0, "loop": 0.0, "rural": 200.0}
-BUILDERS = {"urban": _urban, "loop": _loop, "rural": _rural}
+EGO_START = {"urban": 200.0, "loop": 0.0, "rural": 200.0, "suburb": 200.0, "parking": 200.0, "industrial": 200.0,
+             "open": 200.0, "mixed": 200.0}
+BUILDERS = {"urban": _urban, "loop": _loop, "rural": _rural, "suburb": _layout_world("suburb", 15.0),
+            "parking": _layout_world("parking", 0.0), "industrial": _layout_world("industrial", 5.0),
+            "open": _layout_world("open", 20.0), "mixed": _layout_world(None, 15.0)}
 
 
 def make_world(scenario: str, seed: int, length: float, moving_objects: bool = True) -> World:
