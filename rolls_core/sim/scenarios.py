@@ -6,6 +6,17 @@
   lawns, buildings set back, a car park, pedestrians and oncoming traffic.
 * ``rural``: a winding two-lane road over rolling terrain, wire fences, scattered trees and
   tree clumps, sparse farm buildings, utility poles, a few vehicles.
+* ``suburb``: detached houses behind front gardens with gaps between them, hedges broken by
+  driveways (a car on some), garden trees, cars parked at the kerb, a gently bending road.
+* ``parking``: the road is the main aisle of an open car lot: double rows of perpendicular bays
+  (a share taken per stretch), lamp posts and trees on the islands, people in the aisles, a low
+  wall or a store front at the far edge.
+* ``industrial``: large sheds set 15-40 m back behind chain-link fences, shipping containers
+  (some stacked), parked trucks and lorries on the road.
+* ``open``: an open field or plaza with sparse clutter (lamp posts, bollards, bins, barriers,
+  benches, trees, many walking people), buildings only far away.
+* ``mixed``: each 200 m stretch draws one of the four layouts above with its own object density,
+  setback and road width.
 
 The world spans the road from 100 m behind the start to well beyond the ego's travel (so
 oncoming traffic keeps coming), in 200 m stretches each drawn from its own random stream: a longer
