@@ -84,6 +84,8 @@ def main() -> int:
     model = ckpt.build_model()
     checkpoint.save(args.out, model, stage=ckpt.stage, training=training, metrics=metrics,
                     inference=dict(ckpt.inference), model_id=f"rolls-default-{ckpt.model_id.split('-')[-1]}")
+    if ckpt.calibration:  # the fitted temperature and bias travel with the weights
+        checkpoint.with_calibration(args.out, ckpt.calibration, args.out)
     card = checkpoint.model_card_markdown(checkpoint.load(args.out))
     with atomic_file(args.out.with_suffix(".md"), "w") as f:
         f.write(card)

@@ -1,16 +1,21 @@
 """Train the bundled default model: ``make train-default``.
 
-1. simulate the training bags (urban / loop / rural, clear and fog) and held-out validation
-   bags (other seeds), skipping bags that already exist; the radar's mounting height varies from
-   bag to bag (0.4 to 1.5 m, :data:`RADAR_HEIGHTS`) so that one model in the ground-aligned grid
-   serves any mounting;
-2. ``rolls labels`` them into caches (training, validation, the BEV head's extra bags);
-3. ``rolls train --config params/train_stage1.yaml`` (stage 1; schedule below), then the BEV
-   segmentation head on the frozen network (``params/train_bev_seg.yaml``) on twice the bags
-   (the training bags plus six more seeds: semantic ground truth for more scenes; the frozen
-   occupancy network is unchanged by it);
-4. score the result on the held-out frames against the simulator's true occupancy, beside the
-   raw radar points rasterized into the grid (the geometric-costmap reference), and write
+1. simulate the training bags, skipping bags that already exist: every world scenario
+   (urban, loop, rural, suburb, parking, industrial, open, mixed) with every simulated radar
+   preset (default, conti_ars548, zf_frgen21, ti_iwr6843, oculii_eagle: 40 bags, each pair
+   once), clear, fog and smoke, the radar's mounting height varying from bag to bag (0.4 to
+   1.5 m, :data:`RADAR_HEIGHTS`); and validation bags of other seeds (:data:`VAL_BAGS`);
+2. ``rolls labels`` them into one cache per radar preset (each decoded through its sensor
+   preset). The labels come from the simulator's clean LiDAR scan (``/lidar/points_clean``):
+   on your own bags the LiDAR you recorded supervises;
+3. ``rolls train --config params/train_stage1_rays.yaml`` (stage 1 plus the dense ray term,
+   queries redrawn every visit) with the radar randomised in density (5-100 % of the points),
+   power (+-6 dB) and elevation noise (up to 3 deg); then the navigation metrics on the
+   validation bags choose the epoch (:data:`SELECT_EPOCHS`, best ``obs_iou`` among those whose
+   ``obs_free_called_occupied`` is <= 0.15);
+4. the BEV segmentation head on the frozen network (``params/train_bev_seg.yaml``);
+5. ``rolls calibrate`` on the validation cache (temperature and bias of the published p);
+6. score on the validation frames against the simulator's true occupancy and write
    ``rolls_core/weights/default.pt`` (weights only) and its model card ``default.md``.
 
 Everything lands under ``--work`` (default ``runs/default``); re-running reuses finished steps.
@@ -26,22 +31,22 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-# one sequence per preset and weather (6 bags, 618 paired radar scans at 80 LiDAR frames each)
-TRAIN_BAGS = [(s, w, 100 + i) for i, (s, w) in enumerate(
-    [(s, w) for s in ("urban", "loop", "rural") for w in ("clear", "fog")])]
-# the BEV head's extra bags: the same presets and weathers, seeds 106-111
-HEAD_BAGS = [(s, w, 106 + i) for i, (s, w) in enumerate([(s, w) for s in ("urban", "loop", "rural")
-                                                         for w in ("clear", "fog")])]
-VAL_BAGS = [("urban", "clear", 200), ("loop", "clear", 201), ("rural", "clear", 202), ("urban", "fog", 203)]
-# radar mounting height (m above the ground) of each training bag, spread over 0.4-1.5 m; the
-# held-out bags keep the simulator's rig (0.7 m)
+SCENARIOS = ("urban", "loop", "rural", "suburb", "parking", "industrial", "open", "mixed")
+RADARS = ("default", "conti_ars548", "zf_frgen21", "ti_iwr6843", "oculii_eagle")
+WEATHERS = ("clear", "fog", "clear", "smoke")
+# radar mounting height (m above the ground), cycled over the bags
 RADAR_HEIGHTS = (0.4, 1.5, 0.7, 1.2, 0.55, 1.0)
-# The paper's schedule (AdamW, lr 4e-4, batch 16, 7 epochs: 266 steps here). Longer schedules
-# were tried and not kept: batch 8 x 12 epochs (924 steps) on the same bags, and on twice the bags
-# (1,848 steps), reached the same held-out voxel IoU (0.178, 0.171 vs 0.176) while the validation
-# query loss stopped falling after ~4 epochs, and they did worse on the node's obstacle-grid hit
-# rate (test_node.py; README "Default model").
-DEFAULT_OVERRIDES = ["threads=2", "num_workers=1"]
+# bag i: scenario i % 8 with radar i % 5 (all 40 pairs once), weather (i // 10) % 4, seed 1000 + i
+TRAIN_BAGS = [(SCENARIOS[i % 8], WEATHERS[(i // 10) % 4], 1000 + i, RADARS[i % 5], RADAR_HEIGHTS[i % 6])
+              for i in range(40)]
+# validation: one bag per scenario, other seeds, radars cycled, the simulator's rig (0.7 m)
+VAL_BAGS = [(SCENARIOS[i], ("clear", "fog")[i % 2], 200 + i, RADARS[i % 5], 0.7) for i in range(8)]
+LIDAR_TOPIC = "/lidar/points_clean"
+TRAIN_OVERRIDES = ["threads=2", "num_workers=1", "epochs=10", "schedule.name=cosine", "schedule.warmup_steps=50",
+                   "schedule.min_lr_ratio=0.05", "data.augment.keep_min=0.05", "data.augment.power_offset_db=6",
+                   "data.augment.elevation_noise_deg=3"]
+SELECT_EPOCHS = (4, 6, 8, 10)
+MAX_FREE_CALLED_OCCUPIED = 0.15
 
 
 def sh(*cmd: str) -> None:
@@ -53,44 +58,83 @@ def log(msg: str) -> None:
     print(f"train-default: {msg}", file=sys.stderr, flush=True)
 
 
+def select_epoch(run: Path, val_groups: dict[str, list[Path]], out: Path, max_frames: int) -> Path:
+    """The epoch checkpoint of ``run`` (:data:`SELECT_EPOCHS`) with the best validation
+    ``obs_iou`` among those calling at most :data:`MAX_FREE_CALLED_OCCUPIED` of the observed free
+    space occupied (all candidates when none does), pooled frame-weighted over the sensor groups."""
+    cands = {f"e{e}": run / f"epoch_{e:03d}.pt" for e in SELECT_EPOCHS if (run / f"epoch_{e:03d}.pt").exists()}
+    if not cands:
+        return run / "last.pt"
+    score: dict[str, dict[str, float]] = {k: {"obs_iou": 0.0, "obs_free_called_occupied": 0.0, "n": 0} for k in cands}
+    for sensor, bags in val_groups.items():
+        rep = out / f"select_{sensor}"
+        if not (rep / "metrics.json").exists():
+            sh(sys.executable, "-m", "rolls_core.cli", "eval", *[a for k, c in cands.items() for a in ("--checkpoint", f"{k}={c}")],
+               *[a for b in bags for a in ("--bag", str(b))], "--out", str(rep), "--sensor", sensor,
+               "--max-frames", str(max_frames), "--threads", "2", "--no-figures", "--quiet", "--methods", *cands)
+        m = json.loads((rep / "metrics.json").read_text())
+        n = sum(m["frames"].values())
+        for k in cands:
+            for key in ("obs_iou", "obs_free_called_occupied"):
+                score[k][key] += n * m["mean"][k][key]
+            score[k]["n"] += n
+    table = {k: {key: v[key] / max(v["n"], 1) for key in ("obs_iou", "obs_free_called_occupied")} for k, v in score.items()}
+    log("epoch selection on the validation bags: " + json.dumps(table))
+    ok = [k for k, v in table.items() if v["obs_free_called_occupied"] <= MAX_FREE_CALLED_OCCUPIED] or list(table)
+    best = max(ok, key=lambda k: table[k]["obs_iou"])
+    with open(out / "selection.json", "w") as f:
+        json.dump({"table": table, "chosen": best}, f, indent=1)
+    return cands[best]
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=ROOT / "runs" / "default")
-    ap.add_argument("--frames", type=int, default=80, help="LiDAR frames per training bag")
-    ap.add_argument("--val-frames", type=int, default=20, help="LiDAR frames per validation bag")
-    ap.add_argument("--config", type=Path, default=ROOT / "params" / "train_stage1.yaml")
+    ap.add_argument("--frames", type=int, default=64, help="LiDAR frames per training bag")
+    ap.add_argument("--val-frames", type=int, default=16, help="LiDAR frames per validation bag")
+    ap.add_argument("--select-frames", type=int, default=4, help="validation scans per bag in the epoch selection")
+    ap.add_argument("--config", type=Path, default=ROOT / "params" / "train_stage1_rays.yaml")
     ap.add_argument("--weights", type=Path, default=ROOT / "rolls_core" / "weights" / "default.pt")
     ap.add_argument("overrides", nargs="*", help="rolls train overrides, e.g. epochs=1")
     args = ap.parse_args()
     from rolls_core.experiments import ensure_bag, ensure_cache, train_or_resume
+    from rolls_core.sim.bag import bag_radar_sensor
 
     work: Path = args.work
     t0 = time.time()
 
-    def bags(spec, frames, heights=None):
-        mounts = [None] * len(spec) if heights is None else [
-            {"radar_extrinsic": {"xyz": [3.6, 0.15, h], "rpy_deg": [-0.3, -1.5, 0.8]}} for h in heights]
-        return [ensure_bag(s, work / "bags", frames, sim=m, hashed=m is not None, workers=2, log=log)
-                for s, m in zip(spec, mounts)]
+    def bags(spec, frames):
+        return [ensure_bag((s, w, seed), work / "bags", frames, hashed=True, workers=2, log=log,
+                           sim={"radar_preset": radar, "radar_extrinsic": {"xyz": [3.6, 0.15, h], "rpy_deg": [-0.3, -1.5, 0.8]}})
+                for s, w, seed, radar, h in spec]
 
-    train_bags, val_bags = bags(TRAIN_BAGS, args.frames, RADAR_HEIGHTS), bags(VAL_BAGS, args.val_frames)
-    head_bags = bags(HEAD_BAGS, args.frames, RADAR_HEIGHTS)
-    cache = {name: ensure_cache(group, work / "cache" / name, strict=True)
-             for name, group in (("train", train_bags), ("val", val_bags), ("train2", head_bags))}
+    def by_sensor(group):
+        out: dict[str, list[Path]] = {}
+        for b in group:
+            out.setdefault(bag_radar_sensor(b) or "sim", []).append(b)
+        return out
+
+    train_groups, val_groups = by_sensor(bags(TRAIN_BAGS, args.frames)), by_sensor(bags(VAL_BAGS, args.val_frames))
+    labels = [f"data.lidar_topic={LIDAR_TOPIC}"]
+    caches = [ensure_cache(g, work / "cache" / f"train_{sensor}", [*labels, f"data.sensor={sensor}"], strict=True)
+              for sensor, g in sorted(train_groups.items())]
+    val = [ensure_cache(g, work / "cache" / f"val_{sensor}", [*labels, f"data.sensor={sensor}"], strict=True)
+           for sensor, g in sorted(val_groups.items())]
     t_data = time.time() - t0
-    # no step budget: each run trains to its config's end (epochs), resumed where it stopped
-    run = train_or_resume(args.config, work / "stage1", [f"data.cache=[{cache['train']}]",
-                                                        f"data.val_cache=[{cache['val']}]",
-                                                        *DEFAULT_OVERRIDES, *args.overrides], log=log)
-    # the BEV segmentation head on the frozen stage-1 network (its occupancy stays bit-identical);
-    # v2: feature_norm head on 12 bags (v1: no norm, 6 bags)
-    seg = train_or_resume(ROOT / "params" / "train_bev_seg.yaml", work / "bev_seg_v2",
-                          [f"init_from={run / 'last.pt'}", f"data.cache=[{cache['train']},{cache['train2']}]",
-                           f"data.val_cache=[{cache['val']}]", "threads=2", "num_workers=1"], log=log)
+    data = [f"data.cache=[{','.join(map(str, caches))}]", f"data.val_cache=[{','.join(map(str, val))}]"]
+    run = train_or_resume(args.config, work / "stage1_rays", [*data, *TRAIN_OVERRIDES, *args.overrides], log=log)
+    chosen = select_epoch(run, val_groups, work / "stage1_rays", args.select_frames)
+    log(f"chosen: {chosen}")
+    # the BEV segmentation head on the frozen network (its occupancy stays bit-identical)
+    seg = train_or_resume(ROOT / "params" / "train_bev_seg.yaml", work / "bev_seg_rays",
+                          [f"init_from={chosen}", *data, "threads=2", "num_workers=1", "max_steps=1500"], log=log)
     t_train = time.time() - t0 - t_data
-    sh(sys.executable, str(ROOT / "scripts" / "score_default.py"), "--checkpoint", str(seg / "last.pt"),
-       "--val-cache", str(cache["val"]), "--out", str(args.weights),
-       "--timing", json.dumps({"data_s": round(t_data), "train_s": round(t_train)}))
+    calibrated = work / "bev_seg_rays" / "calibrated.pt"
+    sh(sys.executable, "-m", "rolls_core.cli", "calibrate", "--checkpoint", str(seg / "last.pt"),
+       *[a for v in val for a in ("--cache", str(v))], "--out", str(calibrated), "--no-progress")
+    sh(sys.executable, str(ROOT / "scripts" / "score_default.py"), "--checkpoint", str(calibrated),
+       "--val-cache", str(val[0]), "--out", str(args.weights),
+       "--timing", json.dumps({"data_s": round(t_data), "train_s": round(t_train), "selected": chosen.name}))
     print(f"default model written to {args.weights} in {(time.time() - t0) / 60:.1f} min")
     return 0
 
