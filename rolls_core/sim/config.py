@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 from ..errors import RollsError
 
 SCENARIOS = ("urban", "loop", "rural", "suburb", "parking", "industrial", "open", "mixed")
+# the simulated radars of presets.RADAR_PRESETS (named here so that config needs no import of them)
+RADAR_PRESET_NAMES = ("default", "ti_iwr6843", "conti_ars548", "oculii_eagle", "zf_frgen21")
 WEATHERS = ("clear", "fog", "smoke")
 
 
@@ -197,9 +199,8 @@ class SimConfig:
             raise RollsError(f"seed must be a non-negative integer, got {self.seed!r}")
         self.lidar.validate()
         self.radar.validate()
-        from .presets import preset_radar_config
-
-        preset_radar_config(self.radar_preset, self.radar)  # an unknown preset names the known ones
+        if self.radar_preset not in RADAR_PRESET_NAMES:
+            raise RollsError(f"radar_preset must be one of {list(RADAR_PRESET_NAMES)}, got {self.radar_preset!r}")
         self.ego.validate()
         for name in ("lidar_extrinsic", "radar_extrinsic"):  # base_link lies on the ground
             z = float(getattr(self, name).xyz[2])

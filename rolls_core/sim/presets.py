@@ -21,7 +21,7 @@ import numpy as np
 
 from ..errors import RollsError
 from ..sensors import BUILTIN, SensorPreset
-from .config import RadarConfig
+from .config import RADAR_PRESET_NAMES, RadarConfig
 from .radar import RADAR_DTYPE
 
 
@@ -78,6 +78,7 @@ RADAR_PRESETS: dict[str, RadarPreset] = {p.name: p for p in (
                 None, "ZF FRGen21 as in View-of-Delft: +-60 deg azimuth, elevation -8 / +8 deg (p5 / p95), "
                       "p50 300 points per scan; fields rcs (dBsm), v_r"),
 )}
+assert tuple(sorted(RADAR_PRESETS)) == tuple(sorted(RADAR_PRESET_NAMES)), "config.RADAR_PRESET_NAMES is out of date"
 
 
 def radar_preset(name: str) -> RadarPreset:
