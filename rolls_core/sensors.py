@@ -202,6 +202,24 @@ BUILTIN: dict[str, SensorPreset] = {p.name: p for p in (
 )}
 
 
+def bag_sensor(bag: str | Path) -> str | None:
+    """The sensor preset a rosbag2 directory names for its radar (``metadata.yaml``
+    ``custom_data`` key ``rolls.sensor``, written by ``rolls simulate --radar``), or None when it
+    names none (a bag of the simulator's default radar, or any other recording). A single-file
+    bag (``.mcap`` / ``.db3`` without a folder) names none."""
+    import yaml
+
+    meta = Path(bag) / "metadata.yaml"
+    if not meta.is_file():
+        return None
+    try:
+        info = (yaml.safe_load(meta.read_text()) or {}).get("rosbag2_bagfile_information", {})
+    except (OSError, yaml.YAMLError) as exc:
+        raise RollsError(f"{meta}: unreadable bag metadata ({exc})") from exc
+    name = ((info or {}).get("custom_data") or {}).get("rolls.sensor")
+    return str(name) if name else None
+
+
 def load_sensor(name_or_yaml_path: str) -> SensorPreset:
     """The built-in preset of that name, or the preset in that YAML file (validated; errors
     name the file and the key). Raises :class:`RollsError`."""

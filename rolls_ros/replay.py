@@ -66,6 +66,12 @@ def run(args: argparse.Namespace) -> int:
 
         load_sensor(args.sensor)  # a bad preset fails before the model loads
         config = config.replace({"sensor": args.sensor})
+    elif not args.live and config["sensor"] == "sim":
+        from rolls_core.sensors import bag_sensor
+
+        named = bag_sensor(args.bag)  # a `rolls simulate --radar` bag names the preset that decodes it
+        if named:
+            config = config.replace({"sensor": named})
     topic = args.topic or config["input_topic"]
     if args.live:
         if not (args.rate > 0 and math.isfinite(args.rate)):

@@ -98,7 +98,7 @@ def main() -> int:
     ap.add_argument("overrides", nargs="*", help="rolls train overrides, e.g. epochs=1")
     args = ap.parse_args()
     from rolls_core.experiments import ensure_bag, ensure_cache, train_or_resume
-    from rolls_core.sim.bag import bag_radar_sensor
+    from rolls_core.sensors import bag_sensor
 
     work: Path = args.work
     t0 = time.time()
@@ -111,7 +111,7 @@ def main() -> int:
     def by_sensor(group):
         out: dict[str, list[Path]] = {}
         for b in group:
-            out.setdefault(bag_radar_sensor(b) or "sim", []).append(b)
+            out.setdefault(bag_sensor(b) or "sim", []).append(b)
         return out
 
     train_groups, val_groups = by_sensor(bags(TRAIN_BAGS, args.frames)), by_sensor(bags(VAL_BAGS, args.val_frames))

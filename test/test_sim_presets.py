@@ -10,7 +10,7 @@ import pytest
 from rolls_core.errors import RollsError
 from rolls_core.sensors import BUILTIN
 from rolls_core.sim import LidarConfig, RadarConfig, SimConfig, Simulator, simulate_bag
-from rolls_core.sim.bag import bag_radar_sensor
+from rolls_core.sensors import bag_sensor
 from rolls_core.sim.cli import RADAR_PRESET_NAMES
 from rolls_core.sim.presets import RADAR_PRESETS, preset_radar_config
 from rolls_core.sim.radar import simulate_radar
@@ -74,7 +74,7 @@ def test_bag_power_in_the_sensor_unit_decodes_back_onto_the_model_scale(tmp_path
     cfg = SimConfig(frames=3, seed=4, lidar=SMALL_LIDAR, radar_preset=preset)
     simulate_bag(cfg, tmp_path / "bag", progress=False)
     sensor = RADAR_PRESETS[preset].sensor_preset()
-    assert bag_radar_sensor(tmp_path / "bag") == preset  # the bag names the data.sensor that decodes it
+    assert bag_sensor(tmp_path / "bag") == preset  # the bag names the data.sensor that decodes it
     clouds = read_radar_clouds(tmp_path / "bag")
     names = [f.name for f in clouds[0].fields]
     assert names == ["x", "y", "z", sensor.power_fields[0], sensor.doppler_fields[0]]
@@ -102,7 +102,7 @@ def test_default_preset_is_the_unchanged_radar(tmp_path):
     cfg = SimConfig(frames=3, seed=2, lidar=SMALL_LIDAR)
     assert cfg.radar_preset == "default" and preset_radar_config("default", cfg.radar) is cfg.radar
     simulate_bag(cfg, tmp_path / "bag", progress=False)
-    assert bag_radar_sensor(tmp_path / "bag") is None
+    assert bag_sensor(tmp_path / "bag") is None
     clouds = read_radar_clouds(tmp_path / "bag")
     assert [f.name for f in clouds[0].fields] == ["x", "y", "z", "power", "doppler"]
     # the radar model called directly, as before presets existed, gives the bag's bytes
@@ -122,3 +122,28 @@ def test_a_radar_value_you_set_wins_over_the_preset():
     assert r.max_points == 123 and r.azimuth_fov_deg == BUILTIN["zf_frgen21"].azimuth_half_deg
     with pytest.raises(RollsError, match="radar_preset must be one of"):
         SimConfig(radar_preset="nope").validate()
+
+
+def test_labels_decode_a_preset_bag_through_the_sensor_it_names(tmp_path):
+    """`rolls labels` without data.sensor reads the bag's own preset (ZF RCS is 28 dB below the
+    model's scale); a sensor the user names still wins."""
+    from rolls_core.config import load_config
+    from rolls_core.data import LabelsConfig
+    from rolls_core.data.bags import iter_paired_scans
+
+    cfg = SimConfig(frames=3, seed=4, lidar=SMALL_LIDAR, radar_preset="zf_frgen21")
+    simulate_bag(cfg, tmp_path / "bag", progress=False)
+    sim = Simulator(cfg)
+
+    def first_power(overrides):
+        report: dict = {}
+        scan = next(iter_paired_scans(tmp_path / "bag", load_config(LabelsConfig, None, overrides), report))
+        truth = sim.radar_frame(scan.index).scan.points["power"]
+        return report["sensor"], np.sort(scan.radar[:, 3]), np.sort(truth)
+
+    name, power, truth = first_power([])
+    assert name == "zf_frgen21"
+    np.testing.assert_allclose(power, truth, atol=1e-3)
+    name, power, truth = first_power(["data.sensor=sim"])
+    assert name == "sim"
+    np.testing.assert_allclose(power, truth - 28.0, atol=1e-3)

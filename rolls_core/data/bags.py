@@ -197,6 +197,8 @@ def _scans(reader, bag: Path, cfg: LabelsConfig, report: dict, skip: Callable) -
             raise RollsError(f"{bag}: topic {topic!r} has type {', '.join(sorted(types))}, expected {POINTCLOUD2} "
                              "(e.g. record a Livox driver with PointCloud2 output)")
     gt_topic = d.gt_topic if d.gt_topic in by_topic else None
+    sensor = d.radar_sensor(bag)
+    report["sensor"] = sensor.name
     cloud_topics = {"radar": d.radar_topic, "lidar": d.lidar_topic}
     if gt_topic:
         cloud_topics["gt"] = gt_topic
@@ -301,8 +303,8 @@ def _scans(reader, bag: Path, cfg: LabelsConfig, report: dict, skip: Callable) -
             continue
         try:
             if kind == "radar":  # power and Doppler onto the model's scale by the data.sensor preset
-                radar = _features(reader, conn, raw, d.radar_sensor().aliases())
-                store[kind, i] = transform_points(d.radar_sensor().to_model(radar), t_grid_radar)
+                radar = _features(reader, conn, raw, sensor.aliases())
+                store[kind, i] = transform_points(sensor.to_model(radar), t_grid_radar)
             elif kind == "lidar":
                 lidar, labels = _lidar(reader, conn, raw, label_field, lut)
                 store[kind, i] = (transform_points(lidar, t_grid_lidar) if moved else lidar), labels

@@ -86,6 +86,8 @@ class BagDataConfig:
     sensor: str | None = None
 
     def __post_init__(self) -> None:
+        # a sensor the user named wins; otherwise a bag that names its own (bag_sensor) does
+        self._sensor_given = self.sensor is not None
         if self.preset not in PRESETS:
             raise RollsError(f"data.preset must be one of {sorted(PRESETS)}, got {self.preset!r}")
         for key, value in PRESETS[self.preset].items():
@@ -113,11 +115,15 @@ class BagDataConfig:
         self.label_lut()  # a bad table fails here, naming its file, not mid-bag
         self.radar_sensor()  # and a bad sensor preset likewise
 
-    def radar_sensor(self):
-        """The :class:`rolls_core.sensors.SensorPreset` named by ``sensor`` (``RollsError`` if none)."""
-        from ..sensors import load_sensor
+    def radar_sensor(self, bag=None):
+        """The :class:`rolls_core.sensors.SensorPreset` that decodes the radar (``RollsError`` if
+        none): ``sensor`` when it was set; otherwise the one ``bag`` names in its metadata
+        (:func:`rolls_core.sensors.bag_sensor`, e.g. a ``rolls simulate --radar`` bag), else the
+        topic preset's."""
+        from ..sensors import bag_sensor, load_sensor
 
-        return load_sensor(self.sensor)
+        named = bag_sensor(bag) if bag is not None and not getattr(self, "_sensor_given", True) else None
+        return load_sensor(named or self.sensor)
 
     def label_lut(self):
         """``[65536]`` uint8 raw id -> rolls class of ``label_table`` (:func:`..labels.semantic.table_lut`)."""

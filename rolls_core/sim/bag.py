@@ -137,17 +137,3 @@ class BagWriter:
         except Exception:  # the writer may be half-open; the directory goes either way
             pass
         shutil.rmtree(self.staging, ignore_errors=True)
-
-
-def bag_radar_sensor(bag: str | Path) -> str | None:
-    """The input-side sensor preset a simulated rosbag2 directory names for its ``/radar/points``
-    (metadata ``custom_data`` ``rolls.sensor``), or None (a bag of the default radar, or not
-    from the simulator): what ``data.sensor`` / ``--sensor`` should be."""
-    import yaml
-
-    meta = Path(bag) / "metadata.yaml"
-    if not meta.is_file():
-        raise RollsError(f"{bag}: no metadata.yaml; not a rosbag2 directory")
-    info = (yaml.safe_load(meta.read_text()) or {}).get("rosbag2_bagfile_information", {})
-    return (info.get("custom_data") or {}).get("rolls.sensor")
-
