@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.rolls-setup-stamp
 
-.PHONY: setup test test-all test-train bench bench-all bench-adapters demo train-default benchmark-paper transfer clean
+.PHONY: setup test test-all test-train bench bench-all bench-adapters demo train-default eval-default benchmark-paper transfer clean
 
 setup: $(STAMP)
 
@@ -40,9 +40,13 @@ test-train: setup
 demo: setup
 	$(PY) scripts/demo.py --out demo_out
 
-# The bundled default model (rolls_core/weights/default.pt), from simulator bags; ~1 h on 2 cores.
+# The bundled default model (rolls_core/weights/default.pt), from simulator bags; ~1.5 h on 2 cores.
 train-default: setup
 	$(PY) scripts/train_default.py
+
+# The bundled model's held-out navigation table (15 worlds, three radar presets, three densities; ~30 min).
+eval-default: setup
+	$(PY) scripts/eval_default.py
 
 # The paper's table on the standard simulated benchmark (see README: run time).
 benchmark-paper: setup
