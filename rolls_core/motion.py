@@ -1,0 +1,344 @@
+"""Radar motion: Doppler ego-velocity, ego-compensated radial velocity, moving detections,
+multi-scan accumulation, and the scan / odometry buffers behind them.
+
+Conventions (the simulator's and every sensor preset's, after ``SensorPreset.decode``: Doppler on
+the model's scale, m/s): a detection's Doppler is its radial velocity relative to the moving
+radar, ``v_r = (v_object - v_sensor) . d``, ``d`` the unit direction radar -> point, negative =
+approaching. A static point therefore has ``v_r = -d . v_sensor`` (:func:`doppler_ego_velocity`
+fits ``v_sensor`` from that), and the ego-compensated radial velocity is the object's own radial
+speed ``v_comp = v_r + d . v_sensor`` (:func:`compensate_doppler`).
+
+Poses are 4x4 float64 ``T_a_b`` (:mod:`rolls_core.geometry`): odometry gives ``T_odom_base`` at a
+stamp, the mount ``T_base_radar``; a point of scan i lands in the current radar frame through
+``T_now_i = (T_odom_base(now) T_base_radar)^-1 T_odom_base(t_i) T_base_radar``.
+"""
+from __future__ import annotations
+
+import bisect
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .geometry import invert, make_transform, quaternion_from_matrix, quaternion_to_matrix
+from .grid import GridSpec
+
+# Fallback reasons (OdometryBuffer.pose_at, TemporalInput status): why a scan had no odometry pose.
+NO_ODOM, ODOM_STALE, ODOM_GAP, BEFORE_ODOM = "no_odom", "odom_stale", "odom_gap", "before_odom"
+# int8 semantics of the dynamic BEV grid (nav_msgs/OccupancyGrid values)
+DYN_MOVING, DYN_STATIC, DYN_UNKNOWN = 100, 0, -1
+
+
+# ---- Doppler ego-velocity -----------------------------------------------------------------------
+@dataclass
+class EgoVelocity:
+    """The radar's own velocity fitted from one scan's Doppler.
+
+    Attributes:
+        velocity: ``[3]`` float64 sensor velocity in the radar frame (m/s; ``planar``: z = 0), or
+            None when no fit was possible (``reason`` says why).
+        inliers: ``[N]`` bool, the points taken as static (all False without a fit).
+        residual_rms: RMS of the inliers' Doppler residual (m/s).
+        inlier_ratio: share of the scan's points that are inliers.
+        sigma: ``[3]`` 1-sigma of ``velocity`` per axis from the inlier fit (m/s).
+        planar: fitted in the radar's xy plane (directions from azimuth only).
+        reason: "" for a fit, else why there is none.
+    """
+
+    velocity: np.ndarray | None
+    inliers: np.ndarray
+    residual_rms: float = float("nan")
+    inlier_ratio: float = 0.0
+    sigma: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    planar: bool = False
+    reason: str = ""
+
+
+def directions(points: np.ndarray, planar: bool = False) -> np.ndarray:
+    """``[N, 3]`` float64 unit directions radar -> point of ``points [N, >=3]`` (radar frame).
+    ``planar``: from the azimuth only (z = 0), for radars whose elevation is unreliable."""
+    p = np.asarray(points, dtype=np.float64)[:, :3].copy()
+    if planar:
+        p[:, 2] = 0.0
+    n = np.linalg.norm(p, axis=1, keepdims=True)
+    return p / np.maximum(n, 1e-9)
+
+
+def doppler_ego_velocity(points: np.ndarray, doppler: np.ndarray, rng: np.random.Generator, *,
+                         planar: bool = False, threshold: float = 0.3, hypotheses: int = 128,
+                         min_points: int = 6, min_inlier_ratio: float = 0.2, refits: int = 2,
+                         sector_deg: float = 4.0, prior: np.ndarray | None = None,
+                         prior_tolerance: float = 2.0) -> EgoVelocity:
+    """Instantaneous radar ego-motion: RANSAC over ``v_r = -d . v_sensor`` of static points.
+
+    ``points [N, >=3]`` radar frame (m), ``doppler [N]`` radial velocity (m/s, the convention of the
+    module docstring). All ``hypotheses`` minimal solves (3 points; 2 when ``planar``) run at once
+    as one batched solve; the hypothesis with the best truncated-square score (MSAC) gives the
+    inliers (``|residual| < threshold`` m/s), then ``refits`` least-squares refits on the inliers.
+    The score weighs each point by one over the points in its ``sector_deg`` azimuth sector, so a
+    vehicle close by (many points in a few sectors) cannot outvote the static scene around it;
+    ``prior [3]`` (radar frame, e.g. the previous scan's fit or odometry) rejects hypotheses more
+    than ``prior_tolerance`` m/s away from it.
+    No fit (``velocity`` None, ``reason`` set) for fewer than ``min_points`` points or a best
+    inlier share below ``min_inlier_ratio``.
+    """
+    d = directions(points, planar)
+    r = np.asarray(doppler, dtype=np.float64).reshape(-1)
+    n, m = len(r), (2 if planar else 3)
+    none = np.zeros(n, bool)
+    if n < max(min_points, m + 1):
+        return EgoVelocity(None, none, planar=planar, reason=f"too few points ({n} < {max(min_points, m + 1)})")
+    a = d[:, :m]
+    idx = rng.integers(0, n, size=(hypotheses, m))
+    sys_a, sys_b = a[idx], -r[idx]  # [H, m, m], [H, m]
+    det = np.linalg.det(sys_a)
+    ok = np.abs(det) > 1e-6  # repeated or collinear picks: no unique solution
+    sys_a[~ok] = np.eye(m)
+    v = np.linalg.solve(sys_a, sys_b[..., None])[..., 0]  # [H, m]
+    res = r[None, :] + v @ a.T  # [H, N]
+    sector = np.floor(np.arctan2(d[:, 1], d[:, 0]) / np.deg2rad(sector_deg)).astype(np.int64)
+    _, inverse, counts = np.unique(sector, return_inverse=True, return_counts=True)
+    weight = 1.0 / counts[inverse]
+    score = np.minimum(res * res, threshold * threshold) @ weight
+    score[~ok] = np.inf
+    if prior is not None:
+        score[np.linalg.norm(v - np.asarray(prior, np.float64)[:m], axis=1) > prior_tolerance] = np.inf
+    best = int(np.argmin(score))
+    if not np.isfinite(score[best]):
+        return EgoVelocity(None, none, planar=planar, reason="no non-degenerate hypothesis")
+    inl = np.abs(res[best]) < threshold
+    vb = v[best]
+    for _ in range(refits):
+        if inl.sum() < m + 1:
+            break
+        vb = np.linalg.lstsq(a[inl], -r[inl], rcond=None)[0]
+        inl = np.abs(r + a @ vb) < threshold
+    ratio = float(inl.mean())
+    if ratio < min_inlier_ratio or inl.sum() < m + 1:
+        return EgoVelocity(None, none, inlier_ratio=ratio, planar=planar,
+                           reason=f"no consensus (inlier share {ratio:.2f} < {min_inlier_ratio:g})")
+    e = r[inl] + a[inl] @ vb
+    rms = float(np.sqrt(np.mean(e * e)))
+    dof = max(int(inl.sum()) - m, 1)
+    cov = np.linalg.pinv(a[inl].T @ a[inl]) * float(e @ e) / dof
+    vel, sig = np.zeros(3), np.zeros(3)
+    vel[:m], sig[:m] = vb, np.sqrt(np.maximum(np.diag(cov), 0.0))
+    return EgoVelocity(vel, inl, rms, ratio, sig, planar)
+
+
+def compensate_doppler(points: np.ndarray, doppler: np.ndarray, v_sensor: np.ndarray,
+                       planar: bool = False) -> np.ndarray:
+    """``[N]`` float32 ego-compensated radial velocity ``v_r + d . v_sensor`` (m/s): the object's
+    own radial speed, ~0 for static points. ``v_sensor [3]`` in the radar frame of ``points``."""
+    d = directions(points, planar)
+    return (np.asarray(doppler, np.float64) + d @ np.asarray(v_sensor, np.float64)).astype(np.float32)
+
+
+def moving_mask(v_comp: np.ndarray, threshold: float = 0.5, doppler_sigma: float = 0.0,
+                n_sigma: float = 3.0) -> np.ndarray:
+    """``[N]`` bool: ``|v_comp| > max(threshold, n_sigma * doppler_sigma)`` (m/s), so a noisier
+    Doppler (or ego-velocity) raises the bar above its own noise."""
+    return np.abs(np.asarray(v_comp)) > max(float(threshold), n_sigma * float(doppler_sigma))
+
+
+def sensor_velocity(t_base_radar: np.ndarray, v_base: np.ndarray, omega_base: np.ndarray) -> np.ndarray:
+    """``[3]`` radar-frame velocity of a radar mounted at ``t_base_radar`` on a base moving with
+    ``v_base [3]``, ``omega_base [3]`` (m/s, rad/s, base frame: nav_msgs/Odometry's twist)."""
+    r = t_base_radar[:3, 3]
+    return t_base_radar[:3, :3].T @ (np.asarray(v_base, np.float64) + np.cross(omega_base, r))
+
+
+def base_twist(t_base_radar: np.ndarray, v_sensor: np.ndarray, min_lever_m: float = 0.5
+               ) -> tuple[np.ndarray, float]:
+    """``(v_base [3], yaw rate rad/s)`` of a ground vehicle that cannot slide sideways (base
+    lateral velocity 0) from its radar's velocity ``v_sensor [3]`` (radar frame): the lever arm
+    ``x`` of the mount turns the radar's lateral speed into a yaw rate, ``w = v_y / x``. A mount
+    within ``min_lever_m`` of the base's x = 0 gives yaw rate 0 (not observable)."""
+    r = t_base_radar[:3, 3]
+    v = t_base_radar[:3, :3] @ np.asarray(v_sensor, np.float64)
+    w = float(v[1] / r[0]) if abs(r[0]) >= min_lever_m else 0.0
+    return v - np.cross([0.0, 0.0, w], r), w
+
+
+def constant_velocity_motion(v_base: np.ndarray, yaw_rate: float, dt: float) -> np.ndarray:
+    """4x4 pose of the base after ``dt`` s at constant forward/lateral velocity ``v_base [3]`` and
+    ``yaw_rate`` (rad/s), in the base frame at the start (a planar arc; z velocity ignored)."""
+    th = yaw_rate * dt
+    vx, vy = float(v_base[0]), float(v_base[1])
+    if abs(th) < 1e-9:
+        dx, dy = vx * dt, vy * dt
+    else:  # exact integral of a body-frame constant twist
+        s, c = math.sin(th), math.cos(th)
+        dx = (vx * s - vy * (1 - c)) / yaw_rate
+        dy = (vx * (1 - c) + vy * s) / yaw_rate
+    rot = np.array([[math.cos(th), -math.sin(th), 0.0], [math.sin(th), math.cos(th), 0.0], [0.0, 0.0, 1.0]])
+    return make_transform((dx, dy, 0.0), rot)
+
+
+# ---- poses over time ----------------------------------------------------------------------------
+def interpolate_pose(t_a: np.ndarray, t_b: np.ndarray, u: float) -> np.ndarray:
+    """4x4 pose a fraction ``u`` from ``t_a`` to ``t_b`` (translation linear, rotation slerp;
+    ``u`` outside [0, 1] extrapolates)."""
+    qa, qb = np.asarray(quaternion_from_matrix(t_a[:3, :3])), np.asarray(quaternion_from_matrix(t_b[:3, :3]))
+    if qa @ qb < 0:
+        qb = -qb
+    dot = float(np.clip(qa @ qb, -1.0, 1.0))
+    ang = math.acos(dot)
+    if ang < 1e-9:
+        q = qa
+    else:
+        q = (math.sin((1 - u) * ang) * qa + math.sin(u * ang) * qb) / math.sin(ang)
+    return make_transform((1 - u) * t_a[:3, 3] + u * t_b[:3, 3], quaternion_to_matrix(q))
+
+
+class OdometryBuffer:
+    """Odometry samples ``(stamp ns, T_odom_base 4x4)`` kept sorted by stamp, whatever order they
+    arrive in (a repeated stamp replaces the older sample), for the last ``max_age_s`` s before the
+    newest. :meth:`pose_at` interpolates between the two samples around a scan's stamp."""
+
+    def __init__(self, max_age_s: float = 2.0, max_gap_s: float = 0.2, max_extrapolation_s: float = 0.05):
+        self.max_age_ns = int(max_age_s * 1e9)
+        self.max_gap_ns = int(max_gap_s * 1e9)
+        self.max_extra_ns = int(max_extrapolation_s * 1e9)
+        self.stamps: list[int] = []
+        self.poses: list[np.ndarray] = []
+
+    def __len__(self) -> int:
+        return len(self.stamps)
+
+    def add(self, stamp_ns: int, pose: np.ndarray) -> None:
+        """Insert one sample (late and out-of-order ones go to their place)."""
+        i = bisect.bisect_left(self.stamps, int(stamp_ns))
+        if i < len(self.stamps) and self.stamps[i] == int(stamp_ns):
+            self.poses[i] = np.asarray(pose, np.float64)
+        else:
+            self.stamps.insert(i, int(stamp_ns))
+            self.poses.insert(i, np.asarray(pose, np.float64))
+        cut = bisect.bisect_left(self.stamps, self.stamps[-1] - self.max_age_ns)
+        del self.stamps[:cut], self.poses[:cut]
+
+    def pose_at(self, stamp_ns: int) -> tuple[np.ndarray | None, str]:
+        """``(T_odom_base at stamp_ns, "")``, or ``(None, reason)``: :data:`NO_ODOM` (no sample),
+        :data:`ODOM_STALE` (the newest sample is more than ``max_extrapolation_s`` older than the
+        stamp: odometry missing or late), :data:`BEFORE_ODOM` (older than every sample kept),
+        :data:`ODOM_GAP` (the samples around it are more than ``max_gap_s`` apart)."""
+        s = self.stamps
+        if not s:
+            return None, NO_ODOM
+        t = int(stamp_ns)
+        if t > s[-1]:
+            if t - s[-1] > self.max_extra_ns or len(s) < 2:
+                return (self.poses[-1], "") if t == s[-1] else (None, ODOM_STALE)
+            i = len(s) - 1  # extrapolate a little past the newest sample
+        elif t < s[0]:
+            return None, BEFORE_ODOM
+        else:
+            i = max(bisect.bisect_left(s, t), 1)
+            if s[i - 1] == t or (i < len(s) and s[i] == t):
+                return self.poses[i - 1 if s[i - 1] == t else i], ""
+        a, b = i - 1, i
+        if s[b] - s[a] > self.max_gap_ns:
+            return None, ODOM_GAP
+        return interpolate_pose(self.poses[a], self.poses[b], (t - s[a]) / (s[b] - s[a])), ""
+
+
+@dataclass
+class ScanEntry:
+    """One buffered scan: ``points [N, C]`` float32 radar frame (x y z power doppler ...),
+    ``moving [N]`` bool, ``pose`` T_odom_base at its stamp (None when odometry had none yet) and
+    its Doppler ``ego`` fit."""
+
+    stamp_ns: int
+    points: np.ndarray
+    pose: np.ndarray | None = None
+    moving: np.ndarray | None = None
+    ego: EgoVelocity | None = None
+
+
+class ScanBuffer:
+    """The last ``k_max`` scans within ``max_age_s`` of the newest, sorted by stamp. A late scan
+    goes to its place; one older than ``newest - max_age_s`` is not kept; a repeated stamp
+    replaces the older entry."""
+
+    def __init__(self, k_max: int, max_age_s: float):
+        if k_max < 1 or not max_age_s > 0:
+            from .errors import RollsError
+
+            raise RollsError(f"scan buffer: k_max must be >= 1 and max_age_s > 0, got {k_max}, {max_age_s}")
+        self.k_max = int(k_max)
+        self.max_age_ns = int(max_age_s * 1e9)
+        self.entries: list[ScanEntry] = []
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def insert(self, entry: ScanEntry) -> bool:
+        """Add ``entry``; False when it is too old to keep."""
+        stamps = [e.stamp_ns for e in self.entries]
+        if stamps and entry.stamp_ns < stamps[-1] - self.max_age_ns:
+            return False
+        i = bisect.bisect_left(stamps, entry.stamp_ns)
+        if i < len(stamps) and stamps[i] == entry.stamp_ns:
+            self.entries[i] = entry
+        else:
+            self.entries.insert(i, entry)
+        newest = self.entries[-1].stamp_ns
+        self.entries = [e for e in self.entries if e.stamp_ns >= newest - self.max_age_ns][-self.k_max:]
+        return True
+
+    def window(self, stamp_ns: int, k: int) -> list[ScanEntry]:
+        """Up to ``k`` entries at or before ``stamp_ns`` within ``max_age_s`` of it, oldest first
+        (the last is the scan at ``stamp_ns`` when it is buffered)."""
+        sel = [e for e in self.entries if stamp_ns - self.max_age_ns <= e.stamp_ns <= stamp_ns]
+        return sel[-k:]
+
+
+# ---- accumulation and the dynamic grid ---------------------------------------------------------
+def accumulate(scans: list[np.ndarray], transforms: list[np.ndarray], ages: list[float],
+               moving: list[np.ndarray | None] | None = None) -> np.ndarray:
+    """Scans brought into the current radar frame, one cloud with an age column.
+
+    ``scans[i] [N_i, C]`` float32 (x y z, then measured columns: power, Doppler), ``transforms[i]``
+    4x4 ``T_now_i`` (scan i's radar frame -> the current one: :func:`relative_transform`),
+    ``ages[i]`` s before the current scan (0 for it). Moving points (``moving[i]`` True) of older
+    scans (age > 0) are left out: where the object was is not an obstacle now, and its
+    compensated position would smear a ghost wall along its track. Measured columns are kept as
+    measured (the Doppler stays relative to that scan's own sensor velocity).
+    Returns ``[M, C + 1]`` float32, the age (s) last.
+    """
+    parts = []
+    for i, (pts, t, age) in enumerate(zip(scans, transforms, ages)):
+        keep = None
+        if moving is not None and moving[i] is not None and age > 0:
+            keep = ~np.asarray(moving[i], bool)
+        p = pts if keep is None else pts[keep]
+        moved = p.astype(np.float32, copy=True)
+        moved[:, :3] = (p[:, :3].astype(np.float64) @ t[:3, :3].T + t[:3, 3]).astype(np.float32)
+        parts.append(np.column_stack([moved, np.full(len(p), age, np.float32)]))
+    if not parts:
+        return np.zeros((0, 6), np.float32)
+    return np.concatenate(parts).astype(np.float32, copy=False)
+
+
+def relative_transform(pose_i: np.ndarray, pose_now: np.ndarray, t_base_radar: np.ndarray) -> np.ndarray:
+    """``T_now_i``: scan i's radar frame -> the current radar frame, from ``T_odom_base`` at both
+    stamps and the mount ``t_base_radar`` (all 4x4)."""
+    return invert(pose_now @ t_base_radar) @ pose_i @ t_base_radar
+
+
+def dynamic_grid(points_grid: np.ndarray, moving: np.ndarray, grid: GridSpec,
+                 visible: np.ndarray | None = None) -> np.ndarray:
+    """``[X, Y]`` int8 BEV grid of moving detections (OccupancyGrid values): :data:`DYN_MOVING`
+    in a cell holding a moving point, :data:`DYN_STATIC` in the rest of the radar's field of view
+    ``visible [X, Y]`` bool (without one: cells holding a static point), :data:`DYN_UNKNOWN`
+    elsewhere. ``points_grid [N, >=3]`` grid frame (m), ``moving [N]`` bool."""
+    out = np.full(grid.bev_shape, DYN_UNKNOWN, np.int8)
+    inside = grid.in_bounds(points_grid)
+    cells = grid.point_to_cell(points_grid[inside]) if inside.any() else np.zeros((0, 2), np.int64)
+    mov = np.asarray(moving, bool)[inside]
+    if visible is not None:
+        out[np.asarray(visible, bool)] = DYN_STATIC
+    else:
+        out[cells[~mov, 0], cells[~mov, 1]] = DYN_STATIC
+    out[cells[mov, 0], cells[mov, 1]] = DYN_MOVING
+    return out
