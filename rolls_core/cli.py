@@ -28,6 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("rolls_core.benchmarks", "latency benchmarks against a naive reference (--suite all: every suite)"),
     "info": ("rolls_core.checkpoint", "print a checkpoint's model card"),
     "calibrate": ("rolls_core.calibration", "fit a temperature and bias that calibrate a checkpoint's occupancy"),
+    "export": ("rolls_core.export", "export a checkpoint's dense inference graph to ONNX (--onnx OUT.onnx)"),
 }
 
 

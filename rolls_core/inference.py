@@ -56,6 +56,7 @@ from msg_adapters import DEFAULT_LIMITS
 from .checkpoint import Checkpoint, load
 from .config import from_dict
 from .errors import RollsError
+from .export import BACKENDS
 from .frames import DEFAULT_RADAR_MOUNT, GROUND_ESTIMATES, grid_pose_in_base, ground_plane_z
 from .geometry import from_xyz_rpy, invert, rpy_to_matrix, to_xyz_rpy
 from .grid import GridSpec
@@ -372,13 +373,25 @@ class Predictor:
     the base frame is unknown starts without a radar pose (with a ``radar_mount`` given, it raises
     :class:`RollsError` naming the fix, as :meth:`set_radar_pose` does); only
     :meth:`set_radar_pose_in_grid` works there.
+
+    ``backend``: ``torch`` (the fast or naive path here) or ``onnxruntime``: everything after the
+    TPV encoder runs as the exported graph of :mod:`rolls_core.export` in an onnxruntime session
+    with ``threads`` intra-op threads (CPU only, fast mode); ``onnx_path`` names an exported file,
+    else one is exported into the cache on first use. Same outputs within 1e-4 (probabilities);
+    its timings put the whole graph under ``backbone`` (``occupancy`` is then only the copy-out).
     """
 
     def __init__(self, ckpt: Checkpoint, device: str = "cpu", threads: int | None = None, mode: str = "fast",
                  fov: FovConfig | dict | None = None, obstacle: ObstacleConfig | dict | None = None,
-                 chunk_voxels: int = 8192, grid_in_base: dict | None = None, radar_mount=None):
+                 chunk_voxels: int = 8192, grid_in_base: dict | None = None, radar_mount=None,
+                 backend: str = "torch", onnx_path: str | Path | None = None):
         if mode not in MODES:
             raise RollsError(f"predictor: mode must be one of {MODES}, got {mode!r}")
+        if backend not in BACKENDS:
+            raise RollsError(f"predictor: backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+        if backend == "onnxruntime" and (mode != "fast" or not str(device).startswith("cpu")):
+            raise RollsError(f"predictor: backend onnxruntime runs the fast path on the cpu, got mode {mode!r} "
+                             f"on device {device!r}")
         if threads is not None:
             if int(threads) < 1:
                 raise RollsError(f"predictor: threads must be >= 1, got {threads}")
@@ -422,6 +435,13 @@ class Predictor:
         self.has_bev_seg = self._seg is not None
         self._columns = self._bev_feat = None
         self._pending_planes = None  # planes of a predict(..., bev_seg=False) awaiting finish_bev_seg()
+        self._pending_seg = None  # onnxruntime: the graph's bev_seg of such a predict
+        self.backend = backend
+        self._onnx = None
+        if backend == "onnxruntime":
+            from .export import OnnxBackend
+
+            self._onnx = OnnxBackend(ckpt, int(threads) if threads is not None else torch.get_num_threads(), onnx_path)
         if self.has_bev_seg:  # occupancy features [X', Y', Z, H] of the head's columns (every bev_stride-th
             st = self._seg.stride  # in x and y), gathered slab by slab and pooled once per frame (few large ops)
             self._columns = torch.empty(-(-X // st), -(-Y // st), Z, widths[0], device=self.device)
@@ -435,9 +455,11 @@ class Predictor:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path | None, device: str = "cpu", threads: int | None = None,
-                        mode: str = "fast", **kwargs) -> "Predictor":
-        """Load ``path`` (``None``: the bundled ``rolls_core/weights/default.pt``)."""
-        return cls(load(path, map_location="cpu"), device=device, threads=threads, mode=mode, **kwargs)
+                        mode: str = "fast", backend: str = "torch", **kwargs) -> "Predictor":
+        """Load ``path`` (``None``: the bundled ``rolls_core/weights/default.pt``); ``backend``:
+        ``torch`` or ``onnxruntime`` (class docstring)."""
+        return cls(load(path, map_location="cpu"), device=device, threads=threads, mode=mode, backend=backend,
+                   **kwargs)
 
     def check_radar_pose(self, xyz, rpy) -> float:
         """The mounting ground (grid-frame z, m) of the radar mounted at ``xyz`` (m), ``rpy`` (rad)
@@ -546,12 +568,17 @@ class Predictor:
         m = self.model
         with torch.inference_mode():
             enc = m.encoder(pts, self._batch0.new_zeros(pts.shape[0]) if pts.shape[0] else self._batch0, 1)
+            if self._onnx is not None:
+                return self._onnx.run(enc)["logits"]
             planes = {p: m.backbones[p](enc[p]) for p in enc}
             return self._dense_logits(planes).cpu().numpy().copy(order="C")
 
     def finish_bev_seg(self) -> np.ndarray | None:
         """``[X, Y]`` uint8 BEV segmentation of the last ``predict(points, bev_seg=False)``
         (identical to what ``predict(points)`` returns); None when nothing is pending."""
+        if self._onnx is not None:
+            seg, self._pending_seg = self._pending_seg, None
+            return seg
         planes, self._pending_planes = self._pending_planes, None
         if planes is None:
             return None
@@ -589,20 +616,28 @@ class Predictor:
             bidx = self._batch0.new_zeros(pts.shape[0]) if pts.shape[0] else self._batch0
             enc = m.encoder(pts, bidx, 1)
             t1 = time.perf_counter()
-            planes = {p: m.backbones[p](enc[p]) for p in enc}
-            height = m.height2(planes["bev"])[0] + float(self.grid.height_origin)  # above the origin -> grid z
-            t2 = time.perf_counter()
-            logit = self._dense_logits(planes)
-            if self._calibrated:  # every published probability (grid, 3D cloud) derives from this one
-                logit = logit.div_(self.temperature).add_(self.bias)
-            prob = logit.sigmoid_()
-            occupancy = prob.cpu().numpy().copy(order="C")  # always a fresh array: buffers are reused
-            height_map = height.cpu().numpy().astype(np.float32, copy=True)
-            t3 = time.perf_counter()
-            self._pending_planes = None
-            if self.has_bev_seg and not bev_seg:
-                self._pending_planes = planes
-            bev_seg = self._bev_seg(planes) if self.has_bev_seg and bev_seg else None
+            if self._onnx is not None:  # the graph computes the calibration and the BEV head too
+                out = self._onnx.run(enc)
+                t2 = time.perf_counter()
+                occupancy, height_map, seg = out["occupancy"], out["height"], out.get("bev_seg")
+                self._pending_seg = seg if not bev_seg else None
+                bev_seg = seg if bev_seg else None
+                t3 = time.perf_counter()
+            else:
+                planes = {p: m.backbones[p](enc[p]) for p in enc}
+                height = m.height2(planes["bev"])[0] + float(self.grid.height_origin)  # above the origin -> grid z
+                t2 = time.perf_counter()
+                logit = self._dense_logits(planes)
+                if self._calibrated:  # every published probability (grid, 3D cloud) derives from this one
+                    logit = logit.div_(self.temperature).add_(self.bias)
+                prob = logit.sigmoid_()
+                occupancy = prob.cpu().numpy().copy(order="C")  # always a fresh array: buffers are reused
+                height_map = height.cpu().numpy().astype(np.float32, copy=True)
+                t3 = time.perf_counter()
+                self._pending_planes = None
+                if self.has_bev_seg and not bev_seg:
+                    self._pending_planes = planes
+                bev_seg = self._bev_seg(planes) if self.has_bev_seg and bev_seg else None
         t3s = time.perf_counter()
         ground, source = band_ground(self.grid, self.obstacle, occupancy, self.visible, self.mount_ground_z)
         obstacle = band_grid(self.grid, self.obstacle, occupancy, self.visible, ground, pts.cpu().numpy())

@@ -1,4 +1,4 @@
-"""The Predictor the node's parameters name (``checkpoint``, ``device``, ``threads``, ``obstacle.*``,
+"""The Predictor the node's parameters name (``checkpoint``, ``device``, ``threads``, ``backend``, ``obstacle.*``,
 ``legacy.grid_in_base.*``):
 how the node, ``rolls replay`` and the node benchmarks load the model."""
 from __future__ import annotations
@@ -10,10 +10,11 @@ from rolls_core.errors import RollsError
 from .params import NodeConfig
 
 
-def load_predictor(config: NodeConfig) -> Any:
+def load_predictor(config: NodeConfig, backend: str | None = None) -> Any:
     """The ``rolls_core.inference.Predictor`` of ``config`` (empty checkpoint: the bundled default),
-    on the device of :func:`resolve_device`. Raises :class:`RollsError` for a missing or foreign
-    checkpoint."""
+    on the device of :func:`resolve_device`, with ``backend`` (``torch`` | ``onnxruntime``; None: the
+    config's ``backend`` parameter, else torch). Raises :class:`RollsError` for a missing or foreign
+    checkpoint, or onnxruntime asked for without the package."""
     try:
         import torch
 
@@ -22,7 +23,8 @@ def load_predictor(config: NodeConfig) -> Any:
         raise RollsError(f"the inference module cannot be imported ({exc})") from exc
     return Predictor.from_checkpoint(config["checkpoint"] or None, device=resolve_device(config["device"], torch),
                                      threads=config["threads"], obstacle=config.obstacle,
-                                     grid_in_base=config.grid_in_base, radar_mount=config.extrinsic)
+                                     grid_in_base=config.grid_in_base, radar_mount=config.extrinsic,
+                                     backend=backend or config.values.get("backend", "torch"))
 
 
 def resolve_device(device: str, torch: Any) -> str:
