@@ -28,6 +28,8 @@ setup(
         "train": ["torch==2.13.0", "rosbags", "scipy", "tqdm", "matplotlib"],
         # Simulator-only dependencies (ray casting); never needed by the node.
         "sim": ["rosbags", "scipy", "tqdm", "matplotlib"],
+        # The onnxruntime inference backend and `rolls export --onnx`; the node runs without it.
+        "onnx": ["onnxruntime==1.32.0", "onnx==1.23.2"],
     },
     zip_safe=True,
     maintainer="rolls developers",
