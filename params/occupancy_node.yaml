@@ -2,6 +2,7 @@
 # is declared in rolls_ros/params.py; `occupancy_node --help` lists them. `*` = fixed once running.
 occupancy_node:
   ros__parameters:
+    autostart: true                   # * configure + activate at start; false: wait for a lifecycle manager
     input_topic: /radar/points        # * radar sensor_msgs/PointCloud2 (sensor-data QoS)
     radar_frame: ""                   # frame_id the clouds must carry; "" accepts any (first one logged)
     sensor: sim                       # * sim | ti_iwr6843 | conti_ars548 | oculii_eagle | zf_frgen21 | my.yaml

@@ -43,6 +43,8 @@ class ParamSpec:
 
 
 PARAMS: tuple[ParamSpec, ...] = (
+    ParamSpec("autostart", True, "bool", "configure and activate at start (the lifecycle transitions); false: stay "
+              "unconfigured until a lifecycle manager drives the node", runtime=False),
     ParamSpec("input_topic", "/radar/points", "str", "radar sensor_msgs/PointCloud2 topic (sensor-data QoS)",
               runtime=False),
     ParamSpec("radar_frame", "", "str",
