@@ -68,7 +68,7 @@ def doppler_ego_velocity(points: np.ndarray, doppler: np.ndarray, rng: np.random
                          planar: bool = False, threshold: float = 0.3, hypotheses: int = 128,
                          min_points: int = 6, min_inlier_ratio: float = 0.2, refits: int = 2,
                          sector_deg: float = 4.0, prior: np.ndarray | None = None,
-                         prior_tolerance: float = 2.0) -> EgoVelocity:
+                         prior_tolerance: float = 2.0, score_points: int = 384) -> EgoVelocity:
     """Instantaneous radar ego-motion: RANSAC over ``v_r = -d . v_sensor`` of static points.
 
     ``points [N, >=3]`` radar frame (m), ``doppler [N]`` radial velocity (m/s, the convention of the
@@ -95,8 +95,10 @@ def doppler_ego_velocity(points: np.ndarray, doppler: np.ndarray, rng: np.random
     ok = np.abs(det) > 1e-6  # repeated or collinear picks: no unique solution
     sys_a[~ok] = np.eye(m)
     v = np.linalg.solve(sys_a, sys_b[..., None])[..., 0]  # [H, m]
-    res = r[None, :] + v @ a.T  # [H, N]
-    sector = np.floor(np.arctan2(d[:, 1], d[:, 0]) / np.deg2rad(sector_deg)).astype(np.int64)
+    # hypotheses are scored on at most score_points points; the refits below use all of them
+    sub = rng.choice(n, score_points, replace=False) if n > score_points else slice(None)
+    res = r[None, sub] + v @ a[sub].T  # [H, S]
+    sector = np.floor(np.arctan2(d[sub, 1], d[sub, 0]) / np.deg2rad(sector_deg)).astype(np.int64)
     _, inverse, counts = np.unique(sector, return_inverse=True, return_counts=True)
     weight = 1.0 / counts[inverse]
     score = np.minimum(res * res, threshold * threshold) @ weight
@@ -105,9 +107,10 @@ def doppler_ego_velocity(points: np.ndarray, doppler: np.ndarray, rng: np.random
         score[np.linalg.norm(v - np.asarray(prior, np.float64)[:m], axis=1) > prior_tolerance] = np.inf
     best = int(np.argmin(score))
     if not np.isfinite(score[best]):
-        return EgoVelocity(None, none, planar=planar, reason="no non-degenerate hypothesis")
-    inl = np.abs(res[best]) < threshold
+        why = "near the prior" if prior is not None else "non-degenerate"
+        return EgoVelocity(None, none, planar=planar, reason=f"no {why} hypothesis")
     vb = v[best]
+    inl = np.abs(r + a @ vb) < threshold
     for _ in range(refits):
         if inl.sum() < m + 1:
             break
@@ -139,6 +142,31 @@ def moving_mask(v_comp: np.ndarray, threshold: float = 0.5, doppler_sigma: float
     """``[N]`` bool: ``|v_comp| > max(threshold, n_sigma * doppler_sigma)`` (m/s), so a noisier
     Doppler (or ego-velocity) raises the bar above its own noise."""
     return np.abs(np.asarray(v_comp)) > max(float(threshold), n_sigma * float(doppler_sigma))
+
+
+def supported(points: np.ndarray, v_comp: np.ndarray, moving: np.ndarray, cell: float = 1.0,
+              dv: float = 1.0, min_neighbours: int = 1) -> np.ndarray:
+    """``moving [N]`` keeping only points with at least ``min_neighbours`` other moving points
+    that agree: in the same or a neighbouring ``cell`` m BEV cell and the same or a neighbouring
+    ``dv`` m/s bin of ``v_comp`` (so within about 2 cells and 2 bins). An object gives several
+    detections that agree; a false alarm (clutter, random Doppler) stands alone."""
+    idx = np.flatnonzero(moving)
+    if idx.size == 0 or min_neighbours <= 0:
+        return np.asarray(moving, bool).copy()
+    p = np.asarray(points, np.float64)[idx]
+    key = np.column_stack([np.floor(p[:, 0] / cell), np.floor(p[:, 1] / cell),
+                           np.floor(np.asarray(v_comp, np.float64)[idx] / dv)]).astype(np.int64)
+    base = np.int64(1 << 20)
+    packed = lambda k: (k[:, 0] * base + k[:, 1]) * base + k[:, 2]  # noqa: E731 - bins span < 2^20
+    keys, counts = np.unique(packed(key), return_counts=True)
+    total = np.zeros(len(idx), np.int64)
+    for off in np.stack(np.meshgrid(*[(-1, 0, 1)] * 3, indexing="ij"), -1).reshape(-1, 3):
+        q = packed(key + off)
+        at = np.minimum(np.searchsorted(keys, q), len(keys) - 1)
+        total += np.where(keys[at] == q, counts[at], 0)
+    out = np.zeros(len(moving), bool)
+    out[idx[total - 1 >= min_neighbours]] = True
+    return out
 
 
 def sensor_velocity(t_base_radar: np.ndarray, v_base: np.ndarray, omega_base: np.ndarray) -> np.ndarray:
@@ -202,20 +230,34 @@ class OdometryBuffer:
         self.max_extra_ns = int(max_extrapolation_s * 1e9)
         self.stamps: list[int] = []
         self.poses: list[np.ndarray] = []
+        self.twists: list[np.ndarray] = []
 
     def __len__(self) -> int:
         return len(self.stamps)
 
-    def add(self, stamp_ns: int, pose: np.ndarray) -> None:
-        """Insert one sample (late and out-of-order ones go to their place)."""
+    def add(self, stamp_ns: int, pose: np.ndarray, twist: np.ndarray | None = None) -> None:
+        """Insert one sample (late and out-of-order ones go to their place); ``twist [6]``: linear
+        (m/s) and angular (rad/s) velocity in the base frame, as nav_msgs/Odometry gives it."""
+        tw = np.full(6, np.nan) if twist is None else np.asarray(twist, np.float64).reshape(6)
         i = bisect.bisect_left(self.stamps, int(stamp_ns))
         if i < len(self.stamps) and self.stamps[i] == int(stamp_ns):
-            self.poses[i] = np.asarray(pose, np.float64)
+            self.poses[i], self.twists[i] = np.asarray(pose, np.float64), tw
         else:
             self.stamps.insert(i, int(stamp_ns))
             self.poses.insert(i, np.asarray(pose, np.float64))
+            self.twists.insert(i, tw)
         cut = bisect.bisect_left(self.stamps, self.stamps[-1] - self.max_age_ns)
-        del self.stamps[:cut], self.poses[:cut]
+        del self.stamps[:cut], self.poses[:cut], self.twists[:cut]
+
+    def twist_at(self, stamp_ns: int) -> np.ndarray | None:
+        """``[6]`` twist of the sample nearest ``stamp_ns`` (None without one, or when that sample
+        carries none); call after :meth:`pose_at` gave a pose, which checks the stamp is covered."""
+        if not self.stamps:
+            return None
+        i = bisect.bisect_left(self.stamps, int(stamp_ns))
+        near = [j for j in (i - 1, i) if 0 <= j < len(self.stamps)]
+        j = min(near, key=lambda k: abs(self.stamps[k] - int(stamp_ns)))
+        return None if np.isnan(self.twists[j]).any() else self.twists[j]
 
     def pose_at(self, stamp_ns: int) -> tuple[np.ndarray | None, str]:
         """``(T_odom_base at stamp_ns, "")``, or ``(None, reason)``: :data:`NO_ODOM` (no sample),

@@ -1,0 +1,207 @@
+"""The node-side temporal input: the last K radar scans, odometry, and the moving detections.
+
+:class:`TemporalInput` is what the node (and ``rolls replay``) calls once per decoded radar
+cloud, before the Predictor (no rclpy here: the node owns the subscription and publishers)::
+
+    temporal = TemporalInput(predictor.grid, t_base_radar, t_grid_radar, k=5)
+    on /odom:          temporal.add_odometry(msg)                    # nav_msgs/Odometry
+    on a radar cloud:  out = temporal.process(points_radar, stamp_ns)
+                       points_grid = predictor.to_grid(out.points)   # [N, 5] as today
+                       messages = temporal.build_messages(out, header, classes)
+
+``k=1`` gives the decoded points unchanged (the same array: today's single-scan input). ``k>1``
+gives the last ``k`` scans within ``max_age_s`` in the current radar frame: by odometry when
+``/odom`` covers the scans' stamps (mode ``odom``), else by a constant-velocity motion from the
+current scan's Doppler ego-velocity (mode ``doppler``), else the current scan alone (mode
+``single``); ``status["fallback"]`` says why a better mode was not used. Moving points of the
+older scans are left out (:func:`rolls_core.motion.accumulate`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from rolls_core.geometry import invert, make_transform, quaternion_to_matrix
+from rolls_core.grid import GridSpec
+from rolls_core.motion import (OdometryBuffer, ScanBuffer, ScanEntry, accumulate, base_twist, compensate_doppler,
+                               constant_velocity_motion, doppler_ego_velocity, dynamic_grid, moving_mask,
+                               relative_transform, sensor_velocity, supported)
+
+DYNAMIC_TOPIC = "/rolls/dynamic"
+DYNAMIC_GRID_TOPIC = "/rolls/dynamic/grid"
+DYNAMIC_TYPES = {DYNAMIC_TOPIC: "sensor_msgs/msg/PointCloud2", DYNAMIC_GRID_TOPIC: "nav_msgs/msg/OccupancyGrid"}
+# /rolls/dynamic's point layout: grid frame (m), ego-compensated radial velocity (m/s), power (model dB)
+DYNAMIC_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("v_r_comp", "<f4"), ("power", "<f4")])
+# scans in the buffer beyond the K used: late scans still find their neighbours
+_BUFFER_SLACK = 2
+
+
+def odometry_to_pose(msg: Any) -> tuple[int, np.ndarray, np.ndarray]:
+    """A nav_msgs/Odometry (rclpy or rosbags) -> ``(stamp ns, T_odom_base 4x4, twist [6])``: the
+    pose of ``child_frame_id`` in ``header.frame_id``, its linear (m/s) and angular (rad/s)
+    velocity in ``child_frame_id`` (the message's own convention)."""
+    st = msg.header.stamp
+    stamp = int(st.sec) * 1_000_000_000 + int(getattr(st, "nanosec", getattr(st, "nsec", 0)))
+    p, q = msg.pose.pose.position, msg.pose.pose.orientation
+    t = make_transform((p.x, p.y, p.z), quaternion_to_matrix((q.x, q.y, q.z, q.w)))
+    lin, ang = msg.twist.twist.linear, msg.twist.twist.angular
+    return stamp, t, np.array([lin.x, lin.y, lin.z, ang.x, ang.y, ang.z], np.float64)
+
+
+@dataclass
+class TemporalOutput:
+    """One scan's temporal result.
+
+    Attributes:
+        points: model input, radar frame of the current scan: ``[N, 5]`` x y z power doppler
+            (``with_age``: ``[N, 6]``, the age in s last; no checkpoint takes it yet).
+        dynamic: ``[M]`` :data:`DYNAMIC_DTYPE` moving detections of the current scan (grid frame).
+        grid: ``[X, Y]`` int8 dynamic BEV grid (100 moving, 0 static in view, -1 unknown).
+        v_comp: ``[P]`` float32 ego-compensated radial velocity of the current scan's points
+            (m/s; 0 without an ego velocity).
+        moving: ``[P]`` bool, the current scan's points taken as moving.
+        status: ``mode`` (odom | doppler | single), ``k`` (scans used), ``ego_velocity`` ([3]
+            radar frame m/s or None), ``ego_source`` (odom | doppler | none), ``fallback`` (why
+            odometry or Doppler was not used, "" when all was well), ``moving_points``.
+    """
+
+    points: np.ndarray
+    dynamic: np.ndarray
+    grid: np.ndarray
+    v_comp: np.ndarray
+    moving: np.ndarray
+    status: dict
+
+
+class TemporalInput:
+    """Scan buffer, odometry buffer and Doppler ego-motion for one radar.
+
+    Args:
+        grid: the model's GridSpec (the dynamic grid's geometry).
+        t_base_radar: 4x4 radar mount in the base frame (odometry's child frame).
+        t_grid_radar: 4x4 radar pose in the grid frame (default ``t_base_radar``: a ground-aligned grid).
+        k: scans per model input (1 = the current scan only).
+        max_age_s: oldest scan used, s before the current one.
+        with_age: add the age column to ``points`` (a 6th column).
+        planar: Doppler fit in the radar's xy plane (radars with a coarse elevation, e.g. TI).
+        moving_threshold: |v_r_comp| above which a point is moving (m/s).
+        min_support: other agreeing moving points within 2 m a moving point needs
+            (:func:`rolls_core.motion.supported`; 0 = off).
+        doppler_sigma: the radar's Doppler noise (m/s); the moving bar is at least 3 sigma.
+        odom_max_gap_s, odom_max_extrapolation_s: see :class:`rolls_core.motion.OdometryBuffer`.
+        visible: ``[X, Y]`` bool field of view for the dynamic grid (the Predictor's ``visible``).
+        seed: RANSAC's random stream.
+    """
+
+    def __init__(self, grid: GridSpec, t_base_radar: np.ndarray, t_grid_radar: np.ndarray | None = None, k: int = 1,
+                 max_age_s: float = 0.5, with_age: bool = False, planar: bool = False, moving_threshold: float = 0.5,
+                 doppler_sigma: float = 0.1, min_support: int = 1, odom_max_gap_s: float = 0.2, odom_max_extrapolation_s: float = 0.05,
+                 visible: np.ndarray | None = None, seed: int = 0):
+        self.grid = grid
+        self.k = int(k)
+        self.with_age = with_age
+        self.planar = planar
+        self.moving_threshold = moving_threshold
+        self.doppler_sigma = doppler_sigma
+        self.min_support = min_support
+        self.scans = ScanBuffer(self.k + _BUFFER_SLACK, max_age_s)
+        self.odom = OdometryBuffer(max(2.0, 2 * max_age_s), odom_max_gap_s, odom_max_extrapolation_s)
+        self.rng = np.random.default_rng(seed)
+        self.set_mount(t_base_radar, t_grid_radar, visible)
+        self._last: tuple[int, np.ndarray] | None = None  # (stamp, sensor velocity): the next fit's prior
+
+    def set_mount(self, t_base_radar: np.ndarray, t_grid_radar: np.ndarray | None = None,
+                  visible: np.ndarray | None = None) -> None:
+        """A new radar mount (the node's radar_to_grid changed)."""
+        self.t_base_radar = np.asarray(t_base_radar, np.float64)
+        self.t_grid_radar = self.t_base_radar if t_grid_radar is None else np.asarray(t_grid_radar, np.float64)
+        self.visible = visible
+
+    def add_odometry(self, msg: Any) -> None:
+        """One nav_msgs/Odometry (any arrival order)."""
+        stamp, pose, twist = odometry_to_pose(msg)
+        self.odom.add(stamp, pose, twist)
+
+    def _ego(self, pts: np.ndarray, stamp: int, pose_now: np.ndarray | None) -> tuple[Any, np.ndarray | None, str]:
+        """(Doppler fit, sensor velocity [3] or None, its source)."""
+        prior, tol = None, 2.0
+        if self._last is not None and 0 < stamp - self._last[0] <= 5e8:
+            prior, tol = self._last[1], 1.0 + 10.0 * (stamp - self._last[0]) / 1e9  # 10 m/s^2 of change at most
+        fit = doppler_ego_velocity(pts[:, :3], pts[:, 4], self.rng, planar=self.planar, prior=prior,
+                                   prior_tolerance=tol)
+        if fit.velocity is None and prior is not None:  # a wrong prior must not lock the fit out
+            fit = doppler_ego_velocity(pts[:, :3], pts[:, 4], self.rng, planar=self.planar)
+        twist = self.odom.twist_at(stamp) if pose_now is not None else None
+        if twist is not None:
+            return fit, sensor_velocity(self.t_base_radar, twist[:3], twist[3:]), "odom"
+        if fit.velocity is not None:
+            return fit, fit.velocity, "doppler"
+        return fit, None, "none"
+
+    def process(self, points: np.ndarray, stamp_ns: int) -> TemporalOutput:
+        """One decoded radar cloud ``points [P, 5]`` float32 (radar frame, model scale) at
+        ``stamp_ns`` -> :class:`TemporalOutput`."""
+        pts = np.asarray(points)
+        stamp = int(stamp_ns)
+        pose_now, odom_reason = self.odom.pose_at(stamp)
+        fit, v_s, source = self._ego(pts, stamp, pose_now)
+        if v_s is not None:
+            v_comp = compensate_doppler(pts[:, :3], pts[:, 4], v_s, self.planar)
+            moving = supported(pts, v_comp, moving_mask(v_comp, self.moving_threshold, self.doppler_sigma),
+                               min_neighbours=self.min_support)
+            self._last = (stamp, v_s)
+        else:
+            v_comp, moving = np.zeros(len(pts), np.float32), np.zeros(len(pts), bool)
+            self._last = None
+        self.scans.insert(ScanEntry(stamp, pts, pose_now, moving, fit))
+        fallback = [odom_reason] if odom_reason else []
+        if v_s is None:
+            fallback.append(f"doppler: {fit.reason}")
+        used, transforms, ages, how = [], [], [], set()
+        if self.k > 1:
+            cv = base_twist(self.t_base_radar, fit.velocity) if fit.velocity is not None else None
+            for e in self.scans.window(stamp, self.k)[:-1]:
+                dt = (stamp - e.stamp_ns) / 1e9
+                pose_i = e.pose if e.pose is not None else self.odom.pose_at(e.stamp_ns)[0]  # odometry may come late
+                if pose_now is not None and pose_i is not None:
+                    t, kind = relative_transform(pose_i, pose_now, self.t_base_radar), "odom"
+                elif cv is not None:
+                    delta = constant_velocity_motion(cv[0], cv[1], dt)
+                    t, kind = invert(self.t_base_radar) @ invert(delta) @ self.t_base_radar, "doppler"
+                else:
+                    continue
+                used.append(e)
+                transforms.append(t)
+                ages.append(dt)
+                how.add(kind)
+        if used:
+            acc = accumulate([e.points for e in used] + [pts], transforms + [np.eye(4)], ages + [0.0],
+                             [e.moving for e in used] + [None])  # the current scan keeps its moving points
+            out_points = acc if self.with_age else np.ascontiguousarray(acc[:, :5])
+        elif self.with_age:
+            out_points = np.column_stack([pts, np.zeros(len(pts), np.float32)]).astype(np.float32)
+        else:
+            out_points = pts  # the single-scan input, untouched
+        mode = "single" if not used else ("doppler" if "doppler" in how else "odom")
+        in_grid = pts[:, :3].astype(np.float64) @ self.t_grid_radar[:3, :3].T + self.t_grid_radar[:3, 3]
+        dyn = np.empty(int(moving.sum()), DYNAMIC_DTYPE)
+        for i, c in enumerate("xyz"):
+            dyn[c] = in_grid[moving, i]
+        dyn["v_r_comp"], dyn["power"] = v_comp[moving], pts[moving, 3]
+        status = {"mode": mode, "k": 1 + len(used), "ego_velocity": None if v_s is None else [float(v) for v in v_s],
+                  "ego_source": source, "fallback": "; ".join(fallback) if self.k > 1 or v_s is None else "",
+                  "moving_points": int(moving.sum())}
+        return TemporalOutput(out_points, dyn, dynamic_grid(in_grid, moving, self.grid, self.visible), v_comp,
+                              moving, status)
+
+    def build_messages(self, out: TemporalOutput, header: Any, classes: Any) -> dict[str, Any]:
+        """``{DYNAMIC_TOPIC: PointCloud2, DYNAMIC_GRID_TOPIC: OccupancyGrid}`` of ``out``, with
+        ``header`` (the grid frame and the radar cloud's stamp) and the message ``classes``
+        (``msg_adapters.rclpy_classes()`` or ``rosbags_classes()``)."""
+        import msg_adapters
+
+        return {DYNAMIC_TOPIC: msg_adapters.numpy_to_pointcloud2(out.dynamic, header, classes=classes),
+                DYNAMIC_GRID_TOPIC: msg_adapters.numpy_to_occupancy_grid(out.grid, self.grid, header, classes=classes)}
+
