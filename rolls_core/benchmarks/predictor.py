@@ -15,6 +15,11 @@ Top-level keys are the 1,000-point paper-grid case: ``p50_ms``, ``p99_ms``, ``na
 same backbone with and without the head of ``params/train_bev_seg.yaml`` (or the bundled
 default's head), calls alternating so machine load hits both alike; ``delta_p50_ms`` (wall) and
 ``delta_cpu_p50_ms`` (process CPU time) against the target of +10 ms.
+
+``backends``: the torch and onnxruntime backends (:mod:`rolls_core.export`) of the bundled
+model (else a random-init one) at 1 thread, 1,000 points, full ``predict`` calls alternating:
+``torch`` and ``onnxruntime`` each with p50 / p99 / CPU p50, and ``ratio_p50`` (onnxruntime over
+torch); ``onnxruntime`` is ``{"skipped": reason}`` when the package is not installed.
 """
 from __future__ import annotations
 
@@ -134,6 +139,17 @@ def run(quick: bool) -> dict:
                  "runs": result["bev_seg"]["runs"], "model": result["bev_seg"]["model"]})
     notes.append(f"bev_seg head: +{result['bev_seg']['delta_p50_ms']:.1f} ms p50 wall, "
                  f"+{result['bev_seg']['delta_cpu_p50_ms']:.1f} ms CPU over the same model without it")
+    with tempfile.TemporaryDirectory(prefix="rolls-bench-") as tmp:
+        result["backends"] = backends_case(Path(tmp), runs=max(runs, 40))
+    b = result["backends"]
+    for name in ("torch", "onnxruntime"):
+        if "p50_ms" in b[name]:
+            rows.append({"grid": "128x128x15", "points": 1000, "mode": f"fast, backend {name}, 1 thread",
+                         "p50_ms": b[name]["p50_ms"], "p99_ms": b[name]["p99_ms"], "cpu_p50_ms": b[name]["cpu_p50_ms"],
+                         "runs": b[name]["runs"], "model": b["model"]})
+    notes.append(f"backends at 1 thread: torch p50 {b['torch']['p50_ms']:.1f} ms, onnxruntime "
+                 + (f"p50 {b['onnxruntime']['p50_ms']:.1f} ms (x{b['ratio_p50']:.2f} of torch)"
+                    if "p50_ms" in b["onnxruntime"] else b["onnxruntime"]["skipped"]))
     result["table"] = [{k: v for k, v in r.items() if k != "model"} for r in rows]
     result["notes"] = notes + [f"targets: {result['targets']}"]
     return result
@@ -180,3 +196,51 @@ def bev_seg_case(tmp: Path, threads: int, runs: int) -> dict:
             "p99_ms": float(np.percentile(wall["bev_seg"], 99)), "delta_p50_ms": p50["bev_seg"] - p50["plain"],
             "plain_cpu_p50_ms": cpu50["plain"], "cpu_p50_ms": cpu50["bev_seg"],
             "delta_cpu_p50_ms": cpu50["bev_seg"] - cpu50["plain"]}
+
+
+def backends_case(tmp: Path, runs: int) -> dict:
+    """The torch and onnxruntime Predictors of one model at 1 thread, ``predict`` calls alternating
+    (the export goes to ``tmp``); torch's thread count is restored afterwards."""
+    import torch
+
+    from ..checkpoint import DEFAULT_CHECKPOINT, load, save
+    from ..errors import RollsError
+    from ..export import export_onnx
+    from ..grid import GridSpec
+    from ..inference import Predictor
+    from ..model import ModelConfig, RollsNet
+
+    before = torch.get_num_threads()
+    if DEFAULT_CHECKPOINT.exists():
+        ckpt = load(DEFAULT_CHECKPOINT)
+    else:
+        torch.manual_seed(0)
+        ckpt = load(save(tmp / "random.pt", RollsNet(ModelConfig(), GridSpec()).eval(), stage="bench",
+                         model_id="random-init-128x128x15"))
+    out: dict = {"model": ckpt.model_id, "threads": 1, "points": 1000}
+    preds = {"torch": Predictor(ckpt, threads=1)}
+    try:
+        preds["onnxruntime"] = Predictor(ckpt, threads=1, backend="onnxruntime",
+                                         onnx_path=export_onnx(ckpt, tmp / "model.onnx"))
+    except RollsError as exc:  # the optional package is missing: time torch alone
+        out["onnxruntime"] = {"skipped": str(exc)}
+    try:
+        pts = radar_like_points(ckpt.grid, 1000, seed=1000)
+        wall: dict[str, list] = {n: [] for n in preds}
+        cpu: dict[str, list] = {n: [] for n in preds}
+        order = list(preds)
+        for i in range(10 + max(runs, 5)):
+            for name in (order if i % 2 else order[::-1]):
+                c0, t0 = time.process_time(), time.perf_counter()
+                preds[name].predict(pts)
+                if i >= 10:  # after warm-up
+                    wall[name].append((time.perf_counter() - t0) * 1e3)
+                    cpu[name].append((time.process_time() - c0) * 1e3)
+    finally:
+        torch.set_num_threads(before)
+    for name in preds:
+        out[name] = {"p50_ms": float(np.median(wall[name])), "p99_ms": float(np.percentile(wall[name], 99)),
+                     "cpu_p50_ms": float(np.median(cpu[name])), "runs": len(wall[name])}
+    if "onnxruntime" in preds:
+        out["ratio_p50"] = out["onnxruntime"]["p50_ms"] / out["torch"]["p50_ms"]
+    return out
