@@ -57,7 +57,7 @@ def require(package: str, what: str):
 
 
 class DenseGraph(nn.Module):
-    """The exported part of a (BatchNorm-folded, eval) model: encoder planes -> the outputs of
+    """The exported part of an eval-mode model: encoder planes -> the outputs of
     the module docstring, for one frame. The dense occupancy is the fast path's algebra on the
     whole grid at once: hidden features ``[X, Z, H, Y]`` (y innermost), each later layer one
     batched ``[H_out, H] @ [H, Y]`` matmul."""
@@ -136,9 +136,8 @@ def metadata(ckpt: Checkpoint) -> dict[str, str]:
 def export_onnx(ckpt: Checkpoint, out: str | Path, opset: int = OPSET) -> Path:
     """Write the :class:`DenseGraph` of ``ckpt`` to ``out`` (atomically) with its metadata; returns ``out``."""
     onnx = require("onnx", "rolls export --onnx")
-    from .inference import fold_batchnorm
-
-    graph = DenseGraph(fold_batchnorm(ckpt.build_model("cpu")), *ckpt.temperature_bias).eval()
+    # eval mode: the exporter folds each BatchNorm into its convolution, as the torch fast path does
+    graph = DenseGraph(ckpt.build_model("cpu"), *ckpt.temperature_bias).eval()
     buf = io.BytesIO()
     with torch.inference_mode(False), torch.no_grad(), warnings.catch_warnings():
         # the tracer warns that shapes become constants: the graph is for this grid only, by design
