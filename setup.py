@@ -20,7 +20,7 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
-        ("share/" + package_name + "/params", glob("params/*.yaml")),
+        ("share/" + package_name + "/params", glob("params/*.yaml") + glob("params/*.rviz")),
     ],
     install_requires=["setuptools", "numpy", "pyyaml"],
     extras_require={
