@@ -142,6 +142,7 @@ def export_onnx(ckpt: Checkpoint, out: str | Path, opset: int = OPSET) -> Path:
     with torch.inference_mode(False), torch.no_grad(), warnings.catch_warnings():
         # the tracer warns that shapes become constants: the graph is for this grid only, by design
         warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        warnings.simplefilter("ignore", DeprecationWarning)  # the TorchScript exporter's notice, chosen above
         torch.onnx.export(graph, plane_inputs(graph.model), buf, input_names=list(INPUTS),
                           output_names=graph.output_names(), opset_version=int(opset), dynamo=False,
                           do_constant_folding=True)
