@@ -68,15 +68,16 @@ def doppler_ego_velocity(points: np.ndarray, doppler: np.ndarray, rng: np.random
                          planar: bool = False, threshold: float = 0.3, hypotheses: int = 128,
                          min_points: int = 6, min_inlier_ratio: float = 0.2, refits: int = 2,
                          sector_deg: float = 4.0, prior: np.ndarray | None = None,
-                         prior_tolerance: float = 2.0, score_points: int = 384) -> EgoVelocity:
+                         prior_tolerance: float = 2.0, score_points: int = 384, ring_m: float = 5.0) -> EgoVelocity:
     """Instantaneous radar ego-motion: RANSAC over ``v_r = -d . v_sensor`` of static points.
 
     ``points [N, >=3]`` radar frame (m), ``doppler [N]`` radial velocity (m/s, the convention of the
     module docstring). All ``hypotheses`` minimal solves (3 points; 2 when ``planar``) run at once
     as one batched solve; the hypothesis with the best truncated-square score (MSAC) gives the
     inliers (``|residual| < threshold`` m/s), then ``refits`` least-squares refits on the inliers.
-    The score weighs each point by one over the points in its ``sector_deg`` azimuth sector, so a
-    vehicle close by (many points in a few sectors) cannot outvote the static scene around it;
+    The score weighs each point by one over the points in its cell of ``sector_deg`` azimuth by
+    ``ring_m`` range, so a vehicle close by (many points in a few cells) cannot outvote the static
+    scene spread over the field of view;
     ``prior [3]`` (radar frame, e.g. the previous scan's fit or odometry) rejects hypotheses more
     than ``prior_tolerance`` m/s away from it.
     No fit (``velocity`` None, ``reason`` set) for fewer than ``min_points`` points or a best
@@ -98,7 +99,9 @@ def doppler_ego_velocity(points: np.ndarray, doppler: np.ndarray, rng: np.random
     # hypotheses are scored on at most score_points points; the refits below use all of them
     sub = rng.choice(n, score_points, replace=False) if n > score_points else slice(None)
     res = r[None, sub] + v @ a[sub].T  # [H, S]
-    sector = np.floor(np.arctan2(d[sub, 1], d[sub, 0]) / np.deg2rad(sector_deg)).astype(np.int64)
+    rng_m = np.linalg.norm(np.asarray(points, np.float64)[sub, :3], axis=1)
+    sector = np.floor(np.arctan2(d[sub, 1], d[sub, 0]) / np.deg2rad(sector_deg)).astype(np.int64) * 1024 + \
+        np.floor(rng_m / ring_m).astype(np.int64)
     _, inverse, counts = np.unique(sector, return_inverse=True, return_counts=True)
     weight = 1.0 / counts[inverse]
     score = np.minimum(res * res, threshold * threshold) @ weight

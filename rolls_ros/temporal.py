@@ -34,6 +34,8 @@ DYNAMIC_GRID_TOPIC = "/rolls/dynamic/grid"
 DYNAMIC_TYPES = {DYNAMIC_TOPIC: "sensor_msgs/msg/PointCloud2", DYNAMIC_GRID_TOPIC: "nav_msgs/msg/OccupancyGrid"}
 # /rolls/dynamic's point layout: grid frame (m), ego-compensated radial velocity (m/s), power (model dB)
 DYNAMIC_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("v_r_comp", "<f4"), ("power", "<f4")])
+# free Doppler fits in a row (about 0.75 s at 13 Hz) that contradict the recent motion before they replace it
+_CONTRADICTIONS = 10
 # scans in the buffer beyond the K used: late scans still find their neighbours
 _BUFFER_SLACK = 2
 
@@ -111,6 +113,7 @@ class TemporalInput:
         self.rng = np.random.default_rng(seed)
         self.set_mount(t_base_radar, t_grid_radar, visible)
         self._last: tuple[int, np.ndarray] | None = None  # (stamp, sensor velocity): the next fit's prior
+        self._disagree = 0  # scans in a row whose free fit contradicted the prior
 
     def set_mount(self, t_base_radar: np.ndarray, t_grid_radar: np.ndarray | None = None,
                   visible: np.ndarray | None = None) -> None:
@@ -126,13 +129,20 @@ class TemporalInput:
 
     def _ego(self, pts: np.ndarray, stamp: int, pose_now: np.ndarray | None) -> tuple[Any, np.ndarray | None, str]:
         """(Doppler fit, sensor velocity [3] or None, its source)."""
-        prior, tol = None, 2.0
+        fit = doppler_ego_velocity(pts[:, :3], pts[:, 4], self.rng, planar=self.planar)
         if self._last is not None and 0 < stamp - self._last[0] <= 5e8:
             prior, tol = self._last[1], 1.0 + 10.0 * (stamp - self._last[0]) / 1e9  # 10 m/s^2 of change at most
-        fit = doppler_ego_velocity(pts[:, :3], pts[:, 4], self.rng, planar=self.planar, prior=prior,
-                                   prior_tolerance=tol)
-        if fit.velocity is None and prior is not None:  # a wrong prior must not lock the fit out
-            fit = doppler_ego_velocity(pts[:, :3], pts[:, 4], self.rng, planar=self.planar)
+            if fit.velocity is not None and np.linalg.norm(fit.velocity - prior) <= tol:
+                self._disagree = 0
+            else:  # a close vehicle can outvote the scene: trust the recent motion, unless contradicted 10 times
+                self._disagree += 1
+                # near the prior a small consensus is credible: the static scene behind a passing truck
+                near = doppler_ego_velocity(pts[:, :3], pts[:, 4], self.rng, planar=self.planar, prior=prior,
+                                            prior_tolerance=tol, min_inlier_ratio=0.05)
+                if near.velocity is not None and self._disagree < _CONTRADICTIONS:
+                    fit = near
+                else:
+                    self._disagree = 0
         twist = self.odom.twist_at(stamp) if pose_now is not None else None
         if twist is not None:
             return fit, sensor_velocity(self.t_base_radar, twist[:3], twist[3:]), "odom"

@@ -11,7 +11,8 @@ own state) and every scan goes through :class:`rolls_ros.temporal.TemporalInput`
   fits (``ti_iwr6843``) compare x and y only;
 * ``dynamic_precision``, ``dynamic_recall``: per point within 30 m of the radar; truth: a detection
   on an object faster than 1 m/s (ghosts and clutter flagged moving count as false positives;
-  detections on objects moving at 1 m/s or less count neither way);
+  detections on objects moving at 1 m/s or less count neither way), with the ego velocity from
+  the Doppler fit; ``*_odom``: from /odom's twist;
   ``dynamic_object_recall``: the share of such objects with a radar point that have one flagged;
 * ``points_k1``, ``points_k5``: mean points per model input with K = 1 and K = 5 (odometry);
 * ``process_ms_k1``, ``process_ms_k5``: p50 of TemporalInput.process.
@@ -81,7 +82,8 @@ def measure_preset(scenario: str, frames: int, preset: str, seed: int) -> dict:
     k1 = TemporalInput(sim.grid, e, k=1, planar=planar, doppler_sigma=sigma)
     k5 = TemporalInput(sim.grid, e, k=5, planar=planar, doppler_sigma=sigma)
     odom_t = sim.odom_times()
-    errs, tp, fp, fn, n1, n5, ms1, ms5 = [], 0, 0, 0, [], [], [], []
+    errs, n1, n5, ms1, ms5 = [], [], [], [], []
+    tp, fp, fn = np.zeros(2, int), np.zeros(2, int), np.zeros(2, int)  # without, with odometry
     seen_objects, hit_objects = set(), set()
     fed = 0
     for m, t in enumerate(sim.radar_times()):
@@ -112,9 +114,6 @@ def measure_preset(scenario: str, frames: int, preset: str, seed: int) -> dict:
         truth_mov = (speed > FAST) & near
         owner[~truth_mov] = -1
         pred = out.moving & near & ~((speed > 0) & (speed <= FAST))  # slower movers: neither right nor wrong
-        tp += int(np.sum(pred & truth_mov))
-        fp += int(np.sum(pred & ~truth_mov))
-        fn += int(np.sum(~pred & truth_mov))
         seen_objects.update(int(o) for o in np.unique(owner[truth_mov]))
         hit_objects.update(int(o) for o in np.unique(owner[truth_mov & pred]))
         for ti, counts, ms in ((k1, n1, ms1), (k5, n5, ms5)):
@@ -122,10 +121,19 @@ def measure_preset(scenario: str, frames: int, preset: str, seed: int) -> dict:
             o = ti.process(pts, stamp)
             ms.append((time.perf_counter() - t0) * 1e3)
             counts.append(len(o.points))
+            if ti is k1:
+                pred_odom = o.moving & near & ~((speed > 0) & (speed <= FAST))
+        for i, pr in enumerate((pred, pred_odom)):
+            tp[i] += int(np.sum(pr & truth_mov))
+            fp[i] += int(np.sum(pr & ~truth_mov))
+            fn[i] += int(np.sum(~pr & truth_mov))
     errs = np.asarray(errs)
     return {"preset": preset, "scans": int(len(errs)), "ego_velocity_error_median": float(np.nanmedian(errs)),
             "ego_velocity_error_p90": float(np.nanpercentile(errs, 90)), "ego_fit_failures": int(np.isnan(errs).sum()),
-            "dynamic_precision": tp / max(tp + fp, 1), "dynamic_recall": tp / max(tp + fn, 1),
+            "dynamic_precision": float(tp[0] / max(tp[0] + fp[0], 1)),
+            "dynamic_recall": float(tp[0] / max(tp[0] + fn[0], 1)),
+            "dynamic_precision_odom": float(tp[1] / max(tp[1] + fp[1], 1)),
+            "dynamic_recall_odom": float(tp[1] / max(tp[1] + fn[1], 1)),
             "dynamic_object_recall": len(hit_objects) / max(len(seen_objects), 1), "moving_objects": len(seen_objects),
             "points_k1": float(np.mean(n1)), "points_k5": float(np.mean(n5[5:] if len(n5) > 5 else n5)),
             "process_ms_k1": float(np.median(ms1)), "process_ms_k5": float(np.median(ms5))}
