@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .errors import RollsError
 from .geometry import invert, make_transform, quaternion_from_matrix, quaternion_to_matrix
 from .grid import GridSpec
 
@@ -307,8 +308,6 @@ class ScanBuffer:
 
     def __init__(self, k_max: int, max_age_s: float):
         if k_max < 1 or not max_age_s > 0:
-            from .errors import RollsError
-
             raise RollsError(f"scan buffer: k_max must be >= 1 and max_age_s > 0, got {k_max}, {max_age_s}")
         self.k_max = int(k_max)
         self.max_age_ns = int(max_age_s * 1e9)
