@@ -7,6 +7,7 @@ occupancy_node:
     radar_frame: ""                   # frame_id the clouds must carry; "" accepts any (first one logged)
     sensor: sim                       # * sim | ti_iwr6843 | conti_ars548 | oculii_eagle | zf_frgen21 | my.yaml
     checkpoint: ""                    # * model checkpoint (.pt); "" = bundled rolls_core/weights/default.pt
+    backend: torch                    # * torch | onnxruntime (the onnx extra, docs/readme/export.md)
     device: cpu                       # * cpu | cuda | auto
     threads: 1                        # * torch intra-op threads (see docs/readme/node.md)
     # The radar's mounting pose in the robot's ground-aligned base frame (base_footprint, REP 105:

@@ -55,6 +55,10 @@ PARAMS: tuple[ParamSpec, ...] = (
               "file; its power/Doppler fields, unit and mapping onto the model's power scale", runtime=False),
     ParamSpec("checkpoint", "", "str", "model checkpoint (.pt); empty = the bundled default model",
               runtime=False),
+    ParamSpec("backend", "torch", "str",
+              "inference backend: torch, or onnxruntime (the onnx extra; the network is exported into "
+              "~/.cache/rolls/onnx on first use, docs/readme/export.md)", choices=("torch", "onnxruntime"),
+              runtime=False),
     ParamSpec("device", "cpu", "str", "inference device", choices=DEVICES, runtime=False),
     ParamSpec("threads", 1, "int", "torch intra-op threads for inference (1 was fastest and steadiest on a "
               "shared 2-core machine)", low=1, high=64, runtime=False),

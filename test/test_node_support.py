@@ -110,6 +110,10 @@ class FakePredictor:
                                height_map=np.zeros(self.grid.bev_shape, np.float32),
                                visible=self.obstacle_grid >= 0)
 
+    def logits(self, points: np.ndarray) -> np.ndarray:
+        p = np.clip(self.occupancy, 1e-6, 1 - 1e-6)
+        return np.log(p / (1 - p)).astype(np.float32)
+
     def finish_bev_seg(self) -> None:
         return None  # no BEV head
 
