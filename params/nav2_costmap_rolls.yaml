@@ -5,7 +5,9 @@
 #   rolls_grid    /rolls/occupancy (OccupancyGrid, reliable + transient local, one full grid per
 #                 radar scan) through a StaticLayer, placed each update by tf odom -> base_footprint;
 #   rolls_voxels  /rolls/occupancy_3d (occupied voxel centres, PointCloud2) as an ObstacleLayer
-#                 marking source, within the node's obstacle band (0.25 to 2.0 m above the ground).
+#                 marking source, within the node's obstacle band (0.25 to 2.0 m above the ground);
+#                 /rolls/dynamic (the moving radar detections, PointCloud2) as a second source of it,
+#                 so a moving obstacle marks the costmap on the scan that sees it.
 local_costmap:
   local_costmap:
     ros__parameters:
@@ -38,7 +40,7 @@ local_costmap:
         footprint_clearing_enabled: false
         combination_method: 1                # maximum of the layers below and this one
         max_obstacle_height: 2.0
-        observation_sources: rolls_occupancy_3d
+        observation_sources: rolls_occupancy_3d rolls_dynamic
         rolls_occupancy_3d:
           topic: /rolls/occupancy_3d
           data_type: "PointCloud2"
@@ -51,6 +53,20 @@ local_costmap:
           obstacle_max_range: 60.0           # m from base_footprint: the grid's far corner is 57 m away
           raytrace_max_range: 60.0
           observation_persistence: 0.0       # only the newest cloud
+          expected_update_rate: 0.0
+          inf_is_valid: false
+        rolls_dynamic:
+          topic: /rolls/dynamic
+          data_type: "PointCloud2"
+          sensor_frame: ""                   # the cloud's own frame: base_footprint
+          marking: true
+          clearing: false                    # detections carry no free-space rays
+          min_obstacle_height: 0.25          # m above the ground: the node's obstacle band
+          max_obstacle_height: 2.0
+          obstacle_min_range: 0.0
+          obstacle_max_range: 60.0
+          raytrace_max_range: 60.0
+          observation_persistence: 0.0       # only the newest cloud: a moving object leaves no trail
           expected_update_rate: 0.0
           inf_is_valid: false
       inflation_layer:

@@ -30,6 +30,14 @@ occupancy_node:
     publish:
       height: true                    # /rolls/height, sensor_msgs/Image 32FC1
       occupancy_3d: true              # /rolls/occupancy_3d, occupied voxel centres x y z prob
+      dynamic: true                   # /rolls/dynamic (moving detections) and /rolls/dynamic/grid
+    temporal:                         # several scans per model input (docs/readme/temporal.md)
+      k: 1                            # * scans per input, 1..8; 1 = the current scan alone
+      max_age: 0.5                    # * s: the oldest scan used
+      planar: false                   # * Doppler fit in the radar's xy plane (true for TI-like radars)
+    odom_topic: ""                    # * nav_msgs/Odometry for the ego motion; "" = the radar's own Doppler
+    dynamic:
+      threshold: 0.5                  # * m/s of ego-compensated radial velocity: moving
     occupancy_3d:
       threshold: 0.65                 # voxels with p >= threshold go to /rolls/occupancy_3d (Nav2 occupied_thresh)
       max_points: 20000               # at most this many per message: the most probable

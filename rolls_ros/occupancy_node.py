@@ -33,8 +33,8 @@ from rolls_core.errors import RollsError
 
 from .health import ERROR, WARN
 from .params import NODE_NAME, PARAMS, SPECS, NodeConfig, ParamSpec
-from .topics import (BEV_SEG_COLOR_TOPIC, BEV_SEG_TOPIC, DIAGNOSTICS_TOPIC, HEIGHT_TOPIC, OCCUPANCY_3D_TOPIC,
-                     OCCUPANCY_TOPIC, OUTPUT_TYPES)
+from .topics import (BEV_SEG_COLOR_TOPIC, BEV_SEG_TOPIC, DIAGNOSTICS_TOPIC, DYNAMIC_GRID_TOPIC, DYNAMIC_TOPIC,
+                     HEIGHT_TOPIC, OCCUPANCY_3D_TOPIC, OCCUPANCY_TOPIC, OUTPUT_TYPES)
 
 # DESIGN.md section 7: a late-joining navigation stack gets the last grid at once.
 GRID_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
@@ -42,9 +42,14 @@ GRID_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=Reli
 OUTPUT_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE)
 DIAGNOSTICS_QOS = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE)
 INPUT_QOS = qos_profile_sensor_data  # best effort, volatile: what radar drivers publish
+# odometry at 50-100 Hz: a second of it queued, none lost while the worker holds the lock
+ODOM_QOS = QoSProfile(depth=50, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE)
+DYNAMIC_QOS = QoSProfile(depth=5, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)
 # The QoS of every topic the node publishes (types: topics.OUTPUT_TYPES); RViz and Nav2 configs must match it.
 PUBLISHED_QOS = {OCCUPANCY_TOPIC: GRID_QOS, HEIGHT_TOPIC: OUTPUT_QOS, OCCUPANCY_3D_TOPIC: OUTPUT_QOS,
-                 BEV_SEG_TOPIC: OUTPUT_QOS, BEV_SEG_COLOR_TOPIC: OUTPUT_QOS, DIAGNOSTICS_TOPIC: DIAGNOSTICS_QOS}
+                 BEV_SEG_TOPIC: OUTPUT_QOS, BEV_SEG_COLOR_TOPIC: OUTPUT_QOS, DYNAMIC_TOPIC: DYNAMIC_QOS,
+                 DYNAMIC_GRID_TOPIC: DYNAMIC_QOS, DIAGNOSTICS_TOPIC: DIAGNOSTICS_QOS}
 BEV_SEG_TOPICS = (BEV_SEG_TOPIC, BEV_SEG_COLOR_TOPIC)  # only a model with a BEV segmentation head has them
 SUCCESS, FAILURE = TransitionCallbackReturn.SUCCESS, TransitionCallbackReturn.FAILURE
 IDLE_WAIT_S = 30.0  # deactivate waits this long for the cloud in flight (a first CUDA call can be slow)
@@ -190,6 +195,10 @@ class OccupancyNode(LifecycleNode):
             ret = super().on_activate(state)  # enables the lifecycle publishers
             self._inputs = [self.create_subscription(message_class("sensor_msgs/msg/PointCloud2"),
                                                      self.pipeline.config["input_topic"], self._on_cloud, INPUT_QOS)]
+            odom_topic = self.pipeline.config["odom_topic"]
+            if odom_topic:  # the ego motion for the temporal input; without it the radar's Doppler
+                self._inputs.append(self.create_subscription(message_class("nav_msgs/msg/Odometry"), odom_topic,
+                                                             self.pipeline.add_odometry, ODOM_QOS))
         except Exception as exc:  # noqa: BLE001 - a failed activate leaves the node inactive, saying why
             self.get_logger().error(f"activate failed, staying inactive: {type(exc).__name__}: {exc}")
             self._stop_io()

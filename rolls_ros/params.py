@@ -84,6 +84,18 @@ PARAMS: tuple[ParamSpec, ...] = (
               low=1, high=10_000_000),
     ParamSpec("publish.height", True, "bool", "publish /rolls/height (sensor_msgs/Image 32FC1)"),
     ParamSpec("publish.occupancy_3d", True, "bool", "publish /rolls/occupancy_3d (occupied voxel centres)"),
+    ParamSpec("publish.dynamic", True, "bool", "publish /rolls/dynamic (moving detections, PointCloud2 x y z v_r_comp "
+              "power) and /rolls/dynamic/grid (OccupancyGrid of the cells with motion)"),
+    ParamSpec("temporal.k", 1, "int", "radar scans per model input: the last k, motion-compensated into the current "
+              "scan's frame (1 = the current scan alone, the input unchanged)", low=1, high=8, runtime=False),
+    ParamSpec("temporal.max_age", 0.5, "float", "seconds: the oldest scan used, before the current one",
+              low=0.0, high=5.0, runtime=False),
+    ParamSpec("temporal.planar", False, "bool", "fit the Doppler ego-velocity in the radar's xy plane (radars with a "
+              "coarse elevation, e.g. TI IWR6843)", runtime=False),
+    ParamSpec("odom_topic", "", "str", "nav_msgs/Odometry topic for the ego motion (reliable, depth 50); empty = no "
+              "subscription: the ego velocity comes from the radar's Doppler", runtime=False),
+    ParamSpec("dynamic.threshold", 0.5, "float", "m/s: a point whose ego-compensated radial velocity exceeds this "
+              "(and 3 sigma of the Doppler noise) is moving", low=0.0, high=50.0, runtime=False),
     ParamSpec("occupancy_3d.threshold", 0.65, "float", "probability at or above which a voxel goes to "
               "/rolls/occupancy_3d (0.65: Nav2's occupied_thresh)", low=0.0, high=1.0),
     ParamSpec("occupancy_3d.max_points", 20000, "int", "most voxels per /rolls/occupancy_3d message: the most "
@@ -215,6 +227,14 @@ class NodeConfig:
         return {"ground_estimate": self.values["obstacle.ground_estimate"],
                 "max_ground_deviation_m": self.values["obstacle.max_ground_deviation"],
                 "return_floor": self.values["obstacle.return_floor"]}
+
+    @property
+    def temporal(self) -> dict:
+        """:class:`rolls_core.temporal.TemporalInput` keyword arguments of the ``temporal.*`` and
+        ``dynamic.threshold`` parameters."""
+        v = self.values
+        return {"k": v["temporal.k"], "max_age_s": v["temporal.max_age"], "planar": v["temporal.planar"],
+                "moving_threshold": v["dynamic.threshold"]}
 
     @property
     def aliases(self) -> dict[str, tuple[str, ...]]:

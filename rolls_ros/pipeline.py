@@ -13,6 +13,12 @@ to the Predictor (``set_radar_pose``), which converts it for a legacy sensor-fra
 by default), in which every output is expressed and published. Stamps: every output carries the input cloud's stamp, a zero
 stamp too (tf2 reads 0 as "latest"; warned once). Power and Doppler are decoded through the
 ``sensor`` preset (:mod:`rolls_core.sensors`) onto the model's scale.
+
+Temporal input: every decoded cloud goes through a :class:`rolls_core.temporal.TemporalInput`
+(``temporal.*`` parameters; ``/odom`` through :meth:`OccupancyPipeline.add_odometry`). With
+``temporal.k`` > 1 the model reads its K-scan cloud (the cost counts in the ``transform`` stage);
+with k = 1 the model reads the decoded cloud itself and the moving detections are computed after
+the grid is out (in ``build``), so the grid's latency is today's.
 """
 from __future__ import annotations
 
@@ -20,6 +26,7 @@ import sys
 import threading
 import time
 from dataclasses import dataclass
+from functools import partial
 from typing import Any, Callable
 
 import numpy as np
@@ -28,7 +35,9 @@ import msg_adapters
 from msg_adapters import AdapterError, DiagnosticClasses
 from rolls_core.eval.palette import PALETTE
 from rolls_core.errors import RollsError
+from rolls_core.geometry import from_xyz_rpy
 from rolls_core.sensors import load_sensor, range_warnings, reference_range
+from rolls_core.temporal import TemporalInput, TemporalOutput
 
 from .health import PipelineStats, assess
 from .params import NodeConfig
@@ -109,6 +118,9 @@ class OccupancyPipeline:
         self._noticed: set[str] = set()  # the once-only notices already given
         self._reference, self._reference_name = reference_range(predictor.ckpt.input_range)
         self.sensor = None
+        self._temporal_lock = threading.Lock()  # the /odom callback and the worker share the buffers
+        self.temporal = TemporalInput(self.grid, np.eye(4), **config.temporal)  # the mount: _sync_predictor
+        self.temporal_status: dict | None = None  # the last cloud's TemporalOutput.status
         self.apply_config(config)
         self._sync_predictor()
 
@@ -138,6 +150,22 @@ class OccupancyPipeline:
             pose, self._pending_pose = self._pending_pose, None
         if pose is not None:
             self.predictor.set_radar_pose(*pose)
+            grid_pose = self.predictor.radar_pose  # the radar in the grid frame (a legacy grid's differs)
+            with self._temporal_lock:
+                self.temporal.set_mount(from_xyz_rpy([*pose[0], *pose[1]]),
+                                        from_xyz_rpy([*grid_pose.xyz, *grid_pose.rpy]),
+                                        getattr(self.predictor, "visible", None))
+
+    def add_odometry(self, msg: Any) -> None:
+        """One nav_msgs/Odometry (rclpy or rosbags; any thread, any arrival order) for the temporal input."""
+        with self._temporal_lock:
+            self.temporal.add_odometry(msg)
+
+    def _temporal_step(self, points: np.ndarray, ns: int) -> TemporalOutput:
+        with self._temporal_lock:
+            out = self.temporal.process(points, ns)
+        self.temporal_status = out.status
+        return out
 
     # ---- stages -----------------------------------------------------------------------------
     def decode(self, cloud: Any) -> tuple[np.ndarray, Any, int]:
@@ -225,6 +253,14 @@ class OccupancyPipeline:
             raise
         t1 = time.perf_counter()
         self._sync_predictor()
+        ns = stamp_ns(stamp)
+        if self.temporal.k > 1:  # the model reads the last k scans
+            scans = self._temporal_step(points, ns)
+            points, temporal = scans.points, partial(lambda out: out, scans)
+        elif self.config["publish.dynamic"]:  # the model reads this scan: its moving points after the grid
+            temporal = partial(self._temporal_step, points, ns)
+        else:
+            temporal = None
         points = self.predictor.to_grid(points)
         if not self.grid.in_bounds(points).any():
             return self.blind_output(stamp, f"radar cloud ({cloud.header.frame_id!r}): none of its {len(points)} "
@@ -236,14 +272,14 @@ class OccupancyPipeline:
             self.stats.error("predict", str(exc))
             raise
         t3 = time.perf_counter()
-        messages = self.build_messages(result, stamp, emit)
+        messages = self.build_messages(result, stamp, emit, temporal)
         t4 = time.perf_counter()
         self.stats.count("clouds_processed")
         if result.ground_source:  # which ground the band stood on: "mount" or "frame"
             self.stats.count(f"ground_from_{result.ground_source}")
         timings = {"decode": (t1 - t0) * 1e3, "transform": (t2 - t1) * 1e3, "predict": (t3 - t2) * 1e3,
                    "build": (t4 - t3) * 1e3, "total": (t4 - t0) * 1e3}
-        return PipelineOutput(stamp_ns(stamp), result, messages, timings)
+        return PipelineOutput(ns, result, messages, timings)
 
     def blind_output(self, stamp: Any, reason: str, t0: float,
                      emit: Callable[[str, Any], None] | None = None) -> PipelineOutput:
@@ -260,11 +296,13 @@ class OccupancyPipeline:
         timings = {"decode": total, "transform": 0.0, "predict": 0.0, "build": 0.0, "total": total}
         return PipelineOutput(stamp_ns(stamp), None, {OCCUPANCY_TOPIC: grid}, timings, blind=reason)
 
-    def build_messages(self, result: Any, stamp: Any, emit: Callable[[str, Any], None] | None = None
-                       ) -> dict[str, Any]:
+    def build_messages(self, result: Any, stamp: Any, emit: Callable[[str, Any], None] | None = None,
+                       temporal: Callable[[], TemporalOutput] | None = None) -> dict[str, Any]:
         """The enabled output messages for one ``OccupancyResult``, all stamped ``stamp``.
         ``emit(topic, msg)`` is called as each is built, the OccupancyGrid first, so the node
-        publishes the grid before paying for the other outputs; a BEV segmentation that
+        publishes the grid before paying for the other outputs; ``temporal()`` gives the cloud's
+        :class:`~rolls_core.temporal.TemporalOutput` for /rolls/dynamic (with ``publish.dynamic``),
+        called after the grid is out; a BEV segmentation that
         :meth:`process` deferred (``predict(..., bev_seg=False)``) is computed here, after the
         grid, height and 3D outputs are out."""
         c, config, grid = self.classes, self.config, self.grid
@@ -283,6 +321,11 @@ class OccupancyPipeline:
             put(OCCUPANCY_3D_TOPIC, msg_adapters.numpy_to_pointcloud2(self.occupied_voxels(
                 result.occupancy, config["occupancy_3d.threshold"], config["occupancy_3d.max_points"]),
                 header, classes=c))
+        if temporal is not None:
+            scans = temporal()
+            if config["publish.dynamic"]:
+                for topic, msg in self.temporal.build_messages(scans, header, c).items():
+                    put(topic, msg)
         if self.predictor.has_bev_seg and result.bev_seg is None:  # deferred by process(): the grid is out
             t = time.perf_counter()
             result.bev_seg = self.predictor.finish_bev_seg()
@@ -293,6 +336,22 @@ class OccupancyPipeline:
             put(BEV_SEG_COLOR_TOPIC, msg_adapters.numpy_to_image(
                 BEV_PALETTE[np.minimum(seg, len(BEV_PALETTE) - 1)], "rgb8", header, classes=c))
         return out
+
+    def temporal_values(self) -> dict:
+        """The last cloud's temporal input for /diagnostics: ``temporal.mode`` (odom | doppler |
+        single), ``temporal.k`` (scans used) of ``temporal.k_max``, ``temporal.ego_velocity``
+        ("vx vy vz" m/s, radar frame), ``temporal.ego_source`` (odom | doppler | none),
+        ``temporal.fallback`` (why odometry or Doppler was not used; "" when all was well),
+        ``temporal.moving_points``, ``temporal.odom_topic``."""
+        st = self.temporal_status
+        values = {"temporal.k_max": self.temporal.k, "temporal.odom_topic": self.config["odom_topic"] or "(none)"}
+        if st is None:
+            return {**values, "temporal.mode": "single", "temporal.k": 1}
+        ego = st["ego_velocity"]
+        return {**values, "temporal.mode": st["mode"], "temporal.k": st["k"],
+                "temporal.ego_velocity": "none" if ego is None else " ".join(f"{v:.3f}" for v in ego),
+                "temporal.ego_source": st["ego_source"], "temporal.fallback": st["fallback"],
+                "temporal.moving_points": st["moving_points"]}
 
     def occupied_voxels(self, occupancy: np.ndarray, threshold: float, max_points: int | None = None
                         ) -> np.ndarray:
@@ -327,6 +386,7 @@ class OccupancyPipeline:
         values = {"model_id": str(self.predictor.model_id),
                   "grid_frame": self.grid.frame_id,
                   "bev_segmentation": "published" if self.predictor.has_bev_seg else "skipped: model has no BEV head",
-                  **{k: v for k, v in snap.items() if k not in ("last_error", "window.last_rejection")}}
+                  **{k: v for k, v in snap.items() if k not in ("last_error", "window.last_rejection")},
+                  **self.temporal_values()}
         return self.diag_classes.array(stamp, level, DIAGNOSTIC_NAME, message, str(values["model_id"]),
                                        values, self.classes)

@@ -2,6 +2,8 @@
 pipeline, the node's publishers and ``rolls replay`` (bag writing, live recording) all read."""
 from __future__ import annotations
 
+from rolls_core.temporal import DYNAMIC_GRID_TOPIC, DYNAMIC_TOPIC  # the moving detections
+
 OCCUPANCY_TOPIC = "/rolls/occupancy"
 HEIGHT_TOPIC = "/rolls/height"
 OCCUPANCY_3D_TOPIC = "/rolls/occupancy_3d"
@@ -16,5 +18,7 @@ OUTPUT_TYPES = {
     OCCUPANCY_3D_TOPIC: "sensor_msgs/msg/PointCloud2",
     BEV_SEG_TOPIC: "sensor_msgs/msg/Image",
     BEV_SEG_COLOR_TOPIC: "sensor_msgs/msg/Image",
+    DYNAMIC_TOPIC: "sensor_msgs/msg/PointCloud2",
+    DYNAMIC_GRID_TOPIC: "nav_msgs/msg/OccupancyGrid",
     DIAGNOSTICS_TOPIC: "diagnostic_msgs/msg/DiagnosticArray",
 }

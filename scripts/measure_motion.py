@@ -4,7 +4,7 @@
                                      [--bag BAG [--sensor NAME]] [--out metrics.json]
 
 Per radar preset, the simulator runs in-process (radar scans only; the truth is the simulator's
-own state) and every scan goes through :class:`rolls_ros.temporal.TemporalInput` as the node runs it:
+own state) and every scan goes through :class:`rolls_core.temporal.TemporalInput` as the node runs it:
 
 * ``ego_velocity_error_median`` (m/s): |Doppler ego-velocity - the true radar velocity| without
   odometry (the truth is /odom's twist moved to the radar mount, as a bag carries it); planar
@@ -37,7 +37,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from rolls_core.geometry import make_transform  # noqa: E402
 from rolls_core.grid import GridSpec  # noqa: E402
 from rolls_core.motion import sensor_velocity  # noqa: E402
-from rolls_ros.temporal import TemporalInput  # noqa: E402
+from rolls_core.temporal import TemporalInput  # noqa: E402
 
 FAST, NEAR = 1.0, 30.0  # m/s, m: the truth's moving objects
 PLANAR = {"ti_iwr6843"}  # presets whose elevation is too coarse for a 3D fit
@@ -146,7 +146,7 @@ def measure_bag(bag: Path, sensor: str | None) -> dict:
     from rolls_core.data.bags import static_transforms
     from rolls_core.sensors import bag_sensor, load_sensor
     from rolls_core.motion import OdometryBuffer
-    from rolls_ros.temporal import odometry_to_pose
+    from rolls_core.temporal import odometry_to_pose
 
     name = sensor or bag_sensor(bag) or "sim"
     preset = load_sensor(name)

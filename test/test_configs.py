@@ -16,7 +16,8 @@ from rolls_core.grid import GridSpec  # noqa: E402
 from rolls_core.inference import ObstacleConfig  # noqa: E402
 from rolls_ros.occupancy_node import INPUT_QOS, PUBLISHED_QOS  # noqa: E402
 from rolls_ros.params import SPECS  # noqa: E402
-from rolls_ros.topics import OCCUPANCY_3D_TOPIC, OCCUPANCY_TOPIC, OUTPUT_TYPES  # noqa: E402
+from rolls_ros.topics import (DYNAMIC_GRID_TOPIC, DYNAMIC_TOPIC, OCCUPANCY_3D_TOPIC, OCCUPANCY_TOPIC,  # noqa: E402
+                              OUTPUT_TYPES)
 
 ROOT = Path(__file__).resolve().parents[1]
 RVIZ_RELIABILITY = {"Reliable": ReliabilityPolicy.RELIABLE, "Best Effort": ReliabilityPolicy.BEST_EFFORT}
@@ -57,7 +58,7 @@ def test_rviz_config_shows_the_node_topics_with_their_qos_in_the_grid_frame():
         assert "Update Topic" not in display  # the node publishes whole grids, no _updates topic
         shown[name] = display
     assert set(shown) == {OCCUPANCY_TOPIC, "/rolls/height", OCCUPANCY_3D_TOPIC, "/rolls/bev_segmentation/color",
-                          INPUT_TOPIC}
+                          DYNAMIC_TOPIC, DYNAMIC_GRID_TOPIC, INPUT_TOPIC}
     assert shown[OCCUPANCY_3D_TOPIC]["Size (m)"] == pytest.approx(_grid().voxel_size[0])
     # the shipped QoS, spelled out: the grid is latched for late joiners, the radar input best effort
     assert shown[OCCUPANCY_TOPIC]["Topic"]["Durability Policy"] == "Transient Local"
@@ -102,4 +103,4 @@ def test_nav2_costmap_takes_the_grid_and_the_voxels_as_the_node_publishes_them()
         assert obstacle["max_obstacle_height"] >= src["max_obstacle_height"]
         corner = max(abs(x) for x in grid.x_range) ** 2 + max(abs(y) for y in grid.y_range) ** 2
         assert src["obstacle_max_range"] >= corner ** 0.5
-    assert OCCUPANCY_3D_TOPIC in [obstacle[n]["topic"] for n in sources]
+    assert {OCCUPANCY_3D_TOPIC, DYNAMIC_TOPIC} <= {obstacle[n]["topic"] for n in sources}

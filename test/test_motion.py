@@ -11,7 +11,7 @@ from rolls_core.grid import GridSpec
 from rolls_core.motion import (BEFORE_ODOM, DYN_MOVING, DYN_STATIC, DYN_UNKNOWN, NO_ODOM, ODOM_GAP, ODOM_STALE,
                                OdometryBuffer, ScanBuffer, ScanEntry, accumulate, compensate_doppler, directions,
                                doppler_ego_velocity, dynamic_grid, interpolate_pose, relative_transform)
-from rolls_ros.temporal import DYNAMIC_GRID_TOPIC, DYNAMIC_TOPIC, TemporalInput, odometry_to_pose
+from rolls_core.temporal import DYNAMIC_GRID_TOPIC, DYNAMIC_TOPIC, TemporalInput, odometry_to_pose
 
 MOUNT = from_xyz_rpy([3.6, 0.15, 0.7, 0.0, np.radians(-1.5), np.radians(0.8)])  # base -> radar
 MS = 1_000_000

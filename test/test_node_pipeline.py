@@ -112,7 +112,8 @@ def test_pipeline_transforms_into_the_grid_and_builds_outputs(pipeline):
     occ3d = out.messages["/rolls/occupancy_3d"]
     assert occ3d.width == 1
     np.testing.assert_allclose(np.frombuffer(occ3d.data.tobytes(), np.float32), [3.5, -1.5, 1.5, 0.9], atol=1e-6)
-    assert set(out.messages) == {"/rolls/occupancy", "/rolls/height", "/rolls/occupancy_3d"}  # no BEV head
+    assert set(out.messages) == {"/rolls/occupancy", "/rolls/height", "/rolls/occupancy_3d",  # no BEV head
+                                 "/rolls/dynamic", "/rolls/dynamic/grid"}
 
 
 @pytest.mark.parametrize("mutate, kind", [

@@ -1,7 +1,7 @@
-"""The node-side temporal input: the last K radar scans, odometry, and the moving detections.
+"""The temporal input: the last K radar scans, odometry, and the moving detections.
 
-:class:`TemporalInput` is what the node (and ``rolls replay``) calls once per decoded radar
-cloud, before the Predictor (no rclpy here: the node owns the subscription and publishers)::
+:class:`TemporalInput` is what the node, ``rolls replay`` and ``rolls eval`` call once per decoded
+radar cloud, before the Predictor (no rclpy here: the node owns the subscription and publishers)::
 
     temporal = TemporalInput(predictor.grid, t_base_radar, t_grid_radar, k=5)
     on /odom:          temporal.add_odometry(msg)                    # nav_msgs/Odometry
@@ -23,14 +23,14 @@ from typing import Any
 
 import numpy as np
 
-from rolls_core.geometry import invert, make_transform, quaternion_to_matrix
-from rolls_core.grid import GridSpec
-from rolls_core.motion import (OdometryBuffer, ScanBuffer, ScanEntry, accumulate, base_twist, compensate_doppler,
+from .geometry import invert, make_transform, quaternion_to_matrix
+from .grid import GridSpec
+from .motion import (OdometryBuffer, ScanBuffer, ScanEntry, accumulate, base_twist, compensate_doppler,
                                constant_velocity_motion, doppler_ego_velocity, dynamic_grid, moving_mask,
                                relative_transform, sensor_velocity, supported)
 
 DYNAMIC_TOPIC = "/rolls/dynamic"
-DYNAMIC_GRID_TOPIC = "/rolls/dynamic/grid"
+DYNAMIC_GRID_TOPIC = DYNAMIC_TOPIC + "/grid"
 DYNAMIC_TYPES = {DYNAMIC_TOPIC: "sensor_msgs/msg/PointCloud2", DYNAMIC_GRID_TOPIC: "nav_msgs/msg/OccupancyGrid"}
 # /rolls/dynamic's point layout: grid frame (m), ego-compensated radial velocity (m/s), power (model dB)
 DYNAMIC_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("v_r_comp", "<f4"), ("power", "<f4")])
