@@ -40,6 +40,16 @@ _CONTRADICTIONS = 10
 _BUFFER_SLACK = 2
 
 
+def recorded_scans(ckpt: Any) -> int:
+    """The K a checkpoint was trained or tuned for: ``temporal_k`` of its ``inference`` record,
+    else of its ``training`` record, else 1 (a single-scan model)."""
+    for record in (getattr(ckpt, "inference", None) or {}, getattr(ckpt, "training", None) or {}):
+        k = record.get("temporal_k")
+        if k is not None:
+            return int(k)
+    return 1
+
+
 def odometry_to_pose(msg: Any) -> tuple[int, np.ndarray, np.ndarray]:
     """A nav_msgs/Odometry (rclpy or rosbags) -> ``(stamp ns, T_odom_base 4x4, twist [6])``: the
     pose of ``child_frame_id`` in ``header.frame_id``, its linear (m/s) and angular (rad/s)

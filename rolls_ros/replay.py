@@ -1,12 +1,16 @@
 """``rolls replay``: run the node's pipeline over a bag, offline or live over DDS.
 
     rolls replay --bag IN --out OUT [--checkpoint CKPT] [--params YAML] [--extrinsic-from-bag]
+                 [--scans K] [--odom-topic /odom | --no-odom]
     rolls replay --bag IN --live [--rate 1.0] [--out OUT]
 
 Offline (default): no DDS and no rclpy. Every radar cloud of the bag goes through the same
 :class:`~rolls_ros.pipeline.OccupancyPipeline` as the live node (none is dropped), and the
 node's output topics are written into a new rosbag2 ``OUT`` (temp name, then rename), each
-message at its input cloud's stamp; then a latency summary per stage is printed.
+message at its input cloud's stamp; then a latency summary per stage is printed. ``--scans K``
+sets ``temporal.k`` (default: the checkpoint's recorded K, else 1); the bag's ``/odom`` (or
+``--odom-topic``) is read in stamp order with the radar clouds and feeds the temporal input, as
+the node's subscription does (``--no-odom``: the radar's Doppler alone).
 
 ``--live`` plays the bag's radar topic over DDS at the recorded rate (like ``ros2 bag play``)
 for a running ``occupancy_node``; with ``--out`` it also records the node's outputs into a bag
@@ -47,6 +51,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--extrinsic-from-bag", action="store_true",
                         help="take radar_to_grid (the radar's pose in the base frame) from the bag's /tf_static "
                              "instead of the params file")
+    parser.add_argument("--scans", type=int, metavar="K",
+                        help="radar scans per model input, 1..8 (the temporal.k parameter; default: the "
+                             "checkpoint's recorded K, else 1)")
+    odom = parser.add_mutually_exclusive_group()
+    odom.add_argument("--odom-topic", help="nav_msgs/Odometry topic in the bag for the ego motion (default: the "
+                                           "odom_topic parameter, else /odom when the bag has it)")
+    odom.add_argument("--no-odom", action="store_true", help="ignore the bag's odometry: the ego motion from the "
+                                                             "radar's Doppler alone")
     parser.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap", help="output storage (mcap)")
     parser.add_argument("--live", action="store_true", help="play the radar topic over DDS for a running node")
     parser.add_argument("--rate", type=float, default=1.0, help="--live: playback speed factor (1.0 = recorded)")
@@ -90,6 +102,7 @@ def run(args: argparse.Namespace) -> int:
     predictor = load_predictor(config)
     if args.extrinsic_from_bag:
         config = with_bag_extrinsic(config, args.bag, topic, base_frame(predictor.grid))
+    config = with_temporal(config, args.bag, predictor, args.scans, args.odom_topic, args.no_odom)
     summary = replay_offline(args.bag, args.out, config, topic, predictor=predictor, storage=args.storage,
                              progress=True)
     print(format_summary(summary))
@@ -103,6 +116,33 @@ def load_config(params: Path | None, checkpoint: str | None = None) -> NodeConfi
     path = params or default_params_file()
     config = load_params_file(path) if path is not None else NodeConfig()
     return config.replace({"checkpoint": str(checkpoint)}) if checkpoint else config
+
+
+def with_temporal(config: NodeConfig, bag: Path, predictor: Any, scans: int | None = None,
+                  odom_topic: str | None = None, no_odom: bool = False) -> NodeConfig:
+    """``config`` with ``temporal.k`` = ``scans`` (None: the checkpoint's recorded K,
+    :func:`rolls_core.temporal.recorded_scans`) and ``odom_topic``: the given one, "" with
+    ``no_odom``, else the parameter's, else ``/odom`` when ``bag`` has it."""
+    from rolls_core.temporal import recorded_scans
+
+    k = recorded_scans(predictor.ckpt) if scans is None else scans
+    if no_odom:
+        odom_topic = ""
+    elif odom_topic is None:
+        odom_topic = config["odom_topic"] or ("/odom" if "/odom" in bag_topic_types(bag) else "")
+    try:
+        return config.replace({"temporal.k": k, "odom_topic": odom_topic})
+    except RollsError as exc:
+        raise RollsError(f"--scans {k}: {exc}") from None
+
+
+def bag_topic_types(bag: Path) -> dict[str, str]:
+    """Topic -> message type of ``bag``."""
+    reader = _open_reader(bag)
+    try:
+        return {c.topic: c.msgtype for c in reader.connections}
+    finally:
+        reader.close()
 
 
 def _open_reader(bag: Path):
@@ -119,6 +159,15 @@ def radar_messages(bag: Path, topic: str, state: dict | None = None) -> Iterator
     """``(bag timestamp ns, raw CDR bytes, rosbags PointCloud2)`` of ``topic``, in bag order; the
     message is None for bytes that do not deserialize (``state["error"]`` then says why).
     ``state["recovery"]``: what a damaged bag gave (None for a healthy one), set once opened."""
+    for _, timestamp, raw, msg in bag_messages(bag, topic, state):
+        yield timestamp, raw, msg
+
+
+def bag_messages(bag: Path, topic: str, state: dict | None = None, odom_topic: str = ""
+                 ) -> Iterator[tuple[str, int, bytes, Any]]:
+    """``(topic, bag timestamp ns, raw CDR bytes, rosbags message)`` of the radar ``topic`` and,
+    when given, the nav_msgs/Odometry ``odom_topic``, interleaved in bag order (as a live node
+    receives them); otherwise as :func:`radar_messages`."""
     state = {} if state is None else state
     reader = _open_reader(bag)
     state["recovery"] = reader.recovery
@@ -128,12 +177,20 @@ def radar_messages(bag: Path, topic: str, state: dict | None = None) -> Iterator
             raise RollsError(f"{bag}: no topic {topic!r} (topics: {sorted({c.topic for c in reader.connections})})")
         if conns[0].msgtype != "sensor_msgs/msg/PointCloud2":
             raise RollsError(f"{bag}: {topic} is {conns[0].msgtype}, expected sensor_msgs/msg/PointCloud2")
+        if odom_topic:
+            odom = [c for c in reader.connections if c.topic == odom_topic]
+            if not odom:
+                raise RollsError(f"{bag}: no odometry topic {odom_topic!r} (topics: "
+                                 f"{sorted({c.topic for c in reader.connections})}); give --odom-topic or --no-odom")
+            if odom[0].msgtype != "nav_msgs/msg/Odometry":
+                raise RollsError(f"{bag}: {odom_topic} is {odom[0].msgtype}, expected nav_msgs/msg/Odometry")
+            conns += odom
         for conn, timestamp, raw in reader.messages(connections=conns):
             try:
                 msg = reader.deserialize(raw, conn.msgtype)
             except Exception as exc:  # noqa: BLE001 - rosbags raises many types for bytes that are no message
                 msg, state["error"] = None, f"cannot deserialize ({type(exc).__name__}: {exc})"
-            yield timestamp, bytes(raw), msg
+            yield conn.topic, timestamp, bytes(raw), msg
     finally:
         reader.close()
 
@@ -223,7 +280,8 @@ def replay_offline(bag: Path, out: Path, config: NodeConfig, topic: str | None =
 
     Returns the latency summary: ``frames``, ``rejected`` (kind -> count), ``skipped`` (one dict
     per cloud that gave no output: ``topic``, ``index`` in the topic, ``stamp_ns``, ``reason``),
-    ``recovery`` (what a damaged bag gave, or None), ``radar_clouds`` (read from the bag) and per
+    ``recovery`` (what a damaged bag gave, or None), ``radar_clouds`` (read from the bag),
+    ``temporal`` (``k``, ``odom_topic``, ``odometry`` messages read, ``modes``: scans per mode) and per
     stage (``decode``, ``transform``, ``predict``, ``build``, ``total``) ``{"p50_ms", "p99_ms"}``.
     A bad cloud is skipped and the replay goes on; it fails only when no cloud gave an output.
     /diagnostics is written once per ``diagnostics_period_s`` of bag time (default: the
@@ -240,14 +298,22 @@ def replay_offline(bag: Path, out: Path, config: NodeConfig, topic: str | None =
     pipeline = OccupancyPipeline(predictor, config, classes, rosbags_diagnostic_classes(classes.typestore))
     period_ns = int((diagnostics_period_s or config["diagnostics_period"]) * 1e9)
     state: dict = {}
-    messages = radar_messages(bag, topic, state)
+    odom_topic = config["odom_topic"]
+    messages = bag_messages(bag, topic, state, odom_topic)
     recorder = BagRecorder(out, classes.typestore, storage)
     timings: dict[str, list[float]] = {}
     skipped: list[dict] = []
+    modes: dict[str, int] = {}
     bag_time = [0.0]  # s: the clock of the diagnostics windows
-    last_diag, last_stamp, frames, index = None, 0, 0, -1
+    last_diag, last_stamp, frames, index, odometry = None, 0, 0, -1, 0
     try:
-        for index, (timestamp, _, cloud) in enumerate(messages):
+        for topic_in, timestamp, _, cloud in messages:
+            if topic_in != topic:  # odometry: into the temporal input's buffer, as the node's callback
+                if cloud is not None:
+                    pipeline.add_odometry(cloud)
+                    odometry += 1
+                continue
+            index += 1
             bag_time[0] = timestamp / 1e9
             if index == 0:
                 pipeline.stats.use_clock(lambda: bag_time[0])
@@ -274,6 +340,8 @@ def replay_offline(bag: Path, out: Path, config: NodeConfig, topic: str | None =
             for k, v in output.timings.items():
                 timings.setdefault(k, []).append(v)
             pipeline.stats.latency(output.timings["total"], output.timings["predict"])
+            mode = pipeline.temporal_status["mode"] if pipeline.temporal_status else "single"
+            modes[mode] = modes.get(mode, 0) + 1
             last_stamp = output.stamp_ns
             frames += 1
             if last_diag is None or output.stamp_ns - last_diag >= period_ns:
@@ -294,6 +362,7 @@ def replay_offline(bag: Path, out: Path, config: NodeConfig, topic: str | None =
     snap = pipeline.stats.snapshot()
     return {"bag": str(bag), "out": str(out), "frames": frames, "model_id": str(predictor.model_id),
             "radar_clouds": index + 1, "skipped": skipped, "recovery": state.get("recovery"),
+            "temporal": {"k": config["temporal.k"], "odom_topic": odom_topic, "odometry": odometry, "modes": modes},
             "rejected": {k.split(".", 1)[1]: v for k, v in snap.items() if k.startswith("errors.")},
             "stages": {k: {"p50_ms": float(np.median(v)), "p99_ms": float(np.percentile(v, 99))}
                        for k, v in timings.items()}}
@@ -323,6 +392,10 @@ def format_summary(summary: dict, max_skipped: int = 20) -> str:
     lines.extend(format_skipped(e) for e in skipped[:max_skipped])
     if len(skipped) > max_skipped:
         lines.append(f"... and {len(skipped) - max_skipped} more skipped clouds")
+    t = summary.get("temporal")
+    if t:
+        lines.append(f"temporal: k {t['k']}, odometry {t['odom_topic'] or 'none'} ({t['odometry']} messages), "
+                     "scans by mode: " + ", ".join(f"{m} {n}" for m, n in sorted(t["modes"].items())))
     blind = summary["rejected"].get("blind", 0)
     if blind:
         lines.append(f"blind: {blind} clouds without a usable point, published as all-unknown grids")
