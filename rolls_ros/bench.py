@@ -32,9 +32,14 @@ RATE_HZ = 13.0  # the radar's nominal rate (the simulator's): clouds arrive as o
 TARGETS = {"p50_ms": 30.0, "p99_ms": 45.0, "outside_p50_ms": 3.0}
 
 
+EGO_SPEED = 5.0  # m/s forward: the clouds' Doppler is a still scene's seen from a moving radar
+
+
 def radar_cloud(n: int = POINTS, seed: int = 0) -> np.ndarray:
     """``[n]`` structured x y z power doppler (float32, radar frame): returns spread over the
-    radar's +-56 deg field of view at 2..60 m, the shape of a real 4D radar scan."""
+    radar's +-56 deg field of view at 2..60 m, the shape of a real 4D radar scan; Doppler of a
+    still scene with the radar at :data:`EGO_SPEED` forward (0.1 m/s noise), so the temporal
+    input's Doppler fit holds."""
     rng = np.random.default_rng(seed)
     r = rng.uniform(2.0, 60.0, n)
     az = np.radians(rng.uniform(-56.0, 56.0, n))
@@ -42,11 +47,12 @@ def radar_cloud(n: int = POINTS, seed: int = 0) -> np.ndarray:
     pts = np.zeros(n, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("power", "<f4"), ("doppler", "<f4")])
     pts["x"], pts["y"], pts["z"] = r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el)
     pts["power"] = rng.uniform(10.0, 40.0, n)
-    pts["doppler"] = rng.normal(0.0, 2.0, n)
+    pts["doppler"] = -EGO_SPEED * np.cos(el) * np.cos(az) + rng.normal(0.0, 0.1, n)
     return pts
 
 
-def run(quick: bool = False, predictor: Any = None) -> dict:
+def run(quick: bool = False, predictor: Any = None, parameters: dict | None = None) -> dict:
+    """The node benchmark; ``parameters``: node parameter overrides (e.g. ``{"temporal.k": 5}``)."""
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import qos_profile_sensor_data
@@ -68,7 +74,10 @@ def run(quick: bool = False, predictor: Any = None) -> dict:
     domain = int(os.environ.get("ROLLS_BENCH_DOMAIN", random.randint(100, 200)))
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=domain)
-    node = OccupancyNode(predictor=predictor, context=context)
+    from rclpy.parameter import Parameter
+
+    node = OccupancyNode(predictor=predictor, context=context,
+                         parameter_overrides=[Parameter(k, value=v) for k, v in (parameters or {}).items()])
     client = rclpy.create_node("rolls_bench_client", context=context)
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
@@ -96,7 +105,8 @@ def run(quick: bool = False, predictor: Any = None) -> dict:
             time.sleep(max(0.0, next_due - time.perf_counter()))
             next_due += period
             got.clear()
-            cloud.header.stamp.sec = 1 + i
+            stamp = 1_000_000_000 + round(i * 1e9 / RATE_HZ)  # the radar's rate: older scans within temporal.max_age
+            cloud.header.stamp.sec, cloud.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
             t0 = time.perf_counter()
             pub.publish(cloud)
             if not got.wait(5.0):  # best effort QoS may lose one: send again

@@ -85,6 +85,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="keep a seeded random fraction F in (0, 1] of each radar scan's points for every radar "
                              "row (models and raw radar alike; the LiDAR untouched); a list (0.05,0.25,1) scores "
                              "each density in one run (default 1: all points)")
+    parser.add_argument("--scans", type=int, default=None, metavar="K",
+                        help="radar scans per model input, 1..8, motion-compensated by the bag's /odom (else the "
+                             "radar's Doppler); default: the first checkpoint's recorded K, else 1. The reference "
+                             "rows read the single scan")
+    parser.add_argument("--planar", action="store_true",
+                        help="Doppler ego-velocity in the radar's xy plane (TI-like radars with a coarse elevation)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -216,7 +222,8 @@ def _sequence_names(bags: list[Path]) -> list[str]:
 def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, stride: int, max_frames: int,
                  progress: bool, keep_figure_frame: bool, gt_sources: dict | None = None, fov=None, obstacle=None,
                  scene_out: dict | None = None, skipped_out: list | None = None,
-                 radar_keep: tuple[float, ...] = (1.0,), points_out: dict | None = None) -> tuple[dict, dict | None, int]:
+                 radar_keep: tuple[float, ...] = (1.0,), points_out: dict | None = None, scans: int = 1,
+                 planar: bool = False, temporal_out: dict | None = None) -> tuple[dict, dict | None, int]:
     """Evaluate ``methods`` on one bag at each radar density of ``radar_keep``
     (:mod:`rolls_core.eval.density`). Returns ``({keep: {method: FrameMetrics}}, figure frame or
     None, frames)``; rows that do not read the radar are scored once and shared by every density;
@@ -226,7 +233,10 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
     ground-truth source (``gt_topic`` / ``lidar_labels`` / ``none``). ``fov`` / ``obstacle``:
     the field of view and obstacle band of the navigation metrics (default the dataclasses');
     ``scene_out`` (a dict) gets the bag's radar pose and mounting ground; ``points_out`` (a dict)
-    gets ``{keep: [radar points per evaluated frame]}``."""
+    gets ``{keep: [radar points per evaluated frame]}``. ``scans``: the learned models read the last
+    ``scans`` radar scans (:class:`~rolls_core.eval.dynamic.BagTemporal`; the reference rows the
+    scan itself); ``temporal_out`` (a dict) gets its summary (``scans``, ``dynamic_*``,
+    ``ego_velocity_error_median``)."""
     import copy
 
     import numpy as np
@@ -238,6 +248,7 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
     from ..errors import RollsError
     from ..inference import FovConfig, ObstacleConfig
     from .density import keep_order, thin
+    from .dynamic import BagTemporal
     from .metrics import FrameMetrics, evaluate_frame
     from .navigation import (Prediction, navigation_metrics, observed_truth, occupancy_height, published_grid,
                              scene_from_bag)
@@ -294,8 +305,10 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
     empty = np.zeros((0, 5), np.float32)
     fixed = {m.name: complete(m.predict(empty, scene), None) for m in methods if m.input == "none"}
     bar = tqdm(total=len(chosen), desc=bag.name, disable=not progress, file=sys.stderr, dynamic_ncols=True)
+    temporal = BagTemporal(bag, grid, np.asarray(report["extrinsic"]["T_grid_radar"]), scans, planar)
     # pass 2: radar, the LiDAR topic's scan (LiDAR-input methods) and ground truth
     for scan in iter_paired_scans(bag, cfg):
+        model_radar = temporal.step(scan.radar, scan.radar_ns, scan.index in chosen_set)  # every scan: the buffer
         if scan.index not in chosen_set:
             continue
         eval_pts = evals.pop(scan.index)
@@ -311,8 +324,12 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
         # one order per frame (its own stream): every row and density thins the scan the same way
         order = keep_order(len(scan.radar), frame_rng(cfg.cache.seed, stem, scan.index, stream=3))
         occs, grids = {}, {}
+        # the K-scan input thins in its own order (stream 4): its current scan is its last rows
+        model_order = order if scans == 1 else keep_order(len(model_radar), frame_rng(cfg.cache.seed, stem, scan.index,
+                                                                                      stream=4))
         for ki, keep in enumerate(radar_keep):
-            radar = thin(scan.radar, keep, order)  # every radar row of this density reads these points
+            radar = thin(scan.radar, keep, order)  # every reference radar row of this density reads these points
+            model_in = radar if scans == 1 else thin(model_radar, keep, model_order)
             if points_out is not None:
                 points_out.setdefault(keep, []).append(len(radar))
             for m in methods:
@@ -321,8 +338,8 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
                 if m.input == "none":
                     pred = fixed[m.name]
                 else:
-                    points = radar if m.input == "radar" else lidar_in
-                    pred = complete(m.predict(points, scene), radar if m.input == "radar" else None)
+                    points = (model_in if m.predictor is not None else radar) if m.input == "radar" else lidar_in
+                    pred = complete(m.predict(points, scene), points if m.input == "radar" else None)
                 frame = evaluate_frame(pred.occupancy, grid, origin, eval_pts, iou_gt)
                 frame.update(navigation_metrics(pred, observed, iou_gt))
                 sums[keep][m.name].add(frame)
@@ -335,6 +352,8 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
                           "obstacle_grid": grids, "truth": observed}
         bar.update(1)
     bar.close()
+    if temporal_out is not None:
+        temporal_out.update(temporal.summary())
     return sums, figure, len(chosen)
 
 
@@ -505,7 +524,7 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
              preset: str = "simulator", eval_topic: str | None = None, stride: int = 1, max_frames: int = 0,
              device: str = "cpu", figures: bool = True, progress: bool = True, bev_band=None,
              label_table: str | None = None, elevation_smear_deg: float | None = None, sensor: str | None = None,
-             radar_keep="1") -> dict:
+             radar_keep="1", scans: int | None = None, planar: bool = False) -> dict:
     """Everything ``rolls eval`` does; returns the results dict written to ``metrics.json``.
 
     The navigation metrics use the field of view and obstacle band of the first learned model
@@ -513,7 +532,11 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
     ``elevation_smear_deg``: the ``raw_radar_smear`` row's elevation uncertainty (degrees; None:
     :func:`~rolls_core.eval.baselines.smear_deg` of the sensor preset). ``radar_keep``: the
     radar densities (:func:`~rolls_core.eval.density.parse_keep`); the top-level ``sequences`` /
-    ``mean`` / ``acceptance`` are the first one's, ``by_radar_keep`` holds each when several are given."""
+    ``mean`` / ``acceptance`` are the first one's, ``by_radar_keep`` holds each when several are given.
+    ``scans``: K scans per learned model's input (None: the first checkpoint's recorded K, else 1;
+    :func:`rolls_core.temporal.recorded_scans`); ``metrics.json`` gets ``scans``,
+    ``dynamic_precision``, ``dynamic_recall`` (pooled over the bags) and
+    ``ego_velocity_error_median`` (median of the bags'), per bag in ``temporal``."""
     import copy
 
     from ..config import from_dict, to_dict
@@ -560,17 +583,25 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
             raise RollsError(f"--methods: {unknown} not given (have {[m.name for m in loaded] + ['raw_radar']})")
         loaded = [m for m in loaded if m.name in methods]
     first = next((m.predictor for m in loaded if m.predictor is not None), None)
+    if scans is None:
+        from ..temporal import recorded_scans
+
+        scans = recorded_scans(first.ckpt) if first is not None else 1
+    if not 1 <= scans <= 8:
+        raise RollsError(f"--scans must be in 1..8, got {scans}")
     fov = copy.deepcopy(first.fov) if first is not None else FovConfig()
     obstacle = copy.deepcopy(first.obstacle) if first is not None else ObstacleConfig()
     all_methods = loaded + reference_methods(grid, elevation_smear_deg) + [no_input_method(m) for m in loaded]
     cfg = from_dict(LabelsConfig, {"data": data, "grid": grid.to_dict()}, "eval")
     per_keep = {k: {} for k in keeps}  # keep -> {seq: {method: summary}}
     figs, frames, gt_source, scenes, skipped, points = {}, {}, {}, {}, {}, {k: {} for k in keeps}
+    temporal: dict[str, dict] = {}
     has_iou = False
     for seq, bag in zip(_sequence_names(bag_paths), bag_paths):
-        gt_source[seq], scenes[seq], skipped[seq], counts = {}, {}, [], {}
+        gt_source[seq], scenes[seq], skipped[seq], counts, temporal[seq] = {}, {}, [], {}, {}
         sums, fig, n = evaluate_bag(bag, all_methods, cfg, eval_topic, stride, max_frames, progress, figures,
-                                    gt_source[seq], fov, obstacle, scenes[seq], skipped[seq], keeps, counts)
+                                    gt_source[seq], fov, obstacle, scenes[seq], skipped[seq], keeps, counts,
+                                    scans, planar, temporal[seq])
         for k in keeps:
             per_keep[k][seq] = {name: fm.summary() for name, fm in sums[k].items()}
             points[k][seq] = counts[k]
@@ -586,6 +617,7 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
     if len(keeps) > 1:
         results["by_radar_keep"] = {f"{k:g}": v for k, v in by_keep.items()}
     results["radar_points_per_frame"] = {f"{k:g}": v for k, v in points.items()}
+    results.update(temporal_results(temporal, scans))
     results["methods"] = {m.name: m.info for m in all_methods}
     results["navigation"] = {"fov": to_dict(fov), "obstacle": to_dict(obstacle), "scenes": scenes}
     results["downstream"] = {m.name: m.downstream.summary() for m in all_methods
@@ -606,6 +638,25 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
     return results
 
 
+def temporal_results(per_bag: dict[str, dict], scans: int) -> dict:
+    """The top-level temporal figures of ``metrics.json``: ``scans``, ``dynamic_precision`` and
+    ``dynamic_recall`` (pooled over the bags' points), ``ego_velocity_error_median`` (the median of
+    the bags' medians), and ``temporal`` (per bag)."""
+    import numpy as np
+
+    from .dynamic import DynamicScore
+
+    pooled = DynamicScore()
+    for t in per_bag.values():
+        pooled.tp, pooled.fp, pooled.fn = pooled.tp + t["dynamic_tp"], pooled.fp + t["dynamic_fp"], pooled.fn + t["dynamic_fn"]
+    ego = [t["ego_velocity_error_median"] for t in per_bag.values() if math.isfinite(t["ego_velocity_error_median"])]
+    summary = pooled.summary()
+    return {"scans": scans, "dynamic_precision": summary["dynamic_precision"],
+            "dynamic_recall": summary["dynamic_recall"],
+            "ego_velocity_error_median": float(np.median(ego)) if ego else float("nan"),
+            "temporal": per_bag}
+
+
 def run(args: argparse.Namespace) -> int:
     import torch
 
@@ -613,7 +664,8 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     results = evaluate(args.checkpoint, args.bag, args.out, args.methods, args.preset, args.eval_topic, args.stride,
                        args.max_frames, args.device, not args.no_figures, not args.quiet, args.bev_band,
-                       args.label_table, args.elevation_smear_deg, args.sensor, args.radar_keep)
+                       args.label_table, args.elevation_smear_deg, args.sensor, args.radar_keep, args.scans,
+                       args.planar)
     for name, m in results["mean"].items():
         print(f"rolls eval: {name}: " + ", ".join(f"{k} {m[k]:.4f}" for k in ("CD", "NFCD", "AR", "L2", "obs_iou",
                                                                              "bev_obstacle_called_free", "height_mae")

@@ -1,0 +1,59 @@
+"""``rolls eval --scans``: the learned model reads the last K radar scans, and metrics.json records
+K, the moving-detection precision / recall and the Doppler ego-velocity error against /odom."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from rolls_core import checkpoint
+from rolls_core.cli import main
+from rolls_core.eval.dynamic import DynamicScore
+from rolls_core.grid import GridSpec
+from rolls_core.model import ModelConfig, RollsNet
+from simdata import make_sim_bag
+
+GRID = GridSpec.from_dict({"x_range": [0, 12.8], "y_range": [-6.4, 6.4], "z_range": [-3, 3], "voxel_size": 0.4})
+
+
+def test_dynamic_score_counts_by_hand():
+    s = DynamicScore()
+    pred = np.array([True, True, False, True, True])
+    speed = np.array([2.0, 0.0, 3.0, 0.8, 2.0])  # a mover, static, a missed mover, a slow mover, a far mover
+    near = np.array([True, True, True, True, False])
+    s.add(pred, speed, near)
+    assert (s.tp, s.fp, s.fn) == (1, 1, 1)  # the slow and the far points count neither way
+    assert s.summary()["dynamic_precision"] == 0.5 and s.summary()["dynamic_recall"] == 0.5
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    root = tmp_path_factory.mktemp("eval")
+    bag = make_sim_bag(root, frames=4)
+    torch.manual_seed(0)
+    small = ModelConfig(point_channels=(8,), pool_groups=(2, 2, 2), plane_channels=8, backbone_channels=(8, 16),
+                        tpv_channels=8, occ_hidden=(16,))
+    ckpt = checkpoint.save(root / "s1.pt", RollsNet(small, GRID).eval(), stage="stage1")
+    return root, bag, ckpt
+
+
+def _eval(setup, scans, tmp):
+    root, bag, ckpt = setup
+    out = tmp / f"k{scans}"
+    assert main(["eval", "--checkpoint", str(ckpt), "--bag", str(bag), "--out", str(out), "--no-figures", "--quiet",
+                 "--scans", str(scans)]) == 0
+    return json.loads((out / "metrics.json").read_text())
+
+
+def test_eval_with_three_scans_records_the_temporal_figures(setup, tmp_path):
+    m3, m1 = _eval(setup, 3, tmp_path), _eval(setup, 1, tmp_path)
+    assert m3["scans"] == 3 and m1["scans"] == 1
+    seq = next(iter(m3["temporal"]))
+    t = m3["temporal"][seq]
+    assert t["ego_scans_compared"] >= 4  # every scored scan has /odom to compare with
+    assert 0 <= m3["ego_velocity_error_median"] < 0.2  # the Doppler fit, odometry withheld, m/s
+    assert 0 <= m3["dynamic_precision"] <= 1 and 0 <= m3["dynamic_recall"] <= 1
+    # the truth and the Doppler detector do not depend on K; the model's input does
+    for key in ("dynamic_precision", "dynamic_recall", "ego_velocity_error_median"):
+        assert m3[key] == m1[key]
+    assert m3["mean"]["rolls_stage1"] != m1["mean"]["rolls_stage1"] and m3["mean"]["raw_radar"] == m1["mean"]["raw_radar"]
