@@ -7,7 +7,8 @@
 Thin by design: parameters come from :mod:`rolls_ros.params`, all work from
 :class:`rolls_ros.pipeline.OccupancyPipeline` (the same object ``rolls replay`` uses). A
 managed (lifecycle) node: configure loads the model and checks every parameter, activate
-creates the subscription and the output publishers, deactivate removes them (the model stays),
+creates the subscriptions (the radar; ``odom_topic`` when set) and the output publishers,
+deactivate removes them (the model stays),
 cleanup releases the model; ``autostart`` (default) runs configure + activate at start. The
 subscription callback only parks the newest cloud; one worker thread runs the pipeline and
 publishes, so inference never blocks the executor, and a cloud that arrives while another is
