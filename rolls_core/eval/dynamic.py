@@ -86,14 +86,13 @@ class BagTemporal:
     def __init__(self, bag: Path, grid, t_grid_radar: np.ndarray, k: int, planar: bool = False,
                  odom_topic: str = "/odom"):
         from ..data.bags import topic_messages
-        from .cli import bag_topics
 
         self.t = np.asarray(t_grid_radar, np.float64)
         self.t_inv = invert(self.t)
         self.k, self.planar = int(k), planar
         self.model_input = TemporalInput(grid, self.t, k=self.k, planar=planar)
         self.doppler = TemporalInput(grid, self.t, k=1, planar=planar)  # odometry withheld
-        odom = topic_messages(bag, odom_topic) if odom_topic in bag_topics(bag) else []
+        odom = topic_messages(bag, odom_topic)  # none when the bag has no such topic
         self.odom = sorted((odometry_to_pose(m) for _, m in odom), key=lambda s: s[0])
         self._fed = 0
         self.errors: list[float] = []
