@@ -405,6 +405,9 @@ class Predictor:
         self.temperature, self.bias = ckpt.temperature_bias
         self._calibrated = (self.temperature, self.bias) != (1.0, 0.0)
         inf = ckpt.inference or {}
+        # scans per input the model was trained for (the node / replay / eval default); 1: single scan
+        self.temporal_k = int(inf.get("temporal_k", 1))
+        self.age_feature = bool(ckpt.model_config.age_feature)
         # given here, else the checkpoint's defaults, else the dataclass defaults (obstacle: key by key)
         self.fov = fov if isinstance(fov, FovConfig) else from_dict(FovConfig, inf.get("fov") if fov is None else fov, "fov")
         self.obstacle = (obstacle if isinstance(obstacle, ObstacleConfig) else
@@ -500,17 +503,21 @@ class Predictor:
 
     # ---- the per-frame path --------------------------------------------------------------
     def _points(self, points) -> torch.Tensor:
-        """``points [N, 5]`` (grid frame) -> float32 ``[N', 5]`` of the rows that are finite and
+        """``points [N, 5]`` (grid frame; ``[N, 6]`` with the age in s last for a model with the age
+        feature, which takes ``[N, 5]`` as age 0) -> float32 rows that are finite and
         within :data:`msg_adapters.DEFAULT_LIMITS` (range from the radar), so a caller that skips
         the adapter (eval, bench) cannot feed a power or Doppler of 3e38 to the network."""
         a = np.asarray(points)
-        if a.ndim != 2 or a.shape[1] != 5:
-            raise RollsError(f"predict: points must be [N, 5] (x y z power doppler), got shape {a.shape}")
+        if a.ndim != 2 or a.shape[1] not in ((5, 6) if self.age_feature else (5,)):
+            want = "[N, 5] or [N, 6] (x y z power doppler [age])" if self.age_feature else "[N, 5] (x y z power doppler)"
+            raise RollsError(f"predict: points must be {want}, got shape {a.shape}")
         if a.dtype.kind not in "iuf":
             raise RollsError(f"predict: points must be real numbers, got dtype {a.dtype}")
         with np.errstate(over="ignore", invalid="ignore"):  # float64 beyond float32 -> inf: dropped below
             a = np.ascontiguousarray(a, dtype=np.float32)
-        keep = DEFAULT_LIMITS.mask(a, origin=self._require_pose().xyz)
+        keep = DEFAULT_LIMITS.mask(a[:, :5], origin=self._require_pose().xyz)
+        if a.shape[1] > 5:
+            keep &= np.isfinite(a[:, 5])
         return torch.from_numpy(a if keep.all() else a[keep]).to(self.device)
 
     def _dense_fast(self, planes: dict) -> torch.Tensor:

@@ -208,6 +208,18 @@ def constant_velocity_motion(v_base: np.ndarray, yaw_rate: float, dt: float) -> 
 
 
 # ---- poses over time ----------------------------------------------------------------------------
+def odometry_to_pose(msg) -> tuple[int, np.ndarray, np.ndarray]:
+    """A nav_msgs/Odometry (rclpy or rosbags) -> ``(stamp ns, T_odom_base 4x4, twist [6])``: the
+    pose of ``child_frame_id`` in ``header.frame_id``, its linear (m/s) and angular (rad/s)
+    velocity in ``child_frame_id`` (the message's own convention)."""
+    st = msg.header.stamp
+    stamp = int(st.sec) * 1_000_000_000 + int(getattr(st, "nanosec", getattr(st, "nsec", 0)))
+    p, q = msg.pose.pose.position, msg.pose.pose.orientation
+    t = make_transform((p.x, p.y, p.z), quaternion_to_matrix((q.x, q.y, q.z, q.w)))
+    lin, ang = msg.twist.twist.linear, msg.twist.twist.angular
+    return stamp, t, np.array([lin.x, lin.y, lin.z, ang.x, ang.y, ang.z], np.float64)
+
+
 def interpolate_pose(t_a: np.ndarray, t_b: np.ndarray, u: float) -> np.ndarray:
     """4x4 pose a fraction ``u`` from ``t_a`` to ``t_b`` (translation linear, rotation slerp;
     ``u`` outside [0, 1] extrapolates)."""

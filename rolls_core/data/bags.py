@@ -34,13 +34,15 @@ from msg_adapters import AdapterError, pointcloud2_to_features
 from ..errors import RollsError
 from ..labels.semantic import map_point_labels
 from .config import LabelsConfig
-from ..geometry import StaticTransforms, from_xyz_rpy, transform_points
+from ..geometry import StaticTransforms, from_xyz_rpy, invert, transform_points
+from ..motion import OdometryBuffer, odometry_to_pose
 from .extrinsics import resolve_extrinsic
 from .ground import fit_ground
 from .pairing import pair_by_stamp
 
 TF_STATIC = "/tf_static"
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
+ODOMETRY = "nav_msgs/msg/Odometry"
 # LiDAR clouds: column 3 is the return intensity; no Doppler.
 LIDAR_ALIASES = {"power": ("intensity", "Intensity", "reflectivity", "i"), "doppler": ()}
 GROUND_FIT_SCANS = 3  # paired LiDAR scans (the first ones) that the ground-plane fit uses
@@ -59,6 +61,10 @@ class PairedScan:
         lidar_labels: ``[N]`` uint8 rolls classes of ``lidar``'s rows (``data.lidar_label_field``
             mapped through ``data.label_table``), or None when the cloud has no such field.
         lidar_origin: ``[3]`` float64 LiDAR position in the grid frame (m; zeros for a legacy grid).
+        odom_pose: ``[4, 4]`` float64 ``T_odom_grid``, the grid frame's pose in the odometry frame at
+            ``radar_ns`` (``data.odom_topic`` interpolated, :func:`odometry_in_grid`); NaN without one.
+        odom_twist: ``[6]`` float64 the grid frame's linear (m/s) and angular (rad/s) velocity in
+            its own axes at ``radar_ns``; NaN without one.
     """
 
     index: int
@@ -69,6 +75,8 @@ class PairedScan:
     gt: np.ndarray | None = None
     lidar_labels: np.ndarray | None = None
     lidar_origin: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    odom_pose: np.ndarray = field(default_factory=lambda: np.full((4, 4), np.nan))
+    odom_twist: np.ndarray = field(default_factory=lambda: np.full(6, np.nan))
 
 
 def _open(bag: Path):
@@ -212,10 +220,18 @@ def _scans(reader, bag: Path, cfg: LabelsConfig, report: dict, skip: Callable) -
     seen = {k: 0 for k in cloud_topics}
     frames: dict[str, str] = {}
     tf = StaticTransforms()
-    conns = [c for t in list(cloud_topics.values()) + [TF_STATIC] for c in by_topic.get(t, [])]
+    odom_conns = [c for c in by_topic.get(d.odom_topic, []) if c.msgtype == ODOMETRY] if d.odom_topic else []
+    odom = OdometryBuffer(max_age_s=1e7)  # the whole bag (sorted, any order), interpolated at radar stamps
+    odom_child = None
+    conns = [c for t in list(cloud_topics.values()) + [TF_STATIC] for c in by_topic.get(t, [])] + odom_conns
     for conn, _, raw in reader.messages(connections=conns):
         if conn.topic == TF_STATIC:
             tf.add_tf_message(reader.deserialize(raw, conn.msgtype))
+            continue
+        if conn.topic == d.odom_topic:
+            msg = reader.deserialize(raw, conn.msgtype)
+            odom.add(*odometry_to_pose(msg))
+            odom_child = odom_child or msg.child_frame_id
             continue
         kind = kind_of[conn.topic]
         i, seen[kind] = seen[kind], seen[kind] + 1
@@ -246,6 +262,8 @@ def _scans(reader, bag: Path, cfg: LabelsConfig, report: dict, skip: Callable) -
                                   topic_index["lidar"], bag, report)
     t_grid_radar = t_grid_lidar @ t_lidar_radar
     report["extrinsic"]["T_grid_radar"] = np.round(t_grid_radar, 9).tolist()
+    odom_pose, odom_twist = odometry_in_grid(odom, odom_child, tf, cfg.grid.frame_id, lidar_frame, t_grid_lidar,
+                                             radar_ns, report)
     moved = cfg.grid.ground_aligned  # a legacy grid is the LiDAR frame: its points pass untouched
     gt_of = np.full(radar_ns.size, -1, np.int64)
     t_lidar_gt = None  # GT frame -> grid frame (the name kept from the LiDAR-frame grid)
@@ -330,9 +348,47 @@ def _scans(reader, bag: Path, cfg: LabelsConfig, report: dict, skip: Callable) -
             li, gi = int(pairing.lidar_index[r]), int(gt_of[r]) if t_lidar_gt is not None else -1
             lidar, labels = store["lidar", li]
             yield PairedScan(topic_index["radar"][r], store["radar", r], lidar, int(radar_ns[r]), int(lidar_ns[li]),
-                             store.get(("gt", gi)) if gi >= 0 else None, labels, t_grid_lidar[:3, 3].copy())
+                             store.get(("gt", gi)) if gi >= 0 else None, labels, t_grid_lidar[:3, 3].copy(),
+                             odom_pose[r], odom_twist[r])
             for key in keys_of(r):
                 release(key)
+
+
+def odometry_in_grid(odom: OdometryBuffer, child: str | None, tf: StaticTransforms, grid_frame: str,
+                     lidar_frame: str, t_grid_lidar: np.ndarray, radar_ns: np.ndarray, report: dict
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """``(T_odom_grid [N, 4, 4], twist [N, 6])`` float64 at the ``radar_ns [N]`` stamps, NaN where
+    odometry does not cover a stamp (:meth:`rolls_core.motion.OdometryBuffer.pose_at`'s rules).
+
+    Odometry gives ``T_odom_child`` (``child`` its ``child_frame_id``); the grid frame sits at
+    ``T_child_grid``: the identity when ``child`` is the grid frame, else ``T_child_lidar
+    T_grid_lidar^-1`` through ``/tf_static``. The twist is moved from ``child`` to the grid
+    frame's origin and axes. ``report["odometry"]``: frames covered and the frame used, or why none."""
+    n = radar_ns.size
+    pose, twist = np.full((n, 4, 4), np.nan), np.full((n, 6), np.nan)
+    if not len(odom):
+        report["odometry"] = {"frames": 0, "reason": "no odometry messages"}
+        return pose, twist
+    t_child_lidar = np.eye(4) if child.lstrip("/") == lidar_frame.lstrip("/") else tf.lookup(child, lidar_frame)
+    if child.lstrip("/") == grid_frame.lstrip("/"):
+        t_child_grid = np.eye(4)
+    elif t_child_lidar is not None:
+        t_child_grid = t_child_lidar @ invert(t_grid_lidar)
+    else:
+        report["odometry"] = {"frames": 0, "reason": f"no /tf_static from odometry frame {child!r} to {lidar_frame!r}"}
+        return pose, twist
+    rot, lever = t_child_grid[:3, :3], t_child_grid[:3, 3]
+    for r, stamp in enumerate(radar_ns.tolist()):  # one interpolation per scan
+        p, _ = odom.pose_at(stamp)
+        if p is None:
+            continue
+        pose[r] = p @ t_child_grid
+        tw = odom.twist_at(stamp)
+        if tw is not None:
+            twist[r] = np.concatenate([rot.T @ (tw[:3] + np.cross(tw[3:], lever)), rot.T @ tw[3:]])
+    report["odometry"] = {"frames": int(np.isfinite(pose[:, 0, 0]).sum()), "child_frame": child,
+                          "T_child_grid": np.round(t_child_grid, 9).tolist()}
+    return pose, twist
 
 
 def _lidar_in_grid(reader, conns: list, tf: StaticTransforms, cfg: LabelsConfig, lidar_frame: str, pairing,

@@ -28,7 +28,9 @@ from .bags import iter_paired_scans
 from .config import LabelsConfig
 from .shards import write_shard
 
-CACHE_VERSION = 2  # 2: frames carry ray_labels; an older cache is rebuilt by the next `rolls labels`
+# 2: frames carry ray_labels; 3: frames carry odom_pose / odom_twist (multi-scan training).
+# An older cache is rebuilt by the next `rolls labels`; single-scan training still reads it.
+CACHE_VERSION = 3
 
 
 def bag_fingerprint(path: Path) -> dict:
@@ -92,7 +94,8 @@ def read_bag_frames(bag: str | Path, stem: str, cfg: LabelsConfig):
 
     The report gains ``gt_source``: ``gt_topic``, ``lidar_labels``, both joined by ``+`` when
     frames differ (a GT message missing for some scans), or ``none``; and the per-source frame
-    counts ``gt_source_frames``. Labels see the LiDAR from ``PairedScan.lidar_origin`` (grid frame)."""
+    counts ``gt_source_frames``. Labels see the LiDAR from ``PairedScan.lidar_origin`` (grid frame).
+    Each frame also keeps the scan's odometry (``odom_pose``, ``odom_twist``: NaN without it)."""
     report: dict = {"skipped_no_lidar_in_grid": 0, "gt_source": "none", "gt_source_frames": {}}
     counts = report["gt_source_frames"]
 
@@ -104,6 +107,7 @@ def read_bag_frames(bag: str | Path, stem: str, cfg: LabelsConfig):
             frame = label_frame(scan.radar, scan.lidar, scan.lidar_origin, cfg, frame_rng(cfg.cache.seed, stem, scan.index),
                                 f"{stem}:{scan.index}", (scan.radar_ns, scan.lidar_ns), scan.gt, scan.lidar_labels,
                                 gt_rng=frame_rng(cfg.cache.seed, stem, scan.index, stream=1))
+            frame["odom_pose"], frame["odom_twist"] = scan.odom_pose, scan.odom_twist
             source = frame.pop("gt_source", "none")
             counts[source] = counts.get(source, 0) + 1
             report["gt_source"] = "+".join(sorted(k for k in counts if k != "none")) or "none"

@@ -5,7 +5,7 @@ YAML layout (every key optional)::
     data:    {preset: msc_rad4r, sensor: oculii_eagle, lidar_topic: /os_cloud_node/points, pair_tolerance: 0.05,
               radar_to_lidar: [x, y, z, roll, pitch, yaw], base_to_lidar: [x, y, z, roll, pitch, yaw],
               lidar_label_field: label,
-              label_table: semantic_kitti, label_rays: 16384, label_free_margin: 0.4}
+              label_table: semantic_kitti, label_rays: 16384, label_free_margin: 0.4, odom_topic: /odom}
     grid:    {x_range: [0, 51.2], y_range: [-25.6, 25.6], z_range: [-0.4, 5.6], voxel_size: 0.4,
               frame_id: base_footprint, ground_aligned: true}
     queries: {num_queries: 8192, occupied_fraction: 0.5, near_empty_fraction: 0.25, surface_offset: 0.1}
@@ -67,6 +67,9 @@ class BagDataConfig:
             ``ti_iwr6843``, ``conti_ars548``, ``oculii_eagle``, ``zf_frgen21`` or a preset YAML):
             its power / Doppler fields and their mapping onto the model's scale. Default from the
             preset (``simulator``: sim; ``msc_rad4r``, ``ntu4dradlm``: oculii_eagle).
+        odom_topic: nav_msgs/Odometry topic whose pose, interpolated at each radar stamp, the cache
+            stores (``odom_pose``, ``odom_twist``) for multi-scan training; null, or a bag without
+            it, stores NaN.
     """
 
     preset: str = "simulator"
@@ -84,6 +87,7 @@ class BagDataConfig:
     label_rays: int = 16384
     label_free_margin: float = 0.4
     sensor: str | None = None
+    odom_topic: str | None = "/odom"
 
     def __post_init__(self) -> None:
         # a sensor the user named wins; otherwise a bag that names its own (bag_sensor) does

@@ -22,6 +22,7 @@ from ..labels import QueryConfig, height_map, occupancy_queries, radar_mask
 from ..labels.rays import RAY_UNKNOWN
 from ..labels.semantic import UNKNOWN
 from .shards import ShardReader
+from .temporal import TemporalConfig, check_cache, stack_scans
 
 
 @dataclass
@@ -229,12 +230,17 @@ class RollsDataset(torch.utils.data.Dataset):
         resample_queries: draw each item's occupancy queries afresh from its cached LiDAR
             points (:func:`rolls_core.labels.occupancy_queries`, the cache's ``queries`` config:
             same counts and offsets), so no epoch reuses a fixed set; False serves the cached ones.
+        temporal: several scans per item (:mod:`.temporal`); with ``k_max > 1`` the radar is
+            ``[P, 6]`` (the age in s last, 0 for the item's own scan), before augmentation.
+        temporal_eval: validation: every item takes ``val_k`` scans (default ``k_max``), with
+            odometry where the cache has it, drawn the same way every epoch.
 
     Shards are memory-mapped lazily in each worker process, so the dataset pickles cheaply.
     """
 
     def __init__(self, cache: str | Path, indices: Sequence[int] | None = None,
-                 augment: AugmentConfig | None = None, seed: int = 0, resample_queries: bool = False):
+                 augment: AugmentConfig | None = None, seed: int = 0, resample_queries: bool = False,
+                 temporal: TemporalConfig | None = None, temporal_eval: bool = False):
         self.cache = Path(cache)
         self.manifest = load_manifest(self.cache)
         self.grid = GridSpec.from_dict(self.manifest["grid"])
@@ -257,6 +263,15 @@ class RollsDataset(torch.utils.data.Dataset):
         self.resample_queries = resample_queries
         self._query_cfg = from_dict(QueryConfig, self.manifest.get("config", {}).get("queries", {}), "queries")
         self._radar_origin = radar_origins(self.manifest)  # [N, 3], per global frame
+        self.temporal = temporal if temporal is not None and temporal.enabled else None
+        self.temporal_eval = temporal_eval
+        if self.temporal is not None:
+            temporal.validate()
+            check_cache(self.manifest, str(self.cache))
+            bags = [entry.get("bag") for entry in self.manifest["shards"]]
+            self._bag_of = np.asarray([bags.index(bags[s]) for s in self._shard_of], np.int64)  # first shard of the bag
+            mounts = {b.get("stem"): b.get("extrinsic", {}).get("T_grid_radar") for b in self.manifest.get("bags", [])}
+            self._mount = [None if mounts.get(b) is None else np.asarray(mounts[b], np.float64) for b in bags]
         self.seed = seed
         self._readers: dict[int, ShardReader] = {}
         self._draws = 0
@@ -273,15 +288,52 @@ class RollsDataset(torch.utils.data.Dataset):
         """Frame ``indices[i]`` as numpy arrays, unaugmented (cache field names, plus ``radar_origin``
         ``[3]``: the radar position in the grid frame, NaN where the cache does not record it)."""
         g = int(self.indices[i])
-        s = int(self._shard_of[g])
+        return dict(self._reader(int(self._shard_of[g])).frame(int(self._local[g])),
+                    radar_origin=self._radar_origin[g].copy())
+
+    def _reader(self, s: int) -> ShardReader:
         if s not in self._readers:
             self._readers[s] = ShardReader(self.cache / "shards" / self.manifest["shards"][s]["name"])
-        return dict(self._readers[s].frame(int(self._local[g])), radar_origin=self._radar_origin[g].copy())
+        return self._readers[s]
+
+    def _scan(self, g: int) -> dict:
+        """Radar ``[P, 5]``, radar stamp and odometry of global frame ``g`` (no other field read)."""
+        a = self._reader(int(self._shard_of[g])).arrays
+        j = int(self._local[g])
+        off = a["radar_offsets"]
+        nan = np.full((4, 4), np.nan)
+        return {"radar": np.array(a["radar"][off[j]:off[j + 1]], np.float32), "stamp": int(a["stamps"][j, 0]),
+                "odom_pose": np.array(a["odom_pose"][j]) if "odom_pose" in a else nan,
+                "odom_twist": np.array(a["odom_twist"][j]) if "odom_twist" in a else np.full(6, np.nan)}
+
+    def _temporal_radar(self, i: int) -> np.ndarray:
+        """``[P, 6]`` radar of item ``i`` with up to K-1 predecessors of its bag (grid frame, in the grid)."""
+        cfg, g = self.temporal, int(self.indices[i])
+        if self.temporal_eval:
+            rng = np.random.default_rng([self.seed, g, 2])
+            k, use_odom = cfg.val_k or cfg.k_max, True
+        else:
+            rng = np.random.default_rng([self.seed, torch.initial_seed() % (2 ** 32), int(i), self._draws, 2])
+            k, use_odom = int(rng.integers(1, cfg.k_max + 1)), bool(rng.random() >= cfg.odom_dropout)
+        scans = [self._scan(g)]
+        for h in range(g - 1, max(g - k, -1), -1):  # consecutive frames of the same bag, newest first
+            if self._bag_of[h] != self._bag_of[g]:
+                break
+            prev = self._scan(h)
+            if not 0 < scans[0]["stamp"] - prev["stamp"] <= cfg.max_age_s * 1e9:
+                break
+            scans.insert(0, prev)
+        radar = stack_scans(scans, self._mount[int(self._shard_of[g])], cfg, use_odom, rng)
+        return radar[self.grid.in_bounds(radar)]
 
     def __getitem__(self, i: int) -> dict:
         sample = self.frame(i)
-        if self.augment is not None or self.resample_queries:
+        if self.augment is not None or self.resample_queries or self.temporal is not None:
             self._draws += 1
+        if self.temporal is not None:
+            sample["radar"] = self._temporal_radar(i)
+            sample["radar_mask"] = radar_mask(sample["radar"], self.grid)
+        if self.augment is not None or self.resample_queries:
             rng = np.random.default_rng([self.seed, torch.initial_seed() % (2 ** 32), int(i), self._draws])
         if self.resample_queries:  # before the augmentation, which moves them with the points
             q, lab = occupancy_queries(sample["lidar"], sample["lidar_origin"], rng, self._query_cfg, self.grid)

@@ -17,6 +17,7 @@ DDP ranks or DataLoader workers):
 | ``stamps.npy`` | ``[N, 2]`` i64 | radar and LiDAR header stamps (ns) |
 | ``occ_gt.npy``, ``bev_labels.npy`` | ``[N, X, Y, Z]`` / ``[N, X, Y]`` u8 | simulator ground truth (optional) |
 | ``ray_labels.npy`` | ``[N, X, Y, Z]`` u8 | LiDAR ray labels: 0 free, 1 occupied, 255 unknown (``labels.rays``) |
+| ``odom_pose`` / ``odom_twist`` | ``[N, 4, 4]`` / ``[N, 6]`` f64 | ``T_odom_grid`` at the radar stamp and the grid frame's twist (m/s, rad/s, its own axes); NaN without odometry (optional) |
 | ``frame_ids.json`` | list[str] | ``"<bag stem>:<radar index>"`` |
 """
 from __future__ import annotations
@@ -31,7 +32,8 @@ from ..errors import RollsError
 
 RAGGED = ("radar", "lidar")
 FIXED = ("queries", "query_labels", "height_map", "height_valid", "radar_mask", "lidar_origin", "stamps")
-OPTIONAL = ("occ_gt", "bev_labels", "ray_labels")  # ray_labels: absent from caches built before it existed
+# ray_labels, odom_pose, odom_twist: absent from caches built before they existed
+OPTIONAL = ("occ_gt", "bev_labels", "ray_labels", "odom_pose", "odom_twist")
 
 
 def _save(path: Path, array: np.ndarray) -> None:

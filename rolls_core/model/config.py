@@ -29,6 +29,9 @@ class ModelConfig:
         tpv_channels: width of the decoded planes T_BEV, T_FV, T_SV.
         occ_hidden: hidden widths of the occupancy MLP (at least one layer).
         height_bias_init: initial bias (m) of the two height heads, so their ReLU starts alive.
+        age_feature: the point MLP also takes each point's age (s before the current scan, the
+            6th point column; divided by ``encoder.AGE_SCALE_S``): a multi-scan model. Points
+            with 5 columns then enter with age 0 (a single scan).
     """
 
     input_key: str = "radar"
@@ -41,6 +44,7 @@ class ModelConfig:
     tpv_channels: int = 32
     occ_hidden: tuple[int, ...] = (32,)
     height_bias_init: float = 1.0
+    age_feature: bool = False
 
     def validate(self) -> None:
         if self.input_key not in INPUT_KEYS:

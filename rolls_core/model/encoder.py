@@ -20,6 +20,7 @@ from ..grid import GridSpec
 from .config import ModelConfig
 
 PLANES = ("bev", "fv", "sv")
+AGE_SCALE_S = 0.5  # ages (s) enter the point MLP divided by this: the oldest scan kept is at about 1
 
 
 
@@ -36,8 +37,9 @@ class TPVEncoder(nn.Module):
     """Points ``[P, 5]`` (x y z power doppler, grid frame) -> planes ``F_BEV``, ``F_FV``, ``F_SV``.
 
     Per point the MLP sees 8 inputs: xyz normalised to [-1, 1] over the grid, the position
-    inside its voxel in [-1, 1)^3, and the two features divided by ``feature_scale``. The
-    MLP ends in ReLU, so features are >= 0 and an empty plane cell is exactly 0.
+    inside its voxel in [-1, 1)^3, and the two features divided by ``feature_scale``; with
+    ``age_feature`` a 9th, the age (column 6 of ``[P, 6]`` points; 0 for ``[P, 5]``) divided by
+    :data:`AGE_SCALE_S`. The MLP ends in ReLU, so features are >= 0 and an empty plane cell is exactly 0.
 
     Voxel max pooling followed by group max pooling along the collapsed axis is the max over
     the points of each (plane cell, group): max of maxes is the max. So both are one
@@ -64,7 +66,8 @@ class TPVEncoder(nn.Module):
         # a group can't be finer than one voxel along the collapsed axis
         for p, n in zip(PLANES, (Z, X, Y)):
             self.groups[p] = min(self.groups[p], n)
-        self.point_mlp, c_in = point_mlp(8, cfg.point_channels)
+        self.age_feature = bool(cfg.age_feature)
+        self.point_mlp, c_in = point_mlp(8 + self.age_feature, cfg.point_channels)
         self.channels = c_in
         self.compress = nn.ModuleDict({p: nn.Linear(c_in * self.groups[p], cfg.plane_channels) for p in PLANES})
         # voxel indices in float64, as GridSpec.point_to_index computes them (float32 puts
@@ -75,7 +78,7 @@ class TPVEncoder(nn.Module):
         self.register_buffer("feature_scale", torch.tensor(cfg.feature_scale, dtype=torch.float32), persistent=False)
 
     def point_features(self, points: torch.Tensor, batch_idx: torch.Tensor):
-        """Drop points outside the grid; return ``(features [P', 8], voxel index [P', 3], batch [P'])``."""
+        """Drop points outside the grid; return ``(features [P', 8 or 9], voxel index [P', 3], batch [P'])``."""
         points = points.to(self.lower.device, torch.float32)
         batch_idx = batch_idx.to(self.lower.device, torch.int64)
         u64 = (points[:, :3].double() - self.lower) / self.voxel  # position in voxel units
@@ -90,8 +93,10 @@ class TPVEncoder(nn.Module):
             sel = keep.nonzero()[:, 0]
             points, u64, idx, batch_idx = (t.index_select(0, sel) for t in (points, u64, idx, batch_idx))
         u, fidx = u64.float(), idx.float()  # float32 is exact enough once the index is known
-        feats = torch.cat([u * self.norm_scale - 1.0, 2.0 * (u - fidx) - 1.0,
-                           points[:, 3:5] / self.feature_scale], dim=1)
+        parts = [u * self.norm_scale - 1.0, 2.0 * (u - fidx) - 1.0, points[:, 3:5] / self.feature_scale]
+        if self.age_feature:
+            parts.append(points[:, 5:6] / AGE_SCALE_S if points.shape[1] > 5 else points.new_zeros(len(points), 1))
+        feats = torch.cat(parts, dim=1)
         return feats, idx.to(torch.int64), batch_idx
 
     def forward(self, points: torch.Tensor, batch_idx: torch.Tensor, batch_size: int) -> dict[str, torch.Tensor]:

@@ -14,6 +14,7 @@ from typing import Any
 
 from ..config import load_config
 from ..data.dataset import AugmentConfig
+from ..data.temporal import TemporalConfig
 from ..errors import RollsError
 from ..model import ModelConfig
 from ..model.ray_loss import RayLossConfig
@@ -40,6 +41,9 @@ class CacheDataConfig:
         resample_queries: draw the training frames' occupancy queries afresh from their cached
             LiDAR points at every visit (same counts and offsets as the cache's); false (the
             paper) reuses the queries drawn once by ``rolls labels``. Validation keeps the cached ones.
+        temporal: several radar scans per input (``rolls_core.data.temporal.TemporalConfig``:
+            ``k_max``, ``val_k``, ``odom_dropout``, ``max_age_s``, ``moving_threshold``); ``k_max: 1``
+            (default) is the single-scan input.
     """
 
     cache: list[str] = field(default_factory=list)
@@ -47,8 +51,10 @@ class CacheDataConfig:
     val_fraction: float = 0.1
     augment: AugmentConfig | None = field(default_factory=AugmentConfig)
     resample_queries: bool = False
+    temporal: TemporalConfig = field(default_factory=TemporalConfig)
 
     def validate(self) -> None:
+        self.temporal.validate()
         if not self.cache:
             raise RollsError("data.cache: no training cache given (a list of `rolls labels --out` directories)")
         if not 0.0 <= self.val_fraction < 1.0:

@@ -9,6 +9,7 @@ import numpy as np
 from torch.utils.data import ConcatDataset, Dataset
 
 from ..data.dataset import AugmentConfig, RollsDataset, load_manifest, split_frames
+from ..data.temporal import TemporalConfig
 from ..data.shards import ShardReader
 from ..errors import RollsError
 from ..grid import GridSpec
@@ -107,9 +108,11 @@ def open_splits(cfg: CacheDataConfig, seed: int) -> Splits:
 
 
 def make_dataset(parts: list[tuple[Path, np.ndarray]], augment: AugmentConfig | None, seed: int,
-                 resample_queries: bool = False) -> Dataset:
-    """One Dataset over the given frames of several caches (in order); ``resample_queries`` as
-    :class:`~rolls_core.data.dataset.RollsDataset`."""
-    sets = [RollsDataset(cache, idx, augment=augment, seed=seed, resample_queries=resample_queries)
+                 resample_queries: bool = False, temporal: TemporalConfig | None = None,
+                 temporal_eval: bool = False) -> Dataset:
+    """One Dataset over the given frames of several caches (in order); ``resample_queries``,
+    ``temporal`` and ``temporal_eval`` as :class:`~rolls_core.data.dataset.RollsDataset`."""
+    sets = [RollsDataset(cache, idx, augment=augment, seed=seed, resample_queries=resample_queries,
+                         temporal=temporal, temporal_eval=temporal_eval)
             for cache, idx in parts if len(idx)]
     return sets[0] if len(sets) == 1 else ConcatDataset(sets)

@@ -174,13 +174,14 @@ def _train(cfg: TrainConfig, out: Path, resume: bool, dist: distributed.Dist) ->
     total_steps = min(schedule_steps, cfg.max_steps or schedule_steps)  # ... max_steps only stops it early
     if 0 < splits.n_val < dist.world:
         raise RollsError(f"data: {splits.n_val} validation frames cannot be shared by {dist.world} processes")
-    val_set = make_dataset(splits.val, None, cfg.seed) if splits.val else None
+    val_set = make_dataset(splits.val, None, cfg.seed, temporal=cfg.data.temporal,
+                           temporal_eval=True) if splits.val else None
 
     def train_loader(epoch: int, skip_batches: int) -> DataLoader:
         # A fresh Dataset per epoch: its augmentation draws then depend on (seed, epoch, rank, index) only.
         from ..data.dataset import collate
 
-        ds = make_dataset(splits.train, cfg.data.augment, cfg.seed, cfg.data.resample_queries)
+        ds = make_dataset(splits.train, cfg.data.augment, cfg.seed, cfg.data.resample_queries, cfg.data.temporal)
         sampler = DistributedSampler(ds, num_replicas=dist.world, rank=dist.rank, shuffle=True,
                                      seed=cfg.seed, drop_last=True)
         sampler.set_epoch(epoch)
@@ -196,7 +197,8 @@ def _train(cfg: TrainConfig, out: Path, resume: bool, dist: distributed.Dist) ->
     if dist.world > 1:  # before the optimizer: the conversion makes new BatchNorm parameters
         model = distributed.sync_batchnorm(model, device)
     if cfg.init_from and state is None:
-        missing, unused = init_weights(model, cfg.init_from, splits.grid)
+        missing, unused = init_weights(model, cfg.init_from, splits.grid,
+                                       log=(lambda m: print(f"rolls train: {m}", file=sys.stderr)) if dist.is_main else None)
         if dist.is_main:
             print(f"rolls train: initialised from {cfg.init_from}; new: {len(missing)} tensors {missing[:4]}, "
                   f"unused: {len(unused)} {unused[:4]}", file=sys.stderr)
