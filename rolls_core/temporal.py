@@ -23,11 +23,11 @@ from typing import Any
 
 import numpy as np
 
-from .geometry import invert, make_transform, quaternion_to_matrix
+from .geometry import invert
 from .grid import GridSpec
 from .motion import (OdometryBuffer, ScanBuffer, ScanEntry, accumulate, base_twist, compensate_doppler,
-                               constant_velocity_motion, doppler_ego_velocity, dynamic_grid, moving_mask,
-                               relative_transform, sensor_velocity, supported)
+                     constant_velocity_motion, doppler_ego_velocity, dynamic_grid, moving_mask, odometry_to_pose,
+                     relative_transform, sensor_velocity, supported)
 
 DYNAMIC_TOPIC = "/rolls/dynamic"
 DYNAMIC_GRID_TOPIC = DYNAMIC_TOPIC + "/grid"
@@ -48,18 +48,6 @@ def recorded_scans(ckpt: Any) -> int:
         if k is not None:
             return int(k)
     return 1
-
-
-def odometry_to_pose(msg: Any) -> tuple[int, np.ndarray, np.ndarray]:
-    """A nav_msgs/Odometry (rclpy or rosbags) -> ``(stamp ns, T_odom_base 4x4, twist [6])``: the
-    pose of ``child_frame_id`` in ``header.frame_id``, its linear (m/s) and angular (rad/s)
-    velocity in ``child_frame_id`` (the message's own convention)."""
-    st = msg.header.stamp
-    stamp = int(st.sec) * 1_000_000_000 + int(getattr(st, "nanosec", getattr(st, "nsec", 0)))
-    p, q = msg.pose.pose.position, msg.pose.pose.orientation
-    t = make_transform((p.x, p.y, p.z), quaternion_to_matrix((q.x, q.y, q.z, q.w)))
-    lin, ang = msg.twist.twist.linear, msg.twist.twist.angular
-    return stamp, t, np.array([lin.x, lin.y, lin.z, ang.x, ang.y, ang.z], np.float64)
 
 
 @dataclass

@@ -119,7 +119,9 @@ class OccupancyPipeline:
         self._reference, self._reference_name = reference_range(predictor.ckpt.input_range)
         self.sensor = None
         self._temporal_lock = threading.Lock()  # the /odom callback and the worker share the buffers
-        self.temporal = TemporalInput(self.grid, np.eye(4), **config.temporal)  # the mount: _sync_predictor
+        # the mount comes in _sync_predictor; a model with the age feature gets the age column
+        self.temporal = TemporalInput(self.grid, np.eye(4), with_age=bool(getattr(predictor, "age_feature", False)),
+                                      **config.temporal)
         self.temporal_status: dict | None = None  # the last cloud's TemporalOutput.status
         self.apply_config(config)
         self._sync_predictor()

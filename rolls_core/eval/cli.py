@@ -133,7 +133,8 @@ def _predictor_fn(predictor, published: bool = True) -> Callable:
             predictor.obstacle = replace(predictor.obstacle, ground_z=scene.ground_z)
             predictor.set_radar_pose_in_grid(scene.radar_xyz, scene.radar_rpy)  # the scene is in the grid frame
             current["scene"] = scene
-        r = predictor.predict(points)
+        # the K-scan input carries the age last; a model without the age feature reads x y z power doppler
+        r = predictor.predict(points if getattr(predictor, "age_feature", False) else points[:, :5])
         return Prediction(r.occupancy, r.obstacle_grid if published else None, r.height_map)
 
     return predict
@@ -305,7 +306,7 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
     empty = np.zeros((0, 5), np.float32)
     fixed = {m.name: complete(m.predict(empty, scene), None) for m in methods if m.input == "none"}
     bar = tqdm(total=len(chosen), desc=bag.name, disable=not progress, file=sys.stderr, dynamic_ncols=True)
-    temporal = BagTemporal(bag, grid, np.asarray(report["extrinsic"]["T_grid_radar"]), scans, planar)
+    temporal = BagTemporal(bag, grid, np.asarray(report["extrinsic"]["T_grid_radar"]), scans, planar, with_age=True)
     # pass 2: radar, the LiDAR topic's scan (LiDAR-input methods) and ground truth
     for scan in iter_paired_scans(bag, cfg):
         model_radar = temporal.step(scan.radar, scan.radar_ns, scan.index in chosen_set)  # every scan: the buffer

@@ -80,17 +80,18 @@ class BagTemporal:
         t_grid_radar: 4x4 radar pose in the grid frame (``iter_paired_scans``'s report); also taken
             as the mount in odometry's child frame (exact for a ground-aligned grid).
         k: scans per model input.
+        with_age: the K-scan input carries the age column (s) last (models with the age feature).
         planar: Doppler fit in the radar's xy plane (TI-like radars).
     """
 
     def __init__(self, bag: Path, grid, t_grid_radar: np.ndarray, k: int, planar: bool = False,
-                 odom_topic: str = "/odom"):
+                 odom_topic: str = "/odom", with_age: bool = False):
         from ..data.bags import topic_messages
 
         self.t = np.asarray(t_grid_radar, np.float64)
         self.t_inv = invert(self.t)
         self.k, self.planar = int(k), planar
-        self.model_input = TemporalInput(grid, self.t, k=self.k, planar=planar)
+        self.model_input = TemporalInput(grid, self.t, k=self.k, planar=planar, with_age=with_age)
         self.doppler = TemporalInput(grid, self.t, k=1, planar=planar)  # odometry withheld
         odom = topic_messages(bag, odom_topic)  # none when the bag has no such topic
         self.odom = sorted((odometry_to_pose(m) for _, m in odom), key=lambda s: s[0])
