@@ -2,8 +2,9 @@
 0.5 m and 1.0 m above the ground gives obstacle grids that agree (each one's occupied cells lie
 within one cell of the other's) and height maps within one voxel, through `rolls replay` with
 the mounting pose read from each bag's /tf_static. Measured with the bundled model (trained with
-radar mounts of 0.4-1.5 m): agreement 0.78 (mean over both directions and 5 scans, lowest 0.54),
-height median |diff| 0.002 m. The target is 0.8; the bar here, 0.7, guards what is reached."""
+radar mounts of 0.4-1.5 m): 0.65 of the low mount's occupied cells lie near the high mount's and
+0.97 the other way (pooled over the scans; the low mount marks more cells), height median |diff|
+0.005 m. The target is 0.8 each way; the bar here, 0.6, guards what is reached."""
 from __future__ import annotations
 
 import numpy as np
@@ -32,9 +33,9 @@ def _replay(tmp_path, height: float):
     return grids, heights
 
 
-def _within_one_cell(a: np.ndarray, b: np.ndarray) -> float:
-    """Share of ``a``'s cells that lie within one cell (8-neighbourhood) of a cell of ``b``."""
-    return float((a & binary_dilation(b, np.ones((3, 3), bool))).sum() / max(int(a.sum()), 1))
+def _near(a: np.ndarray, b: np.ndarray) -> tuple[int, int]:
+    """(cells of ``a`` within one cell (8-neighbourhood) of a cell of ``b``, cells of ``a``)."""
+    return int((a & binary_dilation(b, np.ones((3, 3), bool))).sum()), int(a.sum())
 
 
 def test_grids_from_two_mounting_heights_agree(tmp_path):
@@ -45,15 +46,15 @@ def test_grids_from_two_mounting_heights_agree(tmp_path):
     high, high_h = _replay(tmp_path, 1.0)
     assert len(low) == len(high) > 0
     voxel = load(None).grid.voxel_size[2]
-    agree, occupied, dh = [], 0, []
+    counts, dh = np.zeros((2, 2), np.int64), []  # per direction: [near, cells], pooled over the scans
     for a, b, ha, hb in zip(low, high, low_h, high_h):
         oa, ob = a >= OCCUPIED, b >= OCCUPIED
-        occupied += int(oa.sum() + ob.sum())
-        agree += [_within_one_cell(oa, ob), _within_one_cell(ob, oa)]
+        counts += [_near(oa, ob), _near(ob, oa)]
         both = (a >= 0) & (b >= 0)
         dh.append(np.median(np.abs(ha - hb)[both]))
-    print(f"obstacle agreement {np.mean(agree):.3f} (min {min(agree):.3f}) over {occupied} occupied cells; "
-          f"height median |diff| {np.median(dh):.3f} m")
-    assert occupied > 0
-    assert np.mean(agree) >= 0.7
+    share = counts[:, 0] / np.maximum(counts[:, 1], 1)
+    print(f"obstacle agreement 0.5 m -> 1.0 m {share[0]:.3f}, 1.0 m -> 0.5 m {share[1]:.3f} over "
+          f"{counts[:, 1].sum()} occupied cells; height median |diff| {np.median(dh):.3f} m")
+    assert counts[:, 1].min() > 0
+    assert share.min() >= 0.6
     assert np.median(dh) <= voxel

@@ -46,7 +46,8 @@ def test_export_records_the_checkpoint_and_loads_in_onnxruntime(exported):
     meta = {p.key: p.value for p in onnx.load(str(path)).metadata_props}
     assert meta["model_id"] == ckpt.model_id
     assert json.loads(meta["grid"]) == ckpt.grid.to_dict()
-    assert json.loads(meta["calibration"]) == {"temperature": 1.0, "bias": 0.0}
+    t, b = ckpt.temperature_bias  # the bundled model's fitted calibration (identity when it has none)
+    assert json.loads(meta["calibration"]) == {"temperature": t, "bias": b}
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     X, Y, Z = ckpt.grid.shape
     C = ckpt.model_config.plane_channels
