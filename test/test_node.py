@@ -105,10 +105,9 @@ def test_occupied_cells_fall_on_the_simulators_obstacles(tmp_path):
     object, about 0.35 in this scene); and free space: of the visible cells where the clean LiDAR
     scan hit the ground and no object is within two cells, the share the node leaves free.
     Measured on the same 10 frames (hit / chance / free): rasterised raw radar points
-    0.89 / 0.35 / 0.93; the bundled model (ground-aligned base frame, radar mounts 0.4-1.5 m)
-    0.55 / 0.35 / 0.985; the earlier LiDAR-frame model, with the band on the mounting ground,
-    0.45 / 0.35 / 0.79; a random model marks nothing (fails). The bars, 1.2x chance and 0.7 of
-    the free space, are what both trained models clear; raw radar's 2x chance is not reached."""
+    0.89 / 0.35 / 0.93; the bundled model (ray supervision, calibrated) 0.92 / 0.35 / 1.00; the
+    earlier base-frame model trained on the paper's supervision 0.55 / 0.35 / 0.985; a random model
+    marks nothing (fails). The bars, 2x chance and 0.9 of the free space, are raw radar's level."""
     require_default_model()
     from scipy.ndimage import binary_dilation
 
@@ -144,8 +143,9 @@ def test_occupied_cells_fall_on_the_simulators_obstacles(tmp_path):
     hit_rate, chance, free_rate = hits / max(occupied, 1), near_visible / max(visible, 1), free_kept / max(free, 1)
     assert occupied >= 20 * frames, f"only {occupied} occupied cells in {frames} grids"
     figures = f"hit rate {hit_rate:.3f}, chance {chance:.3f}, free space kept {free_rate:.3f}"
-    assert hit_rate >= 1.2 * chance, figures
-    assert free_rate >= 0.7, figures
+    print(figures)
+    assert hit_rate >= 2.0 * chance, figures
+    assert free_rate >= 0.9, figures
 
 
 def _bad_clouds(h: NodeHarness) -> dict:
