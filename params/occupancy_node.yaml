@@ -32,7 +32,7 @@ occupancy_node:
       occupancy_3d: true              # /rolls/occupancy_3d, occupied voxel centres x y z prob
       dynamic: true                   # /rolls/dynamic (moving detections) and /rolls/dynamic/grid
     temporal:                         # several scans per model input (docs/readme/temporal.md)
-      k: 1                            # * scans per input, 1..8; 1 = the current scan alone
+      k: 0                            # * scans per input, 1..8 (1 = the current scan alone); 0 = the checkpoint's
       max_age: 0.5                    # * s: the oldest scan used
       planar: false                   # * Doppler fit in the radar's xy plane (true for TI-like radars)
     odom_topic: ""                    # * nav_msgs/Odometry for the ego motion; "" = the radar's own Doppler

@@ -86,8 +86,9 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("publish.occupancy_3d", True, "bool", "publish /rolls/occupancy_3d (occupied voxel centres)"),
     ParamSpec("publish.dynamic", True, "bool", "publish /rolls/dynamic (moving detections, PointCloud2 x y z v_r_comp "
               "power) and /rolls/dynamic/grid (OccupancyGrid of the cells with motion)"),
-    ParamSpec("temporal.k", 1, "int", "radar scans per model input: the last k, motion-compensated into the current "
-              "scan's frame (1 = the current scan alone, the input unchanged)", low=1, high=8, runtime=False),
+    ParamSpec("temporal.k", 0, "int", "radar scans per model input: the last k, motion-compensated into the current "
+              "scan's frame (1 = the current scan alone, the input unchanged; 0 = the k the checkpoint was "
+              "trained for, `rolls info`)", low=0, high=8, runtime=False),
     ParamSpec("temporal.max_age", 0.5, "float", "seconds: the oldest scan used, before the current one",
               low=0.0, high=5.0, runtime=False),
     ParamSpec("temporal.planar", False, "bool", "fit the Doppler ego-velocity in the radar's xy plane (radars with a "

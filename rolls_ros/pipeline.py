@@ -37,7 +37,7 @@ from rolls_core.eval.palette import PALETTE
 from rolls_core.errors import RollsError
 from rolls_core.geometry import from_xyz_rpy
 from rolls_core.sensors import load_sensor, range_warnings, reference_range
-from rolls_core.temporal import TemporalInput, TemporalOutput
+from rolls_core.temporal import TemporalInput, TemporalOutput, recorded_scans
 
 from .health import PipelineStats, assess
 from .params import NodeConfig
@@ -120,8 +120,11 @@ class OccupancyPipeline:
         self.sensor = None
         self._temporal_lock = threading.Lock()  # the /odom callback and the worker share the buffers
         # the mount comes in _sync_predictor; a model with the age feature gets the age column
+        temporal = dict(config.temporal)
+        if temporal["k"] == 0:  # the K the checkpoint was trained for
+            temporal["k"] = recorded_scans(predictor.ckpt)
         self.temporal = TemporalInput(self.grid, np.eye(4), with_age=bool(getattr(predictor, "age_feature", False)),
-                                      **config.temporal)
+                                      **temporal)
         self.temporal_status: dict | None = None  # the last cloud's TemporalOutput.status
         self.apply_config(config)
         self._sync_predictor()
