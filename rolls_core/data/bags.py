@@ -91,7 +91,7 @@ def static_transforms(bag: str | Path) -> StaticTransforms:
     tf = StaticTransforms()
     with _open(Path(bag)) as reader:
         conns = [c for c in reader.connections if c.topic == TF_STATIC]
-        for conn, _, raw in reader.messages(connections=conns):
+        for conn, _, raw in reader.messages(connections=conns) if conns else ():  # [] would read every topic
             tf.add_tf_message(reader.deserialize(raw, conn.msgtype))
     return tf
 
@@ -438,6 +438,8 @@ def topic_messages(bag: str | Path, topic: str) -> list[tuple[int, object]]:
     bag order (messages deserialized by rosbags; for figures and tests, not the labelling path)."""
     with _open(Path(bag)) as reader:
         conns = [c for c in reader.connections if c.topic == topic]
+        if not conns:  # rosbags reads every topic for an empty connection list
+            return []
         out = []
         for conn, _, raw in reader.messages(connections=conns):
             msg = reader.deserialize(raw, conn.msgtype)
