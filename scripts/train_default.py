@@ -10,13 +10,14 @@
    on your own bags the LiDAR you recorded supervises;
 3. ``rolls train --config params/train_stage1_rays.yaml`` (stage 1 plus the dense ray term,
    queries redrawn every visit) with the radar randomised in density (5-100 % of the points),
-   power (+-6 dB) and elevation noise (up to 3 deg); then the navigation metrics on the
-   validation bags choose the epoch (:data:`SELECT_EPOCHS`, best ``obs_iou`` among those whose
-   ``obs_free_called_occupied`` is <= 0.15);
-4. the BEV segmentation head on the frozen network (``params/train_bev_seg.yaml``);
-5. ``rolls calibrate`` on the validation cache (temperature and bias of the published p);
+   power (+-6 dB) and elevation noise (up to 3 deg); the navigation metrics on the validation
+   bags score the epochs (:data:`SELECT_EPOCHS`, reported in ``selection.json``);
+4. ``params/train_stage1_temporal.yaml``: 600 steps on the last K = 1..5 scans with each point's
+   age (30 % of the items without odometry: the Doppler ego-motion);
+5. the BEV segmentation head on the frozen network (``params/train_bev_seg.yaml``);
 6. score on the validation frames against the simulator's true occupancy and write
-   ``rolls_core/weights/default.pt`` (weights only) and its model card ``default.md``.
+   ``rolls_core/weights/default.pt`` (weights only) and its model card ``default.md``. No fitted
+   calibration (``docs/readme/calibration.md``: it cut the grid's obstacle F1 at Nav2's 65).
 
 Everything lands under ``--work`` (default ``runs/default``); re-running reuses finished steps.
 """
@@ -123,18 +124,23 @@ def main() -> int:
     t_data = time.time() - t0
     data = [f"data.cache=[{','.join(map(str, caches))}]", f"data.val_cache=[{','.join(map(str, val))}]"]
     run = train_or_resume(args.config, work / "stage1_rays", [*data, *TRAIN_OVERRIDES, *args.overrides], log=log)
+    # the validation navigation metrics flattened after epoch 6 (obs_iou 0.404 / 0.407 / 0.407 at
+    # epochs 6 / 8 / 10): the selection is reported, and the last epoch goes on
     chosen = select_epoch(run, val_groups, work / "stage1_rays", args.select_frames)
-    log(f"chosen: {chosen}")
+    log(f"best validation epoch: {chosen.name}; continuing from {run / 'last.pt'}")
+    # several scans: K in 1..5 per item, the age of each point, 30% of the items without odometry
+    temporal = train_or_resume(ROOT / "params" / "train_stage1_temporal.yaml", work / "stage1_temporal",
+                               [f"init_from={run / 'last.pt'}", *data, "epochs=3", "threads=2", "num_workers=1"], log=log)
     # the BEV segmentation head on the frozen network (its occupancy stays bit-identical)
-    seg = train_or_resume(ROOT / "params" / "train_bev_seg.yaml", work / "bev_seg_rays",
-                          [f"init_from={chosen}", *data, "threads=2", "num_workers=1", "max_steps=1500"], log=log)
+    seg = train_or_resume(ROOT / "params" / "train_bev_seg.yaml", work / "bev_seg_temporal",
+                          [f"init_from={temporal / 'last.pt'}", *data, "model.age_feature=true", "data.temporal.k_max=5",
+                           "data.temporal.odom_dropout=0.3", "threads=2", "num_workers=1", "max_steps=1200"], log=log)
     t_train = time.time() - t0 - t_data
-    calibrated = work / "bev_seg_rays" / "calibrated.pt"
-    sh(sys.executable, "-m", "rolls_core.cli", "calibrate", "--checkpoint", str(seg / "last.pt"),
-       *[a for v in val for a in ("--cache", str(v))], "--out", str(calibrated), "--no-progress")
-    sh(sys.executable, str(ROOT / "scripts" / "score_default.py"), "--checkpoint", str(calibrated),
+    # docs/readme/calibration.md: a fitted calibration cut the grid's obstacle F1 at Nav2's 65, so
+    # the bundled model ships without one (the ray term keeps ECE within 0.1)
+    sh(sys.executable, str(ROOT / "scripts" / "score_default.py"), "--checkpoint", str(seg / "last.pt"),
        "--val-cache", str(val[0]), "--out", str(args.weights),
-       "--timing", json.dumps({"data_s": round(t_data), "train_s": round(t_train), "selected": chosen.name}))
+       "--timing", json.dumps({"data_s": round(t_data), "train_s": round(t_train), "best_epoch": chosen.name}))
     print(f"default model written to {args.weights} in {(time.time() - t0) / 60:.1f} min")
     return 0
 
