@@ -15,28 +15,14 @@ from rolls_core.eval.navigation import expected_calibration_error
 from rolls_core.grid import GridSpec
 from rolls_core.inference import Predictor
 from rolls_core.labels.frame import frame_rng, label_frame
-from rolls_core.model import ModelConfig, RollsNet
+from test_inference import SMALL, random_checkpoint
 
 GRID = GridSpec(x_range=(0.0, 12.8), y_range=(-6.4, 6.4), z_range=(-0.4, 3.6), voxel_size=0.4)  # 32 x 32 x 10
-SMALL = ModelConfig(point_channels=(16, 16), plane_channels=8, backbone_channels=(8, 16), tpv_channels=8,
-                    occ_hidden=(16,))
 
 
 def make_checkpoint(tmp_path, name="m.pt", seed=0):
-    torch.manual_seed(seed)
-    net = RollsNet(SMALL, GRID)
-    with torch.no_grad():
-        for m in net.modules():  # non-trivial BatchNorm statistics and fusion weights
-            if isinstance(m, torch.nn.BatchNorm2d):
-                m.running_mean.normal_(0, 0.5)
-                m.running_var.uniform_(0.5, 2.0)
-                m.weight.uniform_(0.5, 1.5)
-                m.bias.normal_(0, 0.2)
-        net.occ_head.plane_logits.normal_()
-        for m in net.occ_head.modules():  # larger weights: logits spread over several units
-            if isinstance(m, torch.nn.Linear):
-                m.weight.mul_(4.0)
-    return checkpoint.save(tmp_path / name, net.eval())
+    """A random model on GRID with spread-out logits (test_inference's helper)."""
+    return random_checkpoint(tmp_path, grid=GRID, cfg=SMALL, name=name, seed=seed)
 
 
 def radar_points(n, seed):
