@@ -27,6 +27,8 @@ occupancy_node:
       power: ""                       #   (sim: power, Power, rcs, RCS, intensity, snr, snr_db)
       doppler: ""                     #   (sim: doppler, Doppler, velocity, v, v_r, v_doppler_mps)
     max_points: 100000                # bigger clouds are rejected and counted
+    height:
+      source: occupancy               # * /rolls/height from: occupancy (highest voxel >= 0.5) | head
     publish:
       height: true                    # /rolls/height, sensor_msgs/Image 32FC1
       occupancy_3d: true              # /rolls/occupancy_3d, occupied voxel centres x y z prob

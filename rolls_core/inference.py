@@ -33,6 +33,13 @@ return's z inside the band) is published at least ``return_floor`` (default 50: 
 free threshold 25, below its occupied threshold 65), so a return is never called free by the
 band alone. A mounting whose band misses the grid's z range is refused (``RollsError``).
 
+The height map (grid z, m) is, by default (``height_source: occupancy``), the centre of each
+column's highest voxel with p >= 0.5, and the ground where no voxel is: on held-out simulated
+worlds that is closer to the evaluation LiDAR's highest return (``height_mae`` 0.36 m) than the
+model's height head (0.52 m) and than a flat ground (0.53 m) (docs/readme/eval.md). The head
+(``height_source: head``) stays part of the model: the paper's height supervision trains the
+TPV planes through it.
+
 A checkpoint with a ``bev_seg`` head (:mod:`rolls_core.model.downstream`) also yields
 ``bev_seg``: the fast loop copies each slab's occupancy features (its first hidden layer, after
 the ReLU) of the head's columns into one buffer, pooled over z once per frame, then the head's
@@ -42,7 +49,6 @@ from __future__ import annotations
 
 import copy
 import ctypes
-import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -62,6 +68,8 @@ from .geometry import from_xyz_rpy, invert, rpy_to_matrix, to_xyz_rpy
 from .grid import GridSpec
 
 MODES = ("fast", "naive")
+# where the published height map comes from (module docstring)
+HEIGHT_SOURCES = ("occupancy", "head")
 # Nav2's default free threshold (free_thresh 0.25) on the 0..100 grid: below this a cell is free
 FREE_BELOW = 25
 
@@ -192,6 +200,18 @@ def visible_cells(grid: GridSpec, fov: FovConfig, xyz, rpy) -> np.ndarray:
 
 def _bands_overlap_grid(grid: GridSpec, lo: float, hi: float) -> bool:
     return lo < grid.z_range[1] and hi > grid.z_range[0]
+
+
+def occupancy_height(occupancy, grid: GridSpec, ground_z: float, threshold: float = 0.5) -> np.ndarray:
+    """``[X, Y]`` float32 height map (grid z, m) of ``occupancy [X, Y, Z]``: the centre of each
+    column's highest voxel with ``p >= threshold``, at least ``ground_z``; ``ground_z`` where no
+    voxel reaches the threshold. The centre is the estimate of a surface known only to lie in
+    the voxel with the least mean error (its top face overstates a road by half a voxel)."""
+    occ = np.asarray(occupancy) >= threshold
+    Z = grid.shape[2]
+    highest = Z - 1 - np.argmax(occ[:, :, ::-1], axis=2)
+    centre = grid.z_range[0] + (highest + 0.5) * grid.voxel_size[2]
+    return np.where(occ.any(axis=2), np.maximum(centre, ground_z), ground_z).astype(np.float32)
 
 
 def band_ground(grid: GridSpec, cfg: ObstacleConfig, occupancy: np.ndarray, visible: np.ndarray,
@@ -384,7 +404,7 @@ class Predictor:
     def __init__(self, ckpt: Checkpoint, device: str = "cpu", threads: int | None = None, mode: str = "fast",
                  fov: FovConfig | dict | None = None, obstacle: ObstacleConfig | dict | None = None,
                  chunk_voxels: int = 8192, grid_in_base: dict | None = None, radar_mount=None,
-                 backend: str = "torch", onnx_path: str | Path | None = None):
+                 backend: str = "torch", onnx_path: str | Path | None = None, height_source: str | None = None):
         if mode not in MODES:
             raise RollsError(f"predictor: mode must be one of {MODES}, got {mode!r}")
         if backend not in BACKENDS:
@@ -405,6 +425,11 @@ class Predictor:
         self.temperature, self.bias = ckpt.temperature_bias
         self._calibrated = (self.temperature, self.bias) != (1.0, 0.0)
         inf = ckpt.inference or {}
+        # what /rolls/height comes from (module docstring): given here, else the checkpoint's, else occupancy
+        self.height_source = str(height_source or inf.get("height_source") or "occupancy")
+        if self.height_source not in HEIGHT_SOURCES:
+            raise RollsError(f"predictor: height source must be one of {', '.join(HEIGHT_SOURCES)}, "
+                             f"got {self.height_source!r}")
         # scans per input the model was trained for (the node / replay / eval default); 1: single scan
         self.temporal_k = int(inf.get("temporal_k", 1))
         self.age_feature = bool(ckpt.model_config.age_feature)
@@ -632,14 +657,15 @@ class Predictor:
                 t3 = time.perf_counter()
             else:
                 planes = {p: m.backbones[p](enc[p]) for p in enc}
-                height = m.height2(planes["bev"])[0] + float(self.grid.height_origin)  # above the origin -> grid z
+                height = (m.height2(planes["bev"])[0] + float(self.grid.height_origin)  # above the origin -> grid z
+                          if self.height_source == "head" else None)
                 t2 = time.perf_counter()
                 logit = self._dense_logits(planes)
                 if self._calibrated:  # every published probability (grid, 3D cloud) derives from this one
                     logit = logit.div_(self.temperature).add_(self.bias)
                 prob = logit.sigmoid_()
                 occupancy = prob.cpu().numpy().copy(order="C")  # always a fresh array: buffers are reused
-                height_map = height.cpu().numpy().astype(np.float32, copy=True)
+                height_map = height.cpu().numpy().astype(np.float32, copy=True) if height is not None else None
                 t3 = time.perf_counter()
                 self._pending_planes = None
                 if self.has_bev_seg and not bev_seg:
@@ -648,6 +674,9 @@ class Predictor:
         t3s = time.perf_counter()
         ground, source = band_ground(self.grid, self.obstacle, occupancy, self.visible, self.mount_ground_z)
         obstacle = band_grid(self.grid, self.obstacle, occupancy, self.visible, ground, pts.cpu().numpy())
+        if self.height_source == "occupancy":
+            floor = ground if ground is not None else self.mount_ground_z
+            height_map = occupancy_height(occupancy, self.grid, self.grid.z_range[0] if floor is None else floor)
         t4 = time.perf_counter()
         ms = lambda a, b: (b - a) * 1e3  # noqa: E731
         timings = {"encode": ms(t0, t1), "backbone": ms(t1, t2), "occupancy": ms(t2, t3),

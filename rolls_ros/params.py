@@ -83,6 +83,9 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("max_points", 100000, "int", "clouds with more points are rejected (counted, not processed)",
               low=1, high=10_000_000),
     ParamSpec("publish.height", True, "bool", "publish /rolls/height (sensor_msgs/Image 32FC1)"),
+    ParamSpec("height.source", "occupancy", "str", "what /rolls/height comes from: occupancy = the centre of each "
+              "column's highest voxel with p >= 0.5 (the ground where none is); head = the model's height head",
+              choices=("occupancy", "head"), runtime=False),
     ParamSpec("publish.occupancy_3d", True, "bool", "publish /rolls/occupancy_3d (occupied voxel centres)"),
     ParamSpec("publish.dynamic", True, "bool", "publish /rolls/dynamic (moving detections, PointCloud2 x y z v_r_comp "
               "power) and /rolls/dynamic/grid (OccupancyGrid of the cells with motion)"),

@@ -1,5 +1,5 @@
 """The Predictor the node's parameters name (``checkpoint``, ``device``, ``threads``, ``backend``, ``obstacle.*``,
-``legacy.grid_in_base.*``):
+``legacy.grid_in_base.*``, ``height.source``):
 how the node, ``rolls replay`` and the node benchmarks load the model."""
 from __future__ import annotations
 
@@ -24,7 +24,8 @@ def load_predictor(config: NodeConfig, backend: str | None = None) -> Any:
     return Predictor.from_checkpoint(config["checkpoint"] or None, device=resolve_device(config["device"], torch),
                                      threads=config["threads"], obstacle=config.obstacle,
                                      grid_in_base=config.grid_in_base, radar_mount=config.extrinsic,
-                                     backend=backend or config.values.get("backend", "torch"))
+                                     backend=backend or config.values.get("backend", "torch"),
+                                     height_source=config.values.get("height.source", "occupancy"))
 
 
 def resolve_device(device: str, torch: Any) -> str:

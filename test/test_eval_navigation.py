@@ -10,7 +10,7 @@ import pytest
 from rolls_core.geometry import from_xyz_rpy, invert
 from rolls_core.eval.baselines import reference_prediction
 from rolls_core.eval.navigation import (NavScene, ObservedTruth, Prediction, expected_calibration_error,
-                                        ground_plane_z, navigation_metrics, observed_truth, occupancy_height,
+                                        ground_plane_z, navigation_metrics, observed_truth,
                                         published_grid, radar_height)
 from rolls_core.grid import GridSpec
 from rolls_core.inference import ObstacleConfig
@@ -161,11 +161,15 @@ def test_reference_rows_by_hand():
 
 
 def test_height_maps_of_rows_without_a_height_head():
+    from rolls_core.inference import occupancy_height
+
     occ = np.zeros(G.shape, np.float32)
     occ[1, 1, 0] = occ[1, 1, 1] = 0.8
     occ[2, 2, 0] = 0.4  # below 0.5: not occupied
+    occ[3, 3, 0] = 0.9  # layer 0 only: its centre (0.5) lies below a ground at 0.75
     h = occupancy_height(occ, G, ground_z=0.25)
-    assert h[1, 1] == 2.0 and h[2, 2] == 0.25 and h[0, 0] == 0.25  # the top face of layer 1
+    assert h[1, 1] == 1.5 and h[2, 2] == 0.25 and h[0, 0] == 0.25  # the centre of layer 1
+    assert occupancy_height(occ, G, ground_z=0.75)[3, 3] == 0.75 and h[3, 3] == 0.5
     r = radar_height(np.array([[1.5, -1.5, 0.1], [1.5, -1.5, 2.2]]), G, ground_z=0.25)
     assert r[1, 0] == pytest.approx(2.2) and r[3, 3] == 0.25
     assert radar_height(np.array([[1.5, -1.5, 0.1]]), G, ground_z=0.25)[1, 0] == 0.25  # below the ground

@@ -48,8 +48,9 @@ def radar_points(grid, n, seed):
                          ids=["one-hidden", "two-hidden-stride2"])
 def test_fast_equals_naive(tmp_path, cfg):
     path = random_checkpoint(tmp_path, cfg=cfg)
-    fast = Predictor.from_checkpoint(path, mode="fast", chunk_voxels=3 * 16 * 8)  # 3 x-rows per slab: a ragged last slab
-    naive = Predictor.from_checkpoint(path, mode="naive")
+    # 3 x-rows per slab: a ragged last slab; the height head's map compared too
+    fast = Predictor.from_checkpoint(path, mode="fast", chunk_voxels=3 * 16 * 8, height_source="head")
+    naive = Predictor.from_checkpoint(path, mode="naive", height_source="head")
     for n in (0, 1, 200):
         pts = radar_points(SMALL_GRID, n, seed=n)
         a, b = fast.predict(pts), naive.predict(pts)
@@ -57,6 +58,21 @@ def test_fast_equals_naive(tmp_path, cfg):
         np.testing.assert_allclose(a.height_map, b.height_map, atol=1e-5)
         # the comparison is not vacuous: the probabilities vary over the grid
         assert a.occupancy.std() > 0.01
+
+
+def test_the_height_map_comes_from_the_occupancy_by_default(tmp_path):
+    from rolls_core.inference import occupancy_height
+
+    path = random_checkpoint(tmp_path)
+    occ_src, head_src = Predictor.from_checkpoint(path), Predictor.from_checkpoint(path, height_source="head")
+    assert occ_src.height_source == "occupancy" and head_src.height_source == "head"
+    pts = radar_points(SMALL_GRID, 120, 3)
+    a, b = occ_src.predict(pts), head_src.predict(pts)
+    np.testing.assert_array_equal(a.occupancy, b.occupancy)
+    np.testing.assert_array_equal(a.height_map, occupancy_height(a.occupancy, SMALL_GRID, 0.0))
+    assert not np.allclose(a.height_map, b.height_map)  # the head is another estimate
+    with pytest.raises(RollsError, match="height source"):
+        Predictor.from_checkpoint(path, height_source="lidar")
 
 
 def test_result_fields(tmp_path):

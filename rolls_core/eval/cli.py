@@ -247,11 +247,11 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
     from ..data.cache import unique_stems
     from ..labels.frame import frame_ground_truth, frame_rng
     from ..errors import RollsError
-    from ..inference import FovConfig, ObstacleConfig
+    from ..inference import FovConfig, ObstacleConfig, occupancy_height
     from .density import keep_order, thin
     from .dynamic import BagTemporal
     from .metrics import FrameMetrics, evaluate_frame
-    from .navigation import (Prediction, navigation_metrics, observed_truth, occupancy_height, published_grid,
+    from .navigation import (Prediction, navigation_metrics, observed_truth, published_grid,
                              scene_from_bag)
 
     grid = cfg.grid

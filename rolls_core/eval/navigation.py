@@ -93,7 +93,7 @@ class Prediction:
 
     occupancy [X, Y, Z] float32 probabilities; obstacle_grid [X, Y] int8 (0..100, -1) as
     published, or None (then :func:`published_grid` makes it); height_map [X, Y] float32 grid z
-    (m), or None (then :func:`occupancy_height`).
+    (m), or None (then :func:`rolls_core.inference.occupancy_height`).
     """
 
     occupancy: np.ndarray
@@ -205,16 +205,6 @@ def published_grid(grid: GridSpec, obstacle, occupancy, scene: NavScene, radar_p
 
     out, _ = obstacle_band(grid, obstacle, occupancy, scene.visible, scene.ground_z, radar_points)
     return out
-
-
-def occupancy_height(occupancy, grid: GridSpec, ground_z: float, threshold: float = 0.5) -> np.ndarray:
-    """``[X, Y]`` float32 height map (grid z) of a row without a height head: the top face of
-    the column's highest voxel with ``p >= threshold``, ``ground_z`` where none is."""
-    occ = np.asarray(occupancy) >= threshold
-    Z = grid.shape[2]
-    highest = Z - 1 - np.argmax(occ[:, :, ::-1], axis=2)
-    top = grid.z_range[0] + (highest + 1) * grid.voxel_size[2]
-    return np.where(occ.any(axis=2), top, ground_z).astype(np.float32)
 
 
 def ground_slab(grid: GridSpec, ground_z: float) -> np.ndarray:
