@@ -17,7 +17,6 @@ import time
 from pathlib import Path
 from typing import Callable, Iterable
 
-
 from ..atomic import replace_dir
 from ..config import config_hash, to_dict
 from ..errors import RollsError
