@@ -42,7 +42,7 @@ class EgoVelocity:
         residual_rms: RMS of the inliers' Doppler residual (m/s).
         inlier_ratio: share of the scan's points that are inliers.
         sigma: ``[3]`` 1-sigma of ``velocity`` per axis from the inlier fit (m/s).
-        planar: fitted in the radar's xy plane (directions from azimuth only).
+        planar: the velocity was fitted in the radar's xy plane (z = 0; the directions keep their elevation).
         reason: "" for a fit, else why there is none.
     """
 
@@ -55,12 +55,9 @@ class EgoVelocity:
     reason: str = ""
 
 
-def directions(points: np.ndarray, planar: bool = False) -> np.ndarray:
-    """``[N, 3]`` float64 unit directions radar -> point of ``points [N, >=3]`` (radar frame).
-    ``planar``: from the azimuth only (z = 0), for radars whose elevation is unreliable."""
-    p = np.asarray(points, dtype=np.float64)[:, :3].copy()
-    if planar:
-        p[:, 2] = 0.0
+def directions(points: np.ndarray) -> np.ndarray:
+    """``[N, 3]`` float64 unit directions radar -> point of ``points [N, >=3]`` (radar frame)."""
+    p = np.asarray(points, dtype=np.float64)[:, :3]
     n = np.linalg.norm(p, axis=1, keepdims=True)
     return p / np.maximum(n, 1e-9)
 
@@ -68,23 +65,24 @@ def directions(points: np.ndarray, planar: bool = False) -> np.ndarray:
 def doppler_ego_velocity(points: np.ndarray, doppler: np.ndarray, rng: np.random.Generator, *,
                          planar: bool = False, threshold: float = 0.3, hypotheses: int = 128,
                          min_points: int = 6, min_inlier_ratio: float = 0.2, refits: int = 2,
-                         sector_deg: float = 4.0, prior: np.ndarray | None = None,
-                         prior_tolerance: float = 2.0, score_points: int = 384, ring_m: float = 5.0) -> EgoVelocity:
+                         cell_m: float = 2.0, prior: np.ndarray | None = None,
+                         prior_tolerance: float = 2.0, score_points: int = 384) -> EgoVelocity:
     """Instantaneous radar ego-motion: RANSAC over ``v_r = -d . v_sensor`` of static points.
 
     ``points [N, >=3]`` radar frame (m), ``doppler [N]`` radial velocity (m/s, the convention of the
     module docstring). All ``hypotheses`` minimal solves (3 points; 2 when ``planar``) run at once
     as one batched solve; the hypothesis with the best truncated-square score (MSAC) gives the
     inliers (``|residual| < threshold`` m/s), then ``refits`` least-squares refits on the inliers.
-    The score weighs each point by one over the points in its cell of ``sector_deg`` azimuth by
-    ``ring_m`` range, so a vehicle close by (many points in a few cells) cannot outvote the static
-    scene spread over the field of view;
+    The score weighs each point by one over the points in its ``cell_m`` x ``cell_m`` cell of the
+    radar's xy plane, so each cell votes once: a vehicle close by or driving ahead (many points
+    in two or three cells) cannot outvote the static scene spread over the field of view (on the
+    sparse TI-like preset a vehicle ahead otherwise held 15 of 40 points, the static scene 8);
     ``prior [3]`` (radar frame, e.g. the previous scan's fit or odometry) rejects hypotheses more
     than ``prior_tolerance`` m/s away from it.
     No fit (``velocity`` None, ``reason`` set) for fewer than ``min_points`` points or a best
     inlier share below ``min_inlier_ratio``.
     """
-    d = directions(points, planar)
+    d = directions(points)
     r = np.asarray(doppler, dtype=np.float64).reshape(-1)
     n, m = len(r), (2 if planar else 3)
     none = np.zeros(n, bool)
@@ -100,10 +98,9 @@ def doppler_ego_velocity(points: np.ndarray, doppler: np.ndarray, rng: np.random
     # hypotheses are scored on at most score_points points; the refits below use all of them
     sub = rng.choice(n, score_points, replace=False) if n > score_points else slice(None)
     res = r[None, sub] + v @ a[sub].T  # [H, S]
-    rng_m = np.linalg.norm(np.asarray(points, np.float64)[sub, :3], axis=1)
-    sector = np.floor(np.arctan2(d[sub, 1], d[sub, 0]) / np.deg2rad(sector_deg)).astype(np.int64) * 1024 + \
-        np.floor(rng_m / ring_m).astype(np.int64)
-    _, inverse, counts = np.unique(sector, return_inverse=True, return_counts=True)
+    xy = np.floor(np.asarray(points, np.float64)[sub, :2] / cell_m).astype(np.int64)
+    cell = (xy[:, 0] + 2 ** 20) * 2 ** 21 + (xy[:, 1] + 2 ** 20)
+    _, inverse, counts = np.unique(cell, return_inverse=True, return_counts=True)
     weight = 1.0 / counts[inverse]
     score = np.minimum(res * res, threshold * threshold) @ weight
     score[~ok] = np.inf
@@ -136,8 +133,11 @@ def doppler_ego_velocity(points: np.ndarray, doppler: np.ndarray, rng: np.random
 def compensate_doppler(points: np.ndarray, doppler: np.ndarray, v_sensor: np.ndarray,
                        planar: bool = False) -> np.ndarray:
     """``[N]`` float32 ego-compensated radial velocity ``v_r + d . v_sensor`` (m/s): the object's
-    own radial speed, ~0 for static points. ``v_sensor [3]`` in the radar frame of ``points``."""
-    d = directions(points, planar)
+    own radial speed, ~0 for static points. ``v_sensor [3]`` in the radar frame of ``points``
+    (``planar``: its z is taken as 0)."""
+    d = directions(points)
+    if planar:
+        v_sensor = np.array([v_sensor[0], v_sensor[1], 0.0])
     return (np.asarray(doppler, np.float64) + d @ np.asarray(v_sensor, np.float64)).astype(np.float32)
 
 

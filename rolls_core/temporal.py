@@ -25,7 +25,7 @@ import numpy as np
 
 from .geometry import invert
 from .grid import GridSpec
-from .motion import (OdometryBuffer, ScanBuffer, ScanEntry, accumulate, base_twist, compensate_doppler,
+from .motion import (EgoVelocity, OdometryBuffer, ScanBuffer, ScanEntry, accumulate, base_twist, compensate_doppler,
                      constant_velocity_motion, doppler_ego_velocity, dynamic_grid, moving_mask, odometry_to_pose,
                      relative_transform, sensor_velocity, supported)
 
@@ -36,6 +36,10 @@ DYNAMIC_TYPES = {DYNAMIC_TOPIC: "sensor_msgs/msg/PointCloud2", DYNAMIC_GRID_TOPI
 DYNAMIC_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("v_r_comp", "<f4"), ("power", "<f4")])
 # free Doppler fits in a row (about 0.75 s at 13 Hz) that contradict the recent motion before they replace it
 _CONTRADICTIONS = 10
+# free fits in a row agreeing with the recent motion before a scan without consensus may hold it
+_CONFIRMED = 3
+# fallback note of a scan whose Doppler showed nothing static near the recent motion: that motion was kept
+HELD = "doppler: no static consensus near the recent motion, held it"
 # scans in the buffer beyond the K used: late scans still find their neighbours
 _BUFFER_SLACK = 2
 
@@ -112,6 +116,8 @@ class TemporalInput:
         self.set_mount(t_base_radar, t_grid_radar, visible)
         self._last: tuple[int, np.ndarray] | None = None  # (stamp, sensor velocity): the next fit's prior
         self._disagree = 0  # scans in a row whose free fit contradicted the prior
+        self._held = False  # the last scan kept the prior (no static consensus near it)
+        self._agree = 0  # free fits in a row that agreed with their prior (the motion is confirmed at _CONFIRMED)
 
     def set_mount(self, t_base_radar: np.ndarray, t_grid_radar: np.ndarray | None = None,
                   visible: np.ndarray | None = None) -> None:
@@ -127,20 +133,28 @@ class TemporalInput:
 
     def _ego(self, pts: np.ndarray, stamp: int, pose_now: np.ndarray | None) -> tuple[Any, np.ndarray | None, str]:
         """(Doppler fit, sensor velocity [3] or None, its source)."""
+        self._held = False
         fit = doppler_ego_velocity(pts[:, :3], pts[:, 4], self.rng, planar=self.planar)
         if self._last is not None and 0 < stamp - self._last[0] <= 5e8:
             prior, tol = self._last[1], 1.0 + 10.0 * (stamp - self._last[0]) / 1e9  # 10 m/s^2 of change at most
             if fit.velocity is not None and np.linalg.norm(fit.velocity - prior) <= tol:
                 self._disagree = 0
+                self._agree += 1
             else:  # a close vehicle can outvote the scene: trust the recent motion, unless contradicted 10 times
                 self._disagree += 1
                 # near the prior a small consensus is credible: the static scene behind a passing truck
                 near = doppler_ego_velocity(pts[:, :3], pts[:, 4], self.rng, planar=self.planar, prior=prior,
                                             prior_tolerance=tol, min_inlier_ratio=0.05)
-                if near.velocity is not None and self._disagree < _CONTRADICTIONS:
+                if self._disagree >= _CONTRADICTIONS:
+                    self._disagree = self._agree = 0  # the free fit has held long enough: the motion did change
+                elif near.velocity is not None:
                     fit = near
-                else:
-                    self._disagree = 0
+                elif self._agree >= _CONFIRMED:  # nothing static near a confirmed motion in view (a truck
+                    # filling the field of view): hold it; an unconfirmed one (the first scans) gives way
+                    fit = EgoVelocity(np.array(prior, np.float64), np.zeros(len(pts), bool), planar=self.planar)
+                    self._held = True
+                else:  # the free fit replaces an unconfirmed motion
+                    self._agree = 0
         twist = self.odom.twist_at(stamp) if pose_now is not None else None
         if twist is not None:
             return fit, sensor_velocity(self.t_base_radar, twist[:3], twist[3:]), "odom"
@@ -165,6 +179,8 @@ class TemporalInput:
             self._last = None
         self.scans.insert(ScanEntry(stamp, pts, pose_now, moving, fit))
         fallback = [odom_reason] if odom_reason else []
+        if self._held and source == "doppler":
+            fallback.append(HELD)
         if v_s is None:
             fallback.append(f"doppler: {fit.reason}")
         used, transforms, ages, how = [], [], [], set()
@@ -199,7 +215,7 @@ class TemporalInput:
             dyn[c] = in_grid[moving, i]
         dyn["v_r_comp"], dyn["power"] = v_comp[moving], pts[moving, 3]
         status = {"mode": mode, "k": 1 + len(used), "ego_velocity": None if v_s is None else [float(v) for v in v_s],
-                  "ego_source": source, "fallback": "; ".join(fallback) if self.k > 1 or v_s is None else "",
+                  "ego_source": source, "fallback": "; ".join(fallback) if self.k > 1 or v_s is None or self._held else "",
                   "moving_points": int(moving.sum())}
         return TemporalOutput(out_points, dyn, dynamic_grid(in_grid, moving, self.grid, self.visible), v_comp,
                               moving, status)

@@ -113,13 +113,61 @@ def test_doppler_fit_recovers_ego_velocity_with_moving_outliers(outliers):
     assert np.abs(comp[k:]).max() < 0.3  # static points: ~0 after compensation
 
 
+def _lead_vehicle_scan(rng, v, n_static=12, n_vehicle=18, lead_speed=9.0):
+    """A sparse TI-like scan: ``n_static`` static points spread over the field of view and
+    ``n_vehicle`` on a 2 x 4 m vehicle 8 m ahead driving at ``lead_speed`` in x (radar frame)."""
+    st = _fov_points(rng, n_static, r=(3.0, 25.0))
+    car = np.column_stack([rng.uniform(8.0, 12.0, n_vehicle), rng.uniform(-1.0, 1.0, n_vehicle),
+                           rng.uniform(-0.3, 0.8, n_vehicle)])
+    p = np.vstack([st, car])
+    d = directions(p)
+    dop = -d @ v + rng.normal(0, 0.05, len(p))
+    dop[n_static:] += d[n_static:] @ np.array([lead_speed, 0.0, 0.0])
+    return p, dop
+
+
+def test_doppler_fit_is_not_outvoted_by_a_vehicle_ahead_in_a_sparse_scan():
+    """Most points of a 30-point scan lie on one vehicle ahead (2-3 cells of 2 m): the static
+    scene (12 points in as many cells) still wins, in 20 scans of 20."""
+    v = np.array([10.9, -0.1, 0.0])
+    for seed in range(20):
+        rng = np.random.default_rng(seed)
+        p, dop = _lead_vehicle_scan(rng, v)
+        fit = doppler_ego_velocity(p, dop, rng, planar=True)
+        assert fit.velocity is not None and np.linalg.norm(fit.velocity[:2] - v[:2]) < 0.3, seed
+        assert fit.inliers[:12].mean() > 0.8 and fit.inliers[12:].mean() < 0.2
+
+
+def test_a_confirmed_motion_is_held_through_a_scan_without_static_consensus():
+    from rolls_core.temporal import HELD
+
+    v = np.array([10.0, 0.0, 0.0])
+    ti = TemporalInput(GridSpec(), MOUNT, k=1, planar=True)
+    rng = np.random.default_rng(3)
+    for i in range(4):  # the static scene confirms the motion
+        p = _fov_points(rng, 40, r=(3.0, 25.0))
+        out = ti.process(np.column_stack([p, np.full(40, 20.0), -directions(p) @ v]).astype(np.float32), i * 77 * MS)
+        assert out.status["ego_source"] == "doppler" and out.status["fallback"] == ""
+    # a truck filling the view, 2 m/s slower than the radar: every point says 2 m/s
+    truck = np.column_stack([rng.uniform(5.0, 7.0, 40), rng.uniform(-3.0, 3.0, 40), rng.uniform(-0.5, 1.5, 40)])
+    dop = -directions(truck) @ np.array([2.0, 0.0, 0.0])
+    out = ti.process(np.column_stack([truck, np.full(40, 20.0), dop]).astype(np.float32), 4 * 77 * MS)
+    np.testing.assert_allclose(out.status["ego_velocity"][:2], v[:2], atol=0.3)
+    assert HELD in out.status["fallback"]
+    assert out.moving.mean() > 0.9  # the truck moves at 8 m/s
+
+
 def test_doppler_fit_planar_and_too_few_points():
     rng = np.random.default_rng(2)
     v = np.array([5.0, 0.3, 0.0])
     p = _fov_points(rng, 40)
-    dop = -directions(p, planar=True) @ v
+    dop = -directions(p) @ v  # the directions keep their elevation; the velocity is planar
     fit = doppler_ego_velocity(p, dop, rng, planar=True)
     np.testing.assert_allclose(fit.velocity, v, atol=1e-6)
+    # an azimuth-only model would read the +-11 deg of elevation as a slower radar (cos 11 deg = 0.98)
+    flat = p.copy()
+    flat[:, 2] = 0.0
+    assert np.linalg.norm(-directions(flat) @ v - dop) > 0.01
     few = doppler_ego_velocity(p[:3], dop[:3], rng)
     assert few.velocity is None and few.reason.startswith("too few points (3")
     assert not few.inliers.any()

@@ -108,16 +108,17 @@ class BagTemporal:
         pts = radar_grid.copy()
         pts[:, :3] = radar_grid[:, :3] @ self.t_inv[:3, :3].T.astype(np.float32) + self.t_inv[:3, 3].astype(np.float32)
         out = self.model_input.process(pts, stamp_ns) if self.k > 1 else None
+        # the Doppler-only estimate runs on every scan, as in the node: each fit is the next one's prior
+        est = self.doppler.process(pts, stamp_ns)
         if scored:
-            self._score(pts, stamp_ns)
+            self._score(pts, stamp_ns, est)
         if out is None:
             return radar_grid
         acc = out.points.copy()
         acc[:, :3] = out.points[:, :3] @ self.t[:3, :3].T.astype(np.float32) + self.t[:3, 3].astype(np.float32)
         return acc
 
-    def _score(self, pts: np.ndarray, stamp_ns: int) -> None:
-        est = self.doppler.process(pts, stamp_ns)
+    def _score(self, pts: np.ndarray, stamp_ns: int, est) -> None:
         twist = self.model_input.odom.twist_at(stamp_ns) if self.model_input.odom.pose_at(stamp_ns)[0] is not None \
             else None
         if twist is None:  # no odometry at this scan: nothing to compare with
