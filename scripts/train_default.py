@@ -12,8 +12,11 @@
    queries redrawn every visit) with the radar randomised in density (5-100 % of the points),
    power (+-6 dB) and elevation noise (up to 3 deg); the navigation metrics on the validation
    bags score the epochs (:data:`SELECT_EPOCHS`, reported in ``selection.json``);
-4. ``params/train_stage1_temporal.yaml``: 600 steps on the last K = 1..5 scans with each point's
-   age (30 % of the items without odometry: the Doppler ego-motion);
+4. ``params/train_stage1_temporal.yaml``: 3 epochs (about 990 steps) on the last K = 1..5 scans with each point's
+   age (30 % of the items without odometry: the Doppler ego-motion), on the training bags plus
+   their mounting twins (:data:`MOUNT_TWINS`: the same world, drive and radar with the radar at
+   another height, so that one scene's labels meet two mountings and the grid learns not to
+   depend on the mount);
 5. the BEV segmentation head on the frozen network (``params/train_bev_seg.yaml``);
 6. score on the validation frames against the simulator's true occupancy and write
    ``rolls_core/weights/default.pt`` (weights only) and its model card ``default.md``. No fitted
@@ -40,6 +43,11 @@ RADAR_HEIGHTS = (0.4, 1.5, 0.7, 1.2, 0.55, 1.0)
 # bag i: scenario i % 8 with radar i % 5 (all 40 pairs once), weather (i // 10) % 4, seed 1000 + i
 TRAIN_BAGS = [(SCENARIOS[i % 8], WEATHERS[(i // 10) % 4], 1000 + i, RADARS[i % 5], RADAR_HEIGHTS[i % 6])
               for i in range(40)]
+# mounting twins: each training bag of these presets again, same world, drive and radar, with the
+# radar at the height three places further in RADAR_HEIGHTS (0.4 <-> 1.2, 1.5 <-> 0.55, 0.7 <-> 1.0)
+TWIN_RADARS = ("default", "zf_frgen21", "ti_iwr6843")
+MOUNT_TWINS = [(s, w, seed, radar, RADAR_HEIGHTS[(RADAR_HEIGHTS.index(h) + 3) % len(RADAR_HEIGHTS)])
+               for s, w, seed, radar, h in TRAIN_BAGS if radar in TWIN_RADARS]
 # validation: one bag per scenario, other seeds, radars cycled, the simulator's rig (0.7 m)
 VAL_BAGS = [(SCENARIOS[i], ("clear", "fog")[i % 2], 200 + i, RADARS[i % 5], 0.7) for i in range(8)]
 LIDAR_TOPIC = "/lidar/points_clean"
@@ -96,6 +104,7 @@ def main() -> int:
     ap.add_argument("--select-frames", type=int, default=4, help="validation scans per bag in the epoch selection")
     ap.add_argument("--config", type=Path, default=ROOT / "params" / "train_stage1_rays.yaml")
     ap.add_argument("--weights", type=Path, default=ROOT / "rolls_core" / "weights" / "default.pt")
+    ap.add_argument("--cache-dir", type=Path, default=None, help="the label caches (default WORK/cache)")
     ap.add_argument("overrides", nargs="*", help="rolls train overrides, e.g. epochs=1")
     args = ap.parse_args()
     from rolls_core.experiments import ensure_bag, ensure_cache, train_or_resume
@@ -116,11 +125,15 @@ def main() -> int:
         return out
 
     train_groups, val_groups = by_sensor(bags(TRAIN_BAGS, args.frames)), by_sensor(bags(VAL_BAGS, args.val_frames))
+    twin_groups = by_sensor(bags(MOUNT_TWINS, args.frames))
     labels = [f"data.lidar_topic={LIDAR_TOPIC}"]
-    caches = [ensure_cache(g, work / "cache" / f"train_{sensor}", [*labels, f"data.sensor={sensor}"], strict=True)
+    cache_dir = args.cache_dir or work / "cache"
+    caches = [ensure_cache(g, cache_dir / f"train_{sensor}", [*labels, f"data.sensor={sensor}"], strict=True)
               for sensor, g in sorted(train_groups.items())]
-    val = [ensure_cache(g, work / "cache" / f"val_{sensor}", [*labels, f"data.sensor={sensor}"], strict=True)
+    val = [ensure_cache(g, cache_dir / f"val_{sensor}", [*labels, f"data.sensor={sensor}"], strict=True)
            for sensor, g in sorted(val_groups.items())]
+    twins = [ensure_cache(g, cache_dir / f"twins_{sensor}", [*labels, f"data.sensor={sensor}"], strict=True)
+             for sensor, g in sorted(twin_groups.items())]
     t_data = time.time() - t0
     data = [f"data.cache=[{','.join(map(str, caches))}]", f"data.val_cache=[{','.join(map(str, val))}]"]
     run = train_or_resume(args.config, work / "stage1_rays", [*data, *TRAIN_OVERRIDES, *args.overrides], log=log)
@@ -128,12 +141,15 @@ def main() -> int:
     # epochs 6 / 8 / 10): the selection is reported, and the last epoch goes on
     chosen = select_epoch(run, val_groups, work / "stage1_rays", args.select_frames)
     log(f"best validation epoch: {chosen.name}; continuing from {run / 'last.pt'}")
-    # several scans: K in 1..5 per item, the age of each point, 30% of the items without odometry
-    temporal = train_or_resume(ROOT / "params" / "train_stage1_temporal.yaml", work / "stage1_temporal",
-                               [f"init_from={run / 'last.pt'}", *data, "epochs=3", "threads=2", "num_workers=1"], log=log)
+    # several scans: K in 1..5 per item, the age of each point, 30% of the items without odometry;
+    # the training bags and their mounting twins
+    data_twins = [f"data.cache=[{','.join(map(str, caches + twins))}]", data[1]]
+    temporal = train_or_resume(ROOT / "params" / "train_stage1_temporal.yaml", work / "stage1_temporal_twins",
+                               [f"init_from={run / 'last.pt'}", *data_twins, "epochs=3",
+                                "threads=2", "num_workers=1"], log=log)
     # the BEV segmentation head on the frozen network (its occupancy stays bit-identical)
-    seg = train_or_resume(ROOT / "params" / "train_bev_seg.yaml", work / "bev_seg_temporal",
-                          [f"init_from={temporal / 'last.pt'}", *data, "model.age_feature=true", "data.temporal.k_max=5",
+    seg = train_or_resume(ROOT / "params" / "train_bev_seg.yaml", work / "bev_seg_twins",
+                          [f"init_from={temporal / 'last.pt'}", *data_twins, "model.age_feature=true", "data.temporal.k_max=5",
                            "data.temporal.odom_dropout=0.3", "threads=2", "num_workers=1", "max_steps=1200"], log=log)
     t_train = time.time() - t0 - t_data
     # docs/readme/calibration.md: a fitted calibration cut the grid's obstacle F1 at Nav2's 65, so
