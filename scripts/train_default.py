@@ -105,9 +105,11 @@ def main() -> int:
     ap.add_argument("--config", type=Path, default=ROOT / "params" / "train_stage1_rays.yaml")
     ap.add_argument("--weights", type=Path, default=ROOT / "rolls_core" / "weights" / "default.pt")
     ap.add_argument("--cache-dir", type=Path, default=None, help="the label caches (default WORK/cache)")
+    ap.add_argument("--reuse-stage1", action="store_true",
+                    help="take WORK/stage1_rays as it is, without the resume check (e.g. after the caches moved)")
     ap.add_argument("overrides", nargs="*", help="rolls train overrides, e.g. epochs=1")
     args = ap.parse_args()
-    from rolls_core.experiments import ensure_bag, ensure_cache, train_or_resume
+    from rolls_core.experiments import ensure_bag, ensure_cache, steps_done, train_or_resume
     from rolls_core.sensors import bag_sensor
 
     work: Path = args.work
@@ -136,7 +138,11 @@ def main() -> int:
              for sensor, g in sorted(twin_groups.items())]
     t_data = time.time() - t0
     data = [f"data.cache=[{','.join(map(str, caches))}]", f"data.val_cache=[{','.join(map(str, val))}]"]
-    run = train_or_resume(args.config, work / "stage1_rays", [*data, *TRAIN_OVERRIDES, *args.overrides], log=log)
+    if args.reuse_stage1 and steps_done(work / "stage1_rays") > 0:
+        run = work / "stage1_rays"
+        log(f"reusing {run} as it is ({steps_done(run)} steps)")
+    else:
+        run = train_or_resume(args.config, work / "stage1_rays", [*data, *TRAIN_OVERRIDES, *args.overrides], log=log)
     # the validation navigation metrics flattened after epoch 6 (obs_iou 0.404 / 0.407 / 0.407 at
     # epochs 6 / 8 / 10): the selection is reported, and the last epoch goes on
     chosen = select_epoch(run, val_groups, work / "stage1_rays", args.select_frames)
