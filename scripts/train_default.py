@@ -12,7 +12,7 @@
    queries redrawn every visit) with the radar randomised in density (5-100 % of the points),
    power (+-6 dB) and elevation noise (up to 3 deg); the navigation metrics on the validation
    bags score the epochs (:data:`SELECT_EPOCHS`, reported in ``selection.json``);
-4. ``params/train_stage1_temporal.yaml``: 3 epochs (about 990 steps) on the last K = 1..5 scans with each point's
+4. ``params/train_stage1_temporal.yaml``: 600 steps (of a 2-epoch cosine schedule) on the last K = 1..5 scans with each point's
    age (30 % of the items without odometry: the Doppler ego-motion), on the training bags plus
    their mounting twins (:data:`MOUNT_TWINS`: the same world, drive and radar with the radar at
    another height, so that one scene's labels meet two mountings and the grid learns not to
@@ -151,7 +151,7 @@ def main() -> int:
     # the training bags and their mounting twins
     data_twins = [f"data.cache=[{','.join(map(str, caches + twins))}]", data[1]]
     temporal = train_or_resume(ROOT / "params" / "train_stage1_temporal.yaml", work / "stage1_temporal_twins",
-                               [f"init_from={run / 'last.pt'}", *data_twins, "epochs=3",
+                               [f"init_from={run / 'last.pt'}", *data_twins, "epochs=2",
                                 "threads=2", "num_workers=1"], log=log)
     # the BEV segmentation head on the frozen network (its occupancy stays bit-identical)
     seg = train_or_resume(ROOT / "params" / "train_bev_seg.yaml", work / "bev_seg_twins",
