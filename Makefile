@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.rolls-setup-stamp
 
-.PHONY: setup test test-all test-train bench bench-all bench-adapters demo train-default eval-default benchmark-paper transfer clean
+.PHONY: setup test test-all test-train bench bench-all bench-adapters demo train-default eval-default benchmark-paper ablation transfer clean
 
 setup: $(STAMP)
 
@@ -55,6 +55,10 @@ benchmark-paper: setup
 # Downstream tasks: pre-trained vs scratch fine-tuning on the downstream tasks, 5 seeds, two head
 # variants (~40 min on 2 cores from nothing; simulates missing bags into runs/default/bags); see
 # docs/readme/downstream.md.
+# Stage 1's supervision, four ways at one budget (needs make train-default's cache, make eval-default's bags).
+ablation: setup
+	$(PY) scripts/ablation_supervision.py --cache runs/default/cache/train_sim --bags runs/heldout3 --bag-glob '*_30[0-8]'
+
 transfer: setup
 	$(PY) scripts/downstream_transfer.py
 
