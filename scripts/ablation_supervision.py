@@ -16,7 +16,7 @@ cosine schedule sized to the budget. ``rolls eval`` scores the four checkpoints 
 (single scans, ``--max-frames`` per bag) into ``--out`` (``metrics.json``, ``report.md``) and
 ``--out``/summary.md gets one table. Runs and reports are reused when they exist.
 
-    .venv/bin/python scripts/ablation_supervision.py --cache CACHE --bags DIR [--steps 300]
+    .venv/bin/python scripts/ablation_supervision.py --cache CACHE --bags DIR [--steps 300] [key.path=value ...]
 """
 from __future__ import annotations
 
@@ -49,12 +49,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=300, help="optimizer steps per run")
     ap.add_argument("--max-frames", type=int, default=3, help="scans scored per held-out bag")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("overrides", nargs="*", help="more rolls train overrides for every run (e.g. batch_size=8)")
     args = ap.parse_args(argv)
     from rolls_core.eval.cli import evaluate
     from rolls_core.experiments import train_or_resume
 
     frames = sum(json.loads((Path(c) / "manifest.json").read_text())["frames"] for c in args.cache)
-    epochs = max(1, math.ceil(args.steps / max(1, frames // 16)))  # the cosine spans epochs x frames / batch
+    batch = next((int(o.split("=", 1)[1]) for o in args.overrides if o.startswith("batch_size=")), 16)
+    epochs = max(1, math.ceil(args.steps / max(1, frames // batch)))  # the cosine spans epochs x frames / batch
     data = [f"data.cache=[{','.join(map(str, args.cache))}]", "data.val_cache=[]", "data.val_fraction=0.05"]
     ckpts = {}
     for name, (supervision, resample) in RUNS.items():
@@ -62,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
                               [*data, f"loss.supervision={supervision}", f"data.resample_queries={str(resample).lower()}",
                                f"epochs={epochs}", f"max_steps={args.steps}", "schedule.name=cosine",
                                "schedule.warmup_steps=20", "schedule.min_lr_ratio=0.05", f"threads={args.threads}",
-                               "num_workers=1", "progress=false"], log=log)
+                               "num_workers=1", "progress=false", *args.overrides], log=log)
         ckpts[name] = run / "last.pt"
     out = args.out or args.work / "report"
     bags = sorted(p for p in args.bags.glob(args.bag_glob) if p.is_dir())
