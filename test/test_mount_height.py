@@ -20,12 +20,17 @@ from test_node_support import bag_messages, grid_array, require_default_model
 OCCUPIED = 65
 
 
-def _replay(tmp_path, height: float):
-    cfg = small_config("urban", frames=4, seed=41, small=True)
+# (scenario, seed): the worlds seen from both mounts (seeds 41-49, no training seed)
+WORLDS = (("urban", 41), ("suburb", 42), ("parking", 43), ("industrial", 44), ("urban", 45), ("urban", 46),
+          ("loop", 47), ("rural", 48), ("mixed", 49))
+
+
+def _replay(tmp_path, height: float, scenario: str = "urban", seed: int = 41):
+    cfg = small_config(scenario, frames=4, seed=seed, small=True)
     cfg.radar_extrinsic.xyz = (cfg.radar_extrinsic.xyz[0], cfg.radar_extrinsic.xyz[1], height)
-    bag = tmp_path / f"radar_{height:g}"
+    bag = tmp_path / f"{scenario}{seed}_radar_{height:g}"
     simulate_bag(cfg, bag, progress=False)
-    out = tmp_path / f"out_{height:g}"
+    out = tmp_path / f"{scenario}{seed}_out_{height:g}"
     assert rolls(["replay", "--bag", str(bag), "--out", str(out), "--extrinsic-from-bag"]) == 0
     grids = [grid_array(m) for _, m in bag_messages(out, "/rolls/occupancy")]
     heights = [np.frombuffer(bytes(m.data), np.float32).reshape(m.height, m.width).T
@@ -42,19 +47,24 @@ def test_grids_from_two_mounting_heights_agree(tmp_path):
     require_default_model()
     if not load(None).grid.ground_aligned:
         pytest.skip("the bundled model is a legacy sensor-frame model: trained for one mounting")
-    low, low_h = _replay(tmp_path, 0.5)
-    high, high_h = _replay(tmp_path, 1.0)
-    assert len(low) == len(high) > 0
     voxel = load(None).grid.voxel_size[2]
     counts, dh = np.zeros((2, 2), np.int64), []  # per direction: [near, cells], pooled over the scans
-    for a, b, ha, hb in zip(low, high, low_h, high_h):
-        oa, ob = a >= OCCUPIED, b >= OCCUPIED
-        counts += [_near(oa, ob), _near(ob, oa)]
-        both = (a >= 0) & (b >= 0)
-        dh.append(np.median(np.abs(ha - hb)[both]))
+    for scenario, seed in WORLDS:
+        low, low_h = _replay(tmp_path, 0.5, scenario, seed)
+        high, high_h = _replay(tmp_path, 1.0, scenario, seed)
+        assert len(low) == len(high) > 0
+        world = np.zeros((2, 2), np.int64)
+        for a, b, ha, hb in zip(low, high, low_h, high_h):
+            oa, ob = a >= OCCUPIED, b >= OCCUPIED
+            world += [_near(oa, ob), _near(ob, oa)]
+            both = (a >= 0) & (b >= 0)
+            dh.append(np.median(np.abs(ha - hb)[both]))
+        counts += world
+        w = world[:, 0] / np.maximum(world[:, 1], 1)
+        print(f"{scenario} seed {seed}: 0.5 m -> 1.0 m {w[0]:.3f}, 1.0 m -> 0.5 m {w[1]:.3f} over {world[:, 1]} cells")
     share = counts[:, 0] / np.maximum(counts[:, 1], 1)
-    print(f"obstacle agreement 0.5 m -> 1.0 m {share[0]:.3f}, 1.0 m -> 0.5 m {share[1]:.3f} over "
-          f"{counts[:, 1].sum()} occupied cells; height median |diff| {np.median(dh):.3f} m")
+    print(f"obstacle agreement over {len(WORLDS)} worlds: 0.5 m -> 1.0 m {share[0]:.3f}, 1.0 m -> 0.5 m "
+          f"{share[1]:.3f} over {counts[:, 1].sum()} occupied cells; height median |diff| {np.median(dh):.3f} m")
     assert counts[:, 1].min() > 0
     assert share.min() >= 0.6
     assert np.median(dh) <= voxel
