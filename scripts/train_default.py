@@ -12,11 +12,12 @@
    queries redrawn every visit) with the radar randomised in density (5-100 % of the points),
    power (+-6 dB) and elevation noise (up to 3 deg); the navigation metrics on the validation
    bags score the epochs (:data:`SELECT_EPOCHS`, reported in ``selection.json``);
-4. ``params/train_stage1_temporal.yaml``: 600 steps (of a 2-epoch cosine schedule) on the last K = 1..5 scans with each point's
-   age (30 % of the items without odometry: the Doppler ego-motion), on the training bags plus
-   their mounting twins (:data:`MOUNT_TWINS`: the same world, drive and radar with the radar at
-   another height, so that one scene's labels meet two mountings and the grid learns not to
-   depend on the mount);
+4. ``params/train_stage1_temporal.yaml``: 600 steps on the last K = 1..5 scans with each point's
+   age (30 % of the items without odometry: the Doppler ego-motion). ``--mount-twins`` adds
+   the training bags' mounting twins (:data:`MOUNT_TWINS`: the same world, drive and radar with
+   the radar at another height) to this step and the next (runs ``*_twins``): measured, it
+   changed neither the mounting agreement nor the held-out metrics (docs/readme/training.md), so
+   the bundled model is trained without them;
 5. the BEV segmentation head on the frozen network (``params/train_bev_seg.yaml``);
 6. score on the validation frames against the simulator's true occupancy and write
    ``rolls_core/weights/default.pt`` (weights only) and its model card ``default.md``. No fitted
@@ -107,6 +108,8 @@ def main() -> int:
     ap.add_argument("--cache-dir", type=Path, default=None, help="the label caches (default WORK/cache)")
     ap.add_argument("--reuse-stage1", action="store_true",
                     help="take WORK/stage1_rays as it is, without the resume check (e.g. after the caches moved)")
+    ap.add_argument("--mount-twins", action="store_true",
+                    help="the several-scan fine-tune and the BEV head also on the mounting twins (MOUNT_TWINS)")
     ap.add_argument("overrides", nargs="*", help="rolls train overrides, e.g. epochs=1")
     args = ap.parse_args()
     from rolls_core.experiments import ensure_bag, ensure_cache, steps_done, train_or_resume
@@ -127,7 +130,7 @@ def main() -> int:
         return out
 
     train_groups, val_groups = by_sensor(bags(TRAIN_BAGS, args.frames)), by_sensor(bags(VAL_BAGS, args.val_frames))
-    twin_groups = by_sensor(bags(MOUNT_TWINS, args.frames))
+    twin_groups = by_sensor(bags(MOUNT_TWINS, args.frames)) if args.mount_twins else {}
     labels = [f"data.lidar_topic={LIDAR_TOPIC}"]
     cache_dir = args.cache_dir or work / "cache"
     caches = [ensure_cache(g, cache_dir / f"train_{sensor}", [*labels, f"data.sensor={sensor}"], strict=True)
@@ -147,15 +150,16 @@ def main() -> int:
     # epochs 6 / 8 / 10): the selection is reported, and the last epoch goes on
     chosen = select_epoch(run, val_groups, work / "stage1_rays", args.select_frames)
     log(f"best validation epoch: {chosen.name}; continuing from {run / 'last.pt'}")
-    # several scans: K in 1..5 per item, the age of each point, 30% of the items without odometry;
-    # the training bags and their mounting twins
-    data_twins = [f"data.cache=[{','.join(map(str, caches + twins))}]", data[1]]
-    temporal = train_or_resume(ROOT / "params" / "train_stage1_temporal.yaml", work / "stage1_temporal_twins",
-                               [f"init_from={run / 'last.pt'}", *data_twins, "epochs=2",
+    # several scans: K in 1..5 per item, the age of each point, 30% of the items without odometry
+    # (with --mount-twins also on the twins: 5,312 scans, a 2-epoch schedule stopped at 600 steps)
+    tune = [f"data.cache=[{','.join(map(str, caches + twins))}]", data[1]] if twins else data
+    suffix = "_twins" if twins else ""
+    temporal = train_or_resume(ROOT / "params" / "train_stage1_temporal.yaml", work / f"stage1_temporal{suffix}",
+                               [f"init_from={run / 'last.pt'}", *tune, f"epochs={2 if twins else 3}",
                                 "threads=2", "num_workers=1"], log=log)
     # the BEV segmentation head on the frozen network (its occupancy stays bit-identical)
-    seg = train_or_resume(ROOT / "params" / "train_bev_seg.yaml", work / "bev_seg_twins",
-                          [f"init_from={temporal / 'last.pt'}", *data_twins, "model.age_feature=true", "data.temporal.k_max=5",
+    seg = train_or_resume(ROOT / "params" / "train_bev_seg.yaml", work / f"bev_seg{suffix or '_temporal'}",
+                          [f"init_from={temporal / 'last.pt'}", *tune, "model.age_feature=true", "data.temporal.k_max=5",
                            "data.temporal.odom_dropout=0.3", "threads=2", "num_workers=1", "max_steps=1200"], log=log)
     t_train = time.time() - t0 - t_data
     # docs/readme/calibration.md: a fitted calibration cut the grid's obstacle F1 at Nav2's 65, so
