@@ -46,7 +46,7 @@ occupancy_node:
     obstacle:                         # the /rolls/occupancy band (docs/readme/node.md)
       ground_estimate: auto           # * auto | on | off: the frame's own ground (auto: legacy grids only)
       max_ground_deviation: 0.4       # * m: a per-frame ground estimate further off is ignored
-      return_floor: 50                # * least value of a cell holding a radar return at obstacle height
+      return_floor: 65                # * least value of a cell holding a radar return at obstacle height (65: occupied)
     diagnostics_period: 1.0           # * seconds between /diagnostics messages
     diagnostics:                      # /diagnostics levels (docs/readme/node.md)
       window: 5.0                     # seconds of recent input judged

@@ -29,9 +29,12 @@ grids only) the frame's own estimate replaces it when within ``max_ground_deviat
 per-frame estimate is the median, over
 visible columns, of the top face of each column's lowest run of voxels with p >= ``occupied``
 (a flat-ground assumption). A visible cell holding a radar return at obstacle height (the
-return's z inside the band) is published at least ``return_floor`` (default 50: above Nav2's
-free threshold 25, below its occupied threshold 65), so a return is never called free by the
-band alone. A mounting whose band misses the grid's z range is refused (``RollsError``).
+return's z inside the band) is published at least ``return_floor`` (default 65, Nav2's
+occupied threshold: a return at obstacle height is an obstacle; 25..64 would only keep it from
+being free). Measured on held-out simulated worlds (3 scans each, K = 5), 65 against 50 raised
+the grid's obstacle F1 from 0.38 to 0.41 (default radar), 0.19 to 0.20 (TI-like) and 0.41 to 0.49
+(ZF-like), the multipath ghosts and clutter the simulator makes included; free recall and the
+obstacles published free do not change (a return was never free). A mounting whose band misses the grid's z range is refused (``RollsError``).
 
 The height map (grid z, m) is, by default (``height_source: occupancy``), the centre of each
 column's highest voxel with p >= 0.5, and the ground where no voxel is: on held-out simulated
@@ -112,7 +115,7 @@ class ObstacleConfig:
     ground_z: float | None = None
     occupied: float = 0.5
     min_ground_cells: int = 20
-    return_floor: int = 50
+    return_floor: int = 65
 
     def validate(self) -> None:
         if self.reference not in ("ground", "grid"):

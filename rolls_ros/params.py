@@ -111,7 +111,7 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("obstacle.max_ground_deviation", 0.4, "float", "metres: a per-frame ground estimate further than "
               "this from the mounting ground is ignored (the mounting ground is used)", low=0.0, high=10.0,
               runtime=False),
-    ParamSpec("obstacle.return_floor", 50, "int", "least /rolls/occupancy value of a visible cell holding a radar "
+    ParamSpec("obstacle.return_floor", 65, "int", "least /rolls/occupancy value of a visible cell holding a radar "
               "return at obstacle height (25 or more: never free to Nav2)", low=25, high=100, runtime=False),
     ParamSpec("diagnostics_period", 1.0, "float", "seconds between /diagnostics messages", low=0.1, high=60.0,
               runtime=False),

@@ -150,7 +150,7 @@ def test_a_radar_return_at_obstacle_height_is_never_free():
     occ = _street()
     occ[:, :, 2] = 0.9  # the ground: layer 2 [-2.2, -1.8), so the band is z -1.55 .. 0.2
     nan = np.nan
-    returns = np.array([[14.2, 0.2, -1.0, 10, 0],    # 0.8 m above the ground: cell (35, 64) -> 50
+    returns = np.array([[14.2, 0.2, -1.0, 10, 0],    # 0.8 m above the ground: cell (35, 64) -> 65
                         [14.3, 0.3, -0.9, 10, 0],    # the same cell again
                         [16.2, 0.2, -1.75, 10, 0],   # 0.05 m above the ground: below the band, stays 2
                         [18.2, 0.2, 0.5, 10, 0],     # 2.3 m above the ground: above the band, stays 2
@@ -160,11 +160,11 @@ def test_a_radar_return_at_obstacle_height_is_never_free():
                         [60.0, 0.2, -1.0, 10, 0]])   # outside the grid
     grid, ground = obstacle_band(PAPER, ObstacleConfig(), occ, vis, -1.8, returns)
     assert ground == pytest.approx(-1.8)
-    assert grid[35, 64] == 50 and grid[40, 64] == 2 and grid[45, 64] == 2 and grid[26, 65] == 95
+    assert grid[35, 64] == 65 and grid[40, 64] == 2 and grid[45, 64] == 2 and grid[26, 65] == 95
     assert grid[50, 2] == -1
-    assert (grid == 50).sum() == 1 and (grid == 95).sum() == 9
-    floored, _ = obstacle_band(PAPER, ObstacleConfig(return_floor=70), occ, vis, -1.8, returns)
-    assert floored[35, 64] == 70 and floored[26, 65] == 95
+    assert (grid == 65).sum() == 1 and (grid == 95).sum() == 9
+    floored, _ = obstacle_band(PAPER, ObstacleConfig(return_floor=50), occ, vis, -1.8, returns)
+    assert floored[35, 64] == 50 and floored[26, 65] == 95  # 50: never free, not occupied to Nav2
 
 
 def _returns_published_free(p, msg, result) -> float | None:

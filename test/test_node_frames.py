@@ -33,7 +33,7 @@ LEGACY = GridSpec(x_range=(-1.2, 50.0), y_range=(-25.6, 25.6), z_range=(-2.4, 3.
 
 def free_checkpoint(path, grid=GridSpec(), inference=None):
     """A random-weights model whose occupancy output is pushed to about 0 everywhere (bias -30): its
-    obstacle grid is 0 in view except where the radar-return floor marks a cell (50)."""
+    obstacle grid is 0 in view except where the radar-return floor marks a cell (65)."""
     torch.manual_seed(0)
     net = RollsNet(SMALL, grid).eval()
     with torch.no_grad():
@@ -73,7 +73,7 @@ def test_a_nav2_consumer_finds_the_wall_where_it_stands(tmp_path):
     i = math.floor((10.2 - ox) / res)  # (10.2 - 0) / 0.4 = 25.5 -> 25
     js = [math.floor((y - oy) / res) for y in np.arange(-0.9, 0.91, 0.2)]  # y -0.9 .. 0.9: rows 61 .. 66
     assert i == 25 and js[0] == 61 and js[-1] == 66
-    assert all(data[j * w + i] >= 50 for j in js)  # the return floor: never free to Nav2
+    assert all(data[j * w + i] >= 65 for j in js)  # the return floor: occupied to Nav2
     marked = np.flatnonzero(data >= 50)
     assert set(marked % w) == {25} and set(marked // w) <= set(range(61, 67))  # nowhere else
     assert (occupancy_grid_to_numpy(msg).grid[:, 60] <= 1).sum() > 0  # beside the wall: free
