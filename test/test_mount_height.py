@@ -1,10 +1,12 @@
-"""One model serves any radar mounting height: one simulated world seen from a radar mounted
-0.5 m and 1.0 m above the ground gives obstacle grids that agree (each one's occupied cells lie
-within one cell of the other's) and height maps within one voxel, through `rolls replay` with
-the mounting pose read from each bag's /tf_static. Measured with the bundled model (trained with
-radar mounts of 0.4-1.5 m): 0.65 of the low mount's occupied cells lie near the high mount's and
-0.97 the other way (pooled over the scans; the low mount marks more cells), height median |diff|
-0.005 m. The target is 0.8 each way; the bar here, 0.6, guards what is reached."""
+"""One model serves any radar mounting height: simulated worlds seen from a radar mounted 0.5 m and
+1.0 m above the ground give obstacle grids that agree (each one's occupied cells lie within one
+cell of the other's) and height maps within one voxel, through `rolls replay` with the mounting
+pose read from each bag's /tf_static. Measured with the bundled model (trained with radar mounts
+of 0.4-1.5 m) over the 9 worlds of WORLDS, 4 frames each, pooled: 0.86 of the low mount's
+occupied cells lie near the high mount's and 0.91 the other way; 7 of the 9 worlds reach 0.8 both
+ways, two urban worlds do not (seed 41: 0.74, seed 45: 0.46 from the low mount, whose radar
+receives about 40 % more returns at obstacle height there); heights agree to a median 0.000 m.
+The bar here is the target, 0.8 each way, pooled."""
 from __future__ import annotations
 
 import numpy as np
@@ -66,5 +68,5 @@ def test_grids_from_two_mounting_heights_agree(tmp_path):
     print(f"obstacle agreement over {len(WORLDS)} worlds: 0.5 m -> 1.0 m {share[0]:.3f}, 1.0 m -> 0.5 m "
           f"{share[1]:.3f} over {counts[:, 1].sum()} occupied cells; height median |diff| {np.median(dh):.3f} m")
     assert counts[:, 1].min() > 0
-    assert share.min() >= 0.6
+    assert share.min() >= 0.8
     assert np.median(dh) <= voxel
