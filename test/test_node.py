@@ -105,8 +105,8 @@ def test_occupied_cells_fall_on_the_simulators_obstacles(tmp_path):
     object, about 0.35 in this scene); and free space: of the visible cells where the clean LiDAR
     scan hit the ground and no object is within two cells, the share the node leaves free.
     Measured on the same 10 frames (hit / chance / free): rasterised raw radar points
-    0.89 / 0.35 / 0.93; the bundled model (ray supervision, five scans, uncalibrated) 0.68 / 0.35 /
-    1.00; the same single-scan network with the fitted calibration, which marks fewer cells, 0.92 /
+    0.89 / 0.35 / 0.93; the bundled model (ray supervision, five scans, uncalibrated, radar returns
+    at obstacle height floored at 65) 0.73 / 0.35 / 0.98 (0.68 / 0.35 / 1.00 with the floor at 50); the same single-scan network with the fitted calibration, which marks fewer cells, 0.92 /
     0.35 / 1.00; the earlier model trained on the paper's supervision 0.55 / 0.35 / 0.985; a random
     model marks nothing (fails). The bars: 1.8x chance and 0.9 of the free space."""
     require_default_model()
