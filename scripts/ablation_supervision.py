@@ -52,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("overrides", nargs="*", help="more rolls train overrides for every run (e.g. batch_size=8)")
     args = ap.parse_args(argv)
     from rolls_core.eval.cli import evaluate
-    from rolls_core.experiments import train_or_resume
+    from rolls_core.experiments import steps_done, train_or_resume
 
     frames = sum(json.loads((Path(c) / "manifest.json").read_text())["frames"] for c in args.cache)
     batch = next((int(o.split("=", 1)[1]) for o in args.overrides if o.startswith("batch_size=")), 16)
@@ -73,7 +73,8 @@ def main(argv: list[str] | None = None) -> int:
                  progress=False, scans=1)
     m = json.loads((out / "metrics.json").read_text())["mean"]
     rows = [*RUNS, *(f"{k}_no_input" for k in RUNS), *REFERENCES]
-    lines = [f"Stage 1 at {args.steps} steps each on {frames} frames ({', '.join(map(str, args.cache))}); "
+    steps = sorted({steps_done(c.parent) for c in ckpts.values()})
+    lines = [f"Stage 1 at {'/'.join(map(str, steps))} steps each (batch {batch}) on {frames} frames ({', '.join(map(str, args.cache))}); "
              f"{len(bags)} held-out bags, {args.max_frames} scans each, single scans.", "",
              "| row | " + " | ".join(COLUMNS) + " |", "|---" * (len(COLUMNS) + 1) + "|"]
     for r in rows:
