@@ -57,7 +57,8 @@ def main(argv: list[str] | None = None) -> int:
     frames = sum(json.loads((Path(c) / "manifest.json").read_text())["frames"] for c in args.cache)
     batch = next((int(o.split("=", 1)[1]) for o in args.overrides if o.startswith("batch_size=")), 16)
     epochs = max(1, math.ceil(args.steps / max(1, frames // batch)))  # the cosine spans epochs x frames / batch
-    data = [f"data.cache=[{','.join(map(str, args.cache))}]", "data.val_cache=[]", "data.val_fraction=0.05"]
+    caches = [Path(c).resolve() for c in args.cache]  # one spelling of the path: a rerun resumes the same config
+    data = [f"data.cache=[{','.join(map(str, caches))}]", "data.val_cache=[]", "data.val_fraction=0.05"]
     ckpts = {}
     for name, (supervision, resample) in RUNS.items():
         run = train_or_resume(ROOT / "params" / "train_stage1_rays.yaml", args.work / name,
