@@ -36,6 +36,8 @@ DYNAMIC_TYPES = {DYNAMIC_TOPIC: "sensor_msgs/msg/PointCloud2", DYNAMIC_GRID_TOPI
 DYNAMIC_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("v_r_comp", "<f4"), ("power", "<f4")])
 # free Doppler fits in a row (about 0.75 s at 13 Hz) that contradict the recent motion before they replace it
 _CONTRADICTIONS = 10
+# the Doppler filter (TemporalInput._smooth): acceleration sigma (m/s^2) and the least fit sigma (m/s)
+_ACCEL, _FIT_SIGMA = 2.0, 0.1
 # free fits in a row agreeing with the recent motion before a scan without consensus may hold it
 _CONFIRMED = 3
 # fallback note of a scan whose Doppler showed nothing static near the recent motion: that motion was kept
@@ -117,6 +119,8 @@ class TemporalInput:
         self._last: tuple[int, np.ndarray] | None = None  # (stamp, sensor velocity): the next fit's prior
         self._disagree = 0  # scans in a row whose free fit contradicted the prior
         self._held = False  # the last scan kept the prior (no static consensus near it)
+        self._switched = False  # this scan's free fit replaced the prior (the filter restarts)
+        self._filter: tuple[int, np.ndarray, np.ndarray] | None = None  # (stamp, velocity, variance) of _smooth
         self._agree = 0  # free fits in a row that agreed with their prior (the motion is confirmed at _CONFIRMED)
 
     def set_mount(self, t_base_radar: np.ndarray, t_grid_radar: np.ndarray | None = None,
@@ -133,7 +137,7 @@ class TemporalInput:
 
     def _ego(self, pts: np.ndarray, stamp: int, pose_now: np.ndarray | None) -> tuple[Any, np.ndarray | None, str]:
         """(Doppler fit, sensor velocity [3] or None, its source)."""
-        self._held = False
+        self._held = self._switched = False
         fit = doppler_ego_velocity(pts[:, :3], pts[:, 4], self.rng, planar=self.planar)
         if self._last is not None and 0 < stamp - self._last[0] <= 5e8:
             prior, tol = self._last[1], 1.0 + 10.0 * (stamp - self._last[0]) / 1e9  # 10 m/s^2 of change at most
@@ -147,6 +151,7 @@ class TemporalInput:
                                             prior_tolerance=tol, min_inlier_ratio=0.05)
                 if self._disagree >= _CONTRADICTIONS:
                     self._disagree = self._agree = 0  # the free fit has held long enough: the motion did change
+                    self._switched = True
                 elif near.velocity is not None:
                     fit = near
                 elif self._agree >= _CONFIRMED:  # nothing static near a confirmed motion in view (a truck
@@ -155,12 +160,36 @@ class TemporalInput:
                     self._held = True
                 else:  # the free fit replaces an unconfirmed motion
                     self._agree = 0
+                    self._switched = True
         twist = self.odom.twist_at(stamp) if pose_now is not None else None
         if twist is not None:
             return fit, sensor_velocity(self.t_base_radar, twist[:3], twist[3:]), "odom"
         if fit.velocity is not None:
-            return fit, fit.velocity, "doppler"
+            return fit, self._smooth(fit, stamp), "doppler"
+        self._filter = None
         return fit, None, "none"
+
+    def _smooth(self, fit: Any, stamp: int) -> np.ndarray:
+        """The Doppler fit through a constant-velocity filter (per axis): the prediction's variance
+        grows by (``_ACCEL`` x dt)^2 a scan, the fit weighs by its own sigma (at least
+        ``_FIT_SIGMA``), so a dense scan's precise fit passes almost unchanged and a sparse scan's
+        noisy one is averaged with the recent motion. A held scan keeps the prediction; a change
+        of motion accepted over the prior (or a gap over 0.5 s) restarts the filter at the fit."""
+        r = np.maximum(np.nan_to_num(np.asarray(fit.sigma, np.float64), nan=1.0), _FIT_SIGMA) ** 2
+        st = self._filter
+        if st is None or self._switched or not 0 < stamp - st[0] <= 5e8:
+            v, var = np.asarray(fit.velocity, np.float64).copy(), r
+        else:
+            var_pred = st[2] + (_ACCEL * (stamp - st[0]) / 1e9) ** 2
+            if self._held:
+                v, var = st[1], var_pred
+            else:
+                gain = var_pred / (var_pred + r)
+                v, var = st[1] + gain * (np.asarray(fit.velocity, np.float64) - st[1]), (1.0 - gain) * var_pred
+        if self.planar:
+            v = np.array([v[0], v[1], 0.0])
+        self._filter = (stamp, v, var)
+        return v
 
     def process(self, points: np.ndarray, stamp_ns: int) -> TemporalOutput:
         """One decoded radar cloud ``points [P, 5]`` float32 (radar frame, model scale) at

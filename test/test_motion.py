@@ -157,6 +157,23 @@ def test_a_confirmed_motion_is_held_through_a_scan_without_static_consensus():
     assert out.moving.mean() > 0.9  # the truck moves at 8 m/s
 
 
+def test_the_doppler_filter_averages_sparse_noisy_fits_at_constant_velocity():
+    """40 points a scan, Doppler noise 0.3 m/s, 13 Hz, the radar at 10 m/s: the filtered estimate
+    (the status's ego_velocity) errs less than the scans' own fits (measured: median 0.14 against
+    0.17 m/s; the filter lets the motion change by 2 m/s^2, so it cannot average much more)."""
+    v = np.array([10.0, 0.0, 0.0])
+    ti = TemporalInput(GridSpec(), MOUNT, k=1, planar=True)
+    rng = np.random.default_rng(4)
+    raw, filtered = [], []
+    for i in range(30):
+        p = _fov_points(rng, 40, r=(3.0, 25.0))
+        dop = -directions(p) @ v + rng.normal(0, 0.3, 40)
+        raw.append(np.linalg.norm(doppler_ego_velocity(p, dop, np.random.default_rng(i), planar=True).velocity[:2] - v[:2]))
+        out = ti.process(np.column_stack([p, np.full(40, 20.0), dop]).astype(np.float32), i * 77 * MS)
+        filtered.append(np.linalg.norm(np.asarray(out.status["ego_velocity"])[:2] - v[:2]))
+    assert np.median(filtered[5:]) < 0.9 * np.median(raw[5:]), (np.median(filtered[5:]), np.median(raw[5:]))
+
+
 def test_doppler_fit_planar_and_too_few_points():
     rng = np.random.default_rng(2)
     v = np.array([5.0, 0.3, 0.0])
