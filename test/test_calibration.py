@@ -73,7 +73,9 @@ def test_checkpoint_round_trip_with_calibration(tmp_path):
 def test_predictor_publishes_sigmoid_of_logit_over_t_plus_b(tmp_path, mode):
     src = make_checkpoint(tmp_path)
     cal = checkpoint.with_calibration(src, {"temperature": 2.0, "bias": -1.5}, tmp_path / "cal.pt")
-    plain, calib = Predictor.from_checkpoint(src, mode=mode), Predictor.from_checkpoint(cal, mode=mode)
+    # the height head's map, which calibration must not touch (the default map follows the occupancy)
+    plain = Predictor.from_checkpoint(src, mode=mode, height_source="head")
+    calib = Predictor.from_checkpoint(cal, mode=mode, height_source="head")
     pts = radar_points(300, seed=1)
     logits = plain.logits(pts)
     assert logits.std() > 0.05  # the logits vary over the grid: the comparison is not vacuous
