@@ -34,7 +34,8 @@ occupied threshold: a return at obstacle height is an obstacle; 25..64 would onl
 being free). Measured on held-out simulated worlds (3 scans each, K = 5), 65 against 50 raised
 the grid's obstacle F1 from 0.38 to 0.41 (default radar), 0.19 to 0.20 (TI-like) and 0.41 to 0.49
 (ZF-like), the multipath ghosts and clutter the simulator makes included; free recall and the
-obstacles published free do not change (a return was never free). A mounting whose band misses the grid's z range is refused (``RollsError``).
+obstacles published free do not change (a return was never free). A mounting whose band misses
+the grid's z range is refused (``RollsError``).
 
 The height map (grid z, m) is, by default (``height_source: occupancy``), the centre of each
 column's highest voxel with p >= 0.5, and the ground where no voxel is: on held-out simulated

@@ -36,6 +36,8 @@ DYNAMIC_TYPES = {DYNAMIC_TOPIC: "sensor_msgs/msg/PointCloud2", DYNAMIC_GRID_TOPI
 DYNAMIC_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("v_r_comp", "<f4"), ("power", "<f4")])
 # free Doppler fits in a row (about 0.75 s at 13 Hz) that contradict the recent motion before they replace it
 _CONTRADICTIONS = 10
+# the oldest recent motion (ns) that serves as the next Doppler fit's prior and the filter's state
+_PRIOR_MAX_NS = 500_000_000
 # the Doppler filter (TemporalInput._smooth): acceleration sigma (m/s^2) and the least fit sigma (m/s)
 _ACCEL, _FIT_SIGMA = 2.0, 0.1
 # free fits in a row agreeing with the recent motion before a scan without consensus may hold it
@@ -139,7 +141,7 @@ class TemporalInput:
         """(Doppler fit, sensor velocity [3] or None, its source)."""
         self._held = self._switched = False
         fit = doppler_ego_velocity(pts[:, :3], pts[:, 4], self.rng, planar=self.planar)
-        if self._last is not None and 0 < stamp - self._last[0] <= 5e8:
+        if self._last is not None and 0 < stamp - self._last[0] <= _PRIOR_MAX_NS:
             prior, tol = self._last[1], 1.0 + 10.0 * (stamp - self._last[0]) / 1e9  # 10 m/s^2 of change at most
             if fit.velocity is not None and np.linalg.norm(fit.velocity - prior) <= tol:
                 self._disagree = 0
@@ -147,9 +149,10 @@ class TemporalInput:
             else:  # a close vehicle can outvote the scene: trust the recent motion, unless contradicted 10 times
                 self._disagree += 1
                 # near the prior a small consensus is credible: the static scene behind a passing truck
-                near = doppler_ego_velocity(pts[:, :3], pts[:, 4], self.rng, planar=self.planar, prior=prior,
-                                            prior_tolerance=tol, min_inlier_ratio=0.05)
-                if self._disagree >= _CONTRADICTIONS:
+                near = None if self._disagree >= _CONTRADICTIONS else doppler_ego_velocity(
+                    pts[:, :3], pts[:, 4], self.rng, planar=self.planar, prior=prior, prior_tolerance=tol,
+                    min_inlier_ratio=0.05)
+                if near is None:
                     self._disagree = self._agree = 0  # the free fit has held long enough: the motion did change
                     self._switched = True
                 elif near.velocity is not None:
@@ -177,7 +180,7 @@ class TemporalInput:
         of motion accepted over the prior (or a gap over 0.5 s) restarts the filter at the fit."""
         r = np.maximum(np.nan_to_num(np.asarray(fit.sigma, np.float64), nan=1.0), _FIT_SIGMA) ** 2
         st = self._filter
-        if st is None or self._switched or not 0 < stamp - st[0] <= 5e8:
+        if st is None or self._switched or not 0 < stamp - st[0] <= _PRIOR_MAX_NS:
             v, var = np.asarray(fit.velocity, np.float64).copy(), r
         else:
             var_pred = st[2] + (_ACCEL * (stamp - st[0]) / 1e9) ** 2
