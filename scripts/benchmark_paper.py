@@ -193,6 +193,31 @@ def acceptance(results: dict) -> list[tuple[str, bool | None, str]]:
     return out
 
 
+def reusable_eval(folder: Path, ckpts: dict[str, Path], bags: list[Path], radar_keep: str) -> dict | None:
+    """``folder/metrics.json`` when it scored exactly these checkpoints (path and the checkpoint
+    file's model id), on these bags and at these densities; else None. Evaluation code changes are
+    not detected: ``--re-evaluate`` (or deleting the folder) redoes it."""
+    from rolls_core.checkpoint import load
+    from rolls_core.eval.density import parse_keep
+
+    path = folder / "metrics.json"
+    if not path.exists():
+        return None
+    try:
+        done = json.loads(path.read_text())
+        methods = done["methods"]
+        for m, c in ckpts.items():
+            row = methods.get(ROW_NAMES.get(m, m)) or {}
+            if row.get("checkpoint") != str(c) or row.get("model_id") != load(c).model_id:
+                return None
+        keep = parse_keep(radar_keep)
+        if len(keep) != 1 or float(done["radar_keep"]) != keep[0] or sorted(done["sequences"]) != sorted(b.name for b in bags):
+            return None  # one density per report: a density sweep is evaluated again
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return None
+    return done
+
+
 def over_seeds(runs: list[dict]) -> dict:
     """Mean and std (population; 0 for one seed) over the seeds' ``metrics.json`` results:
     ``{"mean": {row: {metric}}, "std": {row: {metric}}, "sequences": {seq: {row: {metric}}}}``
@@ -259,6 +284,9 @@ def main(argv=None) -> int:
                    help="of B, the steps stage 2 fine-tunes and stage1_more continues stage 1 (default: the profile's)")
     p.add_argument("--seeds", type=int, default=1, help="training seeds 0..N-1; the summary gives mean ± std")
     p.add_argument("--radar-keep", default="1", help="rolls eval --radar-keep (e.g. 1,0.25,0.05; default 1)")
+    p.add_argument("--re-evaluate", action="store_true",
+                   help="evaluate every seed again, even where REPORT/seed_<n>/metrics.json already scored the "
+                        "same checkpoints on the same bags")
     args = p.parse_args(argv)
     import torch
 
@@ -311,9 +339,15 @@ def main(argv=None) -> int:
         times["train_s"] += time.perf_counter() - t
         t = time.perf_counter()
         specs = [f"{ROW_NAMES.get(m, m)}={c}" for m, c in ckpts[seed].items()]
-        # BEV figures above the road: the simulated LiDAR sits 1.85 m over it (road voxels end at z = -1.4 m)
-        runs.append(evaluate(specs, links, out / f"seed_{seed}", max_frames=profile["eval_max_frames"],
-                             progress=not args.ci, bev_band=(-1.4, 3.0), radar_keep=args.radar_keep))
+        done = None if args.re_evaluate else reusable_eval(out / f"seed_{seed}", ckpts[seed], links,
+                                                             args.radar_keep)
+        if done is not None:
+            log(f"seed {seed}: reusing {out / f'seed_{seed}' / 'metrics.json'} (same checkpoints, "
+                "bags and densities; --re-evaluate redoes it)")
+            runs.append(done)
+        else:  # BEV figures above the road: the grid is ground-aligned (road voxels end at z = 0.2 m)
+            runs.append(evaluate(specs, links, out / f"seed_{seed}", max_frames=profile["eval_max_frames"],
+                                 progress=not args.ci, bev_band=(0.2, 3.0), radar_keep=args.radar_keep))
         times["eval_s"] += time.perf_counter() - t
     times["total_s"] = sum(times.values())
 

@@ -51,3 +51,9 @@ def test_benchmark_ci_end_to_end_and_reuse(tmp_path, capsys):
     assert set(ckpts) == set(bench.TRAIN_CONFIGS)
     assert {p: (p / "last.pt").stat().st_mtime_ns for p in runs} == before
     assert capsys.readouterr().err.count("reusing") == 8
+    # and again: the seed's evaluation is reused too (same checkpoints, bags and density)
+    metrics = out / "seed_0" / "metrics.json"
+    stamp = metrics.stat().st_mtime_ns
+    assert bench.main(["--ci", "--work", str(work)]) == 0
+    assert metrics.stat().st_mtime_ns == stamp
+    assert "seed 0: reusing" in capsys.readouterr().err
