@@ -45,6 +45,6 @@ setup(
         # commands and benchmark suites of the ROS layer, found by the core without naming it
         "rolls.commands": ["replay = rolls_ros.replay"],
         "rolls.bench_suites": ["node = rolls_ros.bench", "node_bev_seg = rolls_ros.bench_bev_seg",
-                               "node_temporal = rolls_ros.bench_temporal"],
+                               "node_temporal = rolls_ros.bench_temporal", "node_precision = rolls_ros.bench_precision"],
     },
 )

@@ -8,6 +8,7 @@ occupancy_node:
     sensor: sim                       # * sim | ti_iwr6843 | conti_ars548 | oculii_eagle | zf_frgen21 | my.yaml
     checkpoint: ""                    # * model checkpoint (.pt); "" = bundled rolls_core/weights/default.pt
     backend: torch                    # * torch | onnxruntime (the onnx extra, docs/readme/export.md)
+    precision: fp32                   # * fp32 | bf16 | auto: the plane backbones in bfloat16 (docs/readme/node.md)
     device: cpu                       # * cpu | cuda | auto
     threads: 1                        # * torch intra-op threads (see docs/readme/node.md)
     # The radar's mounting pose in the robot's ground-aligned base frame (base_footprint, REP 105:

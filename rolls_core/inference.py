@@ -44,6 +44,16 @@ model's height head (0.52 m) and than a flat ground (0.53 m) (docs/readme/eval.m
 (``height_source: head``) stays part of the model: the paper's height supervision trains the
 TPV planes through it.
 
+Precision (``precision``): ``fp32`` runs everything in float32 (the fast/naive contract: the
+same probabilities within 1e-5). ``bf16`` runs the BEV plane's backbone (the 2D U-Net over
+X x Y: 239 M of the three backbones' 300 M multiply-adds) in bfloat16, channels-last, its output back in
+float32; the rest (encoder, the thin FV / SV backbones, whose bfloat16 runs were no faster and
+less exact, the occupancy head, calibration) stays float32. On a CPU with native bfloat16 units
+(AMX or AVX512-BF16) that backbone runs about 3x faster; elsewhere bfloat16 is emulated and
+slower. ``auto`` is ``bf16`` where the CPU reports those units (:func:`native_bf16`) and ``fp32``
+elsewhere. The published values move by a few points (docs/readme/node.md: how many cells
+change Nav2 class).
+
 A checkpoint with a ``bev_seg`` head (:mod:`rolls_core.model.downstream`) also yields
 ``bev_seg``: the fast loop copies each slab's occupancy features (its first hidden layer, after
 the ReLU) of the head's columns into one buffer, pooled over z once per frame, then the head's
@@ -72,6 +82,33 @@ from .geometry import from_xyz_rpy, invert, rpy_to_matrix, to_xyz_rpy
 from .grid import GridSpec
 
 MODES = ("fast", "naive")
+PRECISIONS = ("fp32", "bf16", "auto")
+
+
+def native_bf16() -> bool:
+    """Whether this CPU has native bfloat16 matrix units (the ``amx_bf16`` or ``avx512_bf16``
+    flags of /proc/cpuinfo; False where that file is absent or unreadable)."""
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    flags = set(line.split(":", 1)[-1].split())
+                    return bool(flags & {"amx_bf16", "avx512_bf16"})
+    except OSError:
+        pass
+    return False
+
+
+class _Bf16Backbone(nn.Module):
+    """A plane backbone run in bfloat16 (channels-last), taking and returning float32 (a copy:
+    the model's own float32 backbone is left as it is)."""
+
+    def __init__(self, backbone: nn.Module):
+        super().__init__()
+        self.inner = copy.deepcopy(backbone).to(torch.bfloat16).to(memory_format=torch.channels_last)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.inner(x.to(torch.bfloat16).contiguous(memory_format=torch.channels_last)).float()
 # where the published height map comes from (module docstring)
 HEIGHT_SOURCES = ("occupancy", "head")
 # Nav2's default free threshold (free_thresh 0.25) on the 0..100 grid: below this a cell is free
@@ -408,7 +445,8 @@ class Predictor:
     def __init__(self, ckpt: Checkpoint, device: str = "cpu", threads: int | None = None, mode: str = "fast",
                  fov: FovConfig | dict | None = None, obstacle: ObstacleConfig | dict | None = None,
                  chunk_voxels: int = 8192, grid_in_base: dict | None = None, radar_mount=None,
-                 backend: str = "torch", onnx_path: str | Path | None = None, height_source: str | None = None):
+                 backend: str = "torch", onnx_path: str | Path | None = None, height_source: str | None = None,
+                 precision: str = "fp32"):
         if mode not in MODES:
             raise RollsError(f"predictor: mode must be one of {MODES}, got {mode!r}")
         if backend not in BACKENDS:
@@ -416,6 +454,10 @@ class Predictor:
         if backend == "onnxruntime" and (mode != "fast" or not str(device).startswith("cpu")):
             raise RollsError(f"predictor: backend onnxruntime runs the fast path on the cpu, got mode {mode!r} "
                              f"on device {device!r}")
+        if precision not in PRECISIONS:
+            raise RollsError(f"predictor: precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+        if precision == "bf16" and backend != "torch":
+            raise RollsError(f"predictor: precision bf16 needs the torch backend, got backend {backend!r}")
         if threads is not None:
             if int(threads) < 1:
                 raise RollsError(f"predictor: threads must be >= 1, got {threads}")
@@ -448,6 +490,11 @@ class Predictor:
         self.model = fold_batchnorm(model) if mode == "fast" else model
         for p in self.model.parameters():
             p.requires_grad_(False)
+        # the plane backbones this predictor runs (module docstring: precision); auto: bf16 where native
+        self.precision = ("bf16" if backend == "torch" and native_bf16() else "fp32") if precision == "auto" else precision
+        self._backbones = (nn.ModuleDict({p: _Bf16Backbone(b) if p == "bev" else b
+                                          for p, b in self.model.backbones.items()})
+                           if self.precision == "bf16" else self.model.backbones)
         X, Y, Z = self.grid.shape
         head = self.model.occ_head
         # per-voxel layers after the plane-projected first one: (weight, bias) of each Linear
@@ -606,7 +653,7 @@ class Predictor:
             enc = m.encoder(pts, self._batch0.new_zeros(pts.shape[0]) if pts.shape[0] else self._batch0, 1)
             if self._onnx is not None:
                 return self._onnx.run(enc)["logits"]
-            planes = {p: m.backbones[p](enc[p]) for p in enc}
+            planes = {p: self._backbones[p](enc[p]) for p in enc}
             return self._dense_logits(planes).cpu().numpy().copy(order="C")
 
     def finish_bev_seg(self) -> np.ndarray | None:
@@ -660,7 +707,7 @@ class Predictor:
                 bev_seg = seg if bev_seg else None
                 t3 = time.perf_counter()
             else:
-                planes = {p: m.backbones[p](enc[p]) for p in enc}
+                planes = {p: self._backbones[p](enc[p]) for p in enc}
                 height = (m.height2(planes["bev"])[0] + float(self.grid.height_origin)  # above the origin -> grid z
                           if self.height_source == "head" else None)
                 t2 = time.perf_counter()

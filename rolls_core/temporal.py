@@ -76,11 +76,21 @@ class TemporalOutput:
     """
 
     points: np.ndarray
-    dynamic: np.ndarray
-    grid: np.ndarray
-    v_comp: np.ndarray
-    moving: np.ndarray
+    dynamic: np.ndarray | None
+    grid: np.ndarray | None
+    v_comp: np.ndarray | None
+    moving: np.ndarray | None
     status: dict
+    _pending: Any = None  # process(..., defer_moving=True): what complete() still has to compute
+
+    def complete(self) -> "TemporalOutput":
+        """Compute what ``process(..., defer_moving=True)`` left for later (the current scan's
+        moving points, ``dynamic``, ``grid``, ``v_comp``, ``status["moving_points"]``); a no-op
+        otherwise. Returns itself."""
+        if self._pending is not None:
+            pending, self._pending = self._pending, None
+            pending(self)
+        return self
 
 
 class TemporalInput:
@@ -124,6 +134,7 @@ class TemporalInput:
         self._switched = False  # this scan's free fit replaced the prior (the filter restarts)
         self._filter: tuple[int, np.ndarray, np.ndarray] | None = None  # (stamp, velocity, variance) of _smooth
         self._agree = 0  # free fits in a row that agreed with their prior (the motion is confirmed at _CONFIRMED)
+        self._pending: TemporalOutput | None = None  # a defer_moving output not completed yet
 
     def set_mount(self, t_base_radar: np.ndarray, t_grid_radar: np.ndarray | None = None,
                   visible: np.ndarray | None = None) -> None:
@@ -194,22 +205,24 @@ class TemporalInput:
         self._filter = (stamp, v, var)
         return v
 
-    def process(self, points: np.ndarray, stamp_ns: int) -> TemporalOutput:
+    def process(self, points: np.ndarray, stamp_ns: int, defer_moving: bool = False) -> TemporalOutput:
         """One decoded radar cloud ``points [P, 5]`` float32 (radar frame, model scale) at
-        ``stamp_ns`` -> :class:`TemporalOutput`."""
+        ``stamp_ns`` -> :class:`TemporalOutput`.
+
+        ``defer_moving``: return as soon as the model input (``points``) and the ego motion are
+        known, and leave the current scan's moving points, ``dynamic`` and ``grid`` to
+        :meth:`TemporalOutput.complete` (the node publishes the occupancy grid in between). The
+        next ``process`` call completes a pending output first, so the scan buffer never holds a
+        scan without its moving points."""
+        if self._pending is not None:
+            self._pending.complete()
         pts = np.asarray(points)
         stamp = int(stamp_ns)
         pose_now, odom_reason = self.odom.pose_at(stamp)
         fit, v_s, source = self._ego(pts, stamp, pose_now)
-        if v_s is not None:
-            v_comp = compensate_doppler(pts[:, :3], pts[:, 4], v_s, self.planar)
-            moving = supported(pts, v_comp, moving_mask(v_comp, self.moving_threshold, self.doppler_sigma),
-                               min_neighbours=self.min_support)
-            self._last = (stamp, v_s)
-        else:
-            v_comp, moving = np.zeros(len(pts), np.float32), np.zeros(len(pts), bool)
-            self._last = None
-        self.scans.insert(ScanEntry(stamp, pts, pose_now, moving, fit))
+        self._last = (stamp, v_s) if v_s is not None else None
+        entry = ScanEntry(stamp, pts, pose_now, None, fit)
+        self.scans.insert(entry)
         fallback = [odom_reason] if odom_reason else []
         if self._held and source == "doppler":
             fallback.append(HELD)
@@ -241,16 +254,36 @@ class TemporalInput:
         else:
             out_points = pts  # the single-scan input, untouched
         mode = "single" if not used else ("doppler" if "doppler" in how else "odom")
-        in_grid = pts[:, :3].astype(np.float64) @ self.t_grid_radar[:3, :3].T + self.t_grid_radar[:3, 3]
-        dyn = np.empty(int(moving.sum()), DYNAMIC_DTYPE)
-        for i, c in enumerate("xyz"):
-            dyn[c] = in_grid[moving, i]
-        dyn["v_r_comp"], dyn["power"] = v_comp[moving], pts[moving, 3]
         status = {"mode": mode, "k": 1 + len(used), "ego_velocity": None if v_s is None else [float(v) for v in v_s],
                   "ego_source": source, "fallback": "; ".join(fallback) if self.k > 1 or v_s is None or self._held else "",
-                  "moving_points": int(moving.sum())}
-        return TemporalOutput(out_points, dyn, dynamic_grid(in_grid, moving, self.grid, self.visible), v_comp,
-                              moving, status)
+                  "moving_points": None}
+        out = TemporalOutput(out_points, None, None, None, None, status)
+        t_grid_radar, visible = self.t_grid_radar, self.visible
+
+        def moving_part(out: TemporalOutput) -> None:  # the current scan's moving points and /rolls/dynamic
+            if v_s is not None:
+                v_comp = compensate_doppler(pts[:, :3], pts[:, 4], v_s, self.planar)
+                moving = supported(pts, v_comp, moving_mask(v_comp, self.moving_threshold, self.doppler_sigma),
+                                   min_neighbours=self.min_support)
+            else:
+                v_comp, moving = np.zeros(len(pts), np.float32), np.zeros(len(pts), bool)
+            entry.moving = moving
+            in_grid = pts[:, :3].astype(np.float64) @ t_grid_radar[:3, :3].T + t_grid_radar[:3, 3]
+            dyn = np.empty(int(moving.sum()), DYNAMIC_DTYPE)
+            for i, c in enumerate("xyz"):
+                dyn[c] = in_grid[moving, i]
+            dyn["v_r_comp"], dyn["power"] = v_comp[moving], pts[moving, 3]
+            out.dynamic, out.grid = dyn, dynamic_grid(in_grid, moving, self.grid, visible)
+            out.v_comp, out.moving = v_comp, moving
+            out.status["moving_points"] = int(moving.sum())
+            if self._pending is out:
+                self._pending = None
+
+        out._pending = moving_part
+        if defer_moving:
+            self._pending = out
+            return out
+        return out.complete()
 
     def build_messages(self, out: TemporalOutput, header: Any, classes: Any) -> dict[str, Any]:
         """``{DYNAMIC_TOPIC: PointCloud2, DYNAMIC_GRID_TOPIC: OccupancyGrid}`` of ``out``, with

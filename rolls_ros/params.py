@@ -59,6 +59,10 @@ PARAMS: tuple[ParamSpec, ...] = (
               "inference backend: torch, or onnxruntime (the onnx extra; the network is exported into "
               "~/.cache/rolls/onnx on first use, docs/readme/export.md)", choices=("torch", "onnxruntime"),
               runtime=False),
+    ParamSpec("precision", "fp32", "str",
+              "plane backbones in fp32, or bf16 (about 3x faster where the CPU has AMX / AVX512-BF16, "
+              "slower elsewhere), or auto (bf16 where the CPU has those units); docs/readme/node.md",
+              choices=("fp32", "bf16", "auto"), runtime=False),
     ParamSpec("device", "cpu", "str", "inference device", choices=DEVICES, runtime=False),
     ParamSpec("threads", 1, "int", "torch intra-op threads for inference (1 was fastest and steadiest on a "
               "shared 2-core machine)", low=1, high=64, runtime=False),

@@ -166,11 +166,16 @@ class OccupancyPipeline:
         with self._temporal_lock:
             self.temporal.add_odometry(msg)
 
-    def _temporal_step(self, points: np.ndarray, ns: int) -> TemporalOutput:
+    def _temporal_step(self, points: np.ndarray, ns: int, defer_moving: bool = False) -> TemporalOutput:
         with self._temporal_lock:
-            out = self.temporal.process(points, ns)
+            out = self.temporal.process(points, ns, defer_moving=defer_moving)
         self.temporal_status = out.status
         return out
+
+    def _complete_temporal(self, out: TemporalOutput) -> TemporalOutput:
+        """The moving points of a ``defer_moving`` step, after the grid is out."""
+        with self._temporal_lock:
+            return out.complete()
 
     # ---- stages -----------------------------------------------------------------------------
     def decode(self, cloud: Any) -> tuple[np.ndarray, Any, int]:
@@ -259,9 +264,9 @@ class OccupancyPipeline:
         t1 = time.perf_counter()
         self._sync_predictor()
         ns = stamp_ns(stamp)
-        if self.temporal.k > 1:  # the model reads the last k scans
-            scans = self._temporal_step(points, ns)
-            points, temporal = scans.points, partial(lambda out: out, scans)
+        if self.temporal.k > 1:  # the model reads the last k scans; this scan's moving points after the grid
+            scans = self._temporal_step(points, ns, defer_moving=True)
+            points, temporal = scans.points, partial(self._complete_temporal, scans)
         elif self.config["publish.dynamic"]:  # the model reads this scan: its moving points after the grid
             temporal = partial(self._temporal_step, points, ns)
         else:
@@ -356,7 +361,7 @@ class OccupancyPipeline:
         return {**values, "temporal.mode": st["mode"], "temporal.k": st["k"],
                 "temporal.ego_velocity": "none" if ego is None else " ".join(f"{v:.3f}" for v in ego),
                 "temporal.ego_source": st["ego_source"], "temporal.fallback": st["fallback"],
-                "temporal.moving_points": st["moving_points"]}
+                "temporal.moving_points": "pending" if st["moving_points"] is None else st["moving_points"]}
 
     def occupied_voxels(self, occupancy: np.ndarray, threshold: float, max_points: int | None = None
                         ) -> np.ndarray:

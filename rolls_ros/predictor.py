@@ -1,4 +1,4 @@
-"""The Predictor the node's parameters name (``checkpoint``, ``device``, ``threads``, ``backend``, ``obstacle.*``,
+"""The Predictor the node's parameters name (``checkpoint``, ``device``, ``threads``, ``backend``, ``precision``, ``obstacle.*``,
 ``legacy.grid_in_base.*``, ``height.source``):
 how the node, ``rolls replay`` and the node benchmarks load the model."""
 from __future__ import annotations
@@ -25,7 +25,8 @@ def load_predictor(config: NodeConfig, backend: str | None = None) -> Any:
                                      threads=config["threads"], obstacle=config.obstacle,
                                      grid_in_base=config.grid_in_base, radar_mount=config.extrinsic,
                                      backend=backend or config.values.get("backend", "torch"),
-                                     height_source=config.values.get("height.source", "occupancy"))
+                                     height_source=config.values.get("height.source", "occupancy"),
+                                     precision=config.values.get("precision", "fp32"))
 
 
 def resolve_device(device: str, torch: Any) -> str:

@@ -188,3 +188,28 @@ def test_predictor_uses_the_pose_for_visible(tmp_path):
     np.testing.assert_array_equal(ahead, visible_cells(SMALL_GRID, pred.fov, (0, 0, 0), (0, 0, 0)))
     assert ahead[15, 8] and not back[15, 8]  # x = 6.2 m, y = 0.2 m: in front of the origin, behind x = 4
     assert back[2, 8] and ahead[2, 8]  # x = 1.0 m: both see it
+
+
+def test_bf16_backbone_is_close_to_fp32_and_leaves_the_model_alone(tmp_path, monkeypatch):
+    path = random_checkpoint(tmp_path)
+    pts = radar_points(SMALL_GRID, 200, seed=3)
+    ref = Predictor.from_checkpoint(path).predict(pts)
+    bf = Predictor.from_checkpoint(path, precision="bf16")
+    assert bf.precision == "bf16"
+    got = bf.predict(pts)
+    # bfloat16 keeps 8 significant bits: the probabilities move a little, not a lot
+    diff = np.abs(got.occupancy - ref.occupancy)
+    assert 0.0 < diff.max() <= 0.05 and diff.mean() <= 0.01
+    assert np.mean(got.obstacle_grid == ref.obstacle_grid) >= 0.9
+    # the float32 weights are untouched: a float32 predictor of the same model still agrees exactly
+    again = Predictor(bf.ckpt).predict(pts)
+    assert np.abs(again.occupancy - ref.occupancy).max() <= 1e-6
+    # auto: bf16 only where the CPU has native bfloat16 units
+    import rolls_core.inference as inference
+    for native, want in ((True, "bf16"), (False, "fp32")):
+        monkeypatch.setattr(inference, "native_bf16", lambda native=native: native)
+        assert Predictor.from_checkpoint(path, precision="auto").precision == want
+    with pytest.raises(RollsError, match="precision must be one of fp32, bf16, auto"):
+        Predictor.from_checkpoint(path, precision="fp16")
+    with pytest.raises(RollsError, match="bf16 needs the torch backend"):
+        Predictor.from_checkpoint(path, precision="bf16", backend="onnxruntime")

@@ -300,3 +300,32 @@ def test_single_scan_input_is_bit_identical():
         assert out.points.dtype == np.float32 and out.points.tobytes() == ref.tobytes()
     assert TemporalInput(GridSpec(), MOUNT, k=1).process(pts, 0).points is pts
     assert np.array_equal(pts, ref)  # the input is not modified
+
+
+def test_deferred_moving_points_give_the_same_outputs_and_next_input():
+    """process(defer_moving=True) leaves the moving points for later (the node publishes the grid
+    first); completed, or completed by the next scan, everything equals the eager path."""
+    rng = np.random.default_rng(5)
+    world = np.column_stack([rng.uniform(8, 40, 300), rng.uniform(-20, 20, 300), rng.uniform(0.2, 3, 300)])
+    v_s = MOUNT[:3, :3].T @ np.array([6.0, 0.0, 0.0])
+
+    def scans(i):
+        pts = _scan(world, _pose(0.6 * i, 0.0, 0.0), v_sensor=v_s)
+        pts[:6, 4] -= 4.0  # one object approaching at 4 m/s: moving in every scan
+        pts[:6, :3] = pts[0, :3] + rng.normal(0, 0.2, (6, 3))
+        return pts
+
+    frames = [scans(i) for i in range(4)]
+    eager, lazy = TemporalInput(GridSpec(), MOUNT, k=3, seed=1), TemporalInput(GridSpec(), MOUNT, k=3, seed=1)
+    for i, pts in enumerate(frames):
+        a = eager.process(pts, i * 100 * MS)
+        b = lazy.process(pts, i * 100 * MS, defer_moving=True)
+        np.testing.assert_array_equal(a.points, b.points)  # the model input does not wait for the moving points
+        assert b.moving is None and b.status["moving_points"] is None
+        if i % 2:  # odd scans: completed by the caller; even ones: by the next process()
+            b.complete()
+            np.testing.assert_array_equal(a.moving, b.moving)
+            np.testing.assert_array_equal(a.grid, b.grid)
+            assert a.dynamic.tobytes() == b.dynamic.tobytes() and b.status == a.status
+        assert a.moving[:6].sum() >= 4 and a.moving[6:].sum() <= 3
+    assert a.status["k"] == 3 and len(a.points) < 3 * len(frames[0]) - 6  # older scans' moving points left out

@@ -182,3 +182,11 @@ def test_a_sparse_radar_never_puts_the_band_outside_the_grid(tmp_path):
             assert (r.obstacle_grid[r.visible] >= 0).all()  # in view: never unknown
             grounds[k].append(r.ground_z)
     assert len(grounds["base"]) >= 4 and set(grounds["base"]) == {0.0}
+
+
+def test_the_precision_parameter_reaches_the_predictor(tmp_path):
+    path = free_checkpoint(tmp_path / "m.pt", GridSpec())
+    assert load_predictor(NodeConfig().replace({"checkpoint": str(path)})).precision == "fp32"  # the default
+    assert load_predictor(NodeConfig().replace({"checkpoint": str(path), "precision": "bf16"})).precision == "bf16"
+    with pytest.raises(RollsError, match="precision"):
+        NodeConfig().replace({"precision": "fp16"})
