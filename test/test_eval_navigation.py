@@ -11,7 +11,7 @@ from rolls_core.geometry import from_xyz_rpy, invert
 from rolls_core.eval.baselines import reference_prediction
 from rolls_core.eval.navigation import (NavScene, ObservedTruth, Prediction, expected_calibration_error,
                                         ground_plane_z, navigation_metrics, observed_truth,
-                                        published_grid, radar_height)
+                                        published_grid, radar_height, terrain_ground)
 from rolls_core.grid import GridSpec
 from rolls_core.inference import ObstacleConfig
 
@@ -59,6 +59,24 @@ def test_obstacles_are_hits_at_band_height_over_the_ground_under_their_column():
     assert list(zip(*np.nonzero(t.bev_obstacle))) == [(1, 0)]
     flat = observed_truth(hits, np.array([0.0, 0.5, 2.5]), G, scene(ground_z=0.0), band, np.random.default_rng(0))
     assert list(zip(*np.nonzero(flat.bev_obstacle))) == [(1, 0), (3, 2)]  # a flat ground calls the road one
+
+
+def test_terrain_truth_takes_each_columns_highest_ground_voxel():
+    gt = np.zeros(G.shape, np.uint8)
+    gt[:2, :, 0] = 1          # flat road in the first two rows of x (voxel centre z = 0.5)
+    gt[2:, :, 1] = 1          # the road has risen one voxel further on (z = 1.5)
+    gt[3, 3, 2] = 4           # a vehicle on it: not ground
+    gt[1, 0, :] = 0           # a column without ground takes its nearest neighbour's
+    z = terrain_ground(gt, G)
+    assert z[0, 0] == 0.5 and z[2, 0] == 1.5 and z[3, 3] == 1.5 and z[1, 0] in (0.5, 1.5)
+    assert terrain_ground(np.zeros(G.shape, np.uint8), G) is None
+    # a return on the risen road (1.6 m: 0.1 m over it) is an obstacle above the plane, not above the terrain
+    band = ObstacleConfig(band=(0.25, 2.0))
+    hits = np.array([[3.5, 0.5, 1.6]])
+    flat = observed_truth(hits, np.array([0.0, 0.5, 2.5]), G, scene(ground_z=0.0), band, np.random.default_rng(0))
+    over = observed_truth(hits, np.array([0.0, 0.5, 2.5]), G, scene(ground_z=0.0), band, np.random.default_rng(0),
+                          ground=z)
+    assert flat.bev_obstacle[3, 2] and not over.bev_obstacle.any()
 
 
 def test_the_ground_plane_of_a_pitched_lidar_rises_ahead():
@@ -287,3 +305,22 @@ def test_rolls_eval_report_says_where_a_model_loses(report):
     assert len(plain) == 1 and ("loses to" in plain[0] or "no learned model loses" in plain[0])
     figs = sorted(p.name for p in (report["out"] / "figures").iterdir())
     assert "rolls_stage1_grid.png" in figs and "all_occupied.png" not in figs
+
+
+def test_rolls_eval_terrain_truth(report, tmp_path):
+    """--truth-ground terrain: the same rows over each frame's terrain; the published grids and the
+    3D metrics do not change, only the BEV truth does."""
+    from rolls_core.cli import main
+
+    out = tmp_path / "terrain"
+    ckpt = report["res"]["methods"]["rolls_stage1"]["checkpoint"]
+    assert main(["eval", "--quiet", "--no-figures", "--checkpoint", ckpt, "--bag", str(report["bag"]), "--out", str(out),
+                 "--truth-ground", "terrain"]) == 0
+    res = json.loads((out / "metrics.json").read_text())
+    assert res["navigation"]["truth_ground"] == "terrain" and report["res"]["navigation"]["truth_ground"] == "plane"
+    seq = report["bag"].name
+    assert "terrain_fallback" not in res["gt_source"][seq]  # the simulator's bag has its ground truth
+    plane, terrain = report["res"]["mean"]["rolls_stage1"], res["mean"]["rolls_stage1"]
+    assert terrain["obs_iou"] == pytest.approx(plane["obs_iou"])
+    assert all(0.0 <= terrain[k] <= 1.0 for k in ("bev_free_recall", "bev_decided") if math.isfinite(terrain[k]))
+    assert "each frame's terrain" in (out / "report.md").read_text()

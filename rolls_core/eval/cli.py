@@ -91,6 +91,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "rows read the single scan")
     parser.add_argument("--planar", action="store_true",
                         help="Doppler ego-velocity in the radar's xy plane (TI-like radars with a coarse elevation)")
+    parser.add_argument("--truth-ground", choices=("plane", "terrain"), default="plane",
+                        help="the BEV truth's obstacle band stands on the base frame's z = 0 plane (default), or on "
+                             "each frame's terrain from its ground truth (a rising road is not an obstacle)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -224,7 +227,8 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
                  progress: bool, keep_figure_frame: bool, gt_sources: dict | None = None, fov=None, obstacle=None,
                  scene_out: dict | None = None, skipped_out: list | None = None,
                  radar_keep: tuple[float, ...] = (1.0,), points_out: dict | None = None, scans: int = 1,
-                 planar: bool = False, temporal_out: dict | None = None) -> tuple[dict, dict | None, int]:
+                 planar: bool = False, temporal_out: dict | None = None,
+                 truth_ground: str = "plane") -> tuple[dict, dict | None, int]:
     """Evaluate ``methods`` on one bag at each radar density of ``radar_keep``
     (:mod:`rolls_core.eval.density`). Returns ``({keep: {method: FrameMetrics}}, figure frame or
     None, frames)``; rows that do not read the radar are scored once and shared by every density;
@@ -237,7 +241,9 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
     gets ``{keep: [radar points per evaluated frame]}``. ``scans``: the learned models read the last
     ``scans`` radar scans (:class:`~rolls_core.eval.dynamic.BagTemporal`; the reference rows the
     scan itself); ``temporal_out`` (a dict) gets its summary (``scans``, ``dynamic_*``,
-    ``ego_velocity_error_median``)."""
+    ``ego_velocity_error_median``). ``truth_ground``: ``plane`` or ``terrain``
+    (:mod:`~rolls_core.eval.navigation`); frames scored on the plane for want of ground truth count
+    in ``gt_sources`` as ``terrain_fallback``."""
     import copy
 
     import numpy as np
@@ -252,7 +258,7 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
     from .dynamic import BagTemporal
     from .metrics import FrameMetrics, evaluate_frame
     from .navigation import (Prediction, navigation_metrics, observed_truth, published_grid,
-                             scene_from_bag)
+                             scene_from_bag, terrain_ground)
 
     grid = cfg.grid
     fov = fov or FovConfig()
@@ -318,9 +324,12 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
         gt, bev, source = truth if truth is not None else (None, None, "none")
         gt_sources[source] = gt_sources.get(source, 0) + 1
         iou_gt = gt if source == "gt_topic" else None  # occupancy IoU: complete (simulator) GT only
+        terrain = terrain_ground(gt, grid) if truth_ground == "terrain" and gt is not None else None
+        if truth_ground == "terrain" and terrain is None:
+            gt_sources["terrain_fallback"] = gt_sources.get("terrain_fallback", 0) + 1
         observed = observed_truth(eval_pts, origin, grid, scene, obstacle,
                                   frame_rng(cfg.cache.seed, stem, scan.index, stream=2), cfg.data.label_rays,
-                                  cfg.data.label_free_margin)
+                                  cfg.data.label_free_margin, ground=terrain)
         lidar_in = scan.lidar[grid.in_bounds(scan.lidar)]
         # one order per frame (its own stream): every row and density thins the scan the same way
         order = keep_order(len(scan.radar), frame_rng(cfg.cache.seed, stem, scan.index, stream=3))
@@ -443,7 +452,10 @@ def navigation_markdown(results: dict, methods: list[Method], has_iou: bool) -> 
              "a hit are occupied, voxels a ray crossed before its hit are free, the rest is not scored. `obs_*`: "
              "voxels at p >= 0.5; `ece`: calibration over those voxels (10 bins); `bev_*`: the published grid "
              "at Nav2's thresholds (occupied >= 65, free < 25) against the obstacle band's observed truth; "
-             "`bev_obstacle_called_free` is the dangerous error; `height_mae` (m): the published height map "
+             "`bev_obstacle_called_free` is the dangerous error; the band stands on "
+             + ("each frame's terrain (`--truth-ground terrain`: a rising road is no obstacle)"
+                if results.get("navigation", {}).get("truth_ground") == "terrain" else "the base frame's z = 0 plane")
+             + "; `height_mae` (m): the published height map "
              "against the highest LiDAR return per observed column"
              + ("; `obs_gt_iou`: IoU against `/eval/occupancy_gt` over the observed voxels" if has_iou else "")
              + ". Lower is better for " + ", ".join(f"`{k}`" for k in metrics if k not in HIGHER_IS_BETTER)
@@ -525,7 +537,7 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
              preset: str = "simulator", eval_topic: str | None = None, stride: int = 1, max_frames: int = 0,
              device: str = "cpu", figures: bool = True, progress: bool = True, bev_band=None,
              label_table: str | None = None, elevation_smear_deg: float | None = None, sensor: str | None = None,
-             radar_keep="1", scans: int | None = None, planar: bool = False) -> dict:
+             radar_keep="1", scans: int | None = None, planar: bool = False, truth_ground: str = "plane") -> dict:
     """Everything ``rolls eval`` does; returns the results dict written to ``metrics.json``.
 
     The navigation metrics use the field of view and obstacle band of the first learned model
@@ -554,6 +566,8 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
 
     if stride < 1 or max_frames < 0:
         raise RollsError(f"--stride must be >= 1 and --max-frames >= 0, got {stride}, {max_frames}")
+    if truth_ground not in ("plane", "terrain"):
+        raise RollsError(f"--truth-ground must be plane or terrain, got {truth_ground!r}")
     keeps = parse_keep(radar_keep)
     data = {"preset": preset, **({"label_table": label_table} if label_table else {}),
             **({"sensor": sensor} if sensor else {})}
@@ -602,7 +616,7 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
         gt_source[seq], scenes[seq], skipped[seq], counts, temporal[seq] = {}, {}, [], {}, {}
         sums, fig, n = evaluate_bag(bag, all_methods, cfg, eval_topic, stride, max_frames, progress, figures,
                                     gt_source[seq], fov, obstacle, scenes[seq], skipped[seq], keeps, counts,
-                                    scans, planar, temporal[seq])
+                                    scans, planar, temporal[seq], truth_ground)
         for k in keeps:
             per_keep[k][seq] = {name: fm.summary() for name, fm in sums[k].items()}
             points[k][seq] = counts[k]
@@ -620,7 +634,8 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
     results["radar_points_per_frame"] = {f"{k:g}": v for k, v in points.items()}
     results.update(temporal_results(temporal, scans))
     results["methods"] = {m.name: m.info for m in all_methods}
-    results["navigation"] = {"fov": to_dict(fov), "obstacle": to_dict(obstacle), "scenes": scenes}
+    results["navigation"] = {"fov": to_dict(fov), "obstacle": to_dict(obstacle), "scenes": scenes,
+                             "truth_ground": truth_ground}
     results["downstream"] = {m.name: m.downstream.summary() for m in all_methods
                              if m.downstream is not None and m.downstream.frames}
     results["frames"] = frames
@@ -666,7 +681,7 @@ def run(args: argparse.Namespace) -> int:
     results = evaluate(args.checkpoint, args.bag, args.out, args.methods, args.preset, args.eval_topic, args.stride,
                        args.max_frames, args.device, not args.no_figures, not args.quiet, args.bev_band,
                        args.label_table, args.elevation_smear_deg, args.sensor, args.radar_keep, args.scans,
-                       args.planar)
+                       args.planar, args.truth_ground)
     for name, m in results["mean"].items():
         print(f"rolls eval: {name}: " + ", ".join(f"{k} {m[k]:.4f}" for k in ("CD", "NFCD", "AR", "L2", "obs_iou",
                                                                              "bev_obstacle_called_free", "height_mae")

@@ -34,6 +34,12 @@ cells published free, ``bev_obstacle_called_free`` = obstacle cells published fr
 dangerous error), and ``bev_decided`` = truth cells published occupied or free (not 25..64,
 not -1).
 
+``truth_ground: terrain`` (``rolls eval --truth-ground terrain``) measures the truth's band above
+the frame's own terrain instead (:func:`terrain_ground` of the frame's ground-truth class volume:
+the simulator's ``/eval/occupancy_gt`` or labelled LiDAR), so a road rising ahead is not an
+obstacle; frames without ground truth keep the plane and are counted. The published grids are
+unchanged: the node's band stands on the flat mounting ground.
+
 ``height_mae`` (m): mean ``|published height - highest evaluation hit z|`` over the visible
 columns holding at least one hit (grid z).
 
@@ -169,12 +175,35 @@ def _in_band(z, ground, obstacle) -> np.ndarray:
     return (h >= lo) & (h < hi)
 
 
+def terrain_ground(gt: np.ndarray, grid: GridSpec) -> np.ndarray | None:
+    """``[X, Y]`` float64 grid-frame z of the terrain under each column from a ground-truth class
+    volume ``gt [X, Y, Z]`` (class 1 = ground): the centre of the column's highest ground voxel;
+    a column without one (under a building, outside the labelled area) takes the nearest column
+    that has one. None when no voxel is ground."""
+    from scipy.ndimage import distance_transform_edt
+
+    from ..labels.frame import GROUND
+
+    is_ground = np.asarray(gt) == GROUND
+    has = is_ground.any(axis=2)
+    if not has.any():
+        return None
+    Z = is_ground.shape[2]
+    top = Z - 1 - np.argmax(is_ground[:, :, ::-1], axis=2)
+    z = grid.z_range[0] + (top + 0.5) * grid.voxel_size[2]
+    if not has.all():
+        _, (ix, iy) = distance_transform_edt(~has, return_indices=True)
+        z = z[ix, iy]
+    return z.astype(np.float64)
+
+
 def observed_truth(eval_points, origin, grid: GridSpec, scene: NavScene, obstacle, rng: np.random.Generator,
-                   max_rays: int = 16384, free_margin: float = 0.4) -> ObservedTruth:
+                   max_rays: int = 16384, free_margin: float = 0.4, ground: np.ndarray | None = None) -> ObservedTruth:
     """:class:`ObservedTruth` of one frame from the evaluation scan ``eval_points [N, >=3]``
     (grid frame, inside the grid) seen from ``origin [3]``; ``max_rays`` / ``free_margin`` as
     in :func:`~rolls_core.labels.semantic.observed_free`. BEV truth (module docstring) over the
-    scene's ground under each column."""
+    scene's ground under each column, or over ``ground [X, Y]`` (grid-frame z; e.g. the frame's
+    terrain, :func:`terrain_ground`) when given."""
     from ..labels import height_map
     from ..labels.semantic import observed_free
 
@@ -186,11 +215,12 @@ def observed_truth(eval_points, origin, grid: GridSpec, scene: NavScene, obstacl
     vis = scene.visible[:, :, None]
     occupied = hit & vis
     free = observed_free(p, origin, grid, rng, max_rays, free_margin) & ~hit & vis
-    band_hit = _in_band(p[:, 2], scene.ground[idx[:, 0], idx[:, 1]], obstacle)
+    under = scene.ground if ground is None else np.asarray(ground, np.float64)
+    band_hit = _in_band(p[:, 2], under[idx[:, 0], idx[:, 1]], obstacle)
     bev_obstacle = np.zeros(grid.bev_shape, bool)
     bev_obstacle[idx[band_hit, 0], idx[band_hit, 1]] = True
     bev_obstacle &= scene.visible
-    in_band = _in_band(grid.axis_centers(2)[None, None, :], scene.ground[:, :, None], obstacle)  # [X, Y, Z]
+    in_band = _in_band(grid.axis_centers(2)[None, None, :], under[:, :, None], obstacle)  # [X, Y, Z]
     bev_free = (free & in_band).any(axis=2) & ~bev_obstacle
     hmap, valid = height_map(p, grid)
     top_z = np.where(valid & scene.visible, hmap + grid.height_origin, np.nan)
