@@ -199,12 +199,13 @@ def reusable_eval(folder: Path, ckpts: dict[str, Path], bags: list[Path], radar_
     not detected: ``--re-evaluate`` (or deleting the folder) redoes it."""
     from rolls_core.checkpoint import load
     from rolls_core.eval.density import parse_keep
+    from rolls_core.eval.report import read_metrics_json
 
     path = folder / "metrics.json"
     if not path.exists():
         return None
     try:
-        done = json.loads(path.read_text())
+        done = read_metrics_json(path)
         methods = done["methods"]
         for m, c in ckpts.items():
             row = methods.get(ROW_NAMES.get(m, m)) or {}

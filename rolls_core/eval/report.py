@@ -137,3 +137,23 @@ def write_metrics_json(path: str | Path, results: dict) -> Path:
         return o
 
     return write_atomic(path, json.dumps(clean(results), indent=2, sort_keys=False, allow_nan=False) + "\n")
+
+
+def read_metrics_json(path: str | Path) -> dict:
+    """A ``metrics.json`` back as :func:`write_metrics_json` had it: the ``null`` metric values of
+    ``mean``, ``sequences`` and ``by_radar_keep`` are NaN again (a ratio with an empty
+    denominator), so the tables and statistics read them as numbers."""
+    def nan(o):
+        if isinstance(o, dict):
+            return {k: nan(v) for k, v in o.items()}
+        return math.nan if o is None else o
+
+    results = json.loads(Path(path).read_text())
+    for key in ("mean", "sequences"):
+        if isinstance(results.get(key), dict):
+            results[key] = nan(results[key])
+    for keep, r in (results.get("by_radar_keep") or {}).items():
+        for key in ("mean", "sequences"):
+            if isinstance(r.get(key), dict):
+                r[key] = nan(r[key])
+    return results
