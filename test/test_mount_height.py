@@ -4,8 +4,10 @@ cell of the other's) and height maps within one voxel, through `rolls replay` wi
 pose read from each bag's /tf_static. Measured with the bundled model (trained with radar mounts
 of 0.4-1.5 m) over the 9 worlds of WORLDS, 4 frames each, pooled: 0.86 of the low mount's
 occupied cells lie near the high mount's and 0.91 the other way; 7 of the 9 worlds reach 0.8 both
-ways, two urban worlds do not (seed 41: 0.74, seed 45: 0.46 from the low mount, whose radar
-receives about 40 % more returns at obstacle height there); heights agree to a median 0.000 m.
+ways, two urban worlds do not (seed 41: 0.74, seed 45: 0.46 from the low mount: the simulated
+radar keeps its 3,000 strongest detections, and the high mount's stronger ground backscatter
+fills that budget and pushes out far obstacle returns; with the cap lifted those two reach 0.85
+and 0.82, docs/readme/training.md); heights agree to a median 0.000 m.
 The bar here is the target, 0.8 each way, pooled."""
 from __future__ import annotations
 
