@@ -361,3 +361,19 @@ def test_node_bev_seg_benchmark_suite_runs_and_reports_the_increment():
     assert res["delta_p50_ms"] == pytest.approx(rows["with head"]["p50_ms"] - rows["without head"]["p50_ms"])
     assert res["paired_delta_ms"] == [pytest.approx(res["delta_p50_ms"])]
     assert "bev_seg<=+10ms" in res["targets"] and "target <= +10 ms" in res["notes"][0]
+
+
+def test_node_precision_benchmark_suite_runs_both_precisions():
+    """`rolls bench --suite node_precision --quick`: the node with the fp32 and the bf16 backbone,
+    one run each, and how many cells of the benchmark cloud's grid change Nav2 class (no timing
+    is asserted)."""
+    require_default_model()
+    from rolls_ros import bench_precision
+
+    res = bench_precision.run(quick=True)
+    rows = {r["precision"]: r for r in res["table"]}
+    assert set(rows) == {"fp32", "bf16"} and all(r["p50_ms"] > 0 for r in rows.values())
+    assert res["speedup"] == pytest.approx(rows["fp32"]["p50_ms"] / rows["bf16"]["p50_ms"])
+    assert 0.0 <= res["class_changed"] <= 0.05  # bfloat16 moves a few cells across a threshold, not many
+    assert set(res["targets"]) == {"fp32<=25ms", "bf16<=25ms"} and "native bfloat16" in res["notes"][0]
+    assert bench_precision.nav2_class(np.array([-1, 0, 24, 25, 64, 65, 100])).tolist() == [-1, 0, 0, 1, 1, 2, 2]
