@@ -56,6 +56,8 @@ def main() -> int:
     ap.add_argument("--max-frames", type=int, default=8, help="radar scans scored per bag")
     ap.add_argument("--radar-keep", default="0.05,0.25,1", help="densities of the default radar's group")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--truth-ground", choices=("plane", "terrain"), default="plane",
+                    help="rolls eval --truth-ground: the BEV truth's band over the z = 0 plane or each frame's terrain")
     args = ap.parse_args()
     from rolls_core.experiments import ensure_bag
     from rolls_core.sensors import bag_sensor
@@ -70,7 +72,8 @@ def main() -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     summary: dict = {"checkpoint": ckpt, "groups": {}}
     lines = [f"# Held-out navigation metrics of `{ckpt}`", "",
-             f"`python scripts/eval_default.py --checkpoint {args.checkpoint}` ({args.max_frames} scans per bag).", ""]
+             f"`python scripts/eval_default.py --checkpoint {args.checkpoint}` ({args.max_frames} scans per bag; "
+             f"BEV truth over the {'terrain' if args.truth_ground == 'terrain' else 'z = 0 plane'}).", ""]
     rows = [name, f"{name}_no_input", "all_occupied", "ground_prior", "raw_radar", "raw_radar_smear"]
     for sensor, bags in groups.items():
         rep = args.out / sensor
@@ -79,10 +82,14 @@ def main() -> int:
             cmd = [sys.executable, "-m", "rolls_core.cli", "eval", "--checkpoint", f"{name}={ckpt}",
                    *[a for b in bags for a in ("--bag", str(b))], "--out", str(rep), "--sensor", sensor,
                    "--max-frames", str(args.max_frames), "--threads", str(args.threads), "--radar-keep", keep,
-                   *(["--planar"] if sensor in PLANAR_SENSORS else [])]
+                   "--truth-ground", args.truth_ground, *(["--planar"] if sensor in PLANAR_SENSORS else [])]
             log(" ".join(cmd))
             subprocess.run(cmd, check=True)
         m = json.loads((rep / "metrics.json").read_text())
+        if m.get("navigation", {}).get("truth_ground", "plane") != args.truth_ground:
+            raise SystemExit(f"eval-default: {rep} was scored with --truth-ground "
+                             f"{m.get('navigation', {}).get('truth_ground', 'plane')}, not {args.truth_ground}: "
+                             "give another --out (or delete that folder)")
         by_keep = m.get("by_radar_keep") or {str(m.get("radar_keep", 1)): {"mean": m["mean"], "acceptance": m.get("acceptance", {})}}
         summary["groups"][sensor] = {"bags": [b.name for b in bags], "frames": m["frames"], "by_radar_keep": {
             k: {"mean": {r: {c: d["mean"][r].get(c) for c in COLUMNS} for r in rows if r in d["mean"]},
@@ -94,8 +101,11 @@ def main() -> int:
                       *table(d["mean"], rows), "",
                       "Acceptance: " + ("passed" if verdict.get("passed") else
                                         "failed: " + ", ".join(failed) if failed else "not measurable"), ""]
-    (args.out / "summary.json").write_text(json.dumps(summary, indent=1))
-    (args.out / "summary.md").write_text("\n".join(lines))
+    from rolls_core.eval.report import write_atomic
+
+    summary["truth_ground"] = args.truth_ground
+    write_atomic(args.out / "summary.json", json.dumps(summary, indent=1))
+    write_atomic(args.out / "summary.md", "\n".join(lines))
     print("\n".join(lines))
     return 0
 
