@@ -109,6 +109,8 @@ class _Bf16Backbone(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.inner(x.to(torch.bfloat16).contiguous(memory_format=torch.channels_last)).float()
+
+
 # where the published height map comes from (module docstring)
 HEIGHT_SOURCES = ("occupancy", "head")
 # Nav2's default free threshold (free_thresh 0.25) on the 0..100 grid: below this a cell is free

@@ -19,8 +19,10 @@ PRECISIONS = ("fp32", "bf16")
 
 def nav2_class(grid: np.ndarray) -> np.ndarray:
     """Nav2's reading of an int8 grid: -1 unknown, 0 free (< 25), 1 in between, 2 occupied (>= 65)."""
+    from rolls_core.eval.navigation import NAV2_FREE, NAV2_OCCUPIED
+
     g = np.asarray(grid)
-    return np.where(g < 0, -1, np.where(g >= 65, 2, np.where(g < 25, 0, 1)))
+    return np.where(g < 0, -1, np.where(g >= NAV2_OCCUPIED, 2, np.where(g < NAV2_FREE, 0, 1)))
 
 
 def run(quick: bool = False, pairs: int | None = None) -> dict:

@@ -20,6 +20,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from rolls_core.eval.cli import TRUTH_GROUNDS  # noqa: E402 - the repository on the path first
 # (scenario, weather, seed, radar preset); seeds 300-303 are the earlier held-out table's worlds
 HELDOUT = [("urban", "clear", 300, "default"), ("loop", "clear", 301, "default"), ("rural", "clear", 302, "default"),
            ("urban", "fog", 303, "default"), ("suburb", "clear", 304, "default"), ("parking", "clear", 305, "default"),
@@ -56,7 +58,7 @@ def main() -> int:
     ap.add_argument("--max-frames", type=int, default=8, help="radar scans scored per bag")
     ap.add_argument("--radar-keep", default="0.05,0.25,1", help="densities of the default radar's group")
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--truth-ground", choices=("plane", "terrain"), default="plane",
+    ap.add_argument("--truth-ground", choices=TRUTH_GROUNDS, default="plane",
                     help="rolls eval --truth-ground: the BEV truth's band over the z = 0 plane or each frame's terrain")
     args = ap.parse_args()
     from rolls_core.experiments import ensure_bag

@@ -50,6 +50,8 @@ from pathlib import Path
 from typing import Callable
 
 CLEAN_TOPIC = "/lidar/points_clean"
+# what the BEV truth's obstacle band stands on (rolls_core.eval.navigation): the z = 0 plane, or each frame's terrain
+TRUTH_GROUNDS = ("plane", "terrain")
 STAGE_METHODS = {"stage1": "rolls_stage1", "stage2": "rolls_stage2", "teacher": "rolls_teacher"}
 
 
@@ -91,7 +93,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "rows read the single scan")
     parser.add_argument("--planar", action="store_true",
                         help="Doppler ego-velocity in the radar's xy plane (TI-like radars with a coarse elevation)")
-    parser.add_argument("--truth-ground", choices=("plane", "terrain"), default="plane",
+    parser.add_argument("--truth-ground", choices=TRUTH_GROUNDS, default="plane",
                         help="the BEV truth's obstacle band stands on the base frame's z = 0 plane (default), or on "
                              "each frame's terrain from its ground truth (a rising road is not an obstacle)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -324,9 +326,11 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
         gt, bev, source = truth if truth is not None else (None, None, "none")
         gt_sources[source] = gt_sources.get(source, 0) + 1
         iou_gt = gt if source == "gt_topic" else None  # occupancy IoU: complete (simulator) GT only
-        terrain = terrain_ground(gt, grid) if truth_ground == "terrain" and gt is not None else None
-        if truth_ground == "terrain" and terrain is None:
-            gt_sources["terrain_fallback"] = gt_sources.get("terrain_fallback", 0) + 1
+        terrain = None
+        if truth_ground == "terrain":
+            terrain = terrain_ground(gt, grid) if gt is not None else None
+            if terrain is None:  # no ground truth in this frame: scored on the plane, counted
+                gt_sources["terrain_fallback"] = gt_sources.get("terrain_fallback", 0) + 1
         observed = observed_truth(eval_pts, origin, grid, scene, obstacle,
                                   frame_rng(cfg.cache.seed, stem, scan.index, stream=2), cfg.data.label_rays,
                                   cfg.data.label_free_margin, ground=terrain)
@@ -566,8 +570,8 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
 
     if stride < 1 or max_frames < 0:
         raise RollsError(f"--stride must be >= 1 and --max-frames >= 0, got {stride}, {max_frames}")
-    if truth_ground not in ("plane", "terrain"):
-        raise RollsError(f"--truth-ground must be plane or terrain, got {truth_ground!r}")
+    if truth_ground not in TRUTH_GROUNDS:
+        raise RollsError(f"--truth-ground must be one of {', '.join(TRUTH_GROUNDS)}, got {truth_ground!r}")
     keeps = parse_keep(radar_keep)
     data = {"preset": preset, **({"label_table": label_table} if label_table else {}),
             **({"sensor": sensor} if sensor else {})}

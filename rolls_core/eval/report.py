@@ -149,10 +149,7 @@ def read_metrics_json(path: str | Path) -> dict:
         return math.nan if o is None else o
 
     results = json.loads(Path(path).read_text())
-    for key in ("mean", "sequences"):
-        if isinstance(results.get(key), dict):
-            results[key] = nan(results[key])
-    for keep, r in (results.get("by_radar_keep") or {}).items():
+    for r in (results, *(results.get("by_radar_keep") or {}).values()):
         for key in ("mean", "sequences"):
             if isinstance(r.get(key), dict):
                 r[key] = nan(r[key])
