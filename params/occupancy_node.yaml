@@ -45,8 +45,9 @@ occupancy_node:
       threshold: 0.65                 # voxels with p >= threshold go to /rolls/occupancy_3d (Nav2 occupied_thresh)
       max_points: 20000               # at most this many per message: the most probable
     obstacle:                         # the /rolls/occupancy band (docs/readme/node.md)
-      ground_estimate: auto           # * auto | on | off: the frame's own ground (auto: legacy grids only)
+      ground_estimate: auto           # * auto | on | off | terrain: the frame's own ground (auto: legacy grids only)
       max_ground_deviation: 0.4       # * m: a per-frame ground estimate further off is ignored
+      terrain_slope: 0.2              # * rise per metre the terrain-following ground may take (terrain)
       return_floor: 65                # * least value of a cell holding a radar return at obstacle height (65: occupied)
     diagnostics_period: 1.0           # * seconds between /diagnostics messages
     diagnostics:                      # /diagnostics levels (docs/readme/node.md)

@@ -19,8 +19,8 @@ from .grid import GridSpec
 # The simulator's radar mount in its base frame (rolls_core/sim/config.py radar_extrinsic: xyz m,
 # roll pitch yaw -0.3 -1.5 0.8 deg, here in rad): the default radar pose of the Predictor and the node.
 DEFAULT_RADAR_MOUNT = ((3.6, 0.15, 0.7), tuple(math.radians(a) for a in (-0.3, -1.5, 0.8)))
-# ObstacleConfig.ground_estimate: when the band may stand on the frame's own ground estimate
-GROUND_ESTIMATES = ("auto", "on", "off")
+# ObstacleConfig.ground_estimate: what the band stands on (rolls_core.inference module docstring)
+GROUND_ESTIMATES = ("auto", "on", "off", "terrain")
 
 
 def grid_pose_in_base(grid: GridSpec, record: dict | None, given: dict | None = None,

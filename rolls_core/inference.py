@@ -143,8 +143,11 @@ class ObstacleConfig:
     ground when set. ``ground_estimate``: ``on`` takes a per-frame ground estimate (needs >=
     ``min_ground_cells`` visible columns showing an occupied voxel) when it lies within
     ``max_ground_deviation_m`` of the mounting ground, ``off`` always uses the mounting ground,
-    ``auto`` is off for a ground-aligned grid (its ground is z = 0) and on for a legacy grid.
-    ``occupied``: probability at which a voxel counts as occupied for that estimate.
+    ``auto`` is off for a ground-aligned grid (its ground is z = 0) and on for a legacy grid;
+    ``terrain`` stands the band on a per-column ground that follows the terrain
+    (:func:`terrain_estimate`: rising at most ``terrain_slope`` per metre from the mounting
+    ground under the radar and from column to column).
+    ``occupied``: probability at which a voxel counts as occupied for those estimates.
     ``return_floor``: the least value (0..100) of a visible cell holding a radar return at
     obstacle height."""
 
@@ -156,6 +159,7 @@ class ObstacleConfig:
     occupied: float = 0.5
     min_ground_cells: int = 20
     return_floor: int = 65
+    terrain_slope: float = 0.2
 
     def validate(self) -> None:
         if self.reference not in ("ground", "grid"):
@@ -169,6 +173,8 @@ class ObstacleConfig:
                              f"got {self.ground_estimate!r}")
         if not self.max_ground_deviation_m >= 0.0:
             raise RollsError(f"obstacle.max_ground_deviation_m must be >= 0, got {self.max_ground_deviation_m}")
+        if not 0.0 <= self.terrain_slope <= 1.0:
+            raise RollsError(f"obstacle.terrain_slope must be in [0, 1] (rise per metre), got {self.terrain_slope}")
         if not FREE_BELOW <= self.return_floor <= 100:
             raise RollsError(f"obstacle.return_floor must be in {FREE_BELOW}..100 (below {FREE_BELOW} "
                              f"is free to Nav2), got {self.return_floor}")
@@ -177,8 +183,9 @@ class ObstacleConfig:
         """Whether the band may stand on the frame's own ground estimate over ``grid``."""
         return self.ground_estimate == "on" or (self.ground_estimate == "auto" and not grid.ground_aligned)
 
-    def band_z(self, ground_z: float | None) -> tuple[float, float]:
-        """The band as grid-frame z ``(low, high)`` (m) over the ground ``ground_z``."""
+    def band_z(self, ground_z):
+        """The band as grid-frame z ``(low, high)`` (m) over the ground ``ground_z`` (a float, or
+        an ``[X, Y]`` per-column ground: then two arrays)."""
         if self.reference == "grid":
             return float(self.band[0]), float(self.band[1])
         return ground_z + self.band[0], ground_z + self.band[1]
@@ -193,9 +200,12 @@ class OccupancyResult:
     height_map [X, Y] float32: predicted surface height, metres, z in the grid frame.
     visible [X, Y] bool: inside the radar's field of view and range.
     bev_seg [X, Y] uint8 class ids, or None when the model has no BEV segmentation head.
-    ground_z: grid-frame ground height the obstacle band was measured from (m), or None.
+    ground_z: grid-frame ground height the obstacle band was measured from (m), or None; with
+        ``ground_estimate: terrain`` the mounting ground, the per-column ground in ``ground_map``.
     ground_source: which ground that is: ``"frame"`` (this frame's estimate, agreeing with the
-        mounting ground), ``"mount"`` (the mounting ground), or None (``reference: grid``).
+        mounting ground), ``"mount"`` (the mounting ground), ``"terrain"`` (``ground_map``), or
+        None (``reference: grid``).
+    ground_map [X, Y] float64: the per-column ground (grid z, m) of ``ground_estimate: terrain``, else None.
     timings: stage -> milliseconds (encode, backbone, occupancy, obstacle, total; bev_seg: the
         segmentation U-Net, when the model has that head).
     """
@@ -207,6 +217,7 @@ class OccupancyResult:
     bev_seg: np.ndarray | None = None
     ground_z: float | None = None
     ground_source: str | None = None
+    ground_map: np.ndarray | None = None
     timings: dict[str, float] = field(default_factory=dict)
 
 
@@ -257,31 +268,91 @@ def occupancy_height(occupancy, grid: GridSpec, ground_z: float, threshold: floa
     return np.where(occ.any(axis=2), np.maximum(centre, ground_z), ground_z).astype(np.float32)
 
 
-def band_ground(grid: GridSpec, cfg: ObstacleConfig, occupancy: np.ndarray, visible: np.ndarray,
-                mount_ground_z: float) -> tuple[float | None, str | None]:
-    """``(ground_z, source)`` the band is measured from (module docstring): this frame's estimate
-    from ``occupancy [X, Y, Z]`` when it lies within ``max_ground_deviation_m`` of
-    ``mount_ground_z`` (grid-frame z, m) and its band overlaps the grid (``"frame"``), else the
-    mounting ground (``"mount"``, also whenever ``cfg.estimates_ground(grid)`` is False);
-    ``(None, None)`` for ``reference: grid``."""
-    if cfg.reference == "grid":
-        return None, None
-    if not cfg.estimates_ground(grid):
-        return float(mount_ground_z), "mount"
-    # top of each column's lowest occupied run (what lies under the surface is occupied too:
-    # occupied queries sit behind the LiDAR hits); layer by layer, [X, Y] at a time
+def _lowest_run_top(grid: GridSpec, cfg: ObstacleConfig, occupancy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(top [X, Y] float64, has [X, Y] bool)``: grid z of the top face of each column's lowest
+    run of voxels with p >= ``cfg.occupied`` (what lies under a surface is occupied too: occupied
+    queries sit behind the LiDAR hits), and whether the column has such a voxel."""
     Z = grid.shape[2]
     occ = occupancy >= cfg.occupied
     started = np.zeros(grid.bev_shape, dtype=bool)
     top = np.full(grid.bev_shape, Z)  # index of the first free voxel above the run
-    for k in range(Z):
+    for k in range(Z):  # layer by layer, [X, Y] at a time
         layer = occ[:, :, k]
         top[started & ~layer & (top == Z)] = k
         started |= layer
+    faces = grid.z_range[0] + np.arange(Z + 1) * grid.voxel_size[2]
+    return faces[top], started
+
+
+def _cone_envelope(z: np.ndarray, step_x: float, step_y: float) -> np.ndarray:
+    """``min over cells c' of z[c'] + step_x |i - i'| + step_y |j - j'|`` for every cell of ``z
+    [X, Y]`` (inf where no cell is finite): the lower envelope of cones rising ``step`` per cell
+    (L1), exact, as four cumulative minima (a min-plus distance transform)."""
+    for axis, step in ((0, step_x), (1, step_y)):
+        ramp = step * np.arange(z.shape[axis], dtype=np.float64)
+        ramp = ramp[:, None] if axis == 0 else ramp[None, :]
+        flip = (slice(None, None, -1), slice(None)) if axis == 0 else (slice(None), slice(None, None, -1))
+        z = np.minimum.accumulate(z - ramp, axis=axis) + ramp  # from the lower indices
+        z = np.minimum.accumulate((z + ramp)[flip], axis=axis)[flip] - ramp  # from the higher ones
+    return z
+
+
+def terrain_estimate(grid: GridSpec, cfg: ObstacleConfig, occupancy: np.ndarray, visible: np.ndarray,
+                     mount_ground_z: float, radar_xy=None) -> np.ndarray:
+    """``[X, Y]`` float64 grid z (m) of a ground that follows the terrain, from ``occupancy [X, Y, Z]``.
+
+    Each visible column's candidate is the centre of the top voxel of its lowest occupied run (the
+    road, or the ground under an object with the object on it; the centre: the surface lies
+    somewhere in that voxel, as for the height map). A candidate higher than the mounting ground
+    ``mount_ground_z`` plus ``terrain_slope`` times the column's distance from the radar at
+    ``radar_xy`` (grid frame, m; no such limit when None), plus one voxel, cannot be ground and is
+    dropped. Then the ground is the lower envelope of the candidates seen through a slope cone,
+    ``min over columns c' of candidate(c') + terrain_slope * L1 distance (m)``: an object standing
+    on the road takes the road's height from the cells around it (rising at most
+    ``terrain_slope`` per metre into a wide one), and the ground rises at most that from column to
+    column. A column whose own candidate lies at most one voxel above that envelope keeps its
+    candidate: a road rising through the voxel layers steps up one layer at a time, faster than
+    the cone from the layer below (the price: an obstacle at most one voxel high and wider than
+    a few cells is taken for ground). Without any candidate the ground is the mounting ground. The ground is kept low enough
+    for the band's bottom to lie inside the grid. On flat ground it is the mounting ground
+    wherever the model marks the road."""
+    top, has = _lowest_run_top(grid, cfg, occupancy)
+    vz = float(grid.voxel_size[2])
+    z = np.where(has & visible, top - 0.5 * vz, np.inf)  # the surface lies in that voxel: its centre
+    if radar_xy is not None:
+        cx, cy = grid.axis_centers(0), grid.axis_centers(1)
+        reach = cfg.terrain_slope * np.hypot(cx[:, None] - float(radar_xy[0]), cy[None, :] - float(radar_xy[1])) + vz
+        z[z > mount_ground_z + reach] = np.inf
+        np.maximum(z, mount_ground_z - reach, out=z)
+    own = z.copy()
+    z = _cone_envelope(z, cfg.terrain_slope * float(grid.voxel_size[0]), cfg.terrain_slope * float(grid.voxel_size[1]))
+    # a column's own candidate within a voxel above the envelope is its ground: the road's voxel
+    # steps up one layer at a time while the cone from the lower layer catches up
+    z = np.where(np.isfinite(own) & (own <= z + vz + 1e-6), own, z)
+    z[~np.isfinite(z)] = mount_ground_z
+    if cfg.reference == "ground":  # the band's bottom inside the grid (a voxel's worth of it)
+        np.minimum(z, grid.z_range[1] - vz - cfg.band[0], out=z)
+    return z
+
+
+def band_ground(grid: GridSpec, cfg: ObstacleConfig, occupancy: np.ndarray, visible: np.ndarray,
+                mount_ground_z: float, radar_xy=None):
+    """``(ground_z, source)`` the band is measured from (module docstring): for ``ground_estimate:
+    terrain`` the per-column ``[X, Y]`` ground of :func:`terrain_estimate` (``"terrain"``);
+    otherwise this frame's estimate from ``occupancy [X, Y, Z]`` when it lies within
+    ``max_ground_deviation_m`` of ``mount_ground_z`` (grid-frame z, m) and its band overlaps the
+    grid (``"frame"``), else the mounting ground (``"mount"``, also whenever
+    ``cfg.estimates_ground(grid)`` is False); ``(None, None)`` for ``reference: grid``."""
+    if cfg.reference == "grid":
+        return None, None
+    if cfg.ground_estimate == "terrain":
+        return terrain_estimate(grid, cfg, occupancy, visible, float(mount_ground_z), radar_xy), "terrain"
+    if not cfg.estimates_ground(grid):
+        return float(mount_ground_z), "mount"
+    top, started = _lowest_run_top(grid, cfg, occupancy)
     has = started & visible
     if int(has.sum()) >= cfg.min_ground_cells:
-        faces = grid.z_range[0] + np.arange(Z + 1) * grid.voxel_size[2]
-        estimate = float(np.median(faces[top[has]]))
+        estimate = float(np.median(top[has]))
         if abs(estimate - mount_ground_z) <= cfg.max_ground_deviation_m \
                 and _bands_overlap_grid(grid, *cfg.band_z(estimate)):
             return estimate, "frame"
@@ -291,25 +362,42 @@ def band_ground(grid: GridSpec, cfg: ObstacleConfig, occupancy: np.ndarray, visi
 def band_grid(grid: GridSpec, cfg: ObstacleConfig, occupancy: np.ndarray, visible: np.ndarray,
               ground_z: float | None, radar_points: np.ndarray | None = None) -> np.ndarray:
     """``[X, Y]`` int8 obstacle grid: the peak of ``occupancy [X, Y, Z]`` over the band above
-    ``ground_z`` (see :func:`band_ground`), -1 outside ``visible [X, Y]``, and at least
-    ``cfg.return_floor`` in visible cells holding a point of ``radar_points [N, >=3]`` (grid
-    frame, m; NaN rows ignored) whose z lies in the band."""
+    ``ground_z`` (a float, or an ``[X, Y]`` per-column ground; see :func:`band_ground`), -1 outside
+    ``visible [X, Y]``, and at least ``cfg.return_floor`` in visible cells holding a point of
+    ``radar_points [N, >=3]`` (grid frame, m; NaN rows ignored) whose z lies in the band. Over a
+    per-column ground a voxel is in the band from its centre up (not its top): the voxel holding
+    a sloping road reaches up to a voxel above the road, and is not an obstacle; on flat ground the
+    two rules take the same voxels."""
     lo, hi = cfg.band_z(ground_z)
-    z_lo = grid.z_range[0] + np.arange(grid.shape[2]) * grid.voxel_size[2]  # voxel bottoms
-    in_band = np.nonzero((z_lo + grid.voxel_size[2] > lo) & (z_lo < hi))[0]
-    if in_band.size:
-        peak = occupancy[:, :, in_band[0]].copy()
-        for k in in_band[1:]:  # layer by layer: a max over a short strided last axis is 15x slower
-            np.maximum(peak, occupancy[:, :, k], out=peak)
+    vz = grid.voxel_size[2]
+    z_lo = grid.z_range[0] + np.arange(grid.shape[2]) * vz  # voxel bottoms
+    per_column = np.ndim(lo) > 0
+    if per_column:  # each column's own band, from the first voxel whose centre lies in it; layer by layer
+        peak = np.zeros(grid.bev_shape, np.float32)
+        for k in np.nonzero((z_lo + vz > np.min(lo)) & (z_lo < np.max(hi)))[0]:
+            np.maximum(peak, np.where((z_lo[k] + 0.5 * vz >= lo) & (z_lo[k] < hi), occupancy[:, :, k], 0.0), out=peak)
         out = np.rint(peak * 100.0).astype(np.int8)
-    else:  # the band misses the grid (refused at start for the mounting ground): nothing is known
-        out = np.full(grid.bev_shape, -1, dtype=np.int8)
+    else:
+        in_band = np.nonzero((z_lo + vz > lo) & (z_lo < hi))[0]
+        if in_band.size:
+            peak = occupancy[:, :, in_band[0]].copy()
+            for k in in_band[1:]:  # layer by layer: a max over a short strided last axis is 15x slower
+                np.maximum(peak, occupancy[:, :, k], out=peak)
+            out = np.rint(peak * 100.0).astype(np.int8)
+        else:  # the band misses the grid (refused at start for the mounting ground): nothing is known
+            out = np.full(grid.bev_shape, -1, dtype=np.int8)
     if radar_points is not None and len(radar_points):
         p = np.asarray(radar_points)
-        p = p[(p[:, 2] >= lo) & (p[:, 2] < hi)]  # at obstacle height (False for NaN) first: few rows stay
-        p = p[grid.in_bounds(p)]
-        if p.shape[0]:
+        if per_column:
+            p = p[grid.in_bounds(p)]
             ij = grid.point_to_cell(p)
+            keep = (p[:, 2] >= lo[ij[:, 0], ij[:, 1]]) & (p[:, 2] < hi[ij[:, 0], ij[:, 1]])
+            p, ij = p[keep], ij[keep]
+        else:
+            p = p[(p[:, 2] >= lo) & (p[:, 2] < hi)]  # at obstacle height (False for NaN) first: few rows stay
+            p = p[grid.in_bounds(p)]
+            ij = grid.point_to_cell(p) if p.shape[0] else None
+        if p.shape[0]:
             cells = ij[:, 0] * grid.shape[1] + ij[:, 1]  # flat indices; a repeated one gets the same value
             flat = out.reshape(-1)
             flat[cells] = np.maximum(flat[cells], cfg.return_floor)
@@ -318,12 +406,13 @@ def band_grid(grid: GridSpec, cfg: ObstacleConfig, occupancy: np.ndarray, visibl
 
 
 def obstacle_band(grid: GridSpec, cfg: ObstacleConfig, occupancy: np.ndarray, visible: np.ndarray,
-                  mount_ground_z: float, radar_points: np.ndarray | None = None):
+                  mount_ground_z: float, radar_points: np.ndarray | None = None, radar_xy=None):
     """``(obstacle [X, Y] int8, ground_z)``: the published obstacle grid of ``occupancy [X, Y, Z]``
-    (module docstring), with the ground of :func:`band_ground` (None for ``reference: grid``) over
-    the mounting ground ``mount_ground_z`` (grid-frame z, m), and the radar-return floor from
-    ``radar_points [N, >=3]`` (grid frame) when given. Pure."""
-    ground, _ = band_ground(grid, cfg, occupancy, visible, mount_ground_z)
+    (module docstring), with the ground of :func:`band_ground` (None for ``reference: grid``; an
+    ``[X, Y]`` array for ``ground_estimate: terrain``, its slope limit measured from the radar at
+    ``radar_xy``) over the mounting ground ``mount_ground_z`` (grid-frame z, m), and the
+    radar-return floor from ``radar_points [N, >=3]`` (grid frame) when given. Pure."""
+    ground, _ = band_ground(grid, cfg, occupancy, visible, mount_ground_z, radar_xy)
     return band_grid(grid, cfg, occupancy, visible, ground, radar_points), ground
 
 
@@ -725,10 +814,14 @@ class Predictor:
                     self._pending_planes = planes
                 bev_seg = self._bev_seg(planes) if self.has_bev_seg and bev_seg else None
         t3s = time.perf_counter()
-        ground, source = band_ground(self.grid, self.obstacle, occupancy, self.visible, self.mount_ground_z)
+        ground, source = band_ground(self.grid, self.obstacle, occupancy, self.visible, self.mount_ground_z,
+                                     self.radar_pose.xyz[:2])
         obstacle = band_grid(self.grid, self.obstacle, occupancy, self.visible, ground, pts.cpu().numpy())
+        ground_map = ground if source == "terrain" else None
+        if ground_map is not None:
+            ground = float(self.mount_ground_z)
         if self.height_source == "occupancy":
-            floor = ground if ground is not None else self.mount_ground_z
+            floor = ground_map if ground_map is not None else ground if ground is not None else self.mount_ground_z
             height_map = occupancy_height(occupancy, self.grid, self.grid.z_range[0] if floor is None else floor)
         t4 = time.perf_counter()
         ms = lambda a, b: (b - a) * 1e3  # noqa: E731
@@ -738,4 +831,4 @@ class Predictor:
             timings["bev_seg"] = ms(t3, t3s)  # the U-Net; fast mode pools inside "occupancy"
         return OccupancyResult(occupancy=occupancy, obstacle_grid=obstacle, height_map=height_map,
                                visible=self.visible.copy(), bev_seg=bev_seg, ground_z=ground,
-                               ground_source=source, timings=timings)
+                               ground_source=source, ground_map=ground_map, timings=timings)

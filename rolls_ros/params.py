@@ -110,8 +110,12 @@ PARAMS: tuple[ParamSpec, ...] = (
               "probable are kept, the rest counted (occupancy_3d_voxels_cut)", low=1, high=10_000_000),
     ParamSpec("obstacle.ground_estimate", "auto", "str", "the obstacle band's ground: off = the mounting ground "
               "(z = 0 of a ground-aligned grid), on = this frame's estimate when within "
-              "obstacle.max_ground_deviation of it; auto = off for a ground-aligned grid, on for a legacy one",
-              choices=GROUND_ESTIMATES, runtime=False),
+              "obstacle.max_ground_deviation of it; terrain = a per-column ground that follows the terrain "
+              "(rising at most obstacle.terrain_slope per metre); auto = off for a ground-aligned grid, on for a "
+              "legacy one", choices=GROUND_ESTIMATES, runtime=False),
+    ParamSpec("obstacle.terrain_slope", 0.2, "float", "rise per metre the terrain-following ground may take, from "
+              "the radar and from column to column (obstacle.ground_estimate: terrain)", low=0.0, high=1.0,
+              runtime=False),
     ParamSpec("obstacle.max_ground_deviation", 0.4, "float", "metres: a per-frame ground estimate further than "
               "this from the mounting ground is ignored (the mounting ground is used)", low=0.0, high=10.0,
               runtime=False),
@@ -234,6 +238,7 @@ class NodeConfig:
         """``rolls_core.inference.ObstacleConfig`` fields set by the ``obstacle.*`` parameters."""
         return {"ground_estimate": self.values["obstacle.ground_estimate"],
                 "max_ground_deviation_m": self.values["obstacle.max_ground_deviation"],
+                "terrain_slope": self.values["obstacle.terrain_slope"],
                 "return_floor": self.values["obstacle.return_floor"]}
 
     @property

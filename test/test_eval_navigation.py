@@ -308,16 +308,18 @@ def test_rolls_eval_report_says_where_a_model_loses(report):
 
 
 def test_rolls_eval_terrain_truth(report, tmp_path):
-    """--truth-ground terrain: the same rows over each frame's terrain; the published grids and the
-    3D metrics do not change, only the BEV truth does."""
+    """--truth-ground terrain: the same rows over each frame's terrain; the 3D metrics do not
+    change. With --ground-estimate terrain every row's band follows the terrain too, recorded."""
     from rolls_core.cli import main
 
     out = tmp_path / "terrain"
     ckpt = report["res"]["methods"]["rolls_stage1"]["checkpoint"]
     assert main(["eval", "--quiet", "--no-figures", "--checkpoint", ckpt, "--bag", str(report["bag"]), "--out", str(out),
-                 "--truth-ground", "terrain"]) == 0
+                 "--truth-ground", "terrain", "--ground-estimate", "terrain"]) == 0
     res = json.loads((out / "metrics.json").read_text())
     assert res["navigation"]["truth_ground"] == "terrain" and report["res"]["navigation"]["truth_ground"] == "plane"
+    assert res["navigation"]["obstacle"]["ground_estimate"] == "terrain"
+    assert report["res"]["navigation"]["obstacle"]["ground_estimate"] == "auto"
     seq = report["bag"].name
     assert "terrain_fallback" not in res["gt_source"][seq]  # the simulator's bag has its ground truth
     plane, terrain = report["res"]["mean"]["rolls_stage1"], res["mean"]["rolls_stage1"]

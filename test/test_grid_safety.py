@@ -208,3 +208,77 @@ def test_sparse_and_dense_simulated_scans_keep_returns_and_occupancy_3d_small(bu
     assert len(free["sparse"]) >= 4 and len(free["dense"]) >= 4
     assert np.median(free["sparse"]) <= 0.5 and np.median(free["dense"]) <= 0.5
     assert 0 < max(occ3d) <= 0.2
+
+
+def _rising_street(rise_per_m: float = 0.08, start_m: float = 5.0):
+    """A ground-aligned grid's street whose road rises ``rise_per_m`` beyond x = ``start_m`` (every
+    voxel whose centre lies under the road occupied, as the model marks the solid under a surface)
+    and a 1.6 m car standing on it at x 10..14.5 m, |y| < 1 m: ``(grid, occupancy, road z [X, Y], car [X, Y])``."""
+    grid = GridSpec()
+    cx, cy, cz = grid.axis_centers(0), grid.axis_centers(1), grid.axis_centers(2)
+    road = np.maximum(0.0, rise_per_m * (cx - start_m))[:, None] * np.ones((1, grid.shape[1]))
+    occ = np.full(grid.shape, 0.02, np.float32)
+    occ[cz[None, None, :] < road[:, :, None]] = 0.9
+    occ[:, :, 0] = 0.9  # layer 0 [-0.2, 0.2): the ground under z = 0
+    car = ((cx[:, None] > 10) & (cx[:, None] < 14.5)) & (np.abs(cy)[None, :] < 1)
+    on_car = car[:, :, None] & (cz[None, None, :] > road[:, :, None]) & (cz[None, None, :] < road[:, :, None] + 1.6)
+    occ[on_car] = 0.9
+    return grid, occ, road, car
+
+
+def test_a_terrain_following_band_calls_a_rising_road_free_and_keeps_the_car_on_it():
+    grid, occ, road, car = _rising_street()
+    vis = np.ones(grid.bev_shape, bool)
+    radar = (3.6, 0.15)
+    plane, ground = obstacle_band(grid, ObstacleConfig(), occ, vis, 0.0, radar_xy=radar)
+    assert ground == 0.0
+    # over the flat plane, the road rising 0.08 per metre beyond x = 5 m reaches the band (0.25 m) from
+    # x ~ 8 m on: every column beyond is an obstacle to Nav2
+    far = grid.axis_centers(0) > 12.0
+    assert (plane[far] >= 65).all()
+    terrain, g = obstacle_band(grid, ObstacleConfig(ground_estimate="terrain"), occ, vis, 0.0, radar_xy=radar)
+    assert g.shape == grid.bev_shape
+    assert (terrain[car] >= 65).all() and (terrain[~car] < 25).all()  # the car and nothing else
+    # the ground follows the road within a voxel; the car's columns take the road's height around them
+    assert np.abs(g - road).max() <= grid.voxel_size[2] + 1e-9
+    assert np.abs(g[car] - road[car]).max() <= grid.voxel_size[2] + 1e-9
+    # a return 1 m above the risen road is floored, one on its surface is not
+    x = 40.2
+    i, j = int(x / 0.4), 64
+    returns = np.array([[x, 0.2, road[i, j] + 1.0, 10, 0], [x + 2.0, 0.2, road[i + 5, j] + 0.05, 10, 0]])
+    floored, _ = obstacle_band(grid, ObstacleConfig(ground_estimate="terrain"), occ, vis, 0.0, returns, radar)
+    assert floored[i, j] == 65 and floored[i + 5, j] < 25
+
+
+def test_on_flat_ground_the_terrain_band_is_the_mounting_grounds():
+    grid, occ, _, car = _rising_street(rise_per_m=0.0)
+    vis = np.ones(grid.bev_shape, bool)
+    vis[:, :10] = False
+    returns = np.array([[20.2, 0.2, 0.3, 10, 0], [22.2, 0.2, 0.1, 10, 0], [24.2, 0.2, 1.9, 10, 0]])
+    plane, _ = obstacle_band(grid, ObstacleConfig(), occ, vis, 0.0, returns, (3.6, 0.15))
+    terrain, g = obstacle_band(grid, ObstacleConfig(ground_estimate="terrain"), occ, vis, 0.0, returns, (3.6, 0.15))
+    assert np.array_equal(plane, terrain) and (terrain[car] == 90).all() and (terrain == 65).sum() == 2
+    assert np.abs(g[vis & ~car]).max() == 0.0 and g[car].max() <= 0.5 * 3 * 0.4  # 3 cells from the road at most
+
+
+def test_a_wide_blob_near_the_radar_is_not_taken_for_rising_ground():
+    """Columns too high for a road rising terrain_slope per metre from the radar are dropped as ground
+    candidates, and the cone from the road around it rises slowly: a 20 m wide wall 6..14 m ahead,
+    with no road cell in it, stays an obstacle in every column."""
+    grid, occ, _, _ = _rising_street(rise_per_m=0.0)
+    cx, cy = grid.axis_centers(0), grid.axis_centers(1)
+    wall = ((cx[:, None] > 6) & (cx[:, None] < 14)) & (np.abs(cy)[None, :] < 10)
+    occ[wall] = 0.9  # solid from the ground to the grid's top
+    vis = np.ones(grid.bev_shape, bool)
+    terrain, g = obstacle_band(grid, ObstacleConfig(ground_estimate="terrain"), occ, vis, 0.0, radar_xy=(3.6, 0.15))
+    assert (terrain[wall] == 90).all()
+    # with the street's car just behind it, at most 12 cells (4.8 m) from the road: rising 0.2 per
+    # metre from the road, 0.96 m at the most
+    assert g[wall].max() <= 0.2 * 4.8 + 1e-9
+
+
+def test_terrain_settings_are_checked():
+    with pytest.raises(RollsError, match="terrain_slope"):
+        ObstacleConfig(ground_estimate="terrain", terrain_slope=-0.1).validate()
+    with pytest.raises(RollsError, match="ground_estimate"):
+        ObstacleConfig(ground_estimate="hills").validate()

@@ -56,6 +56,8 @@ STAGE_METHODS = {"stage1": "rolls_stage1", "stage2": "rolls_stage2", "teacher": 
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from ..frames import GROUND_ESTIMATES
+
     parser.add_argument("--checkpoint", action="append", default=[], metavar="[NAME=]CKPT",
                         help="a trained method's checkpoint (repeatable); NAME defaults from its stage and input")
     parser.add_argument("--bag", action="append", required=True, metavar="BAG",
@@ -96,6 +98,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--truth-ground", choices=TRUTH_GROUNDS, default="plane",
                         help="the BEV truth's obstacle band stands on the base frame's z = 0 plane (default), or on "
                              "each frame's terrain from its ground truth (a rising road is not an obstacle)")
+    parser.add_argument("--ground-estimate", choices=GROUND_ESTIMATES, default=None,
+                        help="what every row's obstacle band stands on, as the node's obstacle.ground_estimate "
+                             "(default: the first model's setting; terrain: a per-column ground that follows the "
+                             "terrain)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -541,7 +547,8 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
              preset: str = "simulator", eval_topic: str | None = None, stride: int = 1, max_frames: int = 0,
              device: str = "cpu", figures: bool = True, progress: bool = True, bev_band=None,
              label_table: str | None = None, elevation_smear_deg: float | None = None, sensor: str | None = None,
-             radar_keep="1", scans: int | None = None, planar: bool = False, truth_ground: str = "plane") -> dict:
+             radar_keep="1", scans: int | None = None, planar: bool = False, truth_ground: str = "plane",
+             ground_estimate: str | None = None) -> dict:
     """Everything ``rolls eval`` does; returns the results dict written to ``metrics.json``.
 
     The navigation metrics use the field of view and obstacle band of the first learned model
@@ -553,7 +560,9 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
     ``scans``: K scans per learned model's input (None: the first checkpoint's recorded K, else 1;
     :func:`rolls_core.temporal.recorded_scans`); ``metrics.json`` gets ``scans``,
     ``dynamic_precision``, ``dynamic_recall`` (pooled over the bags) and
-    ``ego_velocity_error_median`` (median of the bags'), per bag in ``temporal``."""
+    ``ego_velocity_error_median`` (median of the bags'), per bag in ``temporal``.
+    ``ground_estimate``: replaces the learned models' ``obstacle.ground_estimate`` (and so every
+    row's band, :class:`~rolls_core.inference.ObstacleConfig`); None keeps the first model's."""
     import copy
 
     from ..config import from_dict, to_dict
@@ -601,6 +610,16 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
         if unknown:
             raise RollsError(f"--methods: {unknown} not given (have {[m.name for m in loaded] + ['raw_radar']})")
         loaded = [m for m in loaded if m.name in methods]
+    if ground_estimate is not None:
+        from dataclasses import replace
+
+        from ..frames import GROUND_ESTIMATES
+
+        if ground_estimate not in GROUND_ESTIMATES:
+            raise RollsError(f"--ground-estimate must be one of {', '.join(GROUND_ESTIMATES)}, got {ground_estimate!r}")
+        for m in loaded:
+            if m.predictor is not None:
+                m.predictor.obstacle = replace(m.predictor.obstacle, ground_estimate=ground_estimate)
     first = next((m.predictor for m in loaded if m.predictor is not None), None)
     if scans is None:
         from ..temporal import recorded_scans
@@ -685,7 +704,7 @@ def run(args: argparse.Namespace) -> int:
     results = evaluate(args.checkpoint, args.bag, args.out, args.methods, args.preset, args.eval_topic, args.stride,
                        args.max_frames, args.device, not args.no_figures, not args.quiet, args.bev_band,
                        args.label_table, args.elevation_smear_deg, args.sensor, args.radar_keep, args.scans,
-                       args.planar, args.truth_ground)
+                       args.planar, args.truth_ground, args.ground_estimate)
     for name, m in results["mean"].items():
         print(f"rolls eval: {name}: " + ", ".join(f"{k} {m[k]:.4f}" for k in ("CD", "NFCD", "AR", "L2", "obs_iou",
                                                                              "bev_obstacle_called_free", "height_mae")

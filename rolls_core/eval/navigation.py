@@ -233,7 +233,7 @@ def published_grid(grid: GridSpec, obstacle, occupancy, scene: NavScene, radar_p
     and mounting ground (``radar_points [N, >=3]``: the frame's radar, for radar-input rows)."""
     from ..inference import obstacle_band
 
-    out, _ = obstacle_band(grid, obstacle, occupancy, scene.visible, scene.ground_z, radar_points)
+    out, _ = obstacle_band(grid, obstacle, occupancy, scene.visible, scene.ground_z, radar_points, scene.radar_xyz[:2])
     return out
 
 
