@@ -141,6 +141,37 @@ def compensate_doppler(points: np.ndarray, doppler: np.ndarray, v_sensor: np.nda
     return (np.asarray(doppler, np.float64) + d @ np.asarray(v_sensor, np.float64)).astype(np.float32)
 
 
+def static_residual(points: np.ndarray, doppler: np.ndarray, v_sensor: np.ndarray, planar: bool = False,
+                    elevation_sigma_deg: float = 0.0, n_sigma: float = 2.0) -> np.ndarray:
+    """``[N]`` float32: the smallest ``|v_r + d(el) . v_sensor|`` (m/s) over the elevations ``el``
+    within ``n_sigma * elevation_sigma_deg`` of each point's measured one (the azimuth as
+    measured). A radar with a coarse elevation (TI IWR6843: 10 deg) puts a static return's
+    direction several degrees off, and at speed that alone moves its compensated Doppler past the
+    moving bar (10 m/s x (1 - cos 20 deg) = 0.6 m/s): a point is moving only when no elevation its
+    sensor could have mistaken makes it static. With ``elevation_sigma_deg`` 0 it is
+    ``|compensate_doppler(...)|``."""
+    if elevation_sigma_deg <= 0.0:
+        return np.abs(compensate_doppler(points, doppler, v_sensor, planar))
+    p = np.asarray(points, np.float64)[:, :3]
+    v = np.asarray(v_sensor, np.float64)
+    vz = 0.0 if planar else float(v[2])
+    az = np.arctan2(p[:, 1], p[:, 0])
+    el = np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1]))
+    proj = np.cos(az) * v[0] + np.sin(az) * v[1]
+    # d(el) . v = cos(el) proj + sin(el) vz = R cos(el - phi): its extremes over [lo, hi] lie at the
+    # ends, at phi (the largest) or at phi + pi (the smallest) when inside
+    r, phi = np.hypot(proj, vz), np.arctan2(vz, proj)
+    w = np.radians(n_sigma * elevation_sigma_deg)
+    lo, hi = np.maximum(el - w, -np.pi / 2), np.minimum(el + w, np.pi / 2)
+    c_lo, c_hi = np.cos(lo - phi), np.cos(hi - phi)
+    inside = lambda a: np.mod(a - lo, 2 * np.pi) <= hi - lo  # noqa: E731
+    c_max = np.where(inside(phi), 1.0, np.maximum(c_lo, c_hi))
+    c_min = np.where(inside(phi + np.pi), -1.0, np.minimum(c_lo, c_hi))
+    d = np.asarray(doppler, np.float64)
+    a, b = d + r * c_min, d + r * c_max
+    return np.where((a <= 0.0) & (b >= 0.0), 0.0, np.minimum(np.abs(a), np.abs(b))).astype(np.float32)
+
+
 def moving_mask(v_comp: np.ndarray, threshold: float = 0.5, doppler_sigma: float = 0.0,
                 n_sigma: float = 3.0) -> np.ndarray:
     """``[N]`` bool: ``|v_comp| > max(threshold, n_sigma * doppler_sigma)`` (m/s), so a noisier

@@ -27,7 +27,7 @@ from .geometry import invert
 from .grid import GridSpec
 from .motion import (EgoVelocity, OdometryBuffer, ScanBuffer, ScanEntry, accumulate, base_twist, compensate_doppler,
                      constant_velocity_motion, doppler_ego_velocity, dynamic_grid, moving_mask, odometry_to_pose,
-                     relative_transform, sensor_velocity, supported)
+                     relative_transform, sensor_velocity, static_residual, supported)
 
 DYNAMIC_TOPIC = "/rolls/dynamic"
 DYNAMIC_GRID_TOPIC = DYNAMIC_TOPIC + "/grid"
@@ -108,6 +108,9 @@ class TemporalInput:
         min_support: other agreeing moving points within 2 m a moving point needs
             (:func:`rolls_core.motion.supported`; 0 = off).
         doppler_sigma: the radar's Doppler noise (m/s); the moving bar is at least 3 sigma.
+        elevation_sigma_deg: the radar's elevation noise (degrees, its sensor preset's): a point is
+            moving only when no elevation within 2 sigma of its measured one makes it static
+            (:func:`rolls_core.motion.static_residual`; 0 = the measured elevation only).
         odom_max_gap_s, odom_max_extrapolation_s: see :class:`rolls_core.motion.OdometryBuffer`.
         visible: ``[X, Y]`` bool field of view for the dynamic grid (the Predictor's ``visible``).
         seed: RANSAC's random stream.
@@ -116,13 +119,14 @@ class TemporalInput:
     def __init__(self, grid: GridSpec, t_base_radar: np.ndarray, t_grid_radar: np.ndarray | None = None, k: int = 1,
                  max_age_s: float = 0.5, with_age: bool = False, planar: bool = False, moving_threshold: float = 0.5,
                  doppler_sigma: float = 0.1, min_support: int = 1, odom_max_gap_s: float = 0.2, odom_max_extrapolation_s: float = 0.05,
-                 visible: np.ndarray | None = None, seed: int = 0):
+                 visible: np.ndarray | None = None, seed: int = 0, elevation_sigma_deg: float = 0.0):
         self.grid = grid
         self.k = int(k)
         self.with_age = with_age
         self.planar = planar
         self.moving_threshold = moving_threshold
         self.doppler_sigma = doppler_sigma
+        self.elevation_sigma_deg = float(elevation_sigma_deg)
         self.min_support = min_support
         self.scans = ScanBuffer(self.k + _BUFFER_SLACK, max_age_s)
         self.odom = OdometryBuffer(max(2.0, 2 * max_age_s), odom_max_gap_s, odom_max_extrapolation_s)
@@ -263,7 +267,8 @@ class TemporalInput:
         def moving_part(out: TemporalOutput) -> None:  # the current scan's moving points and /rolls/dynamic
             if v_s is not None:
                 v_comp = compensate_doppler(pts[:, :3], pts[:, 4], v_s, self.planar)
-                moving = supported(pts, v_comp, moving_mask(v_comp, self.moving_threshold, self.doppler_sigma),
+                residual = static_residual(pts[:, :3], pts[:, 4], v_s, self.planar, self.elevation_sigma_deg)
+                moving = supported(pts, v_comp, moving_mask(residual, self.moving_threshold, self.doppler_sigma),
                                    min_neighbours=self.min_support)
             else:
                 v_comp, moving = np.zeros(len(pts), np.float32), np.zeros(len(pts), bool)

@@ -142,6 +142,7 @@ class OccupancyPipeline:
         with self._config_lock:
             self.config = config
             self.sensor = sensor
+            self.temporal.elevation_sigma_deg = float(sensor.elevation_sigma_deg)  # the moving test's
             self._aliases = config.aliases
             self._pending_pose = (list(xyz), list(rpy))
 

@@ -34,10 +34,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from rolls_core.eval.dynamic import FAST_MPS as FAST, NEAR_M as NEAR, moving_object_of  # noqa: E402
+from rolls_core.eval.dynamic import FAST_MPS as FAST, NEAR_M as NEAR  # noqa: E402
 from rolls_core.geometry import make_transform  # noqa: E402
 from rolls_core.grid import GridSpec  # noqa: E402
 from rolls_core.motion import sensor_velocity  # noqa: E402
+from rolls_core.sim.world import moving_object_of  # noqa: E402
 from rolls_core.temporal import TemporalInput  # noqa: E402
 
 PLANAR = {"ti_iwr6843"}  # presets whose elevation is too coarse for a 3D fit
@@ -55,10 +56,10 @@ def measure_preset(scenario: str, frames: int, preset: str, seed: int) -> dict:
     sim = Simulator(SimConfig(scenario=scenario, frames=frames, seed=seed, radar_preset=preset))
     e = _rigid4(sim.base_radar)
     planar = preset in PLANAR
-    sigma = float(sim.radar.doppler_noise)
-    no_odom = TemporalInput(sim.grid, e, k=1, planar=planar, doppler_sigma=sigma)
-    k1 = TemporalInput(sim.grid, e, k=1, planar=planar, doppler_sigma=sigma)
-    k5 = TemporalInput(sim.grid, e, k=5, planar=planar, doppler_sigma=sigma)
+    sigma, el_sigma = float(sim.radar.doppler_noise), float(sim.radar.elevation_noise_deg)
+    no_odom = TemporalInput(sim.grid, e, k=1, planar=planar, doppler_sigma=sigma, elevation_sigma_deg=el_sigma)
+    k1 = TemporalInput(sim.grid, e, k=1, planar=planar, doppler_sigma=sigma, elevation_sigma_deg=el_sigma)
+    k5 = TemporalInput(sim.grid, e, k=5, planar=planar, doppler_sigma=sigma, elevation_sigma_deg=el_sigma)
     odom_t = sim.odom_times()
     errs, n1, n5, ms1, ms5 = [], [], [], [], []
     tp, fp, fn = np.zeros(2, int), np.zeros(2, int), np.zeros(2, int)  # without, with odometry

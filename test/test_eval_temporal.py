@@ -53,6 +53,9 @@ def test_eval_with_three_scans_records_the_temporal_figures(setup, tmp_path):
     assert t["ego_scans_compared"] >= 4  # every scored scan has /odom to compare with
     assert 0 <= m3["ego_velocity_error_median"] < 0.2  # the Doppler fit, odometry withheld, m/s
     assert 0 <= m3["dynamic_precision"] <= 1 and 0 <= m3["dynamic_recall"] <= 1
+    # a simulated bag carries the objects' own motion (/eval/radar_motion): every scored scan uses it
+    assert m3["dynamic_truth"] == {"objects": t["dynamic_truth"]["objects"], "odometry": 0}
+    assert t["dynamic_truth"]["objects"] >= 4
     # the truth and the Doppler detector do not depend on K; the model's input does
     for key in ("dynamic_precision", "dynamic_recall", "ego_velocity_error_median"):
         assert m3[key] == m1[key]

@@ -10,7 +10,8 @@ from rolls_core.geometry import from_xyz_rpy, invert
 from rolls_core.grid import GridSpec
 from rolls_core.motion import (BEFORE_ODOM, DYN_MOVING, DYN_STATIC, DYN_UNKNOWN, NO_ODOM, ODOM_GAP, ODOM_STALE,
                                OdometryBuffer, ScanBuffer, ScanEntry, accumulate, compensate_doppler, directions,
-                               doppler_ego_velocity, dynamic_grid, interpolate_pose, relative_transform)
+                               doppler_ego_velocity, dynamic_grid, interpolate_pose, relative_transform,
+                               static_residual)
 from rolls_core.temporal import DYNAMIC_GRID_TOPIC, DYNAMIC_TOPIC, TemporalInput, odometry_to_pose
 
 MOUNT = from_xyz_rpy([3.6, 0.15, 0.7, 0.0, np.radians(-1.5), np.radians(0.8)])  # base -> radar
@@ -329,3 +330,26 @@ def test_deferred_moving_points_give_the_same_outputs_and_next_input():
             assert a.dynamic.tobytes() == b.dynamic.tobytes() and b.status == a.status
         assert a.moving[:6].sum() >= 4 and a.moving[6:].sum() <= 3
     assert a.status["k"] == 3 and len(a.points) < 3 * len(frames[0]) - 6  # older scans' moving points left out
+
+
+def test_a_static_return_off_in_elevation_is_static_within_its_sensors_elevation_noise():
+    """Radar moving 10 m/s forward. A static return straight ahead (true elevation 0, radial speed
+    -10 m/s) measured 20 deg up: compensated with the measured direction it reads 0.6 m/s
+    (10 x (1 - cos 20 deg)), past the 0.5 m/s bar; with a 10 deg elevation noise (2 sigma: 0..40 deg)
+    an elevation that makes it static exists. A car approaching at 3 m/s stays moving."""
+    v = np.array([10.0, 0.0, 0.0])
+    up = np.array([[np.cos(np.radians(20.0)) * 20.0, 0.0, np.sin(np.radians(20.0)) * 20.0]])
+    for doppler, plain, coarse in ((-10.0, 10.0 * (1 - np.cos(np.radians(20.0))), 0.0), (-13.0, None, 3.0)):
+        d = np.array([doppler])
+        r0 = static_residual(up, d, v, planar=True)
+        assert r0[0] == pytest.approx(abs(compensate_doppler(up, d, v, planar=True)[0]), abs=1e-6)
+        if plain is not None:
+            assert r0[0] == pytest.approx(plain, abs=1e-5)
+        assert static_residual(up, d, v, planar=True, elevation_sigma_deg=10.0)[0] == pytest.approx(coarse, abs=1e-5)
+    # 3D: the extremes of d(el) . v inside the interval count (v with a z part, a point at 5 deg)
+    p = np.array([[10.0, 0.0, 10.0 * np.tan(np.radians(5.0))]])
+    v3 = np.array([8.0, 0.0, 1.0])
+    el = np.radians(np.linspace(5.0 - 6.0, 5.0 + 6.0, 2001))
+    best = np.min(np.abs(-7.0 + np.cos(el) * 8.0 + np.sin(el) * 1.0))
+    assert static_residual(p, np.array([-7.0]), v3, elevation_sigma_deg=3.0)[0] == pytest.approx(best, abs=1e-4)
+

@@ -17,6 +17,7 @@ EXPECTED = {
     "/lidar/points_clean": ("sensor_msgs/msg/PointCloud2", "lidar",
                             [("x", 7), ("y", 7), ("z", 7), ("intensity", 7), ("ring", 4), ("label", 2)]),
     "/eval/occupancy_gt": ("sensor_msgs/msg/PointCloud2", "base_footprint", [("x", 7), ("y", 7), ("z", 7), ("label", 2)]),
+    "/eval/radar_motion": ("sensor_msgs/msg/PointCloud2", "radar", [("speed", 7)]),
     "/tf_static": ("tf2_msgs/msg/TFMessage", None, None),
     "/odom": ("nav_msgs/msg/Odometry", "odom", None),
 }
@@ -52,6 +53,8 @@ def test_bag_topics_types_frames_stamps(tmp_path):
     assert np.allclose(np.diff(radar), 1e9 / 13, atol=1)  # 13 Hz
     assert len(radar) == 5 and not set(radar) & set(lidar)  # 0.4 s at 13 Hz, never simultaneous
     assert [s for s, _ in msgs["/lidar/points_clean"]] == list(lidar) == [s for s, _ in msgs["/eval/occupancy_gt"]]
+    # the motion truth: one row per radar detection of the same stamp
+    assert [(s, m.width) for s, m in msgs["/eval/radar_motion"]] == [(s, m.width) for s, m in msgs["/radar/points"]]
     # tf_static: base_link -> lidar / radar, offsets and small rotations, not identity; base_footprint ->
     # base_link the identity (the simulator's base_link lies on the ground)
     (_, tf), = msgs["/tf_static"]

@@ -180,11 +180,13 @@ def test_widened_init_from_reproduces_the_single_scan_model(tmp_path):
     with torch.no_grad():
         ref = single(pts, bidx, 1, q)["occ_logits"]
         aged = torch.cat([pts, torch.zeros(len(pts), 1)], 1)
-        assert torch.equal(wide(aged, bidx, 1, q)["occ_logits"], ref)
-        assert torch.equal(wide(pts, bidx, 1, q)["occ_logits"], ref)  # [P, 5]: age 0
+        # equal up to float rounding: a 9-wide product may sum in another order than an 8-wide one
+        same = lambda a: torch.allclose(a, ref, rtol=0.0, atol=1e-6)  # noqa: E731
+        assert same(wide(aged, bidx, 1, q)["occ_logits"])
+        assert same(wide(pts, bidx, 1, q)["occ_logits"])  # [P, 5]: age 0
         older = torch.cat([pts, torch.full((len(pts), 1), 0.3)], 1)
         wide.state_dict()["encoder.point_mlp.0.weight"][:, 8] = 1.0
-        assert not torch.equal(wide(older, bidx, 1, q)["occ_logits"], ref)  # the age does reach the network
+        assert not same(wide(older, bidx, 1, q)["occ_logits"])  # the age does reach the network
 
 
 def test_short_fine_tune_with_three_scans(tmp_path):

@@ -320,7 +320,8 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
     empty = np.zeros((0, 5), np.float32)
     fixed = {m.name: complete(m.predict(empty, scene), None) for m in methods if m.input == "none"}
     bar = tqdm(total=len(chosen), desc=bag.name, disable=not progress, file=sys.stderr, dynamic_ncols=True)
-    temporal = BagTemporal(bag, grid, np.asarray(report["extrinsic"]["T_grid_radar"]), scans, planar, with_age=True)
+    temporal = BagTemporal(bag, grid, np.asarray(report["extrinsic"]["T_grid_radar"]), scans, planar, with_age=True,
+                           elevation_sigma_deg=cfg.data.radar_sensor(bag).elevation_sigma_deg)
     # pass 2: radar, the LiDAR topic's scan (LiDAR-input methods) and ground truth
     for scan in iter_paired_scans(bag, cfg):
         model_radar = temporal.step(scan.radar, scan.radar_ns, scan.index in chosen_set)  # every scan: the buffer
@@ -680,7 +681,9 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
 def temporal_results(per_bag: dict[str, dict], scans: int) -> dict:
     """The top-level temporal figures of ``metrics.json``: ``scans``, ``dynamic_precision`` and
     ``dynamic_recall`` (pooled over the bags' points), ``ego_velocity_error_median`` (the median of
-    the bags' medians), and ``temporal`` (per bag)."""
+    the bags' medians), ``dynamic_truth`` (scans scored per truth, summed: ``objects``, the
+    simulator's per-detection motion, or ``odometry``, :class:`~rolls_core.eval.dynamic.BagTemporal`),
+    and ``temporal`` (per bag)."""
     import numpy as np
 
     from .dynamic import DynamicScore
@@ -690,8 +693,12 @@ def temporal_results(per_bag: dict[str, dict], scans: int) -> dict:
         pooled.tp, pooled.fp, pooled.fn = pooled.tp + t["dynamic_tp"], pooled.fp + t["dynamic_fp"], pooled.fn + t["dynamic_fn"]
     ego = [t["ego_velocity_error_median"] for t in per_bag.values() if math.isfinite(t["ego_velocity_error_median"])]
     summary = pooled.summary()
+    truth: dict[str, int] = {}
+    for t in per_bag.values():
+        for k, n in t.get("dynamic_truth", {}).items():
+            truth[k] = truth.get(k, 0) + n
     return {"scans": scans, "dynamic_precision": summary["dynamic_precision"],
-            "dynamic_recall": summary["dynamic_recall"],
+            "dynamic_recall": summary["dynamic_recall"], "dynamic_truth": truth,
             "ego_velocity_error_median": float(np.median(ego)) if ego else float("nan"),
             "temporal": per_bag}
 

@@ -1,15 +1,17 @@
 """Moving detections and ego-motion scored against a truth, and the temporal input of ``rolls eval``.
 
-* :func:`moving_object_of`: the simulator's truth (in-process: ``scripts/measure_motion.py``),
-  which moving primitive holds each world point.
 * :class:`DynamicScore`: per-point precision / recall of the moving detections, points within
   :data:`NEAR_M` of the radar; truth moving = faster than :data:`FAST_MPS`; points on slower movers
   count neither way.
 * :class:`BagTemporal`: a bag's radar scans (grid frame, as ``iter_paired_scans`` gives them) and
   its ``/odom`` through a :class:`rolls_core.temporal.TemporalInput` (the model's K-scan input),
-  and through a second, odometry-free one (the Doppler ego-velocity and moving detections, scored
-  against the bag's ``/odom``: in a bag the truth of a point's motion is its Doppler compensated
-  with the recorded odometry, since a bag carries no per-point object velocity).
+  and through a second, odometry-free one (the Doppler ego-velocity, scored against the bag's
+  ``/odom``, and the moving detections). The truth of a detection's motion is the simulator's
+  ``/eval/radar_motion`` where the bag has it (the speed of the moving object behind each
+  detection; ghosts, clutter and static returns 0); elsewhere (a recorded bag carries no
+  per-point object velocity) its Doppler compensated with the recorded odometry, which calls a
+  clutter return with a random Doppler moving too, so the support rule's dropping it reads as a
+  miss there.
 """
 from __future__ import annotations
 
@@ -17,33 +19,15 @@ from pathlib import Path
 
 import numpy as np
 
+from msg_adapters import read_points
+
 from ..geometry import invert
 from ..motion import compensate_doppler, sensor_velocity
 from ..temporal import TemporalInput, odometry_to_pose
 
 FAST_MPS, NEAR_M = 1.0, 30.0  # the truth's moving objects: faster than this, within this of the radar
-
-
-def moving_object_of(scene, world_xyz: np.ndarray, margin: float = 0.25) -> np.ndarray:
-    """``[N]`` int64 index of the moving primitive (speed > 0.1 m/s) of the simulator's ``scene``
-    (``World.snapshot``) that holds each world point (within ``margin`` m of its box or cylinder), -1 for none."""
-    out = np.full(len(world_xyz), -1, np.int64)
-    speed = np.linalg.norm(scene.velocity, axis=1)
-    nb, nc, _ = scene.counts
-    for p in np.flatnonzero(speed[:nb] > 0.1):
-        c, h, yaw = scene.box_center[p], scene.box_half[p], scene.box_yaw[p]
-        d = world_xyz - c
-        lx = np.cos(yaw) * d[:, 0] + np.sin(yaw) * d[:, 1]
-        ly = -np.sin(yaw) * d[:, 0] + np.cos(yaw) * d[:, 1]
-        inside = (np.abs(lx) <= h[0] + margin) & (np.abs(ly) <= h[1] + margin) & (np.abs(d[:, 2]) <= h[2] + margin)
-        out[inside & (out < 0)] = p
-    for p in np.flatnonzero(speed[nb:nb + nc] > 0.1):
-        q = p + nb
-        rad = np.hypot(world_xyz[:, 0] - scene.cyl_xy[p, 0], world_xyz[:, 1] - scene.cyl_xy[p, 1])
-        z0, z1 = scene.cyl_z[p]
-        inside = (rad <= scene.cyl_r[p] + margin) & (world_xyz[:, 2] >= z0 - margin) & (world_xyz[:, 2] <= z1 + margin)
-        out[inside & (out < 0)] = q
-    return out
+# the simulator's motion truth of each radar detection (rolls_core.sim.simulate.RADAR_MOTION_DTYPE)
+MOTION_TOPIC = "/eval/radar_motion"
 
 
 class DynamicScore:
@@ -82,19 +66,26 @@ class BagTemporal:
         k: scans per model input.
         with_age: the K-scan input carries the age column (s) last (models with the age feature).
         planar: Doppler fit in the radar's xy plane (TI-like radars).
+        elevation_sigma_deg: the sensor preset's elevation noise (the moving test's, see
+            :class:`~rolls_core.temporal.TemporalInput`).
     """
 
     def __init__(self, bag: Path, grid, t_grid_radar: np.ndarray, k: int, planar: bool = False,
-                 odom_topic: str = "/odom", with_age: bool = False):
+                 odom_topic: str = "/odom", with_age: bool = False, elevation_sigma_deg: float = 0.0):
         from ..data.bags import topic_messages
 
         self.t = np.asarray(t_grid_radar, np.float64)
         self.t_inv = invert(self.t)
         self.k, self.planar = int(k), planar
         self.model_input = TemporalInput(grid, self.t, k=self.k, planar=planar, with_age=with_age)
-        self.doppler = TemporalInput(grid, self.t, k=1, planar=planar)  # odometry withheld
+        self.doppler = TemporalInput(grid, self.t, k=1, planar=planar,  # odometry withheld
+                                     elevation_sigma_deg=elevation_sigma_deg)
         odom = topic_messages(bag, odom_topic)  # none when the bag has no such topic
         self.odom = sorted((odometry_to_pose(m) for _, m in odom), key=lambda s: s[0])
+        # the simulator's per-detection motion truth, row for row with the radar scan of its stamp
+        self.motion = {stamp: read_points(m)["speed"].astype(np.float64)
+                       for stamp, m in topic_messages(bag, MOTION_TOPIC)}
+        self.truth_scans = {"objects": 0, "odometry": 0}
         self._fed = 0
         self.errors: list[float] = []
         self.score = DynamicScore()
@@ -121,18 +112,25 @@ class BagTemporal:
     def _score(self, pts: np.ndarray, stamp_ns: int, est) -> None:
         twist = self.model_input.odom.twist_at(stamp_ns) if self.model_input.odom.pose_at(stamp_ns)[0] is not None \
             else None
-        if twist is None:  # no odometry at this scan: nothing to compare with
-            return
-        truth_v = sensor_velocity(self.t, twist[:3], twist[3:])
-        if est.status["ego_velocity"] is not None:
+        truth_v = sensor_velocity(self.t, twist[:3], twist[3:]) if twist is not None else None
+        if truth_v is not None and est.status["ego_velocity"] is not None:
             diff = np.asarray(est.status["ego_velocity"]) - truth_v
             self.errors.append(float(np.linalg.norm(diff[:2] if self.planar else diff)))
-        speed = np.abs(compensate_doppler(pts[:, :3], pts[:, 4], truth_v, self.planar))
+        speed = self.motion.get(stamp_ns)
+        if speed is not None and len(speed) == len(pts):  # the objects' own speeds (simulated bags)
+            self.truth_scans["objects"] += 1
+        elif truth_v is not None:  # the Doppler compensated with the recorded odometry
+            speed = np.abs(compensate_doppler(pts[:, :3], pts[:, 4], truth_v, self.planar))
+            self.truth_scans["odometry"] += 1
+        else:  # neither: nothing to compare with
+            return
         self.score.add(est.moving, speed, np.linalg.norm(pts[:, :3], axis=1) <= NEAR_M)
 
     def summary(self) -> dict:
         """``scans``, ``dynamic_precision``, ``dynamic_recall``, ``dynamic_tp`` / ``_fp`` / ``_fn``,
-        ``ego_velocity_error_median`` (m/s; NaN without odometry), ``ego_scans_compared``."""
+        ``ego_velocity_error_median`` (m/s; NaN without odometry), ``ego_scans_compared``,
+        ``dynamic_truth``: scans scored per truth (``objects``: the simulator's
+        ``/eval/radar_motion``; ``odometry``: the Doppler compensated with ``/odom``)."""
         return {"scans": self.k, **self.score.summary(),
                 "ego_velocity_error_median": float(np.median(self.errors)) if self.errors else float("nan"),
-                "ego_scans_compared": len(self.errors)}
+                "ego_scans_compared": len(self.errors), "dynamic_truth": dict(self.truth_scans)}

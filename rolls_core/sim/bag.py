@@ -23,6 +23,7 @@ TOPICS = {
     "/lidar/points": POINTCLOUD2,
     "/lidar/points_clean": POINTCLOUD2,
     "/eval/occupancy_gt": POINTCLOUD2,
+    "/eval/radar_motion": POINTCLOUD2,
     "/tf_static": TFMESSAGE,
     "/odom": ODOMETRY,
 }

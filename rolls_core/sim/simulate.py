@@ -21,7 +21,7 @@ from .ego import EgoTrajectory, Rigid
 from .groundtruth import occupancy_labels, occupancy_points
 from .lidar import LidarScan, lidar_grid, simulate_lidar
 from .presets import preset_radar_config, to_sensor_cloud
-from .radar import GHOST, RadarScan, simulate_radar
+from .radar import GHOST, TARGET, RadarScan, simulate_radar
 from .scenarios import EGO_START, make_world
 
 _EGO, _LIDAR, _RADAR = 2, 3, 4
@@ -48,6 +48,24 @@ class RadarFrame:
     stamp_ns: int
     scan: RadarScan
     pose: Rigid  # radar -> world
+    truth_speed: np.ndarray | None = None  # [N] float32 m/s: radar_truth_speed
+
+
+# the per-detection motion truth of /radar/points (the same stamp, row for row): one float32 field
+RADAR_MOTION_DTYPE = np.dtype([("speed", "<f4")])
+
+
+def radar_truth_speed(scene, scan: RadarScan, pose: Rigid) -> np.ndarray:
+    """``[N]`` float32 speed (m/s) of the moving object behind each detection of ``scan`` (radar
+    pose ``pose`` in the world, the world at ``scene``): a direct return (TARGET) whose noise-free
+    position lies on a moving primitive (:func:`~rolls_core.sim.world.moving_object_of`) takes
+    that primitive's speed; static returns, ghosts and clutter 0."""
+    from .world import moving_object_of
+
+    owner = moving_object_of(scene, pose.apply(scan.true_xyz)) if len(scan.kind) else np.zeros(0, np.int64)
+    owner[scan.kind != TARGET] = -1
+    speed = np.linalg.norm(scene.velocity[np.maximum(owner, 0)], axis=1) if len(owner) else np.zeros(0)
+    return np.where(owner >= 0, speed, 0.0).astype(np.float32)
 
 
 class Simulator:
@@ -107,7 +125,7 @@ class Simulator:
         scene = self.world.snapshot(t)
         scan = simulate_radar(scene, pose.trans, pose.rot, v_radar, self.radar, self.weather[3],
                               _rng(self.cfg.seed, _RADAR, m))
-        return RadarFrame(self.stamp(t), scan, pose)
+        return RadarFrame(self.stamp(t), scan, pose, radar_truth_speed(scene, scan, pose))
 
 
 _WORKER_SIM: Simulator | None = None
@@ -124,7 +142,7 @@ def _frame(sim: Simulator, kind: int, i: int):
         fr = sim.lidar_frame(i)
         return fr.stamp_ns, fr.scan, occupancy_points(fr.occupancy, sim.grid), fr.pose
     fr = sim.radar_frame(i)
-    return fr.stamp_ns, fr.scan, None, fr.pose
+    return fr.stamp_ns, fr.scan, fr.truth_speed, fr.pose
 
 
 def _worker_frame(kind: int, i: int):
@@ -194,7 +212,7 @@ def simulate_bag(cfg: SimConfig, out_path: str | Path, storage: str = "mcap", pr
                 stamp = sim.stamp(t)
                 writer.write("/odom", writer.odometry(sim.ego.state(t), stamp), stamp)
                 continue
-            stamp, scan, gt, pose = next(frames)
+            stamp, scan, gt, pose = next(frames)  # gt: the occupancy truth (LiDAR), the motion truth (radar)
             if kind == 1:
                 writer.write("/lidar/points", writer.cloud(scan.weather, stamp, "lidar"), stamp)
                 writer.write("/lidar/points_clean", writer.cloud(scan.clean, stamp, "lidar"), stamp)
@@ -208,6 +226,9 @@ def simulate_bag(cfg: SimConfig, out_path: str | Path, storage: str = "mcap", pr
             else:
                 writer.write("/radar/points", writer.cloud(to_sensor_cloud(scan.points, cfg.radar_preset), stamp,
                                                            "radar"), stamp)
+                motion = np.zeros(len(gt), RADAR_MOTION_DTYPE)
+                motion["speed"] = gt
+                writer.write("/eval/radar_motion", writer.cloud(motion, stamp, "radar"), stamp)
                 n_radar.append(len(scan.points))
                 n_ghost += int(np.count_nonzero(scan.kind == GHOST))
                 best = keep_preview.get("radar")

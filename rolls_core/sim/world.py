@@ -342,3 +342,25 @@ class WorldBuilder:
             rcs_db=per["rcs_db"].astype(np.float64), velocity=np.zeros((k, 3)), facade=per["facade"].astype(bool))
         return World(self.ground, self.road, self.ego_offset, base, per["motion"].astype(np.int8),
                      per["path_s0"], per["path_speed"], per["path_offset"], per["lin_velocity"], scenario)
+
+
+def moving_object_of(scene, world_xyz: np.ndarray, margin: float = 0.25) -> np.ndarray:
+    """``[N]`` int64 index of the moving primitive (speed > 0.1 m/s) of the simulator's ``scene``
+    (``World.snapshot``) that holds each world point (within ``margin`` m of its box or cylinder), -1 for none."""
+    out = np.full(len(world_xyz), -1, np.int64)
+    speed = np.linalg.norm(scene.velocity, axis=1)
+    nb, nc, _ = scene.counts
+    for p in np.flatnonzero(speed[:nb] > 0.1):
+        c, h, yaw = scene.box_center[p], scene.box_half[p], scene.box_yaw[p]
+        d = world_xyz - c
+        lx = np.cos(yaw) * d[:, 0] + np.sin(yaw) * d[:, 1]
+        ly = -np.sin(yaw) * d[:, 0] + np.cos(yaw) * d[:, 1]
+        inside = (np.abs(lx) <= h[0] + margin) & (np.abs(ly) <= h[1] + margin) & (np.abs(d[:, 2]) <= h[2] + margin)
+        out[inside & (out < 0)] = p
+    for p in np.flatnonzero(speed[nb:nb + nc] > 0.1):
+        q = p + nb
+        rad = np.hypot(world_xyz[:, 0] - scene.cyl_xy[p, 0], world_xyz[:, 1] - scene.cyl_xy[p, 1])
+        z0, z1 = scene.cyl_z[p]
+        inside = (rad <= scene.cyl_r[p] + margin) & (world_xyz[:, 2] >= z0 - margin) & (world_xyz[:, 2] <= z1 + margin)
+        out[inside & (out < 0)] = q
+    return out
