@@ -32,8 +32,22 @@ HELDOUT = [("urban", "clear", 300, "default"), ("loop", "clear", 301, "default")
 # sensors whose elevation is too coarse for a 3D Doppler fit: the ego velocity is fitted in the
 # radar's xy plane (rolls eval --planar; the node's temporal.planar)
 PLANAR_SENSORS = ("ti_iwr6843",)
+MOTION_KEYS = ("scans", "dynamic_precision", "dynamic_recall", "ego_velocity_error_median", "dynamic_truth")
 COLUMNS = ("obs_iou", "obs_free_called_occupied", "ece", "bev_obstacle_f1", "bev_free_recall",
            "bev_obstacle_called_free", "height_mae")
+
+
+def motion_line(motion: dict) -> str:
+    """One line of a group's moving detections and Doppler ego-velocity (``rolls eval``'s metrics.json keys)."""
+    def f(v):
+        return "-" if v is None or v != v else f"{v:.3f}"
+    truth = motion.get("dynamic_truth") or {}
+    note = "" if not truth.get("odometry") else (
+        f"; {truth['odometry']} scans scored against the odometry-compensated Doppler (bags without "
+        "/eval/radar_motion: simulate them again to score against the objects)")
+    return (f"Moving detections (K = {motion.get('scans')}, Doppler ego-velocity): precision "
+            f"{f(motion.get('dynamic_precision'))}, recall {f(motion.get('dynamic_recall'))}, ego-velocity error "
+            f"median {f(motion.get('ego_velocity_error_median'))} m/s{note}.")
 
 
 def log(msg: str) -> None:
@@ -93,7 +107,9 @@ def main() -> int:
                              f"{m.get('navigation', {}).get('truth_ground', 'plane')}, not {args.truth_ground}: "
                              "give another --out (or delete that folder)")
         by_keep = m.get("by_radar_keep") or {str(m.get("radar_keep", 1)): {"mean": m["mean"], "acceptance": m.get("acceptance", {})}}
-        summary["groups"][sensor] = {"bags": [b.name for b in bags], "frames": m["frames"], "by_radar_keep": {
+        motion = {k: m.get(k) for k in MOTION_KEYS}
+        summary["groups"][sensor] = {"bags": [b.name for b in bags], "frames": m["frames"], "motion": motion,
+                                     "by_radar_keep": {
             k: {"mean": {r: {c: d["mean"][r].get(c) for c in COLUMNS} for r in rows if r in d["mean"]},
                 "passed": d.get("acceptance", {}).get(name, {}).get("passed")} for k, d in by_keep.items()}}
         for k, d in by_keep.items():
@@ -103,6 +119,7 @@ def main() -> int:
                       *table(d["mean"], rows), "",
                       "Acceptance: " + ("passed" if verdict.get("passed") else
                                         "failed: " + ", ".join(failed) if failed else "not measurable"), ""]
+        lines += [motion_line(motion), ""]
     from rolls_core.eval.report import write_atomic
 
     summary["truth_ground"] = args.truth_ground

@@ -60,3 +60,15 @@ def test_eval_with_three_scans_records_the_temporal_figures(setup, tmp_path):
     for key in ("dynamic_precision", "dynamic_recall", "ego_velocity_error_median"):
         assert m3[key] == m1[key]
     assert m3["mean"]["rolls_stage1"] != m1["mean"]["rolls_stage1"] and m3["mean"]["raw_radar"] == m1["mean"]["raw_radar"]
+
+
+def test_eval_default_reports_the_moving_detections_and_their_truth():
+    from script_loader import load_script
+
+    mod = load_script("eval_default")
+    line = mod.motion_line({"scans": 5, "dynamic_precision": 0.9412, "dynamic_recall": float("nan"),
+                            "ego_velocity_error_median": 0.0265, "dynamic_truth": {"objects": 45, "odometry": 0}})
+    assert line == ("Moving detections (K = 5, Doppler ego-velocity): precision 0.941, recall -, ego-velocity error "
+                    "median 0.026 m/s.")
+    old = mod.motion_line({"scans": 1, "dynamic_truth": {"objects": 0, "odometry": 12}})
+    assert "12 scans scored against the odometry-compensated Doppler" in old and "simulate them again" in old
