@@ -170,11 +170,17 @@ class _SqliteRows:
         return self.db.execute("SELECT id, name, type FROM topics ORDER BY id").fetchall()
 
     def messages(self, state: dict) -> Iterator[tuple[int, int, bytes]]:
-        """``(topic id, timestamp ns, data)`` in row order until the first unreadable page
-        (``state["error"]`` then names it)."""
+        """``(topic id, timestamp ns, data)`` in row order until the first unreadable page or the
+        first row with a missing field (a row on a page the truncation zeroed part of):
+        ``state["error"]`` then names it."""
         state["error"] = None
         try:
-            yield from self.db.execute("SELECT topic_id, timestamp, data FROM messages ORDER BY id")
+            for row in self.db.execute("SELECT topic_id, timestamp, data FROM messages ORDER BY id"):
+                if None in row:
+                    state["error"] = "a row without its " + ", ".join(
+                        n for n, v in zip(("topic", "timestamp", "data"), row) if v is None)
+                    return
+                yield row
         except sqlite3.DatabaseError as exc:
             state["error"] = str(exc)
 
