@@ -282,3 +282,22 @@ def test_terrain_settings_are_checked():
         ObstacleConfig(ground_estimate="terrain", terrain_slope=-0.1).validate()
     with pytest.raises(RollsError, match="ground_estimate"):
         ObstacleConfig(ground_estimate="hills").validate()
+
+
+def test_the_node_stands_its_band_on_the_terrain_when_asked(bundled):
+    """obstacle.ground_estimate terrain through the node's pipeline: the grid, a per-column ground
+    in the result, and /diagnostics counting the scans that stood on it."""
+    from msg_adapters import occupancy_grid_to_numpy
+
+    rows = [(8.0 + 0.5 * i, -3.0 + 0.3 * i, 0.5, 15, 0) for i in range(20)]
+    flat, c = _pipeline(bundled)
+    terrain, _ = _pipeline(bundled, {"obstacle.ground_estimate": "terrain", "obstacle.terrain_slope": 0.3})
+    assert terrain.predictor.obstacle.terrain_slope == 0.3
+    a, b = flat.process(_cloud(c, rows)), terrain.process(_cloud(c, rows))
+    assert a.result.ground_source == "mount" and a.result.ground_map is None
+    assert b.result.ground_source == "terrain" and b.result.ground_map.shape == (128, 128)
+    assert b.result.ground_z == a.result.ground_z == 0.0
+    grid = occupancy_grid_to_numpy(b.messages[OCCUPANCY_TOPIC]).grid
+    assert (grid >= 0).sum() == b.result.visible.sum()
+    status = {kv.key: kv.value for kv in terrain.diagnostics((8, 0)).status[0].values}
+    assert status["ground_from_terrain"] == "1"
