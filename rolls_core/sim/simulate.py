@@ -23,6 +23,7 @@ from .lidar import LidarScan, lidar_grid, simulate_lidar
 from .presets import preset_radar_config, to_sensor_cloud
 from .radar import GHOST, TARGET, RadarScan, simulate_radar
 from .scenarios import EGO_START, make_world
+from .world import moving_object_of
 
 _EGO, _LIDAR, _RADAR = 2, 3, 4
 # REP 105: the simulator's base_link already lies on the ground (z = ground height, z axis along the
@@ -60,8 +61,6 @@ def radar_truth_speed(scene, scan: RadarScan, pose: Rigid) -> np.ndarray:
     pose ``pose`` in the world, the world at ``scene``): a direct return (TARGET) whose noise-free
     position lies on a moving primitive (:func:`~rolls_core.sim.world.moving_object_of`) takes
     that primitive's speed; static returns, ghosts and clutter 0."""
-    from .world import moving_object_of
-
     owner = moving_object_of(scene, pose.apply(scan.true_xyz)) if len(scan.kind) else np.zeros(0, np.int64)
     owner[scan.kind != TARGET] = -1
     speed = np.linalg.norm(scene.velocity[np.maximum(owner, 0)], axis=1) if len(owner) else np.zeros(0)
