@@ -127,3 +127,12 @@ def test_frame_metrics_accumulator_and_sequence_mean():
     mean = average_sequences({"a": {"CD": 1.0, "NFCD": math.nan, "AR": 0.1, "L2": 1.0},
                               "b": {"CD": 3.0, "NFCD": 0.5, "AR": 0.3, "L2": 2.0}})
     assert mean == pytest.approx({"CD": 2.0, "NFCD": 0.5, "AR": 0.2, "L2": 1.5, "sequences": 2})
+
+
+def test_chamfer_distance_of_a_cloud_of_repeated_points_by_hand():
+    """1,000 copies of the origin and one point 1 m out against {origin, 3 m out}: the repeats count
+    once each (the tree is built over unique rows, the means weighted by the counts)."""
+    a = np.vstack([np.zeros((1000, 3)), [[1.0, 0.0, 0.0]]])
+    b = np.array([[0.0, 0.0, 0.0], [3.0, 0.0, 0.0]])
+    assert chamfer_distance(a, b) == pytest.approx(0.5 * (1.0 / 1001 + (0.0 + 4.0) / 2))
+    assert chamfer_distance(b, a) == pytest.approx(chamfer_distance(a, b))

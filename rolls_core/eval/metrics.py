@@ -89,9 +89,22 @@ def chamfer_distance(a, b) -> float:
     pa, pb = _cloud(a, "chamfer_distance: first cloud"), _cloud(b, "chamfer_distance: second cloud")
     if pa.shape[0] == 0 or pb.shape[0] == 0:
         return math.nan
-    d_ab, _ = cKDTree(pb).query(pa, k=1)
-    d_ba, _ = cKDTree(pa).query(pb, k=1)
-    return float(0.5 * (np.mean(d_ab**2) + np.mean(d_ba**2)))
+    (ua, ca), (ub, cb) = _unique_rows(pa), _unique_rows(pb)
+    d_ab, _ = cKDTree(ub).query(ua, k=1)
+    d_ba, _ = cKDTree(ua).query(ub, k=1)
+    return float(0.5 * (np.dot(d_ab**2, ca) / pa.shape[0] + np.dot(d_ba**2, cb) / pb.shape[0]))
+
+
+def _unique_rows(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(unique rows [U, 3], counts [U])`` of ``p [N, 3]`` float64 (rows compared as bytes). A KD
+    tree over many equal points degenerates: the rendered cloud of a row that is occupied
+    everywhere stops every ray in one voxel, and 53,000 copies of one point took 5 s to query
+    against 0.15 s for a spread cloud; the Chamfer means are the same over the unique rows
+    weighted by their counts."""
+    p = np.ascontiguousarray(p, dtype=np.float64)
+    keys = p.view(np.dtype((np.void, p.dtype.itemsize * p.shape[1]))).ravel()
+    _, first, counts = np.unique(keys, return_index=True, return_counts=True)
+    return p[first], counts.astype(np.float64)
 
 
 def near_field_chamfer_distance(a, b, near_field: NearField = NearField()) -> float:
