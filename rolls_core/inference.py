@@ -313,9 +313,9 @@ def terrain_estimate(grid: GridSpec, cfg: ObstacleConfig, occupancy: np.ndarray,
     column. A column whose own candidate lies at most one voxel above that envelope keeps its
     candidate: a road rising through the voxel layers steps up one layer at a time, faster than
     the cone from the layer below (the price: an obstacle at most one voxel high and wider than
-    a few cells is taken for ground). Without any candidate the ground is the mounting ground. The ground is kept low enough
-    for the band's bottom to lie inside the grid. On flat ground it is the mounting ground
-    wherever the model marks the road."""
+    a few cells is taken for ground). Without any candidate the ground is the mounting ground.
+    The ground is kept low enough for the band's bottom to lie inside the grid. On flat ground it
+    is the mounting ground wherever the model marks the road."""
     top, has = _lowest_run_top(grid, cfg, occupancy)
     vz = float(grid.voxel_size[2])
     z = np.where(has & visible, top - 0.5 * vz, np.inf)  # the surface lies in that voxel: its centre
