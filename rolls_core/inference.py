@@ -297,6 +297,19 @@ def _cone_envelope(z: np.ndarray, step_x: float, step_y: float) -> np.ndarray:
     return z
 
 
+def _neighbours_at_least(z: np.ndarray) -> np.ndarray:
+    """``[X, Y]`` int: how many of each cell's 8 neighbours have ``z`` at least the cell's own (inf
+    counts as higher: not a candidate; beyond the array's edge the edge cells repeat)."""
+    X, Y = z.shape
+    pad = np.pad(z, 1, mode="edge")
+    count = np.zeros((X, Y), np.int64)
+    for di in (-1, 0, 1):
+        for dj in (-1, 0, 1):
+            if di or dj:
+                count += pad[1 + di:X + 1 + di, 1 + dj:Y + 1 + dj] >= z - 1e-6
+    return count
+
+
 def terrain_estimate(grid: GridSpec, cfg: ObstacleConfig, occupancy: np.ndarray, visible: np.ndarray,
                      mount_ground_z: float, radar_xy=None) -> np.ndarray:
     """``[X, Y]`` float64 grid z (m) of a ground that follows the terrain, from ``occupancy [X, Y, Z]``.
@@ -310,10 +323,11 @@ def terrain_estimate(grid: GridSpec, cfg: ObstacleConfig, occupancy: np.ndarray,
     ``min over columns c' of candidate(c') + terrain_slope * L1 distance (m)``: an object standing
     on the road takes the road's height from the cells around it (rising at most
     ``terrain_slope`` per metre into a wide one), and the ground rises at most that from column to
-    column. A column whose own candidate lies at most one voxel above that envelope keeps its
-    candidate: a road rising through the voxel layers steps up one layer at a time, faster than
-    the cone from the layer below (the price: an obstacle at most one voxel high and wider than
-    a few cells is taken for ground). Without any candidate the ground is the mounting ground.
+    column. A column whose own candidate lies at most one voxel above that envelope, with at
+    least 4 of its 8 neighbours as high, keeps its candidate: a road rising through the voxel
+    layers steps up one layer at a time, faster than the cone from the layer below (the price: an
+    obstacle at most one voxel high, about 0.6 m with 0.4 m voxels, and at least three cells
+    wide is taken for ground). Without any candidate the ground is the mounting ground.
     The ground is kept low enough for the band's bottom to lie inside the grid. On flat ground it
     is the mounting ground wherever the model marks the road."""
     top, has = _lowest_run_top(grid, cfg, occupancy)
@@ -326,9 +340,11 @@ def terrain_estimate(grid: GridSpec, cfg: ObstacleConfig, occupancy: np.ndarray,
         np.maximum(z, mount_ground_z - reach, out=z)
     own = z.copy()
     z = _cone_envelope(z, cfg.terrain_slope * float(grid.voxel_size[0]), cfg.terrain_slope * float(grid.voxel_size[1]))
-    # a column's own candidate within a voxel above the envelope is its ground: the road's voxel
-    # steps up one layer at a time while the cone from the lower layer catches up
-    z = np.where(np.isfinite(own) & (own <= z + vz + 1e-6), own, z)
+    # a column's own candidate within a voxel above the envelope is its ground when at least 4 of
+    # its 8 neighbours stand as high: the road's voxel steps up one layer at a time (along a line
+    # across the slope, the layer above ahead) while the cone from the layer below catches up; a
+    # low object of one or two cells has fewer such neighbours and stays an obstacle
+    z = np.where(np.isfinite(own) & (own <= z + vz + 1e-6) & (_neighbours_at_least(own) >= 4), own, z)
     z[~np.isfinite(z)] = mount_ground_z
     if cfg.reference == "ground":  # the band's bottom inside the grid (a voxel's worth of it)
         np.minimum(z, grid.z_range[1] - vz - cfg.band[0], out=z)

@@ -301,3 +301,18 @@ def test_the_node_stands_its_band_on_the_terrain_when_asked(bundled):
     assert (grid >= 0).sum() == b.result.visible.sum()
     status = {kv.key: kv.value for kv in terrain.diagnostics((8, 0)).status[0].values}
     assert status["ground_from_terrain"] == "1"
+
+
+def test_low_narrow_obstacles_stay_obstacles_over_the_terrain():
+    """A 0.5 m box one cell wide, and one two cells wide, on a flat road: only one voxel above the
+    road, yet too narrow to be a step of rising ground: both stay obstacles, as over the plane."""
+    grid, occ, _, _ = _rising_street(rise_per_m=0.0)
+    cz = grid.axis_centers(2)
+    low = (cz > 0.2) & (cz < 0.6)  # layer 1 [0.2, 0.6): up to 0.6 m above the road
+    occ[50, 40, low] = 0.9
+    occ[60:62, 40:42, low] = 0.9
+    vis = np.ones(grid.bev_shape, bool)
+    plane, _ = obstacle_band(grid, ObstacleConfig(), occ, vis, 0.0, radar_xy=(3.6, 0.15))
+    terrain, _ = obstacle_band(grid, ObstacleConfig(ground_estimate="terrain"), occ, vis, 0.0, radar_xy=(3.6, 0.15))
+    for cells in ((50, 40), (slice(60, 62), slice(40, 42))):
+        assert (plane[cells] == 90).all() and (terrain[cells] == 90).all()
