@@ -100,7 +100,7 @@ def measure_preset(scenario: str, frames: int, preset: str, seed: int) -> dict:
             o = ti.process(pts, stamp)
             ms.append((time.perf_counter() - t0) * 1e3)
             counts.append(len(o.points))
-            if ti is k5:  # the K-scan input looks its odometry up (K = 1 reads the Doppler fit alone)
+            if ti is k1:
                 pred_odom = o.moving & near & ~((speed > 0) & (speed <= FAST))
         for i, pr in enumerate((pred, pred_odom)):
             tp[i] += int(np.sum(pr & truth_mov))
