@@ -38,7 +38,6 @@ from rolls_core.eval.dynamic import FAST_MPS as FAST, NEAR_M as NEAR  # noqa: E4
 from rolls_core.geometry import make_transform  # noqa: E402
 from rolls_core.grid import GridSpec  # noqa: E402
 from rolls_core.motion import sensor_velocity  # noqa: E402
-from rolls_core.sim.world import moving_object_of  # noqa: E402
 from rolls_core.temporal import TemporalInput  # noqa: E402
 
 PLANAR = {"ti_iwr6843"}  # presets whose elevation is too coarse for a 3D fit
@@ -50,8 +49,7 @@ def _rigid4(r) -> np.ndarray:
 
 def measure_preset(scenario: str, frames: int, preset: str, seed: int) -> dict:
     from rolls_core.sim import SimConfig
-    from rolls_core.sim.radar import TARGET
-    from rolls_core.sim.simulate import Simulator
+    from rolls_core.sim.simulate import Simulator, radar_owner
 
     sim = Simulator(SimConfig(scenario=scenario, frames=frames, seed=seed, radar_preset=preset))
     e = _rigid4(sim.base_radar)
@@ -85,10 +83,7 @@ def measure_preset(scenario: str, frames: int, preset: str, seed: int) -> dict:
         else:
             errs.append(float("nan"))
         # the moving-point truth, scored on the no-odometry (Doppler) path
-        scene = sim.world.snapshot(float(t))
-        owner = moving_object_of(scene, fr.pose.apply(fr.scan.true_xyz))
-        owner[fr.scan.kind != TARGET] = -1
-        speed = np.where(owner >= 0, np.linalg.norm(scene.velocity[np.maximum(owner, 0)], axis=1), 0.0)
+        owner, speed = radar_owner(sim.world.snapshot(float(t)), fr.scan, fr.pose), fr.truth_speed
         near = np.linalg.norm(pts[:, :3], axis=1) <= NEAR
         truth_mov = (speed > FAST) & near
         owner[~truth_mov] = -1

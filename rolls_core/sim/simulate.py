@@ -56,15 +56,20 @@ class RadarFrame:
 RADAR_MOTION_DTYPE = np.dtype([("speed", "<f4")])
 
 
-def radar_truth_speed(scene, scan: RadarScan, pose: Rigid) -> np.ndarray:
-    """``[N]`` float32 speed (m/s) of the moving object behind each detection of ``scan`` (radar
-    pose ``pose`` in the world, the world at ``scene``): a direct return (TARGET) whose noise-free
-    position lies on a moving primitive (:func:`~rolls_core.sim.world.moving_object_of`) takes
-    that primitive's speed; static returns, ghosts and clutter 0."""
-    owner = moving_object_of(scene, pose.apply(scan.true_xyz)) if len(scan.kind) else np.zeros(0, np.int64)
+def radar_owner(scene, scan: RadarScan, pose: Rigid) -> np.ndarray:
+    """``[N]`` int64: the moving primitive of ``scene`` behind each detection of ``scan`` (radar
+    pose ``pose`` in the world): a direct return (TARGET) whose noise-free position lies on it
+    (:func:`~rolls_core.sim.world.moving_object_of`); -1 for static returns, ghosts and clutter."""
+    owner = moving_object_of(scene, pose.apply(scan.true_xyz))
     owner[scan.kind != TARGET] = -1
-    speed = np.linalg.norm(scene.velocity[np.maximum(owner, 0)], axis=1) if len(owner) else np.zeros(0)
-    return np.where(owner >= 0, speed, 0.0).astype(np.float32)
+    return owner
+
+
+def radar_truth_speed(scene, scan: RadarScan, pose: Rigid) -> np.ndarray:
+    """``[N]`` float32 speed (m/s) of the moving object behind each detection (:func:`radar_owner`),
+    0 for static returns, ghosts and clutter."""
+    owner = radar_owner(scene, scan, pose)
+    return np.where(owner >= 0, np.linalg.norm(scene.velocity[np.maximum(owner, 0)], axis=1), 0.0).astype(np.float32)
 
 
 class Simulator:
