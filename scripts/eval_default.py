@@ -35,7 +35,7 @@ HELDOUT = [("urban", "clear", 300, "default"), ("loop", "clear", 301, "default")
 PLANAR_SENSORS = ("ti_iwr6843",)
 MOTION_KEYS = ("scans", "dynamic_precision", "dynamic_recall", "ego_velocity_error_median", "dynamic_truth")
 COLUMNS = ("obs_iou", "obs_free_called_occupied", "ece", "bev_obstacle_f1", "bev_free_recall",
-           "bev_obstacle_called_free", "height_mae")
+           "bev_obstacle_called_free", "bev_obstacle_called_free_in_sight", "height_mae")
 
 
 def motion_line(motion: dict) -> str:
@@ -124,8 +124,12 @@ def main() -> int:
         for k, d in by_keep.items():
             verdict = d.get("acceptance", {}).get(name, {})
             failed = [c for c, v in verdict.get("criteria", {}).items() if v.get("passed") is False]
+            sight = d["mean"].get(name, {}).get("bev_obstacle_in_sight")
             lines += [f"## {sensor} radar, {float(k):.0%} of the points ({', '.join(b.name for b in bags)})", "",
                       *table(d["mean"], rows), "",
+                      *([f"In the radar's line of sight: {sight:.0%} of the observed obstacle cells "
+                         "(`_in_sight`: scored over those only).", ""] if isinstance(sight, float) and sight == sight
+                        else []),
                       "Acceptance: " + ("passed" if verdict.get("passed") else
                                         "failed: " + ", ".join(failed) if failed else "not measurable"), ""]
         lines += [motion_line(motion), ""]

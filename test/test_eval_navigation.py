@@ -11,7 +11,7 @@ from rolls_core.geometry import from_xyz_rpy, invert
 from rolls_core.eval.baselines import reference_prediction
 from rolls_core.eval.navigation import (NavScene, ObservedTruth, Prediction, expected_calibration_error,
                                         ground_plane_z, navigation_metrics, observed_truth,
-                                        published_grid, radar_height, terrain_ground)
+                                        published_grid, radar_height, radar_line_of_sight, terrain_ground)
 from rolls_core.grid import GridSpec
 from rolls_core.inference import ObstacleConfig
 
@@ -134,6 +134,58 @@ def test_metrics_of_a_known_prediction():
     assert "obs_gt_iou" not in m
 
 
+def test_in_sight_metrics_score_only_the_obstacles_the_radar_could_see():
+    t = truth_by_hand()
+    t.in_sight = np.zeros(G.bev_shape, bool)
+    t.in_sight[2, 0] = True  # of the two obstacles, the one published occupied is in sight
+    m = navigation_metrics(prediction_by_hand(), t)
+    assert m["bev_obstacle_in_sight"] == pytest.approx(1 / 2)
+    assert m["bev_obstacle_recall_in_sight"] == 1.0 and m["bev_obstacle_called_free_in_sight"] == 0.0
+    assert m["bev_obstacle_called_free"] == pytest.approx(1 / 2)  # over all obstacles, as before
+    t.in_sight[:] = False
+    t.in_sight[2, 1] = True  # now the one published free
+    m = navigation_metrics(prediction_by_hand(), t)
+    assert m["bev_obstacle_recall_in_sight"] == 0.0 and m["bev_obstacle_called_free_in_sight"] == 1.0
+
+
+# 40 x 8 x 8 voxels of 0.5 m: x [0, 20), y [-2, 2), z [0, 4); a radar 0.75 m up
+SIGHT = GridSpec.from_dict({"x_range": [0, 20], "y_range": [-2, 2], "z_range": [0, 4], "voxel_size": 0.5})
+SIGHT_RADAR = np.array([0.0, 0.25, 0.75])
+
+
+def test_line_of_sight_through_a_car_by_hand():
+    car = np.zeros(SIGHT.shape, bool)
+    car[10:14, 2:5, 0:3] = True  # x [5, 7), y [-1, 0.5), z [0, 1.5)
+    targets = np.array([[10, 4, 1],   # the car's front face, centre (5.25, 0.25, 0.75): seen
+                        [12, 4, 1],   # inside the car, behind its front: hidden by the front
+                        [30, 4, 1],   # (15.25, 0.25, 0.75) behind the car at its height: hidden
+                        [30, 4, 7],   # (15.25, 0.25, 3.75): the segment passes 2.2 m over the car's back
+                        [30, 7, 1],   # (15.25, 1.75, 0.75): the segment passes the car's side (y 0.8 at x 5)
+                        [30, 0, 1]])  # (15.25, -1.75, 0.75): crosses the car (y -0.4 at x 5)
+    seen = radar_line_of_sight(targets, car, SIGHT, SIGHT_RADAR)
+    assert seen.tolist() == [True, False, False, True, True, False]
+    # a blocker within the margin before the target does not hide it: the wall it stands on
+    wall = np.zeros(SIGHT.shape, bool)
+    wall[29, 4, 1] = True  # the voxel just before (30, 4, 1): 0.5 m < 1.5 voxel edges
+    assert radar_line_of_sight(targets[2:3], wall, SIGHT, SIGHT_RADAR).tolist() == [True]
+    wall[26, 4, 1] = True  # 2 m before it: hides it
+    assert radar_line_of_sight(targets[2:3], wall, SIGHT, SIGHT_RADAR).tolist() == [False]
+    assert radar_line_of_sight(np.zeros((0, 3), int), car, SIGHT, SIGHT_RADAR).shape == (0,)
+
+
+def test_observed_truth_marks_the_obstacle_hidden_behind_a_car_out_of_sight():
+    band = ObstacleConfig(band=(0.25, 2.0))
+    sc = NavScene(SIGHT_RADAR, np.zeros(3), np.ones(SIGHT.bev_shape, bool), np.zeros(SIGHT.bev_shape), 0.0, "test")
+    x, z = np.meshgrid(np.arange(5.05, 7.0, 0.1), np.arange(0.3, 1.5, 0.1), indexing="ij")
+    car = np.stack([x.ravel(), np.full(x.size, 0.25), z.ravel()], axis=1)  # a car's face along x, y = 0.25
+    behind = np.array([[15.25, 0.25, 0.75]])  # seen by a LiDAR 1.85 m up, over the car
+    t = observed_truth(np.concatenate([car, behind]), np.array([0.0, 0.25, 1.85]), SIGHT, sc, band,
+                       np.random.default_rng(0))
+    assert t.bev_obstacle[30, 4] and t.bev_obstacle[10, 4]
+    assert t.in_sight[10, 4] and not t.in_sight[30, 4]
+    assert not (t.in_sight & ~t.bev_obstacle).any()
+
+
 def test_ground_truth_iou_counts_observed_voxels_only():
     from rolls_core.eval.metrics import occupancy_iou
 
@@ -241,6 +293,7 @@ def report(tmp_path_factory):
 
 NAV_KEYS = ("obs_iou", "obs_precision", "obs_recall", "obs_free_called_occupied", "ece", "bev_obstacle_precision",
             "bev_obstacle_recall", "bev_obstacle_f1", "bev_free_recall", "bev_obstacle_called_free", "bev_decided",
+            "bev_obstacle_in_sight", "bev_obstacle_recall_in_sight", "bev_obstacle_called_free_in_sight",
             "height_mae", "obs_gt_iou")
 
 

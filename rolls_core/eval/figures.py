@@ -173,25 +173,31 @@ class PublishedGridRow:
         title: row label, e.g. ``"rolls_stage1 / urban_clear (scan 12)"``.
         obstacle_grid: ``[X, Y]`` int8 published grid (0..100, -1 unknown).
         truth_obstacle, truth_free: ``[X, Y]`` bool observed obstacle / free cells.
+        truth_in_sight: ``[X, Y]`` bool obstacle cells in the radar's line of sight, or None
+            (:func:`rolls_core.eval.navigation.radar_line_of_sight`).
     """
 
     title: str
     obstacle_grid: np.ndarray
     truth_obstacle: np.ndarray
     truth_free: np.ndarray
+    truth_in_sight: np.ndarray | None = None
 
 
 # outcome colours of the published grid against the observed truth
 OUTCOMES = (("obstacle published occupied", (1.0, 1.0, 1.0)), ("obstacle published free", (1.0, 0.1, 0.1)),
             ("obstacle undecided", (1.0, 0.6, 0.0)), ("free published occupied", (0.3, 0.5, 1.0)),
             ("free published free", (0.1, 0.55, 0.2)), ("free undecided", (0.5, 0.5, 0.5)))
+# an obstacle published free that the radar could not see (out of its line of sight)
+HIDDEN_FREE = ("obstacle out of the radar's sight, published free", (0.55, 0.1, 0.55))
 
 
 def published_grid_figure(path: str | Path, rows: list[PublishedGridRow], grid: GridSpec, dpi: int = 110) -> Path:
     """Write a PNG with one row per :class:`PublishedGridRow` and two columns: the published grid
     (0..100 grey scale, unknown -1 dark blue) with the observed obstacle cells outlined in red
     dots, and each observed cell coloured by its outcome at Nav2's thresholds (:data:`OUTCOMES`:
-    red = an observed obstacle published free), unobserved black."""
+    red = an observed obstacle published free; purple, :data:`HIDDEN_FREE`, where the row gives
+    ``truth_in_sight``: one published free that the radar could not see), unobserved black."""
     from matplotlib.patches import Patch
 
     from .navigation import NAV2_FREE, NAV2_OCCUPIED
@@ -221,17 +227,23 @@ def published_grid_figure(path: str | Path, rows: list[PublishedGridRow], grid: 
                                                 row.truth_obstacle & undecided, row.truth_free & pub_occ,
                                                 row.truth_free & pub_free, row.truth_free & undecided)):
             out[mask] = colour
-        ax[1].imshow(out, origin="lower", extent=(y0, y1, x0, x1), interpolation="nearest", aspect="equal")
         n_obst = int(row.truth_obstacle.sum())
         n_bad = int((row.truth_obstacle & pub_free).sum())
-        ax[1].set_title(f"against the observed truth: {n_bad} of {n_obst} obstacle cells published free", fontsize=9)
+        title = f"against the observed truth: {n_bad} of {n_obst} obstacle cells published free"
+        if row.truth_in_sight is not None:
+            hidden = row.truth_obstacle & pub_free & ~np.asarray(row.truth_in_sight, bool)
+            out[hidden] = HIDDEN_FREE[1]
+            title += f",\n{int(hidden.sum())} of them out of the radar's sight (purple)"
+        ax[1].imshow(out, origin="lower", extent=(y0, y1, x0, x1), interpolation="nearest", aspect="equal")
+        ax[1].set_title(title, fontsize=9)
         for a in ax:
             a.set_xlim(y1, y0)
             a.set_ylim(x0, x1)
             a.set_xlabel("y (m)")
             a.set_ylabel("x (m)")
         if r == 0:
-            ax[1].legend(handles=[Patch(color=c, label=n) for n, c in OUTCOMES], fontsize=7, loc="upper right",
+            shown = OUTCOMES + ((HIDDEN_FREE,) if any(x.truth_in_sight is not None for x in rows) else ())
+            ax[1].legend(handles=[Patch(color=c, label=n) for n, c in shown], fontsize=7, loc="upper right",
                          framealpha=0.8, facecolor="black", labelcolor="white")
     fig.tight_layout()
     return save_figure(fig, path, dpi)

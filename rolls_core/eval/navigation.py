@@ -34,6 +34,17 @@ cells published free, ``bev_obstacle_called_free`` = obstacle cells published fr
 dangerous error), and ``bev_decided`` = truth cells published occupied or free (not 25..64,
 not -1).
 
+The LiDAR sits higher than most radars and sees over the cars the radar cannot see past, so
+part of the obstacle truth is out of the radar's sight. An obstacle cell is *in the radar's
+sight* when one of its voxels holding a band hit can be seen from the radar: the segment from
+the radar to that voxel's centre crosses no other voxel holding an evaluation hit before the
+last ``SIGHT_MARGIN_VOXELS`` voxel edges (:func:`radar_line_of_sight`; what the LiDAR did not
+see hides nothing, so this is an upper bound on what the radar saw). ``bev_obstacle_in_sight``
+= share of the obstacle cells in sight (a property of the truth, the same in every row),
+``bev_obstacle_recall_in_sight`` = obstacle cells in sight published occupied, and
+``bev_obstacle_called_free_in_sight`` = obstacle cells in sight published free: the dangerous
+error a radar can be held to, beside ``bev_obstacle_called_free`` over all of them.
+
 ``truth_ground: terrain`` (``rolls eval --truth-ground terrain``) measures the truth's band above
 the frame's own terrain instead (:func:`terrain_ground` of the frame's ground-truth class volume:
 the simulator's ``/eval/occupancy_gt`` or labelled LiDAR), so a road rising ahead is not an
@@ -65,10 +76,15 @@ BASE_FRAMES = ("base_footprint", "base_link")
 
 OBS_METRICS = ("obs_iou", "obs_precision", "obs_recall", "obs_free_called_occupied", "ece")
 BEV_METRICS = ("bev_obstacle_precision", "bev_obstacle_recall", "bev_obstacle_f1", "bev_free_recall",
-               "bev_obstacle_called_free", "bev_decided")
+               "bev_obstacle_called_free", "bev_decided", "bev_obstacle_in_sight", "bev_obstacle_recall_in_sight",
+               "bev_obstacle_called_free_in_sight")
 NAV_METRICS = OBS_METRICS + BEV_METRICS + ("height_mae",)
 # metrics where lower is better (the rest: higher)
-LOWER_IS_BETTER = ("obs_free_called_occupied", "ece", "bev_obstacle_called_free", "height_mae")
+LOWER_IS_BETTER = ("obs_free_called_occupied", "ece", "bev_obstacle_called_free", "bev_obstacle_called_free_in_sight",
+                   "height_mae")
+# a target voxel is in the radar's sight when nothing blocks the segment up to this many voxel
+# edges (the xy edge) before it: a wall seen at a slant crosses its own neighbouring voxels
+SIGHT_MARGIN_VOXELS = 1.5
 
 
 @dataclass(frozen=True)
@@ -111,13 +127,15 @@ class Prediction:
 class ObservedTruth:
     """One frame's observed truth (module docstring): occupied / free [X, Y, Z] bool (inside
     the field of view), bev_obstacle / bev_free [X, Y] bool, top_z [X, Y] float (highest hit,
-    NaN where the visible column holds none)."""
+    NaN where the visible column holds none), in_sight [X, Y] bool (the obstacle cells in the
+    radar's line of sight; None: not computed, the in-sight metrics are NaN)."""
 
     occupied: np.ndarray
     free: np.ndarray
     bev_obstacle: np.ndarray
     bev_free: np.ndarray
     top_z: np.ndarray
+    in_sight: np.ndarray | None = None
 
 
 def base_from_tf(bag: str | Path, lidar_frame: str) -> np.ndarray | None:
@@ -197,6 +215,35 @@ def terrain_ground(gt: np.ndarray, grid: GridSpec) -> np.ndarray | None:
     return z.astype(np.float64)
 
 
+def radar_line_of_sight(targets: np.ndarray, blockers: np.ndarray, grid: GridSpec, radar_xyz,
+                        margin_voxels: float = SIGHT_MARGIN_VOXELS) -> np.ndarray:
+    """``[M]`` bool: whether the voxel ``targets [M, 3]`` (int indices) can be seen from
+    ``radar_xyz [3]`` (grid frame): the segment from the radar to the voxel's centre crosses no
+    voxel of ``blockers [X, Y, Z]`` (bool) from one voxel edge past the radar to (not reaching)
+    ``margin_voxels`` xy voxel edges before the centre, so the voxels next to the target (a wall
+    seen at a slant) do not hide it. Sampled every half of the smallest voxel
+    edge; samples outside the grid block nothing. One vectorised pass over all segments."""
+    t = np.asarray(targets, np.int64).reshape(-1, 3)
+    if len(t) == 0:
+        return np.zeros(0, bool)
+    r = np.asarray(radar_xyz, np.float64)[:3]
+    edge = float(min(grid.voxel_size[:2]))
+    step = 0.5 * float(min(grid.voxel_size))
+    centre = grid.lower + (t + 0.5) * grid.voxel
+    d = centre - r
+    length = np.linalg.norm(d, axis=1)
+    n = np.maximum(np.ceil((length - margin_voxels * edge - edge) / step).astype(np.int64), 0)  # s < L - margin
+    ray = np.repeat(np.arange(len(t)), n)
+    k = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
+    s = edge + k * step
+    pts = r + d[ray] * (s / length[ray])[:, None]
+    inside = grid.in_bounds(pts)
+    idx = grid.point_to_index(pts[inside])
+    blocked = blockers[idx[:, 0], idx[:, 1], idx[:, 2]]
+    hits = np.bincount(ray[inside][blocked], minlength=len(t))
+    return hits == 0
+
+
 def observed_truth(eval_points, origin, grid: GridSpec, scene: NavScene, obstacle, rng: np.random.Generator,
                    max_rays: int = 16384, free_margin: float = 0.4, ground: np.ndarray | None = None) -> ObservedTruth:
     """:class:`ObservedTruth` of one frame from the evaluation scan ``eval_points [N, >=3]``
@@ -224,7 +271,12 @@ def observed_truth(eval_points, origin, grid: GridSpec, scene: NavScene, obstacl
     bev_free = (free & in_band).any(axis=2) & ~bev_obstacle
     hmap, valid = height_map(p, grid)
     top_z = np.where(valid & scene.visible, hmap + grid.height_origin, np.nan)
-    return ObservedTruth(occupied, free, bev_obstacle, bev_free, top_z)
+    targets = np.unique(idx[band_hit], axis=0)
+    targets = targets[bev_obstacle[targets[:, 0], targets[:, 1]]]
+    seen = radar_line_of_sight(targets, hit, grid, scene.radar_xyz)
+    in_sight = np.zeros(grid.bev_shape, bool)
+    in_sight[targets[seen, 0], targets[seen, 1]] = True
+    return ObservedTruth(occupied, free, bev_obstacle, bev_free, top_z, in_sight)
 
 
 def published_grid(grid: GridSpec, obstacle, occupancy, scene: NavScene, radar_points=None) -> np.ndarray:
@@ -306,6 +358,13 @@ def navigation_metrics(pred: Prediction, truth: ObservedTruth, occupancy_gt=None
                bev_free_recall=_ratio(int(np.count_nonzero(pub_free & free)), n_free),
                bev_obstacle_called_free=_ratio(int(np.count_nonzero(pub_free & obst)), n_obst),
                bev_decided=_ratio(int(np.count_nonzero((pub_occ | pub_free) & (obst | free))), n_obst + n_free))
+    sight = truth.in_sight
+    n_sight = int(np.count_nonzero(sight)) if sight is not None else 0
+    out.update(bev_obstacle_in_sight=_ratio(n_sight, n_obst) if sight is not None else math.nan,
+               bev_obstacle_recall_in_sight=_ratio(int(np.count_nonzero(pub_occ & sight)), n_sight)
+               if sight is not None else math.nan,
+               bev_obstacle_called_free_in_sight=_ratio(int(np.count_nonzero(pub_free & sight)), n_sight)
+               if sight is not None else math.nan)
     cols = np.isfinite(truth.top_z)
     out["height_mae"] = (float(np.abs(np.asarray(pred.height_map, np.float64)[cols] - truth.top_z[cols]).mean())
                          if cols.any() else math.nan)
