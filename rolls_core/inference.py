@@ -588,6 +588,7 @@ class Predictor:
         self.age_feature = bool(ckpt.model_config.age_feature)
         # given here, else the checkpoint's defaults, else the dataclass defaults (obstacle: key by key)
         self.fov = fov if isinstance(fov, FovConfig) else from_dict(FovConfig, inf.get("fov") if fov is None else fov, "fov")
+        self.model_fov = self.fov  # the model's own; set_field_of_view narrows self.fov to a sensor's
         self.obstacle = (obstacle if isinstance(obstacle, ObstacleConfig) else
                          from_dict(ObstacleConfig, {**(inf.get("obstacle") or {}), **(obstacle or {})}, "obstacle"))
         self.obstacle.validate()
@@ -669,6 +670,14 @@ class Predictor:
         if xyz.shape != (3,) or rpy.shape != (3,) or not (np.isfinite(xyz).all() and np.isfinite(rpy).all()):
             raise RollsError(f"radar pose: need finite xyz (3) and rpy (3), got {xyz.tolist()}, {rpy.tolist()}")
         self._take_pose(RadarPose(xyz, rpy), mounting_ground(self.grid, self.obstacle, float(xyz[2])))
+
+    def set_field_of_view(self, fov: FovConfig) -> None:
+        """A new field of view (e.g. :func:`rolls_core.sensors.sensor_fov` of the radar's sensor preset): ``visible``
+        follows at the current pose."""
+        fov.validate()
+        self.fov = fov
+        if self.radar_pose is not None:
+            self.visible = visible_cells(self.grid, self.fov, self.radar_pose.xyz, self.radar_pose.rpy)
 
     def _take_pose(self, pose: "RadarPose", ground: float) -> None:
         self.radar_pose, self.mount_ground_z = pose, ground

@@ -57,6 +57,9 @@ class SensorPreset:
             are dropped and counted (``linear``: min must be > 0).
         elevation_sigma_deg: 1-sigma elevation uncertainty of one detection (degrees).
         azimuth_half_deg: half the horizontal field of view (degrees).
+        max_range_m: the sensor's reach in its usual configuration (horizontal, m), or None (the
+            model's field of view, :class:`rolls_core.inference.FovConfig`): the node publishes
+            unknown past it, and ``rolls eval`` scores inside it (:func:`sensor_fov`).
         typical_power: ``(p5, p50, p95)`` power per point in the sensor's own unit, measured on
             recordings, or None where not measured.
         typical_points: ``(p5, p50, p95)`` points per scan, or None where not measured.
@@ -73,6 +76,7 @@ class SensorPreset:
     power_range: tuple[float, float] = (-100.0, 200.0)
     elevation_sigma_deg: float = 1.5
     azimuth_half_deg: float = 56.0
+    max_range_m: float | None = None
     typical_power: tuple[float, float, float] | None = None
     typical_points: tuple[float, float, float] | None = None
     description: str = ""
@@ -101,6 +105,8 @@ class SensorPreset:
         if self.elevation_sigma_deg < 0 or not 0 < self.azimuth_half_deg <= 180:
             raise RollsError(f"elevation_sigma_deg must be >= 0 and azimuth_half_deg in (0, 180], got "
                              f"{self.elevation_sigma_deg}, {self.azimuth_half_deg}")
+        if self.max_range_m is not None and not (np.isfinite(self.max_range_m) and self.max_range_m > 0):
+            raise RollsError(f"max_range_m must be a positive number (m) or null, got {self.max_range_m}")
         for key in ("typical_power", "typical_points"):
             v = getattr(self, key)
             if v is not None and not (np.all(np.isfinite(v)) and v[0] <= v[1] <= v[2]):
@@ -178,10 +184,11 @@ BUILTIN: dict[str, SensorPreset] = {p.name: p for p in (
                     "scenario/weather bags, points inside the default grid (per-scene medians 15 to 31 dB)"),
     SensorPreset(
         name="ti_iwr6843", power_fields=("intensity", "snr"), doppler_fields=("velocity", "doppler"),
-        power_unit="db_snr", elevation_sigma_deg=10.0, azimuth_half_deg=60.0,
+        power_unit="db_snr", elevation_sigma_deg=10.0, azimuth_half_deg=60.0, max_range_m=25.0,
         typical_power=(6.0, 11.0, 26.0), typical_points=(25, 41, 65),
         description="TI IWR6843 with ti_mmwave_rospkg (intensity in dB); 412 handheld indoor scans: elevation "
-                    "spread -30 to +20 deg (coarse elevation resolution)"),
+                    "spread -30 to +20 deg (coarse elevation resolution), range p95 11 m indoors; 25 m "
+                    "outdoors (the simulator's preset; a chirp configuration of your own: max_range_m in a YAML)"),
     SensorPreset(
         name="conti_ars548", power_fields=("RCS", "rcs"), doppler_fields=("v", "v_r", "range_rate"),
         power_unit="dbsm", power_offset_db=28.0, power_range=(-128.0, 127.0), elevation_sigma_deg=1.5,
@@ -218,6 +225,18 @@ def bag_sensor(bag: str | Path) -> str | None:
         raise RollsError(f"{meta}: unreadable bag metadata ({exc})") from exc
     name = ((info or {}).get("custom_data") or {}).get("rolls.sensor")
     return str(name) if name else None
+
+
+def sensor_fov(fov, sensor: SensorPreset):
+    """The field of view of a radar of ``sensor`` on a model whose own is ``fov`` (a
+    :class:`rolls_core.inference.FovConfig`, the same type back): the preset's azimuth
+    (``azimuth_half_deg``) and, where the preset gives one, its reach (``max_range_m``, at most
+    ``fov``'s); ``fov``'s minimum range. Outside it the grid is unknown (-1): a 25 m radar does
+    not call the road at 40 m free."""
+    reach = fov.max_range_m if sensor.max_range_m is None else min(fov.max_range_m, float(sensor.max_range_m))
+    out = replace(fov, azimuth_half_deg=float(sensor.azimuth_half_deg), max_range_m=float(reach))
+    out.validate()
+    return out
 
 
 def load_sensor(name_or_yaml_path: str) -> SensorPreset:

@@ -36,7 +36,7 @@ from msg_adapters import AdapterError, DiagnosticClasses
 from rolls_core.eval.palette import PALETTE
 from rolls_core.errors import RollsError
 from rolls_core.geometry import from_xyz_rpy
-from rolls_core.sensors import load_sensor, range_warnings, reference_range
+from rolls_core.sensors import load_sensor, range_warnings, reference_range, sensor_fov
 from rolls_core.temporal import TemporalInput, TemporalOutput, recorded_scans
 
 from .health import PipelineStats, assess
@@ -118,6 +118,9 @@ class OccupancyPipeline:
         self._noticed: set[str] = set()  # the once-only notices already given
         self._reference, self._reference_name = reference_range(predictor.ckpt.input_range)
         self.sensor = None
+        # the model's own field of view; the sensor preset's azimuth and reach replace it (sensor_fov)
+        self._model_fov = getattr(predictor, "model_fov", None)
+        self._pending_fov = None
         self._temporal_lock = threading.Lock()  # the /odom callback and the worker share the buffers
         # the mount comes in _sync_predictor; a model with the age feature gets the age column
         temporal = dict(config.temporal)
@@ -135,11 +138,14 @@ class OccupancyPipeline:
         while the worker may be mid-cloud). The Predictor, which is not thread-safe, gets the new
         radar pose from the worker before its next cloud (:meth:`process`). The ``sensor`` preset
         is loaded here (a bad name or YAML raises :class:`RollsError`); ``fields.power`` /
-        ``fields.doppler`` override its fields."""
+        ``fields.doppler`` override its fields; its azimuth and reach set the field of view
+        (:func:`rolls_core.sensors.sensor_fov`: unknown past the radar's range)."""
         xyz, rpy = config.extrinsic
         same = self.sensor is not None and config["sensor"] == self.config["sensor"]
         sensor = self.sensor if same else load_sensor(config["sensor"])
+        fov = sensor_fov(self._model_fov, sensor) if self._model_fov is not None else None
         with self._config_lock:
+            self._pending_fov = fov
             self.config = config
             self.sensor = sensor
             self.temporal.elevation_sigma_deg = float(sensor.elevation_sigma_deg)  # the moving test's
@@ -154,6 +160,9 @@ class OccupancyPipeline:
     def _sync_predictor(self) -> None:
         with self._config_lock:
             pose, self._pending_pose = self._pending_pose, None
+            fov, self._pending_fov = self._pending_fov, None
+        if fov is not None and fov != self.predictor.fov:
+            self.predictor.set_field_of_view(fov)
         if pose is not None:
             self.predictor.set_radar_pose(*pose)
             grid_pose = self.predictor.radar_pose  # the radar in the grid frame (a legacy grid's differs)
@@ -161,6 +170,9 @@ class OccupancyPipeline:
                 self.temporal.set_mount(from_xyz_rpy([*pose[0], *pose[1]]),
                                         from_xyz_rpy([*grid_pose.xyz, *grid_pose.rpy]),
                                         getattr(self.predictor, "visible", None))
+        elif fov is not None:
+            with self._temporal_lock:
+                self.temporal.visible = getattr(self.predictor, "visible", None)
 
     def add_odometry(self, msg: Any) -> None:
         """One nav_msgs/Odometry (rclpy or rosbags; any thread, any arrival order) for the temporal input."""

@@ -70,6 +70,27 @@ def test_a_bad_yaml_preset_gives_one_error_naming_file_and_key(tmp_path, text, m
     assert "\n" not in str(info.value)
 
 
+def test_the_field_of_view_is_the_sensors_azimuth_and_reach():
+    from rolls_core.inference import FovConfig
+    from rolls_core.sensors import sensor_fov
+
+    model = FovConfig(azimuth_half_deg=56.0, max_range_m=80.0, min_range_m=0.5)
+    assert sensor_fov(model, load_sensor("sim")) == model  # the simulator's radar: the model's own
+    assert sensor_fov(model, load_sensor("ti_iwr6843")) == FovConfig(60.0, 25.0, 0.5)
+    assert sensor_fov(model, SensorPreset(max_range_m=300.0)).max_range_m == 80.0  # never past the model's
+    with pytest.raises(RollsError, match="max_range_m must be a positive number"):
+        SensorPreset(max_range_m=-5.0).validate()
+    with pytest.raises(RollsError, match=r"need 0 <= min_range_m < max_range_m"):
+        sensor_fov(model, SensorPreset(max_range_m=0.2))  # a reach inside the minimum range
+
+
+def test_the_simulated_ti_radar_reaches_as_far_as_its_sensor_preset_says():
+    from rolls_core.sim.presets import RADAR_PRESETS
+
+    ti = RADAR_PRESETS["ti_iwr6843"]
+    assert ti.radar["max_range"] == load_sensor(ti.sensor).max_range_m
+
+
 def test_an_unknown_sensor_names_the_builtins():
     with pytest.raises(RollsError, match=r"sensor 'vod': neither a built-in preset \(sim, ti_iwr6843, conti_ars548, "
                                          r"oculii_eagle, zf_frgen21\) nor a YAML file"):
@@ -208,6 +229,34 @@ def test_the_node_serves_a_cloud_of_any_frame_with_a_zero_stamp_and_logs_once(tm
         assert h.node.pipeline.stats.errors["internal"] == 0  # the node's logger took every notice
     finally:
         h.close()
+
+def test_a_short_range_sensor_publishes_unknown_past_its_reach(tmp_path):
+    from msg_adapters import numpy_to_pointcloud2, rosbags_classes
+
+    from test_node_support import radar_points, random_checkpoint, real_predictor
+
+    c = rosbags_classes()
+    pred = real_predictor(random_checkpoint(tmp_path / "random.pt"))
+    grids = {}
+    for sensor in ("sim", "ti_iwr6843", "sim"):  # a new pipeline on the same predictor: the model's own again
+        cfg = NodeConfig().replace({"radar_to_grid.xyz": [0.0, 0.0, 0.5], "radar_to_grid.rpy": [0.0, 0.0, 0.0],
+                                    "sensor": sensor})
+        p = OccupancyPipeline(pred, cfg, c, rosbags_diagnostic_classes(c.typestore), log=lambda *a: None)
+        pts = radar_points(40)
+        pts = np.array(pts.tolist(), [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"),
+                                      ("velocity", "<f4")])
+        msg = p.process(numpy_to_pointcloud2(pts, c.header("radar", (1, 0)), classes=c)).messages["/rolls/occupancy"]
+        grids[sensor] = np.asarray(msg.data, np.int8).reshape(msg.info.height, msg.info.width).T  # [X, Y]
+        if sensor == "ti_iwr6843":
+            assert pred.fov.max_range_m == 25.0 and pred.fov.azimuth_half_deg == 60.0
+    g = pred.grid
+    cx, cy = np.meshgrid(g.axis_centers(0), g.axis_centers(1), indexing="ij")
+    rng, az = np.hypot(cx, cy), np.degrees(np.abs(np.arctan2(cy, cx)))
+    ti = grids["ti_iwr6843"]
+    assert (ti[rng > 25.0] == -1).all() and (ti[(rng < 24.0) & (az < 59.0)] >= 0).all()
+    assert (grids["sim"][(rng > 26.0) & (rng < 50.0) & (az < 55.0)] >= 0).all()  # the model's 80 m
+    assert pred.model_fov.max_range_m == 80.0 and pred.fov == pred.model_fov
+
 
 # ---- the recorded training range in `rolls info` ------------------------------------------------
 def test_rolls_info_shows_the_training_input_range_or_not_recorded(tmp_path, capsys):

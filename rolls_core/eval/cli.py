@@ -142,6 +142,8 @@ def _predictor_fn(predictor, published: bool = True) -> Callable:
     def predict(points, scene):
         if current.get("scene") is not scene:
             predictor.obstacle = replace(predictor.obstacle, ground_z=scene.ground_z)
+            if scene.fov is not None:  # the sensor's field of view (sensor_fov), as the node sets it
+                predictor.set_field_of_view(scene.fov)
             predictor.set_radar_pose_in_grid(scene.radar_xyz, scene.radar_rpy)  # the scene is in the grid frame
             current["scene"] = scene
         # the K-scan input carries the age last; a model without the age feature reads x y z power doppler
@@ -261,7 +263,9 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
     from ..data.cache import unique_stems
     from ..labels.frame import frame_ground_truth, frame_rng
     from ..errors import RollsError
+    from ..config import to_dict
     from ..inference import FovConfig, ObstacleConfig, occupancy_height
+    from ..sensors import sensor_fov
     from .density import keep_order, thin
     from .dynamic import BagTemporal
     from .metrics import FrameMetrics, evaluate_frame
@@ -295,11 +299,12 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
 
         skipped_out.extend(format_skipped(e) for e in report.get("skipped_clouds", []))
     ground_scans = [evals[i] for i in chosen[:3]]  # a legacy grid without a base frame fits its ground on them
+    fov = sensor_fov(fov, cfg.data.radar_sensor(bag))  # the radar's azimuth and reach: scored inside them
     scene = scene_from_bag(bag, report, grid, fov, obstacle, np.concatenate(ground_scans))
     if scene_out is not None:
         scene_out.update(radar_xyz=scene.radar_xyz.round(6).tolist(), radar_rpy=scene.radar_rpy.round(6).tolist(),
                          ground_z=round(scene.ground_z, 6), ground_source=scene.ground_source,
-                         visible_cells=int(scene.visible.sum()))
+                         visible_cells=int(scene.visible.sum()), fov=to_dict(fov))
     chosen_set = set(chosen)
     figure_index = chosen[len(chosen) // 2] if keep_figure_frame else None
     once = {m.name: FrameMetrics() for m in methods if m.input != "radar"}  # shared by every density
@@ -630,7 +635,7 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
         scans = recorded_scans(first.ckpt) if first is not None else 1
     if not 1 <= scans <= 8:
         raise RollsError(f"--scans must be in 1..8, got {scans}")
-    fov = copy.deepcopy(first.fov) if first is not None else FovConfig()
+    fov = copy.deepcopy(first.model_fov) if first is not None else FovConfig()
     obstacle = copy.deepcopy(first.obstacle) if first is not None else ObstacleConfig()
     all_methods = loaded + reference_methods(grid, elevation_smear_deg) + [no_input_method(m) for m in loaded]
     cfg = from_dict(LabelsConfig, {"data": data, "grid": grid.to_dict()}, "eval")

@@ -107,6 +107,7 @@ class NavScene:
     ground: np.ndarray
     ground_z: float
     ground_source: str
+    fov: object = None  # the FovConfig ``visible`` was made with (None: not recorded)
 
 
 @dataclass
@@ -183,7 +184,7 @@ def scene_from_bag(bag: str | Path, report: dict, grid: GridSpec, fov, obstacle,
     else:
         ground = ground_plane_z(t_base, np.stack([cx, cy], axis=-1))
         ground_z = mounting_ground(grid, obstacle, float(xyz[2]), float(ground_plane_z(t_base, xyz[:2])))
-    return NavScene(xyz, rpy, visible_cells(grid, fov, xyz, rpy), ground, ground_z, source)
+    return NavScene(xyz, rpy, visible_cells(grid, fov, xyz, rpy), ground, ground_z, source, fov)
 
 
 def _in_band(z, ground, obstacle) -> np.ndarray:
