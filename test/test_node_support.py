@@ -79,10 +79,11 @@ class FakePredictor:
         from types import SimpleNamespace
 
         from rolls_core.grid import GridSpec
-        from rolls_core.inference import ObstacleConfig
+        from rolls_core.inference import FovConfig, ObstacleConfig
 
         self.grid = GridSpec(x_range=(0, 4), y_range=(-2, 2), z_range=(0, 2), voxel_size=1.0)
         self.obstacle = ObstacleConfig(reference="grid")
+        self.fov = self.model_fov = FovConfig()
         self.ckpt = SimpleNamespace(input_range=input_range)
         self.occupancy = np.zeros(self.grid.shape, np.float32) if occupancy is None else occupancy
         self.obstacle_grid = np.zeros(self.grid.bev_shape, np.int8) if obstacle_grid is None else obstacle_grid
@@ -98,6 +99,9 @@ class FakePredictor:
     def set_radar_pose_in_grid(self, xyz, rpy) -> None:
         self.radar_pose = RadarPose(xyz, rpy)
         self.mount_ground_z = mounting_ground(self.grid, self.obstacle, float(self.radar_pose.xyz[2]))
+
+    def set_field_of_view(self, fov) -> None:
+        self.fov = fov  # recorded only: the stand-in's visible cells are those of its obstacle grid
 
     def to_grid(self, points: np.ndarray) -> np.ndarray:
         return self.radar_pose.to_grid(points)
