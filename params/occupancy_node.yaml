@@ -6,6 +6,9 @@ occupancy_node:
     input_topic: /radar/points        # * radar sensor_msgs/PointCloud2 (sensor-data QoS)
     radar_frame: ""                   # frame_id the clouds must carry; "" accepts any (first one logged)
     sensor: sim                       # * sim | ti_iwr6843 | conti_ars548 | oculii_eagle | zf_frgen21 | my.yaml
+    fov:                              # the grid's field of view (-1 outside); 0 = the sensor preset's
+      max_range: 0.0                  # * metres: the radar's reach (ti_iwr6843 25, the others the model's 80)
+      azimuth_half: 0.0               # * degrees (sim 56, the others 60)
     checkpoint: ""                    # * model checkpoint (.pt); "" = bundled rolls_core/weights/default.pt
     backend: torch                    # * torch | onnxruntime (the onnx extra, docs/readme/export.md)
     precision: fp32                   # * fp32 | bf16 | auto: the plane backbones in bfloat16 (docs/readme/node.md)

@@ -52,7 +52,13 @@ PARAMS: tuple[ParamSpec, ...] = (
               "(the first cloud's frame is logged)"),
     ParamSpec("sensor", "sim", "str",
               "radar sensor preset: sim, ti_iwr6843, conti_ars548, oculii_eagle, zf_frgen21 or a preset YAML "
-              "file; its power/Doppler fields, unit and mapping onto the model's power scale", runtime=False),
+              "file; its power/Doppler fields, unit and mapping onto the model's power scale, its field of view "
+              "and reach", runtime=False),
+    ParamSpec("fov.max_range", 0.0, "float", "metres: the radar's reach in your configuration, /rolls/occupancy is -1 "
+              "past it; 0 = the sensor preset's (ti_iwr6843: 25 m), else the model's (80 m)", low=0.0, high=1000.0,
+              runtime=False),
+    ParamSpec("fov.azimuth_half", 0.0, "float", "degrees: half the radar's horizontal field of view, -1 outside it; "
+              "0 = the sensor preset's (sim 56, the others 60)", low=0.0, high=180.0, runtime=False),
     ParamSpec("checkpoint", "", "str", "model checkpoint (.pt); empty = the bundled default model",
               runtime=False),
     ParamSpec("backend", "torch", "str",

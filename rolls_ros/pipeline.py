@@ -25,7 +25,7 @@ from __future__ import annotations
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import partial
 from typing import Any, Callable
 
@@ -138,12 +138,16 @@ class OccupancyPipeline:
         while the worker may be mid-cloud). The Predictor, which is not thread-safe, gets the new
         radar pose from the worker before its next cloud (:meth:`process`). The ``sensor`` preset
         is loaded here (a bad name or YAML raises :class:`RollsError`); ``fields.power`` /
-        ``fields.doppler`` override its fields; its azimuth and reach set the field of view
-        (:func:`rolls_core.sensors.sensor_fov`: unknown past the radar's range)."""
+        ``fields.doppler`` override its fields; its azimuth and reach (or ``fov.azimuth_half`` /
+        ``fov.max_range`` when set) make the field of view (:func:`rolls_core.sensors.sensor_fov`:
+        unknown past the radar's range)."""
         xyz, rpy = config.extrinsic
         same = self.sensor is not None and config["sensor"] == self.config["sensor"]
         sensor = self.sensor if same else load_sensor(config["sensor"])
-        fov = sensor_fov(self._model_fov, sensor) if self._model_fov is not None else None
+        reach, half = config["fov.max_range"], config["fov.azimuth_half"]  # 0: the preset's
+        seen = replace(sensor, **({"max_range_m": float(reach)} if reach > 0 else {}),
+                       **({"azimuth_half_deg": float(half)} if half > 0 else {}))
+        fov = sensor_fov(self._model_fov, seen) if self._model_fov is not None else None
         with self._config_lock:
             self._pending_fov = fov
             self.config = config

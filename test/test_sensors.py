@@ -256,6 +256,12 @@ def test_a_short_range_sensor_publishes_unknown_past_its_reach(tmp_path):
     assert (ti[rng > 25.0] == -1).all() and (ti[(rng < 24.0) & (az < 59.0)] >= 0).all()
     assert (grids["sim"][(rng > 26.0) & (rng < 50.0) & (az < 55.0)] >= 0).all()  # the model's 80 m
     assert pred.model_fov.max_range_m == 80.0 and pred.fov == pred.model_fov
+    # the node's parameters over the preset's: a TI configured for 40 m, a 45 deg half angle
+    cfg = NodeConfig().replace({"radar_to_grid.xyz": [0.0, 0.0, 0.5], "radar_to_grid.rpy": [0.0, 0.0, 0.0],
+                                "sensor": "ti_iwr6843", "fov.max_range": 40.0, "fov.azimuth_half": 45.0})
+    OccupancyPipeline(pred, cfg, c, rosbags_diagnostic_classes(c.typestore), log=lambda *a: None)
+    assert (pred.fov.max_range_m, pred.fov.azimuth_half_deg) == (40.0, 45.0)
+    assert not pred.visible[(rng < 39.0) & (az > 46.0)].any() and pred.visible[(rng < 39.0) & (az < 44.0)].all()
 
 
 # ---- the recorded training range in `rolls info` ------------------------------------------------
