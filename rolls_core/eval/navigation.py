@@ -251,7 +251,8 @@ def observed_truth(eval_points, origin, grid: GridSpec, scene: NavScene, obstacl
     (grid frame, inside the grid) seen from ``origin [3]``; ``max_rays`` / ``free_margin`` as
     in :func:`~rolls_core.labels.semantic.observed_free`. BEV truth (module docstring) over the
     scene's ground under each column, or over ``ground [X, Y]`` (grid-frame z; e.g. the frame's
-    terrain, :func:`terrain_ground`) when given."""
+    terrain, :func:`terrain_ground`) when given; ``in_sight``: the obstacle cells the radar at
+    ``scene.radar_xyz`` can see (:func:`radar_line_of_sight` through the voxels holding hits)."""
     from ..labels import height_map
     from ..labels.semantic import observed_free
 
