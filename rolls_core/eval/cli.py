@@ -721,7 +721,9 @@ def run(args: argparse.Namespace) -> int:
                        args.planar, args.truth_ground, args.ground_estimate)
     for name, m in results["mean"].items():
         print(f"rolls eval: {name}: " + ", ".join(f"{k} {m[k]:.4f}" for k in ("CD", "NFCD", "AR", "L2", "obs_iou",
-                                                                             "bev_obstacle_called_free", "height_mae")
+                                                                             "bev_obstacle_called_free",
+                                                                             "bev_obstacle_called_free_in_sight",
+                                                                             "height_mae")
                                                   if isinstance(m.get(k), float) and math.isfinite(m[k])))
     for seq, lines in results.get("skipped_clouds", {}).items():
         for line in lines:
