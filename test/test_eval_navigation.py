@@ -171,6 +171,8 @@ def test_line_of_sight_through_a_car_by_hand():
     wall[26, 4, 1] = True  # 2 m before it: hides it
     assert radar_line_of_sight(targets[2:3], wall, SIGHT, SIGHT_RADAR).tolist() == [False]
     assert radar_line_of_sight(np.zeros((0, 3), int), car, SIGHT, SIGHT_RADAR).shape == (0,)
+    many = np.tile(targets, (1000, 1))  # 6000 segments: two chunks, the same answers
+    assert radar_line_of_sight(many, car, SIGHT, SIGHT_RADAR).tolist() == seen.tolist() * 1000
 
 
 def test_observed_truth_marks_the_obstacle_hidden_behind_a_car_out_of_sight():

@@ -85,6 +85,7 @@ LOWER_IS_BETTER = ("obs_free_called_occupied", "ece", "bev_obstacle_called_free"
 # a target voxel is in the radar's sight when nothing blocks the segment up to this many voxel
 # edges (the xy edge) before it: a wall seen at a slant crosses its own neighbouring voxels
 SIGHT_MARGIN_VOXELS = 1.5
+SIGHT_CHUNK = 4096  # segments per vectorised pass of radar_line_of_sight (~100 samples each)
 
 
 @dataclass(frozen=True)
@@ -223,8 +224,12 @@ def radar_line_of_sight(targets: np.ndarray, blockers: np.ndarray, grid: GridSpe
     voxel of ``blockers [X, Y, Z]`` (bool) from one voxel edge past the radar to (not reaching)
     ``margin_voxels`` xy voxel edges before the centre, so the voxels next to the target (a wall
     seen at a slant) do not hide it. Sampled every half of the smallest voxel
-    edge; samples outside the grid block nothing. One vectorised pass over all segments."""
+    edge; samples outside the grid block nothing. Vectorised over the segments, a chunk of
+    ``SIGHT_CHUNK`` at a time (bounded memory for a dense LiDAR's many targets)."""
     t = np.asarray(targets, np.int64).reshape(-1, 3)
+    if len(t) > SIGHT_CHUNK:
+        return np.concatenate([radar_line_of_sight(t[i:i + SIGHT_CHUNK], blockers, grid, radar_xyz, margin_voxels)
+                               for i in range(0, len(t), SIGHT_CHUNK)])
     if len(t) == 0:
         return np.zeros(0, bool)
     r = np.asarray(radar_xyz, np.float64)[:3]
