@@ -167,6 +167,10 @@ class OccupancyPipeline:
             fov, self._pending_fov = self._pending_fov, None
         if fov is not None and fov != self.predictor.fov:
             self.predictor.set_field_of_view(fov)
+            if fov != self._model_fov:  # say once why the grid ends where it does
+                self._notice(f"fov {fov}", "info", f"field of view +-{fov.azimuth_half_deg:g} deg, "
+                             f"{fov.min_range_m:g} to {fov.max_range_m:g} m (sensor {self.config['sensor']!r}, "
+                             "fov.* parameters): /rolls/occupancy is -1 outside it")
         if pose is not None:
             self.predictor.set_radar_pose(*pose)
             grid_pose = self.predictor.radar_pose  # the radar in the grid frame (a legacy grid's differs)

@@ -259,7 +259,10 @@ def test_a_short_range_sensor_publishes_unknown_past_its_reach(tmp_path):
     # the node's parameters over the preset's: a TI configured for 40 m, a 45 deg half angle
     cfg = NodeConfig().replace({"radar_to_grid.xyz": [0.0, 0.0, 0.5], "radar_to_grid.rpy": [0.0, 0.0, 0.0],
                                 "sensor": "ti_iwr6843", "fov.max_range": 40.0, "fov.azimuth_half": 45.0})
-    OccupancyPipeline(pred, cfg, c, rosbags_diagnostic_classes(c.typestore), log=lambda *a: None)
+    logs = []
+    OccupancyPipeline(pred, cfg, c, rosbags_diagnostic_classes(c.typestore), log=lambda *a: logs.append(a))
+    assert [m for _, m in logs if m.startswith("field of view")] == [
+        "field of view +-45 deg, 0 to 40 m (sensor 'ti_iwr6843', fov.* parameters): /rolls/occupancy is -1 outside it"]
     assert (pred.fov.max_range_m, pred.fov.azimuth_half_deg) == (40.0, 45.0)
     assert not pred.visible[(rng < 39.0) & (az > 46.0)].any() and pred.visible[(rng < 39.0) & (az < 44.0)].all()
 
