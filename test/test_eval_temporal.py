@@ -37,11 +37,11 @@ def setup(tmp_path_factory):
     return root, bag, ckpt
 
 
-def _eval(setup, scans, tmp):
+def _eval(setup, scans, tmp, *extra):
     root, bag, ckpt = setup
-    out = tmp / f"k{scans}"
+    out = tmp / f"k{scans}{'_'.join(extra)}"
     assert main(["eval", "--checkpoint", str(ckpt), "--bag", str(bag), "--out", str(out), "--no-figures", "--quiet",
-                 "--scans", str(scans)]) == 0
+                 "--scans", str(scans), *extra]) == 0
     return json.loads((out / "metrics.json").read_text())
 
 
@@ -60,6 +60,13 @@ def test_eval_with_three_scans_records_the_temporal_figures(setup, tmp_path):
     for key in ("dynamic_precision", "dynamic_recall", "ego_velocity_error_median"):
         assert m3[key] == m1[key]
     assert m3["mean"]["rolls_stage1"] != m1["mean"]["rolls_stage1"] and m3["mean"]["raw_radar"] == m1["mean"]["raw_radar"]
+    assert m3["reference_scans"] == m1["reference_scans"] == 1
+    # --k-scan-references: the reference rows read the same three-scan cloud, the model is unchanged
+    r3 = _eval(setup, 3, tmp_path, "--k-scan-references")
+    assert r3["reference_scans"] == 3 and r3["mean"]["rolls_stage1"] == m3["mean"]["rolls_stage1"]
+    raw1, raw3 = m3["mean"]["raw_radar"], r3["mean"]["raw_radar"]
+    # the union of three scans' voxels holds the single scan's: more observed occupied voxels called
+    assert raw3["obs_recall"] > raw1["obs_recall"] and raw3["obs_precision"] != raw1["obs_precision"]
 
 
 def test_eval_default_reports_the_moving_detections_and_their_truth():

@@ -93,6 +93,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="radar scans per model input, 1..8, motion-compensated by the bag's /odom (else the "
                              "radar's Doppler); default: the first checkpoint's recorded K, else 1. The reference "
                              "rows read the single scan")
+    parser.add_argument("--k-scan-references", action="store_true",
+                        help="the reference radar rows (raw_radar, raw_radar_smear) read the models' K-scan cloud "
+                             "too: what accumulating scans gives without learning")
     parser.add_argument("--planar", action="store_true",
                         help="Doppler ego-velocity in the radar's xy plane (TI-like radars with a coarse elevation)")
     parser.add_argument("--truth-ground", choices=TRUTH_GROUNDS, default="plane",
@@ -238,7 +241,7 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
                  scene_out: dict | None = None, skipped_out: list | None = None,
                  radar_keep: tuple[float, ...] = (1.0,), points_out: dict | None = None, scans: int = 1,
                  planar: bool = False, temporal_out: dict | None = None,
-                 truth_ground: str = "plane") -> tuple[dict, dict | None, int]:
+                 truth_ground: str = "plane", k_scan_references: bool = False) -> tuple[dict, dict | None, int]:
     """Evaluate ``methods`` on one bag at each radar density of ``radar_keep``
     (:mod:`rolls_core.eval.density`). Returns ``({keep: {method: FrameMetrics}}, figure frame or
     None, frames)``; rows that do not read the radar are scored once and shared by every density;
@@ -250,7 +253,7 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
     ``scene_out`` (a dict) gets the bag's radar pose and mounting ground; ``points_out`` (a dict)
     gets ``{keep: [radar points per evaluated frame]}``. ``scans``: the learned models read the last
     ``scans`` radar scans (:class:`~rolls_core.eval.dynamic.BagTemporal`; the reference rows the
-    scan itself); ``temporal_out`` (a dict) gets its summary (``scans``, ``dynamic_*``,
+    scan itself, or with ``k_scan_references`` the same K-scan cloud); ``temporal_out`` (a dict) gets its summary (``scans``, ``dynamic_*``,
     ``ego_velocity_error_median``). ``truth_ground``: ``plane`` or ``terrain``
     (:mod:`~rolls_core.eval.navigation`); frames scored on the plane for want of ground truth count
     in ``gt_sources`` as ``terrain_fallback``."""
@@ -356,6 +359,9 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
         for ki, keep in enumerate(radar_keep):
             radar = thin(scan.radar, keep, order)  # every reference radar row of this density reads these points
             model_in = radar if scans == 1 else thin(model_radar, keep, model_order)
+            single = radar  # the downstream heads and the figure keep the scan itself
+            if k_scan_references and scans > 1:  # x y z power doppler of the K-scan cloud (the age left out)
+                radar = model_in[:, :5]
             if points_out is not None:
                 points_out.setdefault(keep, []).append(len(radar))
             for m in methods:
@@ -370,11 +376,11 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
                 frame.update(navigation_metrics(pred, observed, iou_gt))
                 sums[keep][m.name].add(frame)
                 if ki == 0 and m.downstream is not None and gt is not None:
-                    m.downstream.add_frame(radar if m.input == "radar" else lidar_in, gt, bev)
+                    m.downstream.add_frame(single if m.input == "radar" else lidar_in, gt, bev)
                 if ki == 0 and scan.index == figure_index:
                     occs[m.name], grids[m.name] = pred.occupancy, pred.obstacle_grid
             if ki == 0 and scan.index == figure_index:
-                figure = {"index": scan.index, "radar": radar, "lidar": lidar_in, "eval": eval_pts, "occupancy": occs,
+                figure = {"index": scan.index, "radar": single, "lidar": lidar_in, "eval": eval_pts, "occupancy": occs,
                           "obstacle_grid": grids, "truth": observed}
         bar.update(1)
     bar.close()
@@ -556,7 +562,7 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
              device: str = "cpu", figures: bool = True, progress: bool = True, bev_band=None,
              label_table: str | None = None, elevation_smear_deg: float | None = None, sensor: str | None = None,
              radar_keep="1", scans: int | None = None, planar: bool = False, truth_ground: str = "plane",
-             ground_estimate: str | None = None) -> dict:
+             ground_estimate: str | None = None, k_scan_references: bool = False) -> dict:
     """Everything ``rolls eval`` does; returns the results dict written to ``metrics.json``.
 
     The navigation metrics use the field of view and obstacle band of the first learned model
@@ -570,7 +576,9 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
     ``dynamic_precision``, ``dynamic_recall`` (pooled over the bags) and
     ``ego_velocity_error_median`` (median of the bags'), per bag in ``temporal``.
     ``ground_estimate``: replaces the learned models' ``obstacle.ground_estimate`` (and so every
-    row's band, :class:`~rolls_core.inference.ObstacleConfig`); None keeps the first model's."""
+    row's band, :class:`~rolls_core.inference.ObstacleConfig`); None keeps the first model's.
+    ``k_scan_references``: the reference radar rows read the K-scan cloud too
+    (``metrics.json["reference_scans"]``: K, else 1)."""
     import copy
 
     from ..config import from_dict, to_dict
@@ -647,7 +655,7 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
         gt_source[seq], scenes[seq], skipped[seq], counts, temporal[seq] = {}, {}, [], {}, {}
         sums, fig, n = evaluate_bag(bag, all_methods, cfg, eval_topic, stride, max_frames, progress, figures,
                                     gt_source[seq], fov, obstacle, scenes[seq], skipped[seq], keeps, counts,
-                                    scans, planar, temporal[seq], truth_ground)
+                                    scans, planar, temporal[seq], truth_ground, k_scan_references)
         for k in keeps:
             per_keep[k][seq] = {name: fm.summary() for name, fm in sums[k].items()}
             points[k][seq] = counts[k]
@@ -664,6 +672,7 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
         results["by_radar_keep"] = {f"{k:g}": v for k, v in by_keep.items()}
     results["radar_points_per_frame"] = {f"{k:g}": v for k, v in points.items()}
     results.update(temporal_results(temporal, scans))
+    results["reference_scans"] = scans if k_scan_references else 1
     results["methods"] = {m.name: m.info for m in all_methods}
     results["navigation"] = {"fov": to_dict(fov), "obstacle": to_dict(obstacle), "scenes": scenes,
                              "truth_ground": truth_ground}
@@ -718,7 +727,7 @@ def run(args: argparse.Namespace) -> int:
     results = evaluate(args.checkpoint, args.bag, args.out, args.methods, args.preset, args.eval_topic, args.stride,
                        args.max_frames, args.device, not args.no_figures, not args.quiet, args.bev_band,
                        args.label_table, args.elevation_smear_deg, args.sensor, args.radar_keep, args.scans,
-                       args.planar, args.truth_ground, args.ground_estimate)
+                       args.planar, args.truth_ground, args.ground_estimate, args.k_scan_references)
     for name, m in results["mean"].items():
         print(f"rolls eval: {name}: " + ", ".join(f"{k} {m[k]:.4f}" for k in ("CD", "NFCD", "AR", "L2", "obs_iou",
                                                                              "bev_obstacle_called_free",
