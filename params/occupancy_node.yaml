@@ -40,7 +40,7 @@ occupancy_node:
     temporal:                         # several scans per model input (docs/readme/temporal.md)
       k: 0                            # * scans per input, 1..8 (1 = the current scan alone); 0 = the checkpoint's
       max_age: 0.5                    # * s: the oldest scan used
-      planar: false                   # * Doppler fit in the radar's xy plane (true for TI-like radars)
+      planar: false                   # * Doppler fit in the radar's xy plane (on by itself for ti_iwr6843)
     odom_topic: ""                    # * nav_msgs/Odometry for the ego motion; "" = the radar's own Doppler
     dynamic:
       threshold: 0.5                  # * m/s of ego-compensated radial velocity: moving

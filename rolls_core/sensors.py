@@ -60,6 +60,9 @@ class SensorPreset:
         max_range_m: the sensor's reach in its usual configuration (horizontal, m), or None (the
             model's field of view, :class:`rolls_core.inference.FovConfig`): the node publishes
             unknown past it, and ``rolls eval`` scores inside it (:func:`sensor_fov`).
+        doppler_planar: the Doppler ego-velocity is fitted in the radar's xy plane (a radar whose
+            elevation is too coarse for a 3D fit; the node's ``temporal.planar`` and ``rolls eval
+            --planar`` are then on whatever they say).
         typical_power: ``(p5, p50, p95)`` power per point in the sensor's own unit, measured on
             recordings, or None where not measured.
         typical_points: ``(p5, p50, p95)`` points per scan, or None where not measured.
@@ -77,6 +80,7 @@ class SensorPreset:
     elevation_sigma_deg: float = 1.5
     azimuth_half_deg: float = 56.0
     max_range_m: float | None = None
+    doppler_planar: bool = False
     typical_power: tuple[float, float, float] | None = None
     typical_points: tuple[float, float, float] | None = None
     description: str = ""
@@ -184,7 +188,7 @@ BUILTIN: dict[str, SensorPreset] = {p.name: p for p in (
                     "scenario/weather bags, points inside the default grid (per-scene medians 15 to 31 dB)"),
     SensorPreset(
         name="ti_iwr6843", power_fields=("intensity", "snr"), doppler_fields=("velocity", "doppler"),
-        power_unit="db_snr", elevation_sigma_deg=10.0, azimuth_half_deg=60.0, max_range_m=25.0,
+        power_unit="db_snr", elevation_sigma_deg=10.0, azimuth_half_deg=60.0, max_range_m=25.0, doppler_planar=True,
         typical_power=(6.0, 11.0, 26.0), typical_points=(25, 41, 65),
         description="TI IWR6843 with ti_mmwave_rospkg (intensity in dB); 412 handheld indoor scans: elevation "
                     "spread -30 to +20 deg (coarse elevation resolution), range p95 11 m indoors; 25 m "

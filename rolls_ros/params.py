@@ -105,7 +105,8 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("temporal.max_age", 0.5, "float", "seconds: the oldest scan used, before the current one",
               low=0.0, high=5.0, runtime=False),
     ParamSpec("temporal.planar", False, "bool", "fit the Doppler ego-velocity in the radar's xy plane (radars with a "
-              "coarse elevation, e.g. TI IWR6843)", runtime=False),
+              "coarse elevation); on by itself where the sensor preset says doppler_planar (ti_iwr6843)",
+              runtime=False),
     ParamSpec("odom_topic", "", "str", "nav_msgs/Odometry topic for the ego motion (reliable, depth 50); empty = no "
               "subscription: the ego velocity comes from the radar's Doppler", runtime=False),
     ParamSpec("dynamic.threshold", 0.5, "float", "m/s: a point whose ego-compensated radial velocity exceeds this "

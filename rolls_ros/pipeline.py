@@ -153,6 +153,7 @@ class OccupancyPipeline:
             self.config = config
             self.sensor = sensor
             self.temporal.elevation_sigma_deg = float(sensor.elevation_sigma_deg)  # the moving test's
+            self.temporal.planar = bool(config["temporal.planar"] or sensor.doppler_planar)
             self._aliases = config.aliases
             self._pending_pose = (list(xyz), list(rpy))
 

@@ -84,6 +84,13 @@ def test_the_field_of_view_is_the_sensors_azimuth_and_reach():
         sensor_fov(model, SensorPreset(max_range_m=0.2))  # a reach inside the minimum range
 
 
+def test_a_coarse_elevation_preset_fits_the_doppler_in_the_plane():
+    assert load_sensor("ti_iwr6843").doppler_planar and not load_sensor("sim").doppler_planar
+    for sensor, param, planar in (("sim", False, False), ("ti_iwr6843", False, True), ("sim", True, True)):
+        p, _, _ = _pipeline(sensor=sensor, **{"temporal.planar": param})
+        assert p.temporal.planar is planar, (sensor, param)
+
+
 def test_the_simulated_ti_radar_reaches_as_far_as_its_sensor_preset_says():
     from rolls_core.sim.presets import RADAR_PRESETS
 

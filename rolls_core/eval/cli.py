@@ -97,7 +97,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the reference radar rows (raw_radar, raw_radar_smear) read the models' K-scan cloud "
                              "too: what accumulating scans gives without learning")
     parser.add_argument("--planar", action="store_true",
-                        help="Doppler ego-velocity in the radar's xy plane (TI-like radars with a coarse elevation)")
+                        help="Doppler ego-velocity in the radar's xy plane (TI-like radars with a coarse elevation; "
+                             "on by itself where the sensor preset says doppler_planar, as ti_iwr6843 does)")
     parser.add_argument("--truth-ground", choices=TRUTH_GROUNDS, default="plane",
                         help="the BEV truth's obstacle band stands on the base frame's z = 0 plane (default), or on "
                              "each frame's terrain from its ground truth (a rising road is not an obstacle)")
@@ -328,6 +329,7 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
     empty = np.zeros((0, 5), np.float32)
     fixed = {m.name: complete(m.predict(empty, scene), None) for m in methods if m.input == "none"}
     bar = tqdm(total=len(chosen), desc=bag.name, disable=not progress, file=sys.stderr, dynamic_ncols=True)
+    planar = planar or cfg.data.radar_sensor(bag).doppler_planar  # a coarse-elevation radar: in its xy plane
     temporal = BagTemporal(bag, grid, np.asarray(report["extrinsic"]["T_grid_radar"]), scans, planar, with_age=True,
                            elevation_sigma_deg=cfg.data.radar_sensor(bag).elevation_sigma_deg)
     # pass 2: radar, the LiDAR topic's scan (LiDAR-input methods) and ground truth
