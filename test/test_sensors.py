@@ -61,6 +61,8 @@ def test_a_yaml_preset_round_trips(tmp_path):
     ("power_unit: linear\npower_range: [0, 10]\n", r"radar\.yaml: power_range: a linear power needs min > 0"),
     ("power_offset_db: loud\n", r"radar\.yaml\.power_offset_db: expected a number, got 'loud'"),
     ("power_fields: [rcs\n", r"radar\.yaml: not valid YAML at line 2"),
+    ("max_range_m: -3\n", r"radar\.yaml: max_range_m must be a positive number \(m\) or null, got -3"),
+    ("doppler_planar: maybe\n", r"radar\.yaml\.doppler_planar: expected true/false, got 'maybe'"),
 ])
 def test_a_bad_yaml_preset_gives_one_error_naming_file_and_key(tmp_path, text, message):
     path = tmp_path / "radar.yaml"
