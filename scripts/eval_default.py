@@ -30,9 +30,6 @@ HELDOUT = [("urban", "clear", 300, "default"), ("loop", "clear", 301, "default")
            ("urban", "clear", 310, "ti_iwr6843"), ("suburb", "clear", 311, "ti_iwr6843"),
            ("parking", "fog", 312, "ti_iwr6843"), ("urban", "clear", 320, "zf_frgen21"),
            ("mixed", "clear", 321, "zf_frgen21"), ("industrial", "clear", 322, "zf_frgen21")]
-# sensors whose elevation is too coarse for a 3D Doppler fit: the ego velocity is fitted in the
-# radar's xy plane (rolls eval --planar; the node's temporal.planar)
-PLANAR_SENSORS = ("ti_iwr6843",)
 MOTION_KEYS = ("scans", "dynamic_precision", "dynamic_recall", "ego_velocity_error_median", "dynamic_truth")
 COLUMNS = ("obs_iou", "obs_free_called_occupied", "ece", "bev_obstacle_f1", "bev_free_recall",
            "bev_obstacle_called_free", "bev_obstacle_called_free_in_sight", "height_mae")
@@ -102,7 +99,7 @@ def main() -> int:
             cmd = [sys.executable, "-m", "rolls_core.cli", "eval", "--checkpoint", f"{name}={ckpt}",
                    *[a for b in bags for a in ("--bag", str(b))], "--out", str(rep), "--sensor", sensor,
                    "--max-frames", str(args.max_frames), "--threads", str(args.threads), "--radar-keep", keep,
-                   "--truth-ground", args.truth_ground, *(["--planar"] if sensor in PLANAR_SENSORS else []),
+                   "--truth-ground", args.truth_ground,  # a TI preset fits its Doppler in the plane by itself
                    *(["--ground-estimate", args.ground_estimate] if args.ground_estimate else [])]
             log(" ".join(cmd))
             subprocess.run(cmd, check=True)

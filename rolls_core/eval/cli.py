@@ -303,7 +303,8 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
 
         skipped_out.extend(format_skipped(e) for e in report.get("skipped_clouds", []))
     ground_scans = [evals[i] for i in chosen[:3]]  # a legacy grid without a base frame fits its ground on them
-    fov = sensor_fov(fov, cfg.data.radar_sensor(bag))  # the radar's azimuth and reach: scored inside them
+    sensor = cfg.data.radar_sensor(bag)  # the preset that decodes this bag's radar
+    fov = sensor_fov(fov, sensor)  # the radar's azimuth and reach: scored inside them
     scene = scene_from_bag(bag, report, grid, fov, obstacle, np.concatenate(ground_scans))
     if scene_out is not None:
         scene_out.update(radar_xyz=scene.radar_xyz.round(6).tolist(), radar_rpy=scene.radar_rpy.round(6).tolist(),
@@ -329,9 +330,9 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
     empty = np.zeros((0, 5), np.float32)
     fixed = {m.name: complete(m.predict(empty, scene), None) for m in methods if m.input == "none"}
     bar = tqdm(total=len(chosen), desc=bag.name, disable=not progress, file=sys.stderr, dynamic_ncols=True)
-    planar = planar or cfg.data.radar_sensor(bag).doppler_planar  # a coarse-elevation radar: in its xy plane
+    planar = planar or sensor.doppler_planar  # a coarse-elevation radar: in its xy plane
     temporal = BagTemporal(bag, grid, np.asarray(report["extrinsic"]["T_grid_radar"]), scans, planar, with_age=True,
-                           elevation_sigma_deg=cfg.data.radar_sensor(bag).elevation_sigma_deg)
+                           elevation_sigma_deg=sensor.elevation_sigma_deg)
     # pass 2: radar, the LiDAR topic's scan (LiDAR-input methods) and ground truth
     for scan in iter_paired_scans(bag, cfg):
         model_radar = temporal.step(scan.radar, scan.radar_ns, scan.index in chosen_set)  # every scan: the buffer
