@@ -21,7 +21,7 @@ local_costmap:
       publish_frequency: 5.0
       transform_tolerance: 0.3
       robot_radius: 0.5
-      track_unknown_space: true            # -1 (outside the radar's view, a blind scan) stays unknown
+      track_unknown_space: true            # -1 (outside the radar's view, in its shadow, a blind scan) stays unknown
       trinary_costmap: false               # 0..64 are graded costs; 50 (a radar return) costs 195 of 254
       lethal_cost_threshold: 65            # the node's occupancy_3d.threshold 0.65 (Nav2's occupied_thresh)
       unknown_cost_value: 255

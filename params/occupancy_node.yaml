@@ -52,6 +52,8 @@ occupancy_node:
       max_ground_deviation: 0.4       # * m: a per-frame ground estimate further off is ignored
       terrain_slope: 0.2              # * rise per metre the terrain-following ground may take (terrain)
       return_floor: 65                # * least value of a cell holding a radar return at obstacle height (65: occupied)
+      occlusion: unknown              # * unknown | off: a would-be free cell behind a published obstacle is -1
+      occlusion_keep_free: 8          # * a shadowed cell published below this stays free (0: none does)
     diagnostics_period: 1.0           # * seconds between /diagnostics messages
     diagnostics:                      # /diagnostics levels (docs/readme/node.md)
       window: 5.0                     # seconds of recent input judged

@@ -21,6 +21,8 @@ from .grid import GridSpec
 DEFAULT_RADAR_MOUNT = ((3.6, 0.15, 0.7), tuple(math.radians(a) for a in (-0.3, -1.5, 0.8)))
 # ObstacleConfig.ground_estimate: what the band stands on (rolls_core.inference module docstring)
 GROUND_ESTIMATES = ("auto", "on", "off", "terrain")
+# ObstacleConfig.occlusion: what a would-be free cell behind a published obstacle becomes
+OCCLUSIONS = ("unknown", "off")
 
 
 def grid_pose_in_base(grid: GridSpec, record: dict | None, given: dict | None = None,

@@ -37,6 +37,17 @@ the grid's obstacle F1 from 0.38 to 0.41 (default radar), 0.19 to 0.20 (TI-like)
 obstacles published free do not change (a return was never free). A mounting whose band misses
 the grid's z range is refused (``RollsError``).
 
+The shadow (``occlusion: unknown``, default): a cell that would be published free (below
+``FREE_BELOW``) but lies behind a published obstacle (at least ``OCCUPIED_FROM``, with at least
+``SHADOW_MIN_NEIGHBOURS`` obstacle neighbours: a surface, not a lone return), on the ray from the
+radar, is published -1: the radar did not see it, and the value there is the model's prior for
+what the evaluation LiDAR, mounted higher, saw behind cars and walls (:class:`RadarShadow`). A
+shadowed cell below ``occlusion_keep_free`` (8: p < 0.08) stays free, where the model is sure
+without a line of sight; obstacles and undecided cells (25..64) keep their values. Measured on
+the held-out simulated worlds (docs/readme/model.md, "The shadow"), with the bundled model, the
+obstacles published free fall from 0.24 to 0.14 and the free cells published free from 0.88 to
+0.75. ``occlusion: off`` publishes the model's value everywhere in the field of view.
+
 The height map (grid z, m) is, by default (``height_source: occupancy``), the centre of each
 column's highest voxel with p >= 0.5, and the ground where no voxel is: on held-out simulated
 worlds that is closer to the evaluation LiDAR's highest return (``height_mae`` 0.36 m) than the
@@ -77,7 +88,7 @@ from .checkpoint import Checkpoint, load
 from .config import from_dict
 from .errors import RollsError
 from .export import BACKENDS
-from .frames import DEFAULT_RADAR_MOUNT, GROUND_ESTIMATES, grid_pose_in_base, ground_plane_z
+from .frames import DEFAULT_RADAR_MOUNT, GROUND_ESTIMATES, OCCLUSIONS, grid_pose_in_base, ground_plane_z
 from .geometry import from_xyz_rpy, invert, rpy_to_matrix, to_xyz_rpy
 from .grid import GridSpec
 
@@ -115,6 +126,17 @@ class _Bf16Backbone(nn.Module):
 HEIGHT_SOURCES = ("occupancy", "head")
 # Nav2's default free threshold (free_thresh 0.25) on the 0..100 grid: below this a cell is free
 FREE_BELOW = 25
+# Nav2's default occupied threshold (occupied_thresh 0.65): from this value up a cell is an obstacle
+OCCUPIED_FROM = 65
+# the shadow's polar sampling, in cell edges: along each ray, across rays at the farthest
+# visible cell, and how far before a cell's centre an obstacle must lie to hide it (half a
+# cell's diagonal and a little more: a cell never hides itself)
+SHADOW_STEP_CELLS = 0.35
+SHADOW_ARC_CELLS = 0.5
+SHADOW_MARGIN_CELLS = 0.75
+# a published obstacle casts a shadow when at least this many of its 8 neighbours are obstacles too:
+# a surface, not a speck (a lone return of clutter, a ghost or a pole hides no wedge)
+SHADOW_MIN_NEIGHBOURS = 2
 
 
 @dataclass
@@ -149,7 +171,9 @@ class ObstacleConfig:
     ground under the radar and from column to column).
     ``occupied``: probability at which a voxel counts as occupied for those estimates.
     ``return_floor``: the least value (0..100) of a visible cell holding a radar return at
-    obstacle height."""
+    obstacle height. ``occlusion``: ``unknown`` publishes -1 for a cell that would be free (at
+    least ``occlusion_keep_free``, below ``FREE_BELOW``) but lies behind a published obstacle, seen
+    from the radar (module docstring); ``off`` publishes the model's value there."""
 
     reference: str = "ground"
     band: tuple[float, float] = (0.25, 2.0)
@@ -160,6 +184,8 @@ class ObstacleConfig:
     min_ground_cells: int = 20
     return_floor: int = 65
     terrain_slope: float = 0.2
+    occlusion: str = "unknown"
+    occlusion_keep_free: int = 8
 
     def validate(self) -> None:
         if self.reference not in ("ground", "grid"):
@@ -175,6 +201,11 @@ class ObstacleConfig:
             raise RollsError(f"obstacle.max_ground_deviation_m must be >= 0, got {self.max_ground_deviation_m}")
         if not 0.0 <= self.terrain_slope <= 1.0:
             raise RollsError(f"obstacle.terrain_slope must be in [0, 1] (rise per metre), got {self.terrain_slope}")
+        if self.occlusion not in OCCLUSIONS:
+            raise RollsError(f"obstacle.occlusion must be one of {', '.join(OCCLUSIONS)}, got {self.occlusion!r}")
+        if not 0 <= self.occlusion_keep_free <= FREE_BELOW:
+            raise RollsError(f"obstacle.occlusion_keep_free must be in 0..{FREE_BELOW} (0: every shadowed free cell "
+                             f"is unknown), got {self.occlusion_keep_free}")
         if not FREE_BELOW <= self.return_floor <= 100:
             raise RollsError(f"obstacle.return_floor must be in {FREE_BELOW}..100 (below {FREE_BELOW} "
                              f"is free to Nav2), got {self.return_floor}")
@@ -250,6 +281,88 @@ def visible_cells(grid: GridSpec, fov: FovConfig, xyz, rpy) -> np.ndarray:
     rng = np.hypot(d[..., 0], d[..., 1])
     az = np.degrees(np.arctan2(d[..., 1], d[..., 0]))
     return (np.abs(az) <= fov.azimuth_half_deg) & (rng <= fov.max_range_m) & (rng >= fov.min_range_m)
+
+
+class RadarShadow:
+    """Which visible BEV cells lie behind an obstacle, seen from the radar at ``radar_xy`` (grid
+    frame, m), for the visible cells ``visible [X, Y]`` of ``grid``.
+
+    The cells are resampled onto polar rays from the radar (``SHADOW_STEP_CELLS`` apart along a
+    ray, rays ``SHADOW_ARC_CELLS`` apart at the farthest visible cell); along each ray a running
+    OR of the blocking cells gives, for every visible cell, whether the ray through its centre
+    crossed a blocking cell at least ``SHADOW_MARGIN_CELLS`` before it. Heights are not used: an
+    obstacle in the band hides what lies behind it in the band from a radar mounted inside the
+    band (a car 1.5 m tall seen from 0.8 m hides everything up to 2 m from twice its distance
+    on). The tables depend on the pose and the field of view only; :func:`radar_shadow` caches them."""
+
+    def __init__(self, grid: GridSpec, radar_xy, visible: np.ndarray):
+        X, Y = grid.bev_shape
+        cell = float(min(grid.voxel_size[0], grid.voxel_size[1]))
+        rx, ry = (float(v) for v in np.asarray(radar_xy, np.float64).reshape(-1)[:2])
+        cx, cy = np.meshgrid(grid.axis_centers(0), grid.axis_centers(1), indexing="ij")
+        vis = np.flatnonzero(np.asarray(visible, bool).reshape(-1))
+        self._size = X * Y
+        self._vis = vis
+        dx, dy = cx.reshape(-1)[vis] - rx, cy.reshape(-1)[vis] - ry
+        r = np.hypot(dx, dy)
+        if vis.size == 0:
+            self._rays = np.zeros((0, 0), np.int64)
+            self._lookup = np.zeros(0, np.int64)
+            return
+        a0 = float(np.arctan2(dy.sum(), dx.sum())) if np.hypot(dy.sum(), dx.sum()) > 1e-9 else 0.0
+        a = np.angle(np.exp(1j * (np.arctan2(dy, dx) - a0)))  # about the mean direction: no wrap inside
+        r_max = float(r.max()) + cell
+        n_r = int(np.ceil(r_max / (SHADOW_STEP_CELLS * cell))) + 1
+        a_lo, a_hi = float(a.min()), float(a.max())
+        n_a = max(2, int(np.ceil((a_hi - a_lo) * r_max / (SHADOW_ARC_CELLS * cell))) + 1)
+        ray_a = a0 + np.linspace(a_lo, a_hi, n_a)
+        ray_r = np.arange(n_r) * (SHADOW_STEP_CELLS * cell)
+        px = rx + ray_r[None, :] * np.cos(ray_a)[:, None]
+        py = ry + ray_r[None, :] * np.sin(ray_a)[:, None]
+        i = np.floor((px - grid.x_range[0]) / grid.voxel_size[0]).astype(np.int64)
+        j = np.floor((py - grid.y_range[0]) / grid.voxel_size[1]).astype(np.int64)
+        inside = (i >= 0) & (i < X) & (j >= 0) & (j < Y)
+        self._rays = np.where(inside, i * Y + j, self._size)  # [n_a, n_r] flat cell, or the sentinel
+        k = np.floor((r - SHADOW_MARGIN_CELLS * cell) / (SHADOW_STEP_CELLS * cell)).astype(np.int64)
+        ray = np.rint((a - a_lo) / max(a_hi - a_lo, 1e-12) * (n_a - 1)).astype(np.int64)
+        # a cell nearer the radar than the margin is never hidden: it reads the sentinel column
+        self._lookup = np.where(k >= 0, ray * (n_r + 1) + np.clip(k, 0, n_r - 1), ray * (n_r + 1) + n_r)
+
+    def hidden(self, blocking: np.ndarray) -> np.ndarray:
+        """``[X, Y]`` bool: visible cells behind a cell of ``blocking [X, Y]`` (bool)."""
+        out = np.zeros(self._size, bool)
+        if self._vis.size:
+            b = np.append(np.asarray(blocking, bool).reshape(-1), False)[self._rays]
+            behind = np.logical_or.accumulate(b, axis=1)
+            behind = np.concatenate([behind, np.zeros((behind.shape[0], 1), bool)], axis=1)
+            out[self._vis] = behind.reshape(-1)[self._lookup]
+        return out.reshape(np.shape(blocking))
+
+
+def solid_cells(cells: np.ndarray, min_neighbours: int = SHADOW_MIN_NEIGHBOURS) -> np.ndarray:
+    """``[X, Y]`` bool: the cells of ``cells [X, Y]`` (bool) with at least ``min_neighbours`` of
+    their 8 neighbours in ``cells`` too."""
+    c = np.asarray(cells, bool)
+    p = np.pad(c, 1).astype(np.uint8)
+    X, Y = c.shape
+    n = sum(p[1 + di:1 + di + X, 1 + dj:1 + dj + Y] for di in (-1, 0, 1) for dj in (-1, 0, 1) if di or dj)
+    return c & (n >= min_neighbours)
+
+
+_SHADOWS: dict = {}
+
+
+def radar_shadow(grid: GridSpec, radar_xy, visible: np.ndarray) -> RadarShadow:
+    """The :class:`RadarShadow` of the radar at ``radar_xy`` over ``visible``, built once per pose
+    and field of view (the last few kept)."""
+    xy = tuple(round(float(v), 6) for v in np.asarray(radar_xy, np.float64).reshape(-1)[:2])
+    key = (grid, xy, np.packbits(np.asarray(visible, bool)).tobytes())
+    shadow = _SHADOWS.get(key)
+    if shadow is None:
+        if len(_SHADOWS) >= 8:
+            _SHADOWS.pop(next(iter(_SHADOWS)))
+        shadow = _SHADOWS[key] = RadarShadow(grid, xy, visible)
+    return shadow
 
 
 def _bands_overlap_grid(grid: GridSpec, lo: float, hi: float) -> bool:
@@ -376,14 +489,17 @@ def band_ground(grid: GridSpec, cfg: ObstacleConfig, occupancy: np.ndarray, visi
 
 
 def band_grid(grid: GridSpec, cfg: ObstacleConfig, occupancy: np.ndarray, visible: np.ndarray,
-              ground_z: float | None, radar_points: np.ndarray | None = None) -> np.ndarray:
+              ground_z: float | None, radar_points: np.ndarray | None = None, radar_xy=None) -> np.ndarray:
     """``[X, Y]`` int8 obstacle grid: the peak of ``occupancy [X, Y, Z]`` over the band above
     ``ground_z`` (a float, or an ``[X, Y]`` per-column ground; see :func:`band_ground`), -1 outside
     ``visible [X, Y]``, and at least ``cfg.return_floor`` in visible cells holding a point of
     ``radar_points [N, >=3]`` (grid frame, m; NaN rows ignored) whose z lies in the band. Over a
     per-column ground a voxel is in the band from its centre up (not its top): the voxel holding
     a sloping road reaches up to a voxel above the road, and is not an obstacle; on flat ground the
-    two rules take the same voxels."""
+    two rules take the same voxels. With ``cfg.occlusion`` ``unknown`` and ``radar_xy`` (the
+    radar's grid-frame xy) given, a cell from ``cfg.occlusion_keep_free`` up to below ``FREE_BELOW``
+    behind a :func:`solid_cells` cell of at least ``OCCUPIED_FROM`` (:class:`RadarShadow`) is -1: the
+    radar did not see it."""
     lo, hi = cfg.band_z(ground_z)
     vz = grid.voxel_size[2]
     z_lo = grid.z_range[0] + np.arange(grid.shape[2]) * vz  # voxel bottoms
@@ -418,6 +534,11 @@ def band_grid(grid: GridSpec, cfg: ObstacleConfig, occupancy: np.ndarray, visibl
             flat = out.reshape(-1)
             flat[cells] = np.maximum(flat[cells], cfg.return_floor)
     out[~visible] = -1
+    if cfg.occlusion == "unknown" and radar_xy is not None:
+        blocking = out >= OCCUPIED_FROM
+        if np.count_nonzero(blocking) > SHADOW_MIN_NEIGHBOURS:
+            hidden = radar_shadow(grid, radar_xy, visible).hidden(solid_cells(blocking))
+            out[hidden & (out >= cfg.occlusion_keep_free) & (out < FREE_BELOW)] = -1
     return out
 
 
@@ -429,7 +550,7 @@ def obstacle_band(grid: GridSpec, cfg: ObstacleConfig, occupancy: np.ndarray, vi
     ``radar_xy``) over the mounting ground ``mount_ground_z`` (grid-frame z, m), and the
     radar-return floor from ``radar_points [N, >=3]`` (grid frame) when given. Pure."""
     ground, _ = band_ground(grid, cfg, occupancy, visible, mount_ground_z, radar_xy)
-    return band_grid(grid, cfg, occupancy, visible, ground, radar_points), ground
+    return band_grid(grid, cfg, occupancy, visible, ground, radar_points, radar_xy), ground
 
 
 def mounting_ground(grid: GridSpec, cfg: ObstacleConfig, radar_z: float, ground_z: float | None = None) -> float:
@@ -841,7 +962,8 @@ class Predictor:
         t3s = time.perf_counter()
         ground, source = band_ground(self.grid, self.obstacle, occupancy, self.visible, self.mount_ground_z,
                                      self.radar_pose.xyz[:2])
-        obstacle = band_grid(self.grid, self.obstacle, occupancy, self.visible, ground, pts.cpu().numpy())
+        obstacle = band_grid(self.grid, self.obstacle, occupancy, self.visible, ground, pts.cpu().numpy(),
+                             self.radar_pose.xyz[:2])
         ground_map = ground if source == "terrain" else None
         if ground_map is not None:
             ground = float(self.mount_ground_z)

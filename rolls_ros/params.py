@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from rolls_core.errors import RollsError
-from rolls_core.frames import DEFAULT_RADAR_MOUNT, GROUND_ESTIMATES
+from rolls_core.frames import DEFAULT_RADAR_MOUNT, GROUND_ESTIMATES, OCCLUSIONS
 
 NODE_NAME = "occupancy_node"
 DEVICES = ("cpu", "cuda", "auto")
@@ -128,6 +128,11 @@ PARAMS: tuple[ParamSpec, ...] = (
               runtime=False),
     ParamSpec("obstacle.return_floor", 65, "int", "least /rolls/occupancy value of a visible cell holding a radar "
               "return at obstacle height (25 or more: never free to Nav2)", low=25, high=100, runtime=False),
+    ParamSpec("obstacle.occlusion", "unknown", "str", "a /rolls/occupancy cell that would be free but lies behind a "
+              "published obstacle, seen from the radar: unknown = -1 (the radar did not see it), off = the model's "
+              "value", choices=OCCLUSIONS, runtime=False),
+    ParamSpec("obstacle.occlusion_keep_free", 8, "int", "a shadowed cell the model publishes below this stays free "
+              "(obstacle.occlusion: unknown; 0 = every shadowed free cell is unknown)", low=0, high=25, runtime=False),
     ParamSpec("diagnostics_period", 1.0, "float", "seconds between /diagnostics messages", low=0.1, high=60.0,
               runtime=False),
     ParamSpec("diagnostics.window", 5.0, "float", "seconds of recent input the /diagnostics level judges "
@@ -246,7 +251,9 @@ class NodeConfig:
         return {"ground_estimate": self.values["obstacle.ground_estimate"],
                 "max_ground_deviation_m": self.values["obstacle.max_ground_deviation"],
                 "terrain_slope": self.values["obstacle.terrain_slope"],
-                "return_floor": self.values["obstacle.return_floor"]}
+                "return_floor": self.values["obstacle.return_floor"],
+                "occlusion": self.values["obstacle.occlusion"],
+                "occlusion_keep_free": self.values["obstacle.occlusion_keep_free"]}
 
     @property
     def temporal(self) -> dict:

@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from rolls_core.eval.cli import TRUTH_GROUNDS  # noqa: E402 - the repository on the path first
-from rolls_core.frames import GROUND_ESTIMATES  # noqa: E402
+from rolls_core.frames import GROUND_ESTIMATES, OCCLUSIONS  # noqa: E402
 # (scenario, weather, seed, radar preset); seeds 300-303 are the earlier held-out table's worlds
 HELDOUT = [("urban", "clear", 300, "default"), ("loop", "clear", 301, "default"), ("rural", "clear", 302, "default"),
            ("urban", "fog", 303, "default"), ("suburb", "clear", 304, "default"), ("parking", "clear", 305, "default"),
@@ -74,6 +74,9 @@ def main() -> int:
                     help="rolls eval --truth-ground: the BEV truth's band over the z = 0 plane or each frame's terrain")
     ap.add_argument("--ground-estimate", choices=GROUND_ESTIMATES, default=None,
                     help="rolls eval --ground-estimate: what every row's obstacle band stands on (default: the model's)")
+    ap.add_argument("--occlusion", choices=OCCLUSIONS, default=None,
+                    help="rolls eval --occlusion: a would-be free cell behind a published obstacle is unknown, or "
+                         "keeps its value (off) (default: the model's)")
     args = ap.parse_args()
     from rolls_core.experiments import ensure_bag
     from rolls_core.sensors import bag_sensor
@@ -90,7 +93,8 @@ def main() -> int:
     lines = [f"# Held-out navigation metrics of `{ckpt}`", "",
              f"`python scripts/eval_default.py --checkpoint {args.checkpoint}` ({args.max_frames} scans per bag; "
              f"BEV truth over the {'terrain' if args.truth_ground == 'terrain' else 'z = 0 plane'}"
-             + (f"; the band on `--ground-estimate {args.ground_estimate}`" if args.ground_estimate else "") + ").", ""]
+             + (f"; the band on `--ground-estimate {args.ground_estimate}`" if args.ground_estimate else "")
+             + (f"; `--occlusion {args.occlusion}`" if args.occlusion else "") + ").", ""]
     rows = [name, f"{name}_no_input", "all_occupied", "ground_prior", "raw_radar", "raw_radar_smear"]
     for sensor, bags in groups.items():
         rep = args.out / sensor
@@ -100,7 +104,8 @@ def main() -> int:
                    *[a for b in bags for a in ("--bag", str(b))], "--out", str(rep), "--sensor", sensor,
                    "--max-frames", str(args.max_frames), "--threads", str(args.threads), "--radar-keep", keep,
                    "--truth-ground", args.truth_ground,  # a TI preset fits its Doppler in the plane by itself
-                   *(["--ground-estimate", args.ground_estimate] if args.ground_estimate else [])]
+                   *(["--ground-estimate", args.ground_estimate] if args.ground_estimate else []),
+                   *(["--occlusion", args.occlusion] if args.occlusion else [])]
             log(" ".join(cmd))
             subprocess.run(cmd, check=True)
         m = json.loads((rep / "metrics.json").read_text())
@@ -108,10 +113,11 @@ def main() -> int:
             raise SystemExit(f"eval-default: {rep} was scored with --truth-ground "
                              f"{m.get('navigation', {}).get('truth_ground', 'plane')}, not {args.truth_ground}: "
                              "give another --out (or delete that folder)")
-        scored_on = m.get("navigation", {}).get("obstacle", {}).get("ground_estimate")
-        if args.ground_estimate and scored_on != args.ground_estimate:
-            raise SystemExit(f"eval-default: {rep} was scored with --ground-estimate {scored_on}, not "
-                             f"{args.ground_estimate}: give another --out (or delete that folder)")
+        for key, wanted in (("ground_estimate", args.ground_estimate), ("occlusion", args.occlusion)):
+            scored_on = m.get("navigation", {}).get("obstacle", {}).get(key)
+            if wanted and scored_on != wanted:
+                raise SystemExit(f"eval-default: {rep} was scored with --{key.replace('_', '-')} {scored_on}, not "
+                                 f"{wanted}: give another --out (or delete that folder)")
         by_keep = m.get("by_radar_keep") or {str(m.get("radar_keep", 1)): {"mean": m["mean"], "acceptance": m.get("acceptance", {})}}
         motion = {k: m.get(k) for k in MOTION_KEYS}
         summary["groups"][sensor] = {"bags": [b.name for b in bags], "frames": m["frames"], "motion": motion,
@@ -134,6 +140,7 @@ def main() -> int:
 
     summary["truth_ground"] = args.truth_ground
     summary["ground_estimate"] = args.ground_estimate
+    summary["occlusion"] = args.occlusion
     write_atomic(args.out / "summary.json", json.dumps(summary, indent=1))
     write_atomic(args.out / "summary.md", "\n".join(lines))
     print("\n".join(lines))

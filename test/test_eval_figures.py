@@ -51,3 +51,33 @@ def test_failed_save_leaves_nothing(tmp_path, monkeypatch):
     with pytest.raises(OSError, match="disk full"):
         figures.save_figure(fig, tmp_path / "x.png")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_outcome_image_colours_each_observed_cell_by_hand(tmp_path):
+    from rolls_core.eval.figures import (HIDDEN_FREE, OUTCOMES, SHADOWED, PublishedGridRow, outcome_image,
+                                         published_grid_figure)
+
+    grid = GridSpec(x_range=(0, 2.0), y_range=(0, 2.0), z_range=(0, 0.4), voxel_size=0.4)  # 5 x 5 cells
+    g = np.full((5, 5), 10, np.int8)
+    g[0, 0], g[0, 1], g[0, 2], g[0, 3], g[0, 4] = 90, 10, 40, -1, 10  # obstacles: hit, free, undecided, shadow, hidden
+    g[1, 0], g[1, 1], g[1, 2], g[1, 3] = 90, 10, 40, -1  # free cells: the same outcomes
+    obst = np.zeros((5, 5), bool)
+    obst[0, :] = True
+    free = np.zeros((5, 5), bool)
+    free[1, :4] = True
+    sight = obst.copy()
+    sight[0, 4] = False
+    row = PublishedGridRow("by hand", g, obst, free, sight)
+    img = outcome_image(row)
+    colour = dict(OUTCOMES)
+    want = {(0, 0): "obstacle published occupied", (0, 1): "obstacle published free", (0, 2): "obstacle undecided",
+            (1, 0): "free published occupied", (1, 1): "free published free", (1, 2): "free undecided"}
+    for cell, name in want.items():
+        assert tuple(img[cell]) == pytest.approx(colour[name]), name
+    assert tuple(img[0, 3]) == pytest.approx(SHADOWED[1]) and tuple(img[1, 3]) == pytest.approx(SHADOWED[1])
+    assert tuple(img[0, 4]) == pytest.approx(HIDDEN_FREE[1])
+    assert (img[2:] == 0).all() and (img[1, 4] == 0).all()  # unobserved: black
+    no_sight = outcome_image(PublishedGridRow("by hand", g, obst, free))
+    assert tuple(no_sight[0, 4]) == pytest.approx(colour["obstacle published free"])
+    out = published_grid_figure(tmp_path / "grid.png", [row], grid)
+    assert out.is_file() and out.stat().st_size > 1000

@@ -1,5 +1,6 @@
 """The published grid never calls the unknown free: blind scans, the mounting ground, the band
-inside the grid, radar returns at obstacle height, and /rolls/occupancy_3d's size."""
+inside the grid, radar returns at obstacle height, the shadow behind an obstacle, and
+/rolls/occupancy_3d's size."""
 from __future__ import annotations
 
 import numpy as np
@@ -82,7 +83,7 @@ def test_blind_scans_publish_unknown_in_every_cell(bundled):
     # one point inside the grid is a scan: the field of view is published, not unknown
     out = p.process(_cloud(c, [(10, 0, 0, 10, 0)]))
     grid = occupancy_grid_to_numpy(out.messages[OCCUPANCY_TOPIC]).grid
-    assert not out.blind and (grid >= 0).sum() == out.result.visible.sum() > 1000
+    assert not out.blind and (grid >= 0).sum() == out.result.visible.sum() > 1000  # a lone return: no shadow
 
 
 def test_a_band_outside_the_grid_is_refused_at_start(legacy):
@@ -298,7 +299,8 @@ def test_the_node_stands_its_band_on_the_terrain_when_asked(bundled):
     assert b.result.ground_source == "terrain" and b.result.ground_map.shape == (128, 128)
     assert b.result.ground_z == a.result.ground_z == 0.0
     grid = occupancy_grid_to_numpy(b.messages[OCCUPANCY_TOPIC]).grid
-    assert (grid >= 0).sum() == b.result.visible.sum()
+    vis = b.result.visible  # published in the field of view, but for the points' shadow
+    assert (grid[~vis] == -1).all() and (grid[vis] >= 0).mean() > 0.6
     status = {kv.key: kv.value for kv in terrain.diagnostics((8, 0)).status[0].values}
     assert status["ground_from_terrain"] == "1"
 
@@ -316,3 +318,118 @@ def test_low_narrow_obstacles_stay_obstacles_over_the_terrain():
     terrain, _ = obstacle_band(grid, ObstacleConfig(ground_estimate="terrain"), occ, vis, 0.0, radar_xy=(3.6, 0.15))
     for cells in ((50, 40), (slice(60, 62), slice(40, 42))):
         assert (plane[cells] == 90).all() and (terrain[cells] == 90).all()
+
+
+def _open_road(p=0.15):
+    grid = GridSpec()  # ground-aligned: layer 0 [-0.2, 0.2) holds the road, the band is layers 1..5
+    occ = np.full(grid.shape, p, np.float32)
+    occ[:, :, 0] = 0.9
+    return grid, occ
+
+
+def test_an_obstacle_hides_what_lies_behind_it_from_the_radar():
+    """A wall 3.2 m wide 12.4 m ahead of the radar at (3.6, 0.15) over a road published 15: the
+    cells behind it, inside its wedge, are unknown (-1), not free; beside it and in front of it
+    the road stays free; behind it a second obstacle stays an obstacle, an undecided cell stays
+    undecided and a cell the model is sure of (5, below occlusion_keep_free) stays free;
+    ``occlusion: off`` and a call without the radar's position publish the model's values."""
+    grid, occ = _open_road()
+    occ[40, 60:68, 1:4] = 0.9  # x [16, 16.4), y [-1.6, 1.6), 0.2 .. 1.4 m up
+    occ[60, 64, 2] = 0.8  # an obstacle at x 24.2 m behind the wall
+    occ[50, 64, 2] = 0.4  # undecided behind the wall
+    occ[55, 63, 1:] = 0.05  # free and sure, behind the wall
+    vis = np.ones(grid.bev_shape, bool)
+    radar = (3.6, 0.15)
+    g, _ = obstacle_band(grid, ObstacleConfig(), occ, vis, 0.0, radar_xy=radar)
+    assert (g[40, 60:68] == 90).all()  # the wall
+    assert g[41, 64] == -1 and g[45, 64] == -1 and g[127, 64] == -1  # behind it: the whole ray
+    assert g[60, 64] == 80 and g[50, 64] == 40 and g[55, 63] == 5
+    assert (g[:40, 64] == 15).all() and (g[:, 90] == 15).all() and (g[41:, 20] == 15).all()  # in front, beside
+    hidden = np.argwhere(g == -1)
+    assert hidden[:, 0].min() == 41 and len(hidden) > 500
+    # inside the wedge: each hidden cell's ray meets the wall's face between the wall's ends
+    c = grid.cell_to_center(hidden)
+    t = (16.0 - radar[0]) / (c[:, 0] - radar[0])
+    y_at_wall = radar[1] + t * (c[:, 1] - radar[1])
+    assert (np.abs(y_at_wall) < 1.6 + 0.4).all()  # within a cell of the wall's ends
+    off, _ = obstacle_band(grid, ObstacleConfig(occlusion="off"), occ, vis, 0.0, radar_xy=radar)
+    plain, _ = obstacle_band(grid, ObstacleConfig(), occ, vis, 0.0)
+    assert (off == plain).all() and (off[41:, 64] >= 0).all() and off[45, 64] == 15
+    assert ((off == g) | (g == -1)).all()  # the shadow changes only free cells, to unknown
+    every, _ = obstacle_band(grid, ObstacleConfig(occlusion_keep_free=0), occ, vis, 0.0, radar_xy=radar)
+    assert every[55, 63] == -1 and ((every == g) | (every == -1)).all()
+    for bad in ({"occlusion": "maybe"}, {"occlusion_keep_free": 26}, {"occlusion_keep_free": -1}):
+        with pytest.raises(RollsError, match="occlusion"):
+            ObstacleConfig(**bad).validate()
+
+
+def test_a_lone_return_casts_no_shadow_and_a_row_of_returns_does():
+    grid, occ = _open_road()
+    vis = np.ones(grid.bev_shape, bool)
+    radar = (3.6, 0.15)
+    lone = np.array([[30.2, -10.2, 0.8, 10, 0]], np.float32)  # cell (75, 38), 0.8 m up: clutter, a pole
+    g, _ = obstacle_band(grid, ObstacleConfig(), occ, vis, 0.0, lone, radar_xy=radar)
+    assert g[75, 38] == 65 and (g[vis] >= 0).all()
+    row = np.array([[30.2, -10.2 + 0.4 * i, 0.8, 10, 0] for i in range(-2, 3)], np.float32)  # cells (75, 36..40)
+    g, _ = obstacle_band(grid, ObstacleConfig(), occ, vis, 0.0, row, radar_xy=radar)
+    assert (g[75, 36:41] == 65).all()
+    hidden = np.argwhere(g == -1)
+    assert len(hidden) > 50 and (hidden[:, 0] > 75).all()
+    far = grid.cell_to_center(hidden)  # all inside the row's wedge seen from the radar
+    bearing = np.degrees(np.arctan2(far[:, 1] - radar[1], far[:, 0] - radar[0]))
+    edges = np.degrees(np.arctan2(np.array([-11.2, -9.2]) - radar[1], 30.2 - radar[0]))
+    assert (bearing > edges[0] - 1.0).all() and (bearing < edges[1] + 1.0).all()
+    assert g[74, 38] == 15  # nearer the radar: free
+
+
+def test_solid_cells_by_hand():
+    from rolls_core.inference import solid_cells
+
+    c = np.zeros((6, 6), bool)
+    c[1, 1] = True  # alone
+    c[3, 1:5] = True  # a row: its ends have one neighbour, its inner cells two
+    assert np.argwhere(solid_cells(c)).tolist() == [[3, 2], [3, 3]]
+    assert np.argwhere(solid_cells(c, 1)).tolist() == [[3, 1], [3, 2], [3, 3], [3, 4]]
+    assert solid_cells(c, 0).sum() == 5
+
+
+def test_the_shadow_matches_a_finely_sampled_line_of_sight():
+    """RadarShadow against a brute-force ray march (1 cm steps) from the radar to every cell centre,
+    for three blocking cells and a field of view: the two disagree only at the wedges' edges."""
+    from rolls_core.inference import FovConfig, RadarShadow, visible_cells
+
+    grid = GridSpec()
+    radar = (3.6, 0.15)
+    vis = visible_cells(grid, FovConfig(), (*radar, 0.7), (0.0, 0.0, 0.0))
+    blocking = np.zeros(grid.bev_shape, bool)
+    blocking[[20, 60, 100], [64, 30, 100]] = True
+    fast = RadarShadow(grid, radar, vis).hidden(blocking)
+    cells = np.argwhere(vis)
+    centre = grid.cell_to_center(cells)
+    exact = np.zeros(grid.bev_shape, bool)
+    for b in np.argwhere(blocking):
+        lo = np.array([grid.x_range[0], grid.y_range[0]]) + b * 0.4
+        d = centre - radar
+        dist = np.hypot(d[:, 0], d[:, 1])
+        s = np.arange(0.0, 1.0, 0.0005)[None, :]
+        px, py = radar[0] + s * d[:, :1], radar[1] + s * d[:, 1:]
+        inside = (px >= lo[0]) & (px < lo[0] + 0.4) & (py >= lo[1]) & (py < lo[1] + 0.4)
+        inside &= (s * dist[:, None]) <= dist[:, None] - 0.3  # the margin before the centre
+        hit = inside.any(axis=1)
+        exact[cells[hit, 0], cells[hit, 1]] = True
+    assert not (fast & ~vis).any()
+    either = (fast | exact).sum()
+    # measured: 743 cells against 785, all 42 differing cells the exact march's (a ray grazing a
+    # blocking cell's corner): the polar rays hide a little less, never more
+    assert exact.sum() > 200 and (fast ^ exact).sum() <= 0.07 * either and (fast & ~exact).sum() <= 0.01 * either
+
+
+def test_the_occlusion_parameters_reach_the_predictor(bundled):
+    ob = _pipeline(bundled)[0].predictor.obstacle
+    assert (ob.occlusion, ob.occlusion_keep_free) == ("unknown", 8)  # the defaults
+    ob = _pipeline(bundled, {"obstacle.occlusion": "off", "obstacle.occlusion_keep_free": 0})[0].predictor.obstacle
+    assert (ob.occlusion, ob.occlusion_keep_free) == ("off", 0)
+    with pytest.raises(RollsError, match="obstacle.occlusion"):
+        NodeConfig().replace({"obstacle.occlusion": "hidden"})
+    with pytest.raises(RollsError, match="obstacle.occlusion_keep_free"):
+        NodeConfig().replace({"obstacle.occlusion_keep_free": 30})

@@ -15,7 +15,7 @@ from rolls_core.errors import RollsError
 from rolls_core.geometry import from_xyz_rpy, invert, transform_points
 from rolls_core.grid import GridSpec
 from rolls_core.inference import DEFAULT_RADAR_MOUNT, Predictor, grid_pose_in_base, radar_mount
-from rolls_core.inference import ObstacleConfig
+from rolls_core.inference import ObstacleConfig, radar_shadow
 from rolls_core.model import ModelConfig, RollsNet
 from rolls_ros.params import NodeConfig
 from rolls_ros.pipeline import OccupancyPipeline
@@ -179,7 +179,9 @@ def test_a_sparse_radar_never_puts_the_band_outside_the_grid(tmp_path):
             lo, hi = p.predictor.obstacle.band_z(r.ground_z)
             z0, z1 = p.grid.z_range
             assert z0 < hi and lo < z1 and abs(r.ground_z - p.predictor.mount_ground_z) <= 0.4 + 1e-9
-            assert (r.obstacle_grid[r.visible] >= 0).all()  # in view: never unknown
+            g = r.obstacle_grid  # in view: unknown only in the shadow of a published obstacle
+            shadow = radar_shadow(p.grid, p.predictor.radar_pose.xyz[:2], r.visible).hidden(g >= 65)
+            assert ((g >= 0) | shadow)[r.visible].all() and (g[r.visible] >= 0).mean() > 0.5
             grounds[k].append(r.ground_z)
     assert len(grounds["base"]) >= 4 and set(grounds["base"]) == {0.0}
 

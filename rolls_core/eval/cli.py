@@ -56,7 +56,7 @@ STAGE_METHODS = {"stage1": "rolls_stage1", "stage2": "rolls_stage2", "teacher": 
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from ..frames import GROUND_ESTIMATES
+    from ..frames import GROUND_ESTIMATES, OCCLUSIONS
 
     parser.add_argument("--checkpoint", action="append", default=[], metavar="[NAME=]CKPT",
                         help="a trained method's checkpoint (repeatable); NAME defaults from its stage and input")
@@ -106,6 +106,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="what every row's obstacle band stands on, as the node's obstacle.ground_estimate "
                              "(default: the first model's setting; terrain: a per-column ground that follows the "
                              "terrain)")
+    parser.add_argument("--occlusion", choices=OCCLUSIONS, default=None,
+                        help="what every row publishes for a would-be free cell behind a published obstacle, as the "
+                             "node's obstacle.occlusion (default: the first model's setting; unknown: -1, off: the "
+                             "model's value)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -565,7 +569,8 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
              device: str = "cpu", figures: bool = True, progress: bool = True, bev_band=None,
              label_table: str | None = None, elevation_smear_deg: float | None = None, sensor: str | None = None,
              radar_keep="1", scans: int | None = None, planar: bool = False, truth_ground: str = "plane",
-             ground_estimate: str | None = None, k_scan_references: bool = False) -> dict:
+             ground_estimate: str | None = None, k_scan_references: bool = False,
+             occlusion: str | None = None) -> dict:
     """Everything ``rolls eval`` does; returns the results dict written to ``metrics.json``.
 
     The navigation metrics use the field of view and obstacle band of the first learned model
@@ -580,6 +585,8 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
     ``ego_velocity_error_median`` (median of the bags'), per bag in ``temporal``.
     ``ground_estimate``: replaces the learned models' ``obstacle.ground_estimate`` (and so every
     row's band, :class:`~rolls_core.inference.ObstacleConfig`); None keeps the first model's.
+    ``occlusion``: replaces their ``obstacle.occlusion`` the same way (``off``: cells behind a
+    published obstacle keep their free value, as before the shadow rule).
     ``k_scan_references``: the reference radar rows read the K-scan cloud too
     (``metrics.json["reference_scans"]``: K, else 1)."""
     import copy
@@ -629,16 +636,25 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
         if unknown:
             raise RollsError(f"--methods: {unknown} not given (have {[m.name for m in loaded] + ['raw_radar']})")
         loaded = [m for m in loaded if m.name in methods]
+    overrides = {}
     if ground_estimate is not None:
-        from dataclasses import replace
-
         from ..frames import GROUND_ESTIMATES
 
         if ground_estimate not in GROUND_ESTIMATES:
             raise RollsError(f"--ground-estimate must be one of {', '.join(GROUND_ESTIMATES)}, got {ground_estimate!r}")
+        overrides["ground_estimate"] = ground_estimate
+    if occlusion is not None:
+        from ..frames import OCCLUSIONS
+
+        if occlusion not in OCCLUSIONS:
+            raise RollsError(f"--occlusion must be one of {', '.join(OCCLUSIONS)}, got {occlusion!r}")
+        overrides["occlusion"] = occlusion
+    if overrides:
+        from dataclasses import replace
+
         for m in loaded:
             if m.predictor is not None:
-                m.predictor.obstacle = replace(m.predictor.obstacle, ground_estimate=ground_estimate)
+                m.predictor.obstacle = replace(m.predictor.obstacle, **overrides)
     first = next((m.predictor for m in loaded if m.predictor is not None), None)
     if scans is None:
         from ..temporal import recorded_scans
@@ -730,7 +746,8 @@ def run(args: argparse.Namespace) -> int:
     results = evaluate(args.checkpoint, args.bag, args.out, args.methods, args.preset, args.eval_topic, args.stride,
                        args.max_frames, args.device, not args.no_figures, not args.quiet, args.bev_band,
                        args.label_table, args.elevation_smear_deg, args.sensor, args.radar_keep, args.scans,
-                       args.planar, args.truth_ground, args.ground_estimate, args.k_scan_references)
+                       args.planar, args.truth_ground, args.ground_estimate, args.k_scan_references,
+                       args.occlusion)
     for name, m in results["mean"].items():
         print(f"rolls eval: {name}: " + ", ".join(f"{k} {m[k]:.4f}" for k in ("CD", "NFCD", "AR", "L2", "obs_iou",
                                                                              "bev_obstacle_called_free",

@@ -190,6 +190,29 @@ OUTCOMES = (("obstacle published occupied", (1.0, 1.0, 1.0)), ("obstacle publish
             ("free published free", (0.1, 0.55, 0.2)), ("free undecided", (0.5, 0.5, 0.5)))
 # an obstacle published free that the radar could not see (out of its line of sight)
 HIDDEN_FREE = ("obstacle out of the radar's sight, published free", (0.55, 0.1, 0.55))
+# an observed cell published unknown: in the field of view, behind a published obstacle
+SHADOWED = ("observed cell published unknown (shadow)", (0.0, 0.75, 0.75))
+
+
+def outcome_image(row: PublishedGridRow) -> np.ndarray:
+    """``[X, Y, 3]`` float32 RGB of each observed cell's outcome at Nav2's thresholds (the colours of
+    :data:`OUTCOMES`; :data:`HIDDEN_FREE` over an obstacle published free out of the radar's sight
+    when the row gives ``truth_in_sight``; :data:`SHADOWED` over an observed cell published -1),
+    unobserved cells black."""
+    from .navigation import NAV2_FREE, NAV2_OCCUPIED
+
+    g = np.asarray(row.obstacle_grid)
+    pub_occ, pub_free = g >= NAV2_OCCUPIED, (g >= 0) & (g < NAV2_FREE)
+    undecided = ~pub_occ & ~pub_free
+    obst, free = np.asarray(row.truth_obstacle, bool), np.asarray(row.truth_free, bool)
+    out = np.zeros((*g.shape, 3), np.float32)
+    for (_, colour), mask in zip(OUTCOMES, (obst & pub_occ, obst & pub_free, obst & undecided, free & pub_occ,
+                                            free & pub_free, free & undecided)):
+        out[mask] = colour
+    out[(obst | free) & (g < 0)] = SHADOWED[1]
+    if row.truth_in_sight is not None:
+        out[obst & pub_free & ~np.asarray(row.truth_in_sight, bool)] = HIDDEN_FREE[1]
+    return out
 
 
 def published_grid_figure(path: str | Path, rows: list[PublishedGridRow], grid: GridSpec, dpi: int = 110) -> Path:
@@ -197,10 +220,11 @@ def published_grid_figure(path: str | Path, rows: list[PublishedGridRow], grid: 
     (0..100 grey scale, unknown -1 dark blue) with the observed obstacle cells outlined in red
     dots, and each observed cell coloured by its outcome at Nav2's thresholds (:data:`OUTCOMES`:
     red = an observed obstacle published free; purple, :data:`HIDDEN_FREE`, where the row gives
-    ``truth_in_sight``: one published free that the radar could not see), unobserved black."""
+    ``truth_in_sight``: one published free that the radar could not see; teal, :data:`SHADOWED`:
+    one published unknown, behind a published obstacle), unobserved black."""
     from matplotlib.patches import Patch
 
-    from .navigation import NAV2_FREE, NAV2_OCCUPIED
+    from .navigation import NAV2_FREE
 
     if not rows:
         raise RollsError("published_grid_figure: no rows to draw")
@@ -220,20 +244,17 @@ def published_grid_figure(path: str | Path, rows: list[PublishedGridRow], grid: 
         ax[0].scatter(c[:, 1], c[:, 0], s=1.5, c="r", linewidths=0)
         ax[0].set_title(f"{row.title}\npublished grid (white 100, black 0, blue unknown; red: observed obstacle)",
                         fontsize=9)
-        pub_occ, pub_free = g >= NAV2_OCCUPIED, (g >= 0) & (g < NAV2_FREE)
-        undecided = ~pub_occ & ~pub_free
-        out = np.zeros((*grid.bev_shape, 3), np.float32)
-        for (_, colour), mask in zip(OUTCOMES, (row.truth_obstacle & pub_occ, row.truth_obstacle & pub_free,
-                                                row.truth_obstacle & undecided, row.truth_free & pub_occ,
-                                                row.truth_free & pub_free, row.truth_free & undecided)):
-            out[mask] = colour
+        out = outcome_image(row)
+        pub_free = (g >= 0) & (g < NAV2_FREE)
         n_obst = int(row.truth_obstacle.sum())
         n_bad = int((row.truth_obstacle & pub_free).sum())
         title = f"against the observed truth: {n_bad} of {n_obst} obstacle cells published free"
         if row.truth_in_sight is not None:
             hidden = row.truth_obstacle & pub_free & ~np.asarray(row.truth_in_sight, bool)
-            out[hidden] = HIDDEN_FREE[1]
             title += f",\n{int(hidden.sum())} of them out of the radar's sight (purple)"
+        n_shadow = int(((row.truth_obstacle | row.truth_free) & (g < 0)).sum())
+        if n_shadow:
+            title += f"; {n_shadow} observed cells in the shadow (teal)"
         ax[1].imshow(out, origin="lower", extent=(y0, y1, x0, x1), interpolation="nearest", aspect="equal")
         ax[1].set_title(title, fontsize=9)
         for a in ax:
@@ -242,7 +263,9 @@ def published_grid_figure(path: str | Path, rows: list[PublishedGridRow], grid: 
             a.set_xlabel("y (m)")
             a.set_ylabel("x (m)")
         if r == 0:
-            shown = OUTCOMES + ((HIDDEN_FREE,) if any(x.truth_in_sight is not None for x in rows) else ())
+            shown = OUTCOMES + ((HIDDEN_FREE,) if any(x.truth_in_sight is not None for x in rows) else ()) \
+                + ((SHADOWED,) if any(((x.truth_obstacle | x.truth_free) & (np.asarray(x.obstacle_grid) < 0)).any()
+                                      for x in rows) else ())
             ax[1].legend(handles=[Patch(color=c, label=n) for n, c in shown], fontsize=7, loc="upper right",
                          framealpha=0.8, facecolor="black", labelcolor="white")
     fig.tight_layout()
