@@ -381,3 +381,25 @@ def test_rolls_eval_terrain_truth(report, tmp_path):
     assert terrain["obs_iou"] == pytest.approx(plane["obs_iou"])
     assert all(0.0 <= terrain[k] <= 1.0 for k in ("bev_free_recall", "bev_decided") if math.isfinite(terrain[k]))
     assert "each frame's terrain" in (out / "report.md").read_text()
+
+
+def test_rolls_eval_without_the_shadow(report, tmp_path):
+    """--occlusion off: the same frames scored on grids without the shadow (recorded); only free
+    cells turn -1 under it, so the 3D metrics and the obstacle precision / recall are the same and
+    the free recall and the obstacles published free are at least as high without it."""
+    from rolls_core.cli import main
+
+    out = tmp_path / "off"
+    ckpt = report["res"]["methods"]["rolls_stage1"]["checkpoint"]
+    assert main(["eval", "--quiet", "--no-figures", "--checkpoint", ckpt, "--bag", str(report["bag"]), "--out", str(out),
+                 "--occlusion", "off"]) == 0
+    res = json.loads((out / "metrics.json").read_text())
+    assert res["navigation"]["obstacle"]["occlusion"] == "off"
+    assert report["res"]["navigation"]["obstacle"]["occlusion"] == "unknown"
+    for row in ("rolls_stage1", "raw_radar_smear"):
+        on, off = report["res"]["mean"][row], res["mean"][row]
+        for k in ("obs_iou", "bev_obstacle_precision", "bev_obstacle_recall"):
+            assert off[k] == pytest.approx(on[k], nan_ok=True), (row, k)
+        for k in ("bev_free_recall", "bev_obstacle_called_free", "bev_decided"):
+            if math.isfinite(on[k]):
+                assert off[k] >= on[k] - 1e-12, (row, k)
