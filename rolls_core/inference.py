@@ -306,8 +306,8 @@ class RadarShadow:
         dx, dy = cx.reshape(-1)[vis] - rx, cy.reshape(-1)[vis] - ry
         r = np.hypot(dx, dy)
         if vis.size == 0:
-            self._rays = np.zeros((0, 0), np.int64)
-            self._lookup = np.zeros(0, np.int64)
+            self._rays = np.zeros((0, 0), np.int32)
+            self._lookup, self._near = np.zeros(0, np.int32), np.zeros(0, bool)
             return
         a0 = float(np.arctan2(dy.sum(), dx.sum())) if np.hypot(dy.sum(), dx.sum()) > 1e-9 else 0.0
         a = np.angle(np.exp(1j * (np.arctan2(dy, dx) - a0)))  # about the mean direction: no wrap inside
@@ -322,20 +322,19 @@ class RadarShadow:
         i = np.floor((px - grid.x_range[0]) / grid.voxel_size[0]).astype(np.int64)
         j = np.floor((py - grid.y_range[0]) / grid.voxel_size[1]).astype(np.int64)
         inside = (i >= 0) & (i < X) & (j >= 0) & (j < Y)
-        self._rays = np.where(inside, i * Y + j, self._size)  # [n_a, n_r] flat cell, or the sentinel
+        self._rays = np.where(inside, i * Y + j, self._size).astype(np.int32)  # [n_a, n_r] flat cell, or the sentinel
         k = np.floor((r - SHADOW_MARGIN_CELLS * cell) / (SHADOW_STEP_CELLS * cell)).astype(np.int64)
         ray = np.rint((a - a_lo) / max(a_hi - a_lo, 1e-12) * (n_a - 1)).astype(np.int64)
-        # a cell nearer the radar than the margin is never hidden: it reads the sentinel column
-        self._lookup = np.where(k >= 0, ray * (n_r + 1) + np.clip(k, 0, n_r - 1), ray * (n_r + 1) + n_r)
+        self._lookup = (ray * n_r + np.clip(k, 0, n_r - 1)).astype(np.int32)
+        self._near = k < 0  # nearer the radar than the margin: never hidden
 
     def hidden(self, blocking: np.ndarray) -> np.ndarray:
         """``[X, Y]`` bool: visible cells behind a cell of ``blocking [X, Y]`` (bool)."""
         out = np.zeros(self._size, bool)
         if self._vis.size:
             b = np.append(np.asarray(blocking, bool).reshape(-1), False)[self._rays]
-            behind = np.logical_or.accumulate(b, axis=1)
-            behind = np.concatenate([behind, np.zeros((behind.shape[0], 1), bool)], axis=1)
-            out[self._vis] = behind.reshape(-1)[self._lookup]
+            behind = np.logical_or.accumulate(b, axis=1).reshape(-1)
+            out[self._vis] = behind[self._lookup] & ~self._near
         return out.reshape(np.shape(blocking))
 
 
