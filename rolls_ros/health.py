@@ -189,6 +189,8 @@ class PipelineStats:
                 "last_error": self.last_error,
             }
             snap.update({k: int(v) for k, v in self.counters.items()})
+            if self.counters.get("cells_visible"):  # of the field of view, published -1 behind obstacles
+                snap["shadow_share"] = self.counters["cells_in_shadow"] / self.counters["cells_visible"]
             snap.update({f"errors.{k}": int(v) for k, v in self.errors.items()})
             snap.update(self._window(now))
         return snap

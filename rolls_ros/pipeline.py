@@ -309,6 +309,9 @@ class OccupancyPipeline:
         self.stats.count("clouds_processed")
         if result.ground_source:  # which ground the band stood on: "mount" or "frame"
             self.stats.count(f"ground_from_{result.ground_source}")
+        visible = result.obstacle_grid[result.visible]  # -1 in view: the radar's shadow (obstacle.occlusion)
+        self.stats.count("cells_visible", int(visible.size))
+        self.stats.count("cells_in_shadow", int(np.count_nonzero(visible < 0)))
         timings = {"decode": (t1 - t0) * 1e3, "transform": (t2 - t1) * 1e3, "predict": (t3 - t2) * 1e3,
                    "build": (t4 - t3) * 1e3, "total": (t4 - t0) * 1e3}
         return PipelineOutput(ns, result, messages, timings)

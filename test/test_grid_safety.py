@@ -433,3 +433,19 @@ def test_the_occlusion_parameters_reach_the_predictor(bundled):
         NodeConfig().replace({"obstacle.occlusion": "hidden"})
     with pytest.raises(RollsError, match="obstacle.occlusion_keep_free"):
         NodeConfig().replace({"obstacle.occlusion_keep_free": 30})
+
+
+def test_diagnostics_report_the_share_of_the_view_in_the_shadow(bundled):
+    """A wall of returns 12 m ahead, 0.8 m up: the cells behind it are -1 and /diagnostics says how
+    many of the visible cells were; with obstacle.occlusion off none are."""
+    rows = [(12.0, -3.0 + 0.2 * i, 0.1, 15, 0) for i in range(31)]  # radar frame: y -3 .. 3 m
+    shares = {}
+    for occlusion in ("unknown", "off"):
+        p, c = _pipeline(bundled, {"obstacle.occlusion": occlusion})
+        out = p.process(_cloud(c, rows))
+        g, vis = out.result.obstacle_grid, out.result.visible
+        values = {kv.key: kv.value for kv in p.diagnostics((8, 0)).status[0].values}
+        assert int(values["cells_visible"]) == int(vis.sum())
+        assert int(values["cells_in_shadow"]) == int(((g == -1) & vis).sum())
+        shares[occlusion] = float(values["shadow_share"])
+    assert shares["off"] == 0.0 and 0.01 < shares["unknown"] < 0.5
