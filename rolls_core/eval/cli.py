@@ -750,6 +750,7 @@ def run(args: argparse.Namespace) -> int:
                        args.occlusion)
     for name, m in results["mean"].items():
         print(f"rolls eval: {name}: " + ", ".join(f"{k} {m[k]:.4f}" for k in ("CD", "NFCD", "AR", "L2", "obs_iou",
+                                                                             "bev_obstacle_f1", "bev_free_recall",
                                                                              "bev_obstacle_called_free",
                                                                              "bev_obstacle_called_free_in_sight",
                                                                              "height_mae")
