@@ -364,6 +364,7 @@ def replay_offline(bag: Path, out: Path, config: NodeConfig, topic: str | None =
             "radar_clouds": index + 1, "skipped": skipped, "recovery": state.get("recovery"),
             "temporal": {"k": config["temporal.k"], "odom_topic": odom_topic, "odometry": odometry, "modes": modes},
             "rejected": {k.split(".", 1)[1]: v for k, v in snap.items() if k.startswith("errors.")},
+            "shadow_share": snap.get("shadow_share"),
             "stages": {k: {"p50_ms": float(np.median(v)), "p99_ms": float(np.percentile(v, 99))}
                        for k, v in timings.items()}}
 
@@ -399,6 +400,9 @@ def format_summary(summary: dict, max_skipped: int = 20) -> str:
     blind = summary["rejected"].get("blind", 0)
     if blind:
         lines.append(f"blind: {blind} clouds without a usable point, published as all-unknown grids")
+    if summary.get("shadow_share") is not None:
+        lines.append(f"shadow: {summary['shadow_share']:.1%} of the visible cells published unknown behind obstacles "
+                     "(obstacle.occlusion)")
     lines.append("stage       p50_ms   p99_ms")
     for k, v in summary["stages"].items():
         lines.append(f"{k:<10} {v['p50_ms']:8.2f} {v['p99_ms']:8.2f}")

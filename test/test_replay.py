@@ -52,6 +52,9 @@ def test_offline_replay_writes_the_node_topics_at_the_input_stamps(replayed, bag
     diags = bag_messages(replayed, "/diagnostics")
     values = {kv.key: kv.value for kv in diags[-1][1].status[0].values}
     assert int(values["clouds_processed"]) == len(stamps) and values["model_id"] == "random-test"
+    unknown = sum(int((occupancy_grid_to_numpy(m).grid == -1).sum()) for _, m in grids)  # outside the view too
+    assert 0.0 <= float(values["shadow_share"]) < 1.0 and int(values["cells_in_shadow"]) <= unknown
+    assert int(values["cells_visible"]) + unknown - int(values["cells_in_shadow"]) == 128 * 128 * len(stamps)
     assert not (replayed.parent / f".{replayed.name}.tmp-{os.getpid()}").exists()
 
 
@@ -123,7 +126,8 @@ def test_extrinsic_from_bag_replays_like_the_shipped_params(ckpt, bag, replayed,
     out = tmp_path / "from_tf"
     assert rolls(["replay", "--bag", str(bag), "--out", str(out), "--checkpoint", str(ckpt),
                   "--extrinsic-from-bag"]) == 0
-    assert "replayed" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "replayed" in printed and "of the visible cells published unknown behind obstacles" in printed
     a = [grid_array(m) for _, m in bag_messages(replayed, "/rolls/occupancy")]
     b = [grid_array(m) for _, m in bag_messages(out, "/rolls/occupancy")]
     # The shipped values are the bag's up to the float rounding of its quaternion (1e-9 m, rad): a
