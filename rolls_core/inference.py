@@ -74,6 +74,7 @@ from __future__ import annotations
 
 import copy
 import ctypes
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -349,6 +350,7 @@ def solid_cells(cells: np.ndarray, min_neighbours: int = SHADOW_MIN_NEIGHBOURS) 
 
 
 _SHADOWS: dict = {}
+_SHADOWS_LOCK = threading.Lock()
 
 
 def radar_shadow(grid: GridSpec, radar_xy, visible: np.ndarray) -> RadarShadow:
@@ -356,11 +358,12 @@ def radar_shadow(grid: GridSpec, radar_xy, visible: np.ndarray) -> RadarShadow:
     and field of view (the last few kept)."""
     xy = tuple(round(float(v), 6) for v in np.asarray(radar_xy, np.float64).reshape(-1)[:2])
     key = (grid, xy, np.packbits(np.asarray(visible, bool)).tobytes())
-    shadow = _SHADOWS.get(key)
-    if shadow is None:
-        if len(_SHADOWS) >= 8:
-            _SHADOWS.pop(next(iter(_SHADOWS)))
-        shadow = _SHADOWS[key] = RadarShadow(grid, xy, visible)
+    with _SHADOWS_LOCK:  # the node's worker and a caller's thread may share it
+        shadow = _SHADOWS.get(key)
+        if shadow is None:
+            if len(_SHADOWS) >= 8:
+                _SHADOWS.pop(next(iter(_SHADOWS)))
+            shadow = _SHADOWS[key] = RadarShadow(grid, xy, visible)
     return shadow
 
 
