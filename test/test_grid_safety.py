@@ -449,3 +449,17 @@ def test_diagnostics_report_the_share_of_the_view_in_the_shadow(bundled):
         assert int(values["cells_in_shadow"]) == int(((g == -1) & vis).sum())
         shares[occlusion] = float(values["shadow_share"])
     assert shares["off"] == 0.0 and 0.01 < shares["unknown"] < 0.5
+
+
+def test_the_shadow_with_no_visible_cell_and_a_radar_off_the_grid():
+    from rolls_core.inference import RadarShadow
+
+    grid, occ = _open_road()
+    occ[40, 60:68, 1:4] = 0.9
+    none = np.zeros(grid.bev_shape, bool)
+    g, _ = obstacle_band(grid, ObstacleConfig(), occ, none, 0.0, radar_xy=(3.6, 0.15))
+    assert (g == -1).all()
+    assert not RadarShadow(grid, (3.6, 0.15), none).hidden(np.ones(grid.bev_shape, bool)).any()
+    # a radar 5 m behind the grid's edge: the wall still hides the cells behind it, the rest is free
+    g, _ = obstacle_band(grid, ObstacleConfig(), occ, np.ones(grid.bev_shape, bool), 0.0, radar_xy=(-5.0, 0.0))
+    assert g[45, 64] == -1 and g[30, 64] == 15 and g[45, 100] == 15
