@@ -19,8 +19,8 @@ argument (the node's ``legacy.grid_in_base.*``); with neither, the pose is refus
 that puts the radar on or below the ground, or outside the grid, is refused (``RollsError``).
 
 The obstacle grid (int8 0..100, -1 unknown) is the maximum occupancy probability over a band
-of z per BEV cell, -1 outside the radar's field of view and range. The band is given in
-metres either relative to the ground (``reference: ground``, default) or in grid-frame z
+of z per BEV cell, -1 outside the radar's field of view and range and in its shadow (below).
+The band is given in metres either relative to the ground (``reference: ground``, default) or in grid-frame z
 (``reference: grid``). A voxel belongs to the band when its z interval overlaps the band.
 The ground is the mounting ground (:attr:`Predictor.mount_ground_z`, grid-frame z: 0 for a
 ground-aligned grid; for a legacy grid the base frame's z = 0 plane in the grid frame at the
@@ -228,7 +228,8 @@ class OccupancyResult:
     """One frame's output. All arrays are over the grid of :attr:`Predictor.grid`.
 
     occupancy [X, Y, Z] float32: occupancy probability per voxel.
-    obstacle_grid [X, Y] int8: 0..100 obstacle probability in the z band, -1 outside ``visible``.
+    obstacle_grid [X, Y] int8: 0..100 obstacle probability in the z band, -1 outside ``visible``
+        and in the radar's shadow (``obstacle.occlusion``).
     height_map [X, Y] float32: predicted surface height, metres, z in the grid frame.
     visible [X, Y] bool: inside the radar's field of view and range.
     bev_seg [X, Y] uint8 class ids, or None when the model has no BEV segmentation head.
