@@ -295,7 +295,8 @@ class RadarShadow:
     crossed a blocking cell at least ``SHADOW_MARGIN_CELLS`` before it. Heights are not used: an
     obstacle in the band hides what lies behind it in the band from a radar mounted inside the
     band (a car 1.5 m tall seen from 0.8 m hides the band up to 2 m from 1.7 times its distance
-    on, and its lower part right behind it). The tables depend on the pose and the field of view only; :func:`radar_shadow` caches them."""
+    on, and its lower part right behind it). The tables depend on the pose and the field of view
+    only; :func:`radar_shadow` caches them."""
 
     def __init__(self, grid: GridSpec, radar_xy, visible: np.ndarray):
         X, Y = grid.bev_shape
