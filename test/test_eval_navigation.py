@@ -396,6 +396,8 @@ def test_rolls_eval_without_the_shadow(report, tmp_path):
     res = json.loads((out / "metrics.json").read_text())
     assert res["navigation"]["obstacle"]["occlusion"] == "off"
     assert report["res"]["navigation"]["obstacle"]["occlusion"] == "unknown"
+    assert "the grids carry no shadow" in (out / "report.md").read_text()
+    assert "-1 in the radar's shadow" in (report["out"] / "report.md").read_text()
     for row in ("rolls_stage1", "raw_radar_smear"):
         on, off = report["res"]["mean"][row], res["mean"][row]
         for k in ("obs_iou", "bev_obstacle_precision", "bev_obstacle_recall"):

@@ -486,6 +486,10 @@ def navigation_markdown(results: dict, methods: list[Method], has_iou: bool) -> 
              "hides the rest from the radar); the band stands on "
              + ("each frame's terrain (`--truth-ground terrain`: a rising road is no obstacle)"
                 if results.get("navigation", {}).get("truth_ground") == "terrain" else "the base frame's z = 0 plane")
+             + ("; the grids publish -1 in the radar's shadow behind solid obstacles (`obstacle.occlusion: "
+                "unknown`: not free, not scored as free)"
+                if results.get("navigation", {}).get("obstacle", {}).get("occlusion", "off") == "unknown"
+                else "; the grids carry no shadow (`--occlusion off`)")
              + "; `height_mae` (m): the published height map "
              "against the highest LiDAR return per observed column"
              + ("; `obs_gt_iou`: IoU against `/eval/occupancy_gt` over the observed voxels" if has_iou else "")
