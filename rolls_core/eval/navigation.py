@@ -67,9 +67,8 @@ import numpy as np
 from ..frames import ground_plane_z
 from ..grid import GridSpec
 from ..inference import FREE_BELOW as NAV2_FREE
+from ..inference import OCCUPIED_FROM as NAV2_OCCUPIED  # Nav2's occupied_thresh 0.65 on the 0..100 grid
 
-# Nav2's occupied threshold (occupied_thresh 0.65) on the 0..100 grid; NAV2_FREE: its free_thresh 0.25
-NAV2_OCCUPIED = 65
 ECE_BINS = 10
 # base frames tried, in order, for the mounting ground (REP 105: z = 0 on the ground)
 BASE_FRAMES = ("base_footprint", "base_link")
