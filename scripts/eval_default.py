@@ -61,6 +61,20 @@ def table(mean: dict, rows: list[str]) -> list[str]:
     return out
 
 
+def sight_lines(row: dict) -> list[str]:
+    """What the radar could see of the observed truth, and the model's free recall there."""
+    def ok(v):
+        return isinstance(v, float) and v == v
+
+    obst, free, rec = (row.get(k) for k in ("bev_obstacle_in_sight", "bev_free_in_sight", "bev_free_recall_in_sight"))
+    if not ok(obst):
+        return []
+    text = f"In the radar's line of sight: {obst:.0%} of the observed obstacle cells"
+    if ok(free):
+        text += f", {free:.0%} of the observed free cells" + (f" ({rec:.0%} of those published free)" if ok(rec) else "")
+    return [text + " (`_in_sight`: scored over those only).", ""]
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", default=str(ROOT / "rolls_core" / "weights" / "default.pt"), help="[NAME=]CKPT")
@@ -127,12 +141,8 @@ def main() -> int:
         for k, d in by_keep.items():
             verdict = d.get("acceptance", {}).get(name, {})
             failed = [c for c, v in verdict.get("criteria", {}).items() if v.get("passed") is False]
-            sight = d["mean"].get(name, {}).get("bev_obstacle_in_sight")
             lines += [f"## {sensor} radar, {float(k):.0%} of the points ({', '.join(b.name for b in bags)})", "",
-                      *table(d["mean"], rows), "",
-                      *([f"In the radar's line of sight: {sight:.0%} of the observed obstacle cells "
-                         "(`_in_sight`: scored over those only).", ""] if isinstance(sight, float) and sight == sight
-                        else []),
+                      *table(d["mean"], rows), "", *sight_lines(d["mean"].get(name, {})),
                       "Acceptance: " + ("passed" if verdict.get("passed") else
                                         "failed: " + ", ".join(failed) if failed else "not measurable"), ""]
         lines += [motion_line(motion), ""]

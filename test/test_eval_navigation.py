@@ -146,6 +146,17 @@ def test_in_sight_metrics_score_only_the_obstacles_the_radar_could_see():
     t.in_sight[2, 1] = True  # now the one published free
     m = navigation_metrics(prediction_by_hand(), t)
     assert m["bev_obstacle_recall_in_sight"] == 0.0 and m["bev_obstacle_called_free_in_sight"] == 1.0
+    assert math.isnan(m["bev_free_in_sight"]) and math.isnan(m["bev_free_recall_in_sight"])  # not computed
+
+
+def test_free_in_sight_metrics_score_only_the_free_cells_the_radar_could_see():
+    t = truth_by_hand()  # free cells (3, 0..3) published 70, 24, 64, 25
+    t.free_in_sight = np.zeros(G.bev_shape, bool)
+    t.free_in_sight[3, 1] = t.free_in_sight[3, 2] = True  # the free one and an undecided one
+    m = navigation_metrics(prediction_by_hand(), t)
+    assert m["bev_free_in_sight"] == pytest.approx(2 / 4)
+    assert m["bev_free_recall_in_sight"] == pytest.approx(1 / 2)
+    assert m["bev_free_recall"] == pytest.approx(1 / 4)  # over all free cells, as before
 
 
 # 40 x 8 x 8 voxels of 0.5 m: x [0, 20), y [-2, 2), z [0, 4); a radar 0.75 m up
@@ -186,6 +197,13 @@ def test_observed_truth_marks_the_obstacle_hidden_behind_a_car_out_of_sight():
     assert t.bev_obstacle[30, 4] and t.bev_obstacle[10, 4]
     assert t.in_sight[10, 4] and not t.in_sight[30, 4]
     assert not (t.in_sight & ~t.bev_obstacle).any()
+    # the LiDAR's rays over the car mark free band voxels behind it (its rays cross z < 2 m there
+    # only near the target) and in front of it; the radar sees the road before the car, not behind
+    assert not (t.free_in_sight & ~t.bev_free).any()
+    before = t.bev_free[2:9, 4]  # x [1, 4.5): between the radar and the car
+    assert before.any() and t.free_in_sight[2:9, 4][before].all()
+    after = t.bev_free[15:29, 4]  # x [7.5, 14.5): behind the car, at y = 0.25
+    assert after.any() and not t.free_in_sight[15:29, 4][after].any()
 
 
 def test_ground_truth_iou_counts_observed_voxels_only():
@@ -296,7 +314,7 @@ def report(tmp_path_factory):
 NAV_KEYS = ("obs_iou", "obs_precision", "obs_recall", "obs_free_called_occupied", "ece", "bev_obstacle_precision",
             "bev_obstacle_recall", "bev_obstacle_f1", "bev_free_recall", "bev_obstacle_called_free", "bev_decided",
             "bev_obstacle_in_sight", "bev_obstacle_recall_in_sight", "bev_obstacle_called_free_in_sight",
-            "height_mae", "obs_gt_iou")
+            "bev_free_in_sight", "bev_free_recall_in_sight", "height_mae", "obs_gt_iou")
 
 
 def test_rolls_eval_writes_navigation_metrics_for_every_row(report):
@@ -405,3 +423,17 @@ def test_rolls_eval_without_the_shadow(report, tmp_path):
         for k in ("bev_free_recall", "bev_obstacle_called_free", "bev_decided"):
             if math.isfinite(on[k]):
                 assert off[k] >= on[k] - 1e-12, (row, k)
+
+
+def test_eval_default_says_what_the_radar_could_see():
+    from script_loader import load_script
+
+    mod = load_script("eval_default")
+    row = {"bev_obstacle_in_sight": 0.579, "bev_free_in_sight": 0.729, "bev_free_recall_in_sight": 0.846}
+    assert mod.sight_lines(row) == ["In the radar's line of sight: 58% of the observed obstacle cells, 73% of the "
+                                    "observed free cells (85% of those published free) (`_in_sight`: scored over "
+                                    "those only).", ""]
+    # a report from before the free cells were scored: only the obstacles; none at all: nothing
+    assert mod.sight_lines({"bev_obstacle_in_sight": 0.579})[0].endswith("obstacle cells (`_in_sight`: scored over "
+                                                                         "those only).")
+    assert mod.sight_lines({"bev_obstacle_in_sight": float("nan")}) == [] and mod.sight_lines({}) == []

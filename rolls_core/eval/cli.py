@@ -481,9 +481,9 @@ def navigation_markdown(results: dict, methods: list[Method], has_iou: bool) -> 
              "a hit are occupied, voxels a ray crossed before its hit are free, the rest is not scored. `obs_*`: "
              "voxels at p >= 0.5; `ece`: calibration over those voxels (10 bins); `bev_*`: the published grid "
              "at Nav2's thresholds (occupied >= 65, free < 25) against the obstacle band's observed truth; "
-             "`bev_obstacle_called_free` is the dangerous error, and `*_in_sight` scores only the obstacle cells "
-             "in the radar's line of sight (`bev_obstacle_in_sight`: their share; the LiDAR sees over what "
-             "hides the rest from the radar); the band stands on "
+             "`bev_obstacle_called_free` is the dangerous error, and `*_in_sight` scores only the obstacle (free) "
+             "cells in the radar's line of sight (`bev_obstacle_in_sight`, `bev_free_in_sight`: their share; the "
+             "LiDAR sees over what hides the rest from the radar); the band stands on "
              + ("each frame's terrain (`--truth-ground terrain`: a rising road is no obstacle)"
                 if results.get("navigation", {}).get("truth_ground") == "terrain" else "the base frame's z = 0 plane")
              + ("; the grids publish -1 in the radar's shadow behind solid obstacles (`obstacle.occlusion: "

@@ -43,7 +43,12 @@ see hides nothing, so this is an upper bound on what the radar saw). ``bev_obsta
 = share of the obstacle cells in sight (a property of the truth, the same in every row),
 ``bev_obstacle_recall_in_sight`` = obstacle cells in sight published occupied, and
 ``bev_obstacle_called_free_in_sight`` = obstacle cells in sight published free: the dangerous
-error a radar can be held to, beside ``bev_obstacle_called_free`` over all of them.
+error a radar can be held to, beside ``bev_obstacle_called_free`` over all of them. Free cells
+alike: a free cell is in sight when one of its observed-free band voxels can be seen from the
+radar (the same segment test); ``bev_free_in_sight`` = share of the free cells in sight, and
+``bev_free_recall_in_sight`` = free cells in sight published free. What is out of sight the
+radar gave no evidence for: a grid that keeps its dangerous error low there (-1, the shadow)
+reaches at most ``bev_free_in_sight`` of ``bev_free_recall`` from what its radar saw.
 
 ``truth_ground: terrain`` (``rolls eval --truth-ground terrain``) measures the truth's band above
 the frame's own terrain instead (:func:`terrain_ground` of the frame's ground-truth class volume:
@@ -76,7 +81,7 @@ BASE_FRAMES = ("base_footprint", "base_link")
 OBS_METRICS = ("obs_iou", "obs_precision", "obs_recall", "obs_free_called_occupied", "ece")
 BEV_METRICS = ("bev_obstacle_precision", "bev_obstacle_recall", "bev_obstacle_f1", "bev_free_recall",
                "bev_obstacle_called_free", "bev_decided", "bev_obstacle_in_sight", "bev_obstacle_recall_in_sight",
-               "bev_obstacle_called_free_in_sight")
+               "bev_obstacle_called_free_in_sight", "bev_free_in_sight", "bev_free_recall_in_sight")
 NAV_METRICS = OBS_METRICS + BEV_METRICS + ("height_mae",)
 # metrics where lower is better (the rest: higher)
 LOWER_IS_BETTER = ("obs_free_called_occupied", "ece", "bev_obstacle_called_free", "bev_obstacle_called_free_in_sight",
@@ -129,7 +134,8 @@ class ObservedTruth:
     """One frame's observed truth (module docstring): occupied / free [X, Y, Z] bool (inside
     the field of view), bev_obstacle / bev_free [X, Y] bool, top_z [X, Y] float (highest hit,
     NaN where the visible column holds none), in_sight [X, Y] bool (the obstacle cells in the
-    radar's line of sight; None: not computed, the in-sight metrics are NaN)."""
+    radar's line of sight; None: not computed, the in-sight metrics are NaN), free_in_sight
+    [X, Y] bool (the free cells in its line of sight; None alike)."""
 
     occupied: np.ndarray
     free: np.ndarray
@@ -137,6 +143,7 @@ class ObservedTruth:
     bev_free: np.ndarray
     top_z: np.ndarray
     in_sight: np.ndarray | None = None
+    free_in_sight: np.ndarray | None = None
 
 
 def base_from_tf(bag: str | Path, lidar_frame: str) -> np.ndarray | None:
@@ -256,7 +263,8 @@ def observed_truth(eval_points, origin, grid: GridSpec, scene: NavScene, obstacl
     in :func:`~rolls_core.labels.semantic.observed_free`. BEV truth (module docstring) over the
     scene's ground under each column, or over ``ground [X, Y]`` (grid-frame z; e.g. the frame's
     terrain, :func:`terrain_ground`) when given; ``in_sight``: the obstacle cells the radar at
-    ``scene.radar_xyz`` can see (:func:`radar_line_of_sight` through the voxels holding hits)."""
+    ``scene.radar_xyz`` can see (:func:`radar_line_of_sight` through the voxels holding hits);
+    ``free_in_sight``: the free cells with an observed-free band voxel it can see (the same test)."""
     from ..labels import height_map
     from ..labels.semantic import observed_free
 
@@ -282,7 +290,11 @@ def observed_truth(eval_points, origin, grid: GridSpec, scene: NavScene, obstacl
     seen = radar_line_of_sight(targets, hit, grid, scene.radar_xyz)
     in_sight = np.zeros(grid.bev_shape, bool)
     in_sight[targets[seen, 0], targets[seen, 1]] = True
-    return ObservedTruth(occupied, free, bev_obstacle, bev_free, top_z, in_sight)
+    free_targets = np.argwhere(free & in_band & bev_free[:, :, None])
+    seen = radar_line_of_sight(free_targets, hit, grid, scene.radar_xyz)
+    free_in_sight = np.zeros(grid.bev_shape, bool)
+    free_in_sight[free_targets[seen, 0], free_targets[seen, 1]] = True
+    return ObservedTruth(occupied, free, bev_obstacle, bev_free, top_z, in_sight, free_in_sight)
 
 
 def published_grid(grid: GridSpec, obstacle, occupancy, scene: NavScene, radar_points=None) -> np.ndarray:
@@ -371,6 +383,11 @@ def navigation_metrics(pred: Prediction, truth: ObservedTruth, occupancy_gt=None
                if sight is not None else math.nan,
                bev_obstacle_called_free_in_sight=_ratio(int(np.count_nonzero(pub_free & sight)), n_sight)
                if sight is not None else math.nan)
+    fsight = truth.free_in_sight
+    n_fsight = int(np.count_nonzero(fsight)) if fsight is not None else 0
+    out.update(bev_free_in_sight=_ratio(n_fsight, n_free) if fsight is not None else math.nan,
+               bev_free_recall_in_sight=_ratio(int(np.count_nonzero(pub_free & fsight)), n_fsight)
+               if fsight is not None else math.nan)
     cols = np.isfinite(truth.top_z)
     out["height_mae"] = (float(np.abs(np.asarray(pred.height_map, np.float64)[cols] - truth.top_z[cols]).mean())
                          if cols.any() else math.nan)
