@@ -83,14 +83,21 @@ class DenseGraph(nn.Module):
         planes = {"bev": m.backbones["bev"](bev), "fv": m.backbones["fv"](fv), "sv": m.backbones["sv"](sv)}
         height = m.height2(planes["bev"])[0] + float(self.grid.height_origin)  # above the origin -> grid z
         pb, pf, ps = head.project_planes(planes, self.grid.shape)  # [1, X, H, Y], [1, Z, H, Y], [1, X, Z, H]
-        pb, pf, ps = pb[0], pf[0], (ps[0] + head.first.bias)[..., None]
+        gate = head.dense_gate(planes, self.grid.shape)  # [1, X, H, Y] (fusion: gated) or None
+        if gate is None:
+            pb, pf, ps = pb[0], pf[0], (ps[0] + head.first.bias)[..., None]
+        else:  # h = pb + bias + gate * (pf + ps), as the torch fast path
+            gate, pb, pf, ps = gate[0], pb[0] + head.first.bias[:, None], pf[0], ps[0][..., None]
         X = pb.shape[0]
         st = self.seg.stride if self.seg is not None else 1
         pf_cols = pf[:, :, ::st]  # the BEV head reads every stride-th column in x and y
         slabs, bev = [], []
         for x0 in range(0, X, self.slab):
             x1 = min(X, x0 + self.slab)
-            h = ps[x0:x1] + pf[None] + pb[x0:x1, None]  # [n, Z, H, Y] pre-activations, the fast path's order of adds
+            h = ps[x0:x1] + pf[None]  # [n, Z, H, Y] pre-activations, the fast path's order of operations
+            if gate is not None:
+                h = h * gate[x0:x1, None]
+            h = h + pb[x0:x1, None]
             for layer in self.linears:
                 h = torch.matmul(layer.weight, torch.relu(h)) + layer.bias[:, None]
             slabs.append(h[:, :, 0])  # [n, Z, Y]
@@ -98,7 +105,10 @@ class DenseGraph(nn.Module):
             if self.seg is not None and first < x1:
                 # the same pre-activations of the head's columns only (cheaper than slicing the slab's),
                 # their occupancy features pooled over z: [n', H, Y']
-                feats = torch.relu(ps[first:x1:st] + pf_cols[None] + pb[first:x1:st, None, :, ::st])
+                rows = ps[first:x1:st] + pf_cols[None]
+                if gate is not None:
+                    rows = rows * gate[first:x1:st, None, :, ::st]
+                feats = torch.relu(rows + pb[first:x1:st, None, :, ::st])
                 bev.append(self.seg.pool(self.seg.normalize(feats[None]))[0][0])
         logits = torch.cat(slabs).permute(0, 2, 1)  # [X, Z, Y] -> [X, Y, Z]
         t, b = self.calibration

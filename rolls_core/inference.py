@@ -847,7 +847,11 @@ class Predictor:
         head = self.model.occ_head
         pb, pf, ps = head.project_planes(planes, self.grid.shape)
         pb, pf = pb[0], pf[0]  # [X, H, Y], [Z, H, Y]
-        ps = (ps[0] + head.first.bias)[..., None]  # [X, Z, H, 1], with the first layer's bias
+        gate = head.dense_gate(planes, self.grid.shape)  # [1, X, H, Y] (fusion: gated) or None
+        if gate is None:
+            ps = (ps[0] + head.first.bias)[..., None]  # [X, Z, H, 1], with the first layer's bias
+        else:  # h = pb + bias + gate * (pf + ps): the bias goes with the ungated BEV term
+            gate, ps, pb = gate[0], ps[0][..., None], pb + head.first.bias[:, None]
         X, H, Y = pb.shape
         Z = pf.shape[0]
         last = len(self._layers) - 1
@@ -856,6 +860,8 @@ class Predictor:
             n = (x1 - x0) * Z
             h = self._hidden[0][:n]  # [n, H, Y]
             torch.add(ps[x0:x1], pf[None], out=h.view(x1 - x0, Z, H, Y))
+            if gate is not None:
+                h.view(x1 - x0, Z, H, Y).mul_(gate[x0:x1, None])
             h.view(x1 - x0, Z, H, Y).add_(pb[x0:x1, None])
             for i, (w, b) in enumerate(self._layers):
                 h.relu_()
@@ -920,7 +926,7 @@ class Predictor:
             bev = self._bev_feat.permute(2, 0, 1)[None]  # [X', Y', H] -> [1, H, X', Y'] (channels_last)
         else:
             head = self.model.occ_head
-            feats = torch.relu(head.first(head.fuse(planes, self.model.normalize(self._centres))))  # [1, XYZ, H]
+            feats = torch.relu(head.hidden(planes, self.model.normalize(self._centres)))  # [1, XYZ, H]
             feats = feats.view(1, X, Y, Z, -1).permute(0, 1, 3, 4, 2)  # [1, X, Z, H, Y]
             bev = self._seg.pooled(feats)
         return self._seg.bev_classes(bev)[0].cpu().numpy()

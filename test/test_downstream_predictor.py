@@ -27,6 +27,9 @@ def seg_net(seed=0, heads=None, cfg=SMALL, stride=1, norm=False):
                 m.running_var.uniform_(0.5, 2.0)
         if heads is None:
             net.heads["bev_seg"].pool.layer_bias.normal_()
+        if net.occ_head.gate is not None:  # a gate that varies over the columns (it starts at 1)
+            net.occ_head.gate.weight.normal_(0, 1.0)
+            net.occ_head.gate.bias.normal_(0, 0.5)
     return net.eval()
 
 
@@ -42,7 +45,8 @@ def radar_points(n, seed):
     (SMALL, 2, 3 * 16 * 8, False),  # slabs of 3 x rows: the stride's rows fall at varying offsets in a slab
     (SMALL, 3, 4 * 16 * 8, False),  # 20 x 16 cells -> a 7 x 6 map, the last block cropped
     (SMALL, 2, 3 * 16 * 8, True),  # feature_norm: the BatchNorm1d (non-trivial statistics) on both paths
-], ids=["one-hidden", "two-hidden-plane-stride2", "bev-stride2", "bev-stride3", "bev-stride2-feature-norm"])
+    (ModelConfig(**{**SMALL.__dict__, "fusion": "gated"}), 2, 3 * 16 * 8, False),  # the gate in the features
+], ids=["one-hidden", "two-hidden-plane-stride2", "bev-stride2", "bev-stride3", "bev-stride2-feature-norm", "gated"])
 def test_bev_seg_fast_equals_naive_equals_training_forward(tmp_path, cfg, stride, chunk, norm):
     net = seg_net(cfg=cfg, stride=stride, norm=norm)
     path = checkpoint.save(tmp_path / "seg.pt", net, stage="bev_seg")

@@ -35,6 +35,9 @@ def random_checkpoint(tmp_path, grid=SMALL_GRID, cfg=SMALL, name="m.pt", seed=0)
         for m in net.occ_head.modules():  # larger weights: probabilities spread over (0, 1)
             if isinstance(m, torch.nn.Linear):
                 m.weight.mul_(4.0)
+        if net.occ_head.gate is not None:  # a gate that varies over the columns (it starts at 1)
+            net.occ_head.gate.weight.normal_(0, 1.0)
+            net.occ_head.gate.bias.normal_(0, 0.5)
     return checkpoint.save(tmp_path / name, net.eval())
 
 
@@ -44,8 +47,10 @@ def radar_points(grid, n, seed):
     return np.c_[xyz, rng.normal(10, 5, n), rng.normal(0, 2, n)].astype(np.float32)
 
 
-@pytest.mark.parametrize("cfg", [SMALL, ModelConfig(**{**SMALL.__dict__, "occ_hidden": (16, 8), "plane_stride": 2})],
-                         ids=["one-hidden", "two-hidden-stride2"])
+@pytest.mark.parametrize("cfg", [SMALL, ModelConfig(**{**SMALL.__dict__, "occ_hidden": (16, 8), "plane_stride": 2}),
+                                 ModelConfig(**{**SMALL.__dict__, "fusion": "gated"}),
+                                 ModelConfig(**{**SMALL.__dict__, "fusion": "gated", "plane_stride": 2})],
+                         ids=["one-hidden", "two-hidden-stride2", "gated", "gated-stride2"])
 def test_fast_equals_naive(tmp_path, cfg):
     path = random_checkpoint(tmp_path, cfg=cfg)
     # 3 x-rows per slab: a ragged last slab; the height head's map compared too
@@ -58,6 +63,30 @@ def test_fast_equals_naive(tmp_path, cfg):
         np.testing.assert_allclose(a.height_map, b.height_map, atol=1e-5)
         # the comparison is not vacuous: the probabilities vary over the grid
         assert a.occupancy.std() > 0.01
+
+
+def test_a_gated_fusion_starts_as_the_sum_and_its_gate_acts_per_column(tmp_path):
+    torch.manual_seed(0)
+    plain = RollsNet(SMALL, SMALL_GRID).eval()
+    gated = RollsNet(ModelConfig(**{**SMALL.__dict__, "fusion": "gated"}), SMALL_GRID).eval()
+    missing, unexpected = gated.load_state_dict(plain.state_dict(), strict=False)
+    assert sorted(missing) == ["occ_head.gate.bias", "occ_head.gate.weight"] and not unexpected
+    pts = torch.from_numpy(radar_points(SMALL_GRID, 150, 1))
+    with torch.no_grad():
+        a, b = plain.encode(pts, torch.zeros(150, dtype=torch.int64), 1), gated.encode(pts, torch.zeros(150, dtype=torch.int64), 1)
+        # G = 2 sigmoid(0) = 1: the same function, dense and at queries
+        assert torch.equal(gated.dense_logits(b["planes"]), plain.dense_logits(a["planes"]))
+        q = torch.rand(1, 40, 3) * torch.tensor(SMALL_GRID.upper - SMALL_GRID.lower) + torch.tensor(SMALL_GRID.lower)
+        qn = gated.normalize(q.float())
+        assert torch.allclose(gated.occ_head(b["planes"], qn), plain.occ_head(a["planes"], qn), atol=1e-6)
+        # a gate of 0 (bias -inf) leaves only the BEV term: every voxel of a column gets the same
+        # first-layer input from the planes, so the logits no longer vary along z
+        gated.occ_head.gate.bias.fill_(-1e4)
+        dense = gated.dense_logits(b["planes"])[0]  # [X, Y, Z]
+        assert torch.allclose(dense, dense[:, :, :1].expand_as(dense), atol=1e-6)
+        assert dense.std() > 0  # ... but still over x and y
+    with pytest.raises(RollsError, match="fusion"):
+        ModelConfig(fusion="product")
 
 
 def test_the_height_map_comes_from_the_occupancy_by_default(tmp_path):

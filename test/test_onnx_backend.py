@@ -158,3 +158,40 @@ def test_bench_times_both_backends_at_one_thread(exported, tmp_path):
         assert res[name]["runs"] == 5 and 0 < res[name]["p50_ms"] <= res[name]["p99_ms"]
     assert res["ratio_p50"] == pytest.approx(res["onnxruntime"]["p50_ms"] / res["torch"]["p50_ms"])
     assert torch.get_num_threads() == threads  # restored
+
+
+def test_a_gated_fusion_exports_the_same_occupancy(tmp_path):
+    """``fusion: gated`` through the graph: the gate scales the FV / SV terms as the torch fast path."""
+    pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnx")
+    import torch
+
+    from rolls_core import checkpoint
+    from rolls_core.cli import main
+    from rolls_core.grid import GridSpec
+    from rolls_core.model import ModelConfig
+    from rolls_core.model.downstream import build_net
+
+    grid = GridSpec(x_range=(0.0, 8.0), y_range=(-3.2, 3.2), z_range=(-0.2, 3.0), voxel_size=0.4)  # 20 x 16 x 8
+    cfg = ModelConfig(point_channels=(16,), plane_channels=8, backbone_channels=(8, 16), tpv_channels=8,
+                      occ_hidden=(16,), fusion="gated")
+    torch.manual_seed(0)
+    net = build_net(cfg, grid, {"bev_seg": {"unet_channels": [8, 16], "bev_stride": 2}})
+    with torch.no_grad():  # non-trivial BatchNorm statistics, a varying gate, probabilities spread over (0, 1)
+        for m in net.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.normal_(0, 0.5)
+                m.running_var.uniform_(0.5, 2.0)
+        net.occ_head.gate.weight.normal_(0, 1.0)
+        net.occ_head.gate.bias.normal_(0, 0.5)
+        for m in net.occ_head.modules():
+            if isinstance(m, torch.nn.Linear):
+                m.weight.mul_(4.0)
+    ckpt_path = checkpoint.save(tmp_path / "gated.pt", net.eval(), stage="bev_seg")
+    out = tmp_path / "gated.onnx"
+    assert main(["export", "--onnx", str(out), str(ckpt_path)]) == 0
+    torch_p, ort_p = _pair(load(ckpt_path), out)
+    pts = radar_like_points(grid, 300, seed=4)
+    a, b = torch_p.predict(pts), ort_p.predict(pts)
+    assert a.occupancy.std() > 0.01 and np.abs(a.occupancy - b.occupancy).max() < 1e-4
+    assert (a.bev_seg == b.bev_seg).mean() > 0.99

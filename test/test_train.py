@@ -242,6 +242,30 @@ def test_lr_schedules():
     assert lr_at(11, 12, cfg) == 1.0
 
 
+def test_lr_scale_splits_the_groups_by_parameter_name():
+    from rolls_core.grid import GridSpec
+    from rolls_core.model import ModelConfig, RollsNet
+    from rolls_core.train.loop import scaled_groups
+
+    cfg = load_train_config(TEST_CONFIG, ["data.cache=[x]", "optim.lr_scale={occ_head.gate: 25, occ_head: 2}"])
+    assert cfg.optim.lr_scale == {"occ_head.gate": 25, "occ_head": 2}
+    net = RollsNet(ModelConfig(point_channels=(8,), plane_channels=4, backbone_channels=(4,), tpv_channels=4,
+                               occ_hidden=(8,), fusion="gated"), GridSpec.from_dict(
+        {"x_range": [0, 4], "y_range": [-2, 2], "z_range": [0, 2], "voxel_size": 0.5}))
+    groups = scaled_groups([{"params": list(net.parameters()), "lr_scale": 0.5}], net, cfg.optim.lr_scale)
+    by_scale = {g["lr_scale"]: {n for n, p in net.named_parameters() if any(p is q for q in g["params"])} for g in groups}
+    assert by_scale[12.5] == {"occ_head.gate.weight", "occ_head.gate.bias"}  # the longest prefix wins
+    assert by_scale[1.0] and all(n.startswith("occ_head.") and "gate" not in n for n in by_scale[1.0])
+    assert all(not n.startswith("occ_head.") for n in by_scale[0.5])
+    assert sum(len(g["params"]) for g in groups) == len(list(net.parameters()))
+    assert scaled_groups([{"params": []}], net, {}) == [{"params": []}]  # no scale: the groups as they are
+    with pytest.raises(RollsError, match="no parameter of the model is named occ_head.gates"):
+        scaled_groups(groups, net, {"occ_head.gates": 2})
+    for bad in ("{occ_head: 0}", "{occ_head: yes}", "[occ_head]"):
+        with pytest.raises(RollsError, match="lr_scale"):
+            load_train_config(TEST_CONFIG, ["data.cache=[x]", f"optim.lr_scale={bad}"])
+
+
 def test_bad_configs_raise_rolls_error(cache, tmp_path):
     with pytest.raises(RollsError, match=r"optim: unknown key\(s\) \['learning_rate'\]"):
         config(cache, "optim.learning_rate=1")

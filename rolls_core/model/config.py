@@ -6,6 +6,7 @@ from dataclasses import dataclass
 from ..errors import RollsError
 
 INPUT_KEYS = ("radar", "lidar")
+FUSIONS = ("sum", "gated")
 
 
 @dataclass
@@ -32,6 +33,13 @@ class ModelConfig:
         age_feature: the point MLP also takes each point's age (s before the current scan, the
             6th point column; divided by ``encoder.AGE_SCALE_S``): a multi-scan model. Points
             with 5 columns then enter with age 0 (a single scan).
+        fusion: how the occupancy head combines the three planes. ``sum`` (the paper's): the
+            weighted sum of the sampled T_BEV, T_FV, T_SV. ``gated``: the FV and SV terms of the
+            first hidden layer are scaled per BEV column and channel by ``2 sigmoid(conv(T_BEV))``
+            (:class:`~rolls_core.model.heads.OccupancyHead`), so a column the BEV plane holds empty
+            can switch off the FV / SV features that are constant along x and y (the streaks a sum
+            paints through the grid). The gate starts at 1: a ``sum`` checkpoint given as
+            ``init_from`` starts as the same network.
     """
 
     input_key: str = "radar"
@@ -45,8 +53,11 @@ class ModelConfig:
     occ_hidden: tuple[int, ...] = (32,)
     height_bias_init: float = 1.0
     age_feature: bool = False
+    fusion: str = "sum"
 
     def validate(self) -> None:
+        if self.fusion not in FUSIONS:
+            raise RollsError(f"model.fusion must be one of {FUSIONS}, got {self.fusion!r}")
         if self.input_key not in INPUT_KEYS:
             raise RollsError(f"model.input_key must be one of {INPUT_KEYS}, got {self.input_key!r}")
         for name in ("point_channels", "backbone_channels", "occ_hidden"):

@@ -250,9 +250,7 @@ class RollsDownstreamNet(RollsNet):
 
     def occupancy_features(self, planes: dict[str, torch.Tensor]) -> torch.Tensor:
         """``[B, X, Z, H, Y]`` occupancy features at every voxel centre (module docstring)."""
-        head = self.occ_head
-        pb, pf, ps = head.project_planes(planes, self.grid.shape)  # [B,X,H,Y], [B,Z,H,Y], [B,X,Z,H]
-        return torch.relu(pb[:, :, None] + pf[:, None] + (ps + head.first.bias)[..., None])
+        return torch.relu(self.occ_head.dense_hidden(planes, self.grid.shape))
 
     def forward(self, points: torch.Tensor, batch_idx: torch.Tensor, batch_size: int,
                 queries: torch.Tensor | None = None) -> dict:

@@ -7,6 +7,14 @@ features), ``f = sum_p a_p * T_p(q)``, and decodes ``f`` with an MLP. Because th
 ``W1 f + b1 = sum_p T'_p(q) + b1`` with ``T'_p = (W1 diag(a_p)) T_p``: the first layer can be
 applied to the planes once (a 1x1 conv) and then sampled. That is what makes the dense
 inference path (:meth:`OccupancyHead.project_planes`) exact, not an approximation.
+
+``fusion: gated`` (:class:`~rolls_core.model.config.ModelConfig`) scales the FV and SV terms of
+that first layer per BEV column and hidden channel: ``h = P_bev + b1 + G * (P_fv + P_sv)`` with
+``G = 2 sigmoid(conv1x1(T_BEV))`` ``[B, H, X', Y']``, sampled at the query's (x, y) like T_BEV (the
+dense path upsamples it with the same bilinear weights). FV and SV are constant along x and y, so
+under a sum a feature of one object in them reaches every voxel of its row; the gate lets the BEV
+plane switch that off in the columns it holds empty. The conv starts at zero (G = 1), so a sum
+network loaded into a gated one (``init_from``) is the same function until it trains.
 """
 from __future__ import annotations
 
@@ -47,11 +55,16 @@ class OccupancyHead(nn.Module):
     (``GridSpec.normalize``) returns logits ``[B, Q]``.
     """
 
-    def __init__(self, c: int, hidden: tuple[int, ...]):
+    def __init__(self, c: int, hidden: tuple[int, ...], gated: bool = False):
         super().__init__()
         self.plane_logits = nn.Parameter(torch.zeros(3, c))  # equal weights 1/3 at init
         dims = (c, *(int(h) for h in hidden))
         self.first = nn.Linear(dims[0], dims[1])
+        self.gate = None
+        if gated:  # module docstring: G = 2 sigmoid(conv(T_BEV)), 1 at init
+            self.gate = nn.Conv2d(c, dims[1], 1)
+            nn.init.zeros_(self.gate.weight)
+            nn.init.zeros_(self.gate.bias)
         rest: list[nn.Module] = []
         for a, b in zip(dims[1:-1], dims[2:]):
             rest += [nn.ReLU(inplace=True), nn.Linear(a, b)]
@@ -69,8 +82,22 @@ class OccupancyHead(nn.Module):
         return (a[0] * sample_plane(planes["bev"], x, y) + a[1] * sample_plane(planes["fv"], y, z)
                 + a[2] * sample_plane(planes["sv"], x, z))
 
+    def gate_map(self, planes: dict[str, torch.Tensor]) -> torch.Tensor | None:
+        """``G [B, H, X', Y']`` at the BEV plane's resolution, or None for a sum fusion."""
+        return None if self.gate is None else 2.0 * torch.sigmoid(self.gate(planes["bev"]))
+
+    def hidden(self, planes: dict[str, torch.Tensor], qn: torch.Tensor) -> torch.Tensor:
+        """First-layer pre-activations ``[B, Q, H]`` at normalised queries ``qn [B, Q, 3]``."""
+        if self.gate is None:
+            return self.first(self.fuse(planes, qn))
+        x, y, z = qn.unbind(-1)
+        a = self.plane_weights()
+        rows = a[1] * sample_plane(planes["fv"], y, z) + a[2] * sample_plane(planes["sv"], x, z)
+        gate = sample_plane(self.gate_map(planes), x, y)  # [B, Q, H]
+        return self.first(a[0] * sample_plane(planes["bev"], x, y)) + gate * (rows @ self.first.weight.t())
+
     def forward(self, planes: dict[str, torch.Tensor], qn: torch.Tensor) -> torch.Tensor:
-        return self.rest(self.first(self.fuse(planes, qn)))[..., 0]
+        return self.rest(self.hidden(planes, qn))[..., 0]
 
     def project_planes(self, planes: dict[str, torch.Tensor], shape: tuple[int, int, int]):
         """The first MLP layer applied to each plane, at grid resolution, in the layouts the
@@ -93,6 +120,27 @@ class OccupancyHead(nn.Module):
         pf = torch.matmul(W[1], grid_planes["fv"].permute(0, 3, 1, 2))  # [B, C, Y, Z] -> [B, Z, H, Y]
         ps = torch.matmul(grid_planes["sv"].permute(0, 2, 3, 1), W[2].t())  # [B, C, X, Z] -> [B, X, Z, H]
         return pb, pf, ps
+
+    def dense_gate(self, planes: dict[str, torch.Tensor], shape: tuple[int, int, int]) -> torch.Tensor | None:
+        """``G [B, X, H, Y]`` at grid resolution (the layout of ``P_bev``), or None for a sum
+        fusion; upsampled like the planes of :meth:`project_planes`."""
+        g = self.gate_map(planes)
+        if g is None:
+            return None
+        X, Y, _ = shape
+        if tuple(g.shape[-2:]) != (X, Y):
+            g = F.interpolate(g, size=(X, Y), mode="bilinear", align_corners=False)
+        return g.transpose(1, 2)  # [B, H, X, Y] -> [B, X, H, Y]
+
+    def dense_hidden(self, planes: dict[str, torch.Tensor], shape: tuple[int, int, int]) -> torch.Tensor:
+        """First-layer pre-activations at every voxel centre, ``[B, X, Z, H, Y]`` (bias and gate
+        included): the reference the fast paths compute slab by slab."""
+        pb, pf, ps = self.project_planes(planes, shape)  # [B,X,H,Y], [B,Z,H,Y], [B,X,Z,H]
+        rows = pf[:, None] + ps[..., None]  # [B, X, Z, H, Y]
+        gate = self.dense_gate(planes, shape)
+        if gate is not None:
+            rows = rows * gate[:, :, None]
+        return rows + (pb + self.first.bias[:, None])[:, :, None]
 
     def decode_hidden(self, h: torch.Tensor) -> torch.Tensor:
         """First-layer pre-activations ``[..., H]`` -> logits ``[...]`` (rest of the MLP)."""

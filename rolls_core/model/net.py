@@ -38,7 +38,7 @@ class RollsNet(nn.Module):
                                         for p in PLANES})
         self.height1 = HeightHead(cfg.plane_channels, (X, Y), cfg.height_bias_init)
         self.height2 = HeightHead(cfg.tpv_channels, (X, Y), cfg.height_bias_init)
-        self.occ_head = OccupancyHead(cfg.tpv_channels, cfg.occ_hidden)
+        self.occ_head = OccupancyHead(cfg.tpv_channels, cfg.occ_hidden, gated=cfg.fusion == "gated")
         self.register_buffer("lower", torch.tensor(grid.lower, dtype=torch.float32), persistent=False)
         self.register_buffer("extent", torch.tensor(grid.upper - grid.lower, dtype=torch.float32), persistent=False)
 
@@ -74,6 +74,5 @@ class RollsNet(nn.Module):
     def dense_logits(self, planes: dict[str, torch.Tensor]) -> torch.Tensor:
         """Occupancy logits at every voxel centre ``[B, X, Y, Z]`` via the plane-projected first
         layer (exact; see :mod:`rolls_core.model.heads`)."""
-        pb, pf, ps = self.occ_head.project_planes(planes, self.grid.shape)  # [B,X,H,Y], [B,Z,H,Y], [B,X,Z,H]
-        h = pb[:, :, None] + pf[:, None] + (ps + self.occ_head.first.bias)[..., None]  # [B, X, Z, H, Y]
+        h = self.occ_head.dense_hidden(planes, self.grid.shape)  # [B, X, Z, H, Y]
         return self.occ_head.decode_hidden(h.permute(0, 1, 4, 2, 3))  # [B, X, Y, Z, H] -> [B, X, Y, Z]

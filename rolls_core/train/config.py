@@ -99,6 +99,10 @@ class OptimConfig:
 
     Attributes:
         grad_clip: clip the global gradient norm to this value; 0 disables clipping.
+        lr_scale: learning-rate multipliers by parameter-name prefix, e.g. ``{occ_head.gate: 25}``
+            (a prefix names a module or a parameter, as ``model.named_parameters()`` does): a layer
+            new to a pre-trained network (``init_from``) can learn at a higher rate than the
+            weights it joins. A prefix that names no parameter is an error.
     """
 
     lr: float = 4e-4
@@ -106,6 +110,7 @@ class OptimConfig:
     betas: tuple[float, float] = (0.9, 0.999)
     eps: float = 1e-8
     grad_clip: float = 0.0
+    lr_scale: dict[str, float] = field(default_factory=dict)
 
     def validate(self) -> None:
         if not self.lr > 0:
@@ -114,6 +119,11 @@ class OptimConfig:
             raise RollsError("optim: weight_decay and grad_clip must be >= 0 and eps > 0")
         if not all(0.0 <= b < 1.0 for b in self.betas):
             raise RollsError(f"optim.betas must be in [0, 1), got {list(self.betas)}")
+        if not isinstance(self.lr_scale, dict):
+            raise RollsError(f"optim.lr_scale must map parameter-name prefixes to factors, got {self.lr_scale!r}")
+        for k, v in self.lr_scale.items():
+            if not isinstance(k, str) or not k or isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
+                raise RollsError(f"optim.lr_scale: {k!r}: {v!r} must be a parameter-name prefix and a factor > 0")
 
 
 @dataclass

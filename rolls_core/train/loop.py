@@ -61,6 +61,30 @@ def lr_at(step: int, total: int, cfg: TrainConfig) -> float:
 
 
 # ---- RNG state as tensors (checkpoints load with weights_only=True) --------------------------
+def scaled_groups(groups: list[dict], model: nn.Module, lr_scale: dict[str, float]) -> list[dict]:
+    """The objective's optimizer ``groups`` split by ``optim.lr_scale`` (parameter-name prefix ->
+    factor, the longest matching prefix wins): each part's ``lr_scale`` is the group's times the
+    factor. ``RollsError`` for a prefix that names no parameter of ``model``."""
+    if not lr_scale:
+        return groups
+    names = {id(p): n for n, p in model.named_parameters()}
+
+    def factor(name: str) -> float:
+        hits = [k for k in lr_scale if name == k or name.startswith(k + ".")]
+        return float(lr_scale[max(hits, key=len)]) if hits else 1.0
+
+    unused = [k for k in lr_scale if not any(n == k or n.startswith(k + ".") for n in names.values())]
+    if unused:
+        raise RollsError(f"optim.lr_scale: no parameter of the model is named {', '.join(unused)} (or below it)")
+    out = []
+    for g in groups:
+        parts: dict[float, list] = {}
+        for p in g["params"]:
+            parts.setdefault(factor(names.get(id(p), "")), []).append(p)
+        out += [{**g, "params": ps, "lr_scale": float(g.get("lr_scale", 1.0)) * f} for f, ps in parts.items()]
+    return out
+
+
 def seed_all(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2 ** 32)
@@ -202,7 +226,8 @@ def _train(cfg: TrainConfig, out: Path, resume: bool, dist: distributed.Dist) ->
         if dist.is_main:
             print(f"rolls train: initialised from {cfg.init_from}; new: {len(missing)} tensors {missing[:4]}, "
                   f"unused: {len(unused)} {unused[:4]}", file=sys.stderr)
-    optimizer = torch.optim.AdamW(objective.param_groups(model), lr=cfg.optim.lr, betas=tuple(cfg.optim.betas),
+    groups = scaled_groups(objective.param_groups(model), model, cfg.optim.lr_scale)
+    optimizer = torch.optim.AdamW(groups, lr=cfg.optim.lr, betas=tuple(cfg.optim.betas),
                                   eps=cfg.optim.eps, weight_decay=cfg.optim.weight_decay)
     step, epoch, batch_in_epoch, history = 0, 0, 0, []
     if state is not None:
