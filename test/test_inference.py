@@ -75,7 +75,7 @@ def test_a_gated_fusion_starts_as_the_sum_and_its_gate_acts_per_column(tmp_path)
     with torch.no_grad():
         a, b = plain.encode(pts, torch.zeros(150, dtype=torch.int64), 1), gated.encode(pts, torch.zeros(150, dtype=torch.int64), 1)
         # G = 2 sigmoid(0) = 1: the same function, dense and at queries
-        assert torch.equal(gated.dense_logits(b["planes"]), plain.dense_logits(a["planes"]))
+        assert torch.allclose(gated.dense_logits(b["planes"]), plain.dense_logits(a["planes"]), atol=1e-6)
         q = torch.rand(1, 40, 3) * torch.tensor(SMALL_GRID.upper - SMALL_GRID.lower) + torch.tensor(SMALL_GRID.lower)
         qn = gated.normalize(q.float())
         assert torch.allclose(gated.occ_head(b["planes"], qn), plain.occ_head(a["planes"], qn), atol=1e-6)

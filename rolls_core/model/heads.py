@@ -136,11 +136,10 @@ class OccupancyHead(nn.Module):
         """First-layer pre-activations at every voxel centre, ``[B, X, Z, H, Y]`` (bias and gate
         included): the reference the fast paths compute slab by slab."""
         pb, pf, ps = self.project_planes(planes, shape)  # [B,X,H,Y], [B,Z,H,Y], [B,X,Z,H]
-        rows = pf[:, None] + ps[..., None]  # [B, X, Z, H, Y]
         gate = self.dense_gate(planes, shape)
-        if gate is not None:
-            rows = rows * gate[:, :, None]
-        return rows + (pb + self.first.bias[:, None])[:, :, None]
+        if gate is None:
+            return pb[:, :, None] + pf[:, None] + (ps + self.first.bias)[..., None]
+        return (pf[:, None] + ps[..., None]) * gate[:, :, None] + (pb + self.first.bias[:, None])[:, :, None]
 
     def decode_hidden(self, h: torch.Tensor) -> torch.Tensor:
         """First-layer pre-activations ``[..., H]`` -> logits ``[...]`` (rest of the MLP)."""
