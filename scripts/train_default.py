@@ -110,6 +110,8 @@ def main() -> int:
                     help="take WORK/stage1_rays as it is, without the resume check (e.g. after the caches moved)")
     ap.add_argument("--mount-twins", action="store_true",
                     help="the several-scan fine-tune and the BEV head also on the mounting twins (MOUNT_TWINS)")
+    ap.add_argument("--fusion", choices=("sum", "gated"), default="sum",
+                    help="the occupancy head's plane fusion (model.fusion) in every step (docs/readme/model.md)")
     ap.add_argument("overrides", nargs="*", help="rolls train overrides, e.g. epochs=1")
     args = ap.parse_args()
     from rolls_core.experiments import ensure_bag, ensure_cache, steps_done, train_or_resume
@@ -141,11 +143,13 @@ def main() -> int:
              for sensor, g in sorted(twin_groups.items())]
     t_data = time.time() - t0
     data = [f"data.cache=[{','.join(map(str, caches))}]", f"data.val_cache=[{','.join(map(str, val))}]"]
+    fusion = f"model.fusion={args.fusion}"  # every step: init_from copies the gate only into a gated model
     if args.reuse_stage1 and steps_done(work / "stage1_rays") > 0:
         run = work / "stage1_rays"
         log(f"reusing {run} as it is ({steps_done(run)} steps)")
     else:
-        run = train_or_resume(args.config, work / "stage1_rays", [*data, *TRAIN_OVERRIDES, *args.overrides], log=log)
+        run = train_or_resume(args.config, work / "stage1_rays", [*data, *TRAIN_OVERRIDES, fusion, *args.overrides],
+                              log=log)
     # the validation navigation metrics flattened after epoch 6 (obs_iou 0.404 / 0.407 / 0.407 at
     # epochs 6 / 8 / 10): the selection is reported, and the last epoch goes on
     chosen = select_epoch(run, val_groups, work / "stage1_rays", args.select_frames)
@@ -156,11 +160,12 @@ def main() -> int:
     suffix = "_twins" if twins else ""
     temporal = train_or_resume(ROOT / "params" / "train_stage1_temporal.yaml", work / f"stage1_temporal{suffix}",
                                [f"init_from={run / 'last.pt'}", *tune, f"epochs={2 if twins else 3}",
-                                "threads=2", "num_workers=1"], log=log)
+                                "threads=2", "num_workers=1", fusion], log=log)
     # the BEV segmentation head on the frozen network (its occupancy stays bit-identical)
     seg = train_or_resume(ROOT / "params" / "train_bev_seg.yaml", work / f"bev_seg{suffix or '_temporal'}",
                           [f"init_from={temporal / 'last.pt'}", *tune, "model.age_feature=true", "data.temporal.k_max=5",
-                           "data.temporal.odom_dropout=0.3", "threads=2", "num_workers=1", "max_steps=1200"], log=log)
+                           "data.temporal.odom_dropout=0.3", "threads=2", "num_workers=1", "max_steps=1200", fusion],
+                          log=log)
     t_train = time.time() - t0 - t_data
     # docs/readme/calibration.md: a fitted calibration cut the grid's obstacle F1 at Nav2's 65, so
     # the bundled model ships without one (the ray term keeps ECE within 0.1)
