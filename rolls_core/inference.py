@@ -859,10 +859,12 @@ class Predictor:
             x1 = min(X, x0 + self._slab)
             n = (x1 - x0) * Z
             h = self._hidden[0][:n]  # [n, H, Y]
-            torch.add(ps[x0:x1], pf[None], out=h.view(x1 - x0, Z, H, Y))
-            if gate is not None:
-                h.view(x1 - x0, Z, H, Y).mul_(gate[x0:x1, None])
-            h.view(x1 - x0, Z, H, Y).add_(pb[x0:x1, None])
+            hv = h.view(x1 - x0, Z, H, Y)
+            torch.add(ps[x0:x1], pf[None], out=hv)
+            if gate is None:
+                hv.add_(pb[x0:x1, None])
+            else:  # pb + gate * (ps + pf) in one pass, as the sum's add
+                torch.addcmul(pb[x0:x1, None], gate[x0:x1, None], hv, out=hv)
             for i, (w, b) in enumerate(self._layers):
                 h.relu_()
                 dst = self._logits[x0:x1].view(n, 1, Y) if i == last else self._hidden[i + 1][:n]

@@ -130,7 +130,7 @@ class OccupancyHead(nn.Module):
         X, Y, _ = shape
         if tuple(g.shape[-2:]) != (X, Y):
             g = F.interpolate(g, size=(X, Y), mode="bilinear", align_corners=False)
-        return g.transpose(1, 2)  # [B, H, X, Y] -> [B, X, H, Y]
+        return g.transpose(1, 2).contiguous()  # [B, H, X, Y] -> [B, X, H, Y], rows of Y contiguous
 
     def dense_hidden(self, planes: dict[str, torch.Tensor], shape: tuple[int, int, int]) -> torch.Tensor:
         """First-layer pre-activations at every voxel centre, ``[B, X, Z, H, Y]`` (bias and gate
