@@ -50,6 +50,21 @@ def test_a_hit_wins_over_a_ray_that_crosses_its_voxel():
     assert t.free[0, 2, 1] and t.free[2, 2, 1]
 
 
+def test_a_ray_onto_the_ground_stops_one_voxel_height_above_its_return():
+    # from (0, 0.5, 2.5) down to a return at (3.5, 0.5, 0.5): z = 2.5 - 2 x / 3.5
+    hits = np.array([[3.5, 0.5, 0.5]])
+    band = ObstacleConfig(band=(0.25, 2.0))
+    origin = np.array([0.0, 0.5, 2.5])
+    on_ground = observed_truth(hits, origin, G, scene(ground_z=0.5), band, np.random.default_rng(0))
+    # free only while z >= 0.5 + 1 (x <= 1.75): (0, 2, 2) for x < 0.875, (1, 2, 1) for x in [1, 1.75]
+    assert sorted(map(tuple, np.argwhere(on_ground.free).tolist())) == [(0, 2, 2), (1, 2, 1)]
+    # the same return 1 m over the ground is not ground: free up to 0.4 m before it (x = 3.15),
+    # through (2, 2, 1) (x in [2, 2.625)) and the layer under it (x in [2.625, 3))
+    above = observed_truth(hits, origin, G, scene(ground_z=-0.5), band, np.random.default_rng(0))
+    assert sorted(map(tuple, np.argwhere(above.free).tolist())) == [(0, 2, 2), (1, 2, 1), (2, 2, 0), (2, 2, 1)]
+    assert on_ground.occupied[3, 2, 0] and above.occupied[3, 2, 0]
+
+
 def test_obstacles_are_hits_at_band_height_over_the_ground_under_their_column():
     ground = np.repeat((0.25 * np.arange(4))[:, None], 4, axis=1)  # rises 0.25 m per metre of x
     band = ObstacleConfig(band=(0.25, 2.0))  # above the ground

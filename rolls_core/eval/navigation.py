@@ -7,7 +7,11 @@ radar pose):
 * observed occupied: voxels holding an evaluation-scan hit;
 * observed free: voxels a ray crossed before its hit (:func:`rolls_core.labels.semantic.observed_free`,
   a deterministic per-frame rng) that hold no hit (a hit wins: a grazing ray may cross the
-  voxel of another ray's return);
+  voxel of another ray's return); a ray onto the ground (a return within half a voxel height of
+  the truth's ground under its column) stops one voxel height above its return, the rule of the
+  training labels: it crossed the voxel layer that holds the ground surface metres before it hit
+  it, and those voxels are occupied, not free (without the rule, at 0.4 m voxels, about half the
+  observed ground-layer voxels of a 1.85 m LiDAR's scan were called free);
 * everything else is unknown and not scored.
 
 3D, a voxel predicted occupied at ``p >= 0.5``: ``obs_iou = TP / (TP + FP + FN)``,
@@ -275,8 +279,11 @@ def observed_truth(eval_points, origin, grid: GridSpec, scene: NavScene, obstacl
     hit[idx[:, 0], idx[:, 1], idx[:, 2]] = True
     vis = scene.visible[:, :, None]
     occupied = hit & vis
-    free = observed_free(p, origin, grid, rng, max_rays, free_margin) & ~hit & vis
     under = scene.ground if ground is None else np.asarray(ground, np.float64)
+    # the training labels' ground rule: a ray descending onto a return within half a voxel of the
+    # ground under its column stops one voxel height above it (it crossed the ground's layer)
+    on_ground = np.abs(p[:, 2] - under[idx[:, 0], idx[:, 1]]) < grid.voxel[2] / 2
+    free = observed_free(p, origin, grid, rng, max_rays, free_margin, ground=on_ground) & ~hit & vis
     band_hit = _in_band(p[:, 2], under[idx[:, 0], idx[:, 1]], obstacle)
     bev_obstacle = np.zeros(grid.bev_shape, bool)
     bev_obstacle[idx[band_hit, 0], idx[band_hit, 1]] = True
