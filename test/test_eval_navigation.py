@@ -147,6 +147,17 @@ def test_metrics_of_a_known_prediction():
     assert m["bev_decided"] == pytest.approx(4 / 6)
     assert m["height_mae"] == pytest.approx(0.5)  # |1.0 - 1.5| and |3.0 - 2.5|
     assert "obs_gt_iou" not in m
+    assert math.isnan(m["obs_band_iou"])  # no band given
+
+
+def test_band_iou_counts_only_the_observed_voxels_in_the_band():
+    t = truth_by_hand()
+    t.band = np.zeros(G.shape, bool)
+    t.band[0, 0, 1] = t.band[1, 0, 1] = t.band[1, 1, 1] = True  # the TP, the FP and a free voxel left free
+    t.band[2, 2, 2] = True  # not observed: not scored
+    m = navigation_metrics(prediction_by_hand(), t)
+    assert m["obs_band_iou"] == pytest.approx(1 / 2)  # TP 1, FP 1, FN 0 (the missed (0, 1, 1) is outside)
+    assert m["obs_iou"] == pytest.approx(1 / 3)  # the full count is unchanged
 
 
 def test_in_sight_metrics_score_only_the_obstacles_the_radar_could_see():
@@ -329,7 +340,7 @@ def report(tmp_path_factory):
 NAV_KEYS = ("obs_iou", "obs_precision", "obs_recall", "obs_free_called_occupied", "ece", "bev_obstacle_precision",
             "bev_obstacle_recall", "bev_obstacle_f1", "bev_free_recall", "bev_obstacle_called_free", "bev_decided",
             "bev_obstacle_in_sight", "bev_obstacle_recall_in_sight", "bev_obstacle_called_free_in_sight",
-            "bev_free_in_sight", "bev_free_recall_in_sight", "height_mae", "obs_gt_iou")
+            "bev_free_in_sight", "bev_free_recall_in_sight", "height_mae", "obs_gt_iou", "obs_band_iou")
 
 
 def test_rolls_eval_writes_navigation_metrics_for_every_row(report):
@@ -347,6 +358,9 @@ def test_rolls_eval_writes_navigation_metrics_for_every_row(report):
     gp = res["mean"]["ground_prior"]
     assert gp["bev_obstacle_recall"] == 0.0 and gp["bev_obstacle_called_free"] == 1.0
     assert gp["obs_recall"] > 0.0  # the ground layer holds hits
+    assert gp["obs_precision"] == 1.0  # rays onto the ground leave its layer unscored, not free
+    assert gp["obs_band_iou"] == 0.0  # it puts nothing in the band
+    assert 0.0 < a["obs_band_iou"] < 1.0
     sc = res["navigation"]["scenes"][seq]
     assert sc["ground_source"] == "grid" and sc["ground_z"] == 0.0  # the base frame's ground
     np.testing.assert_allclose(sc["radar_xyz"], [3.6, 0.15, 0.7], atol=1e-6)  # the simulator's radar mount

@@ -19,6 +19,9 @@ radar pose):
 ``obs_free_called_occupied = FP / observed free`` (TP: occupied and predicted, FP: free and
 predicted, FN: occupied and not predicted). ``ece`` over the observed voxels, 10 equal-width
 bins of p (p = 1 in the last): ``sum_b n_b / N |occupied share_b - mean p_b|``.
+``obs_band_iou``: ``obs_iou`` over the observed voxels whose centre lies in the obstacle band
+over the truth's ground (what stands on the ground, where a robot drives): the ground's own
+layer, which a flat plane gets right, is left out, so a row is scored on the obstacles alone.
 ``obs_gt_iou``: :func:`~rolls_core.eval.metrics.occupancy_iou` against the simulator's
 ``/eval/occupancy_gt`` over the observed voxels only.
 
@@ -82,7 +85,7 @@ ECE_BINS = 10
 # base frames tried, in order, for the mounting ground (REP 105: z = 0 on the ground)
 BASE_FRAMES = ("base_footprint", "base_link")
 
-OBS_METRICS = ("obs_iou", "obs_precision", "obs_recall", "obs_free_called_occupied", "ece")
+OBS_METRICS = ("obs_iou", "obs_precision", "obs_recall", "obs_free_called_occupied", "ece", "obs_band_iou")
 BEV_METRICS = ("bev_obstacle_precision", "bev_obstacle_recall", "bev_obstacle_f1", "bev_free_recall",
                "bev_obstacle_called_free", "bev_decided", "bev_obstacle_in_sight", "bev_obstacle_recall_in_sight",
                "bev_obstacle_called_free_in_sight", "bev_free_in_sight", "bev_free_recall_in_sight")
@@ -139,7 +142,9 @@ class ObservedTruth:
     the field of view), bev_obstacle / bev_free [X, Y] bool, top_z [X, Y] float (highest hit,
     NaN where the visible column holds none), in_sight [X, Y] bool (the obstacle cells in the
     radar's line of sight; None: not computed, the in-sight metrics are NaN), free_in_sight
-    [X, Y] bool (the free cells in its line of sight; None alike)."""
+    [X, Y] bool (the free cells in its line of sight; None alike), band [X, Y, Z] bool (the
+    voxels whose centre lies in the obstacle band over the truth's ground, in visible columns;
+    None: ``obs_band_iou`` is NaN)."""
 
     occupied: np.ndarray
     free: np.ndarray
@@ -148,6 +153,7 @@ class ObservedTruth:
     top_z: np.ndarray
     in_sight: np.ndarray | None = None
     free_in_sight: np.ndarray | None = None
+    band: np.ndarray | None = None
 
 
 def base_from_tf(bag: str | Path, lidar_frame: str) -> np.ndarray | None:
@@ -301,7 +307,7 @@ def observed_truth(eval_points, origin, grid: GridSpec, scene: NavScene, obstacl
     seen = radar_line_of_sight(free_targets, hit, grid, scene.radar_xyz)
     free_in_sight = np.zeros(grid.bev_shape, bool)
     free_in_sight[free_targets[seen, 0], free_targets[seen, 1]] = True
-    return ObservedTruth(occupied, free, bev_obstacle, bev_free, top_z, in_sight, free_in_sight)
+    return ObservedTruth(occupied, free, bev_obstacle, bev_free, top_z, in_sight, free_in_sight, in_band & vis)
 
 
 def published_grid(grid: GridSpec, obstacle, occupancy, scene: NavScene, radar_points=None) -> np.ndarray:
@@ -369,6 +375,12 @@ def navigation_metrics(pred: Prediction, truth: ObservedTruth, occupancy_gt=None
     out = {"obs_iou": _ratio(tp, tp + fp + fn), "obs_precision": _ratio(tp, tp + fp),
            "obs_recall": _ratio(tp, tp + fn), "obs_free_called_occupied": _ratio(fp, int(np.count_nonzero(~y))),
            "ece": expected_calibration_error(p, y)}
+    if truth.band is not None:  # the same counts over the observed voxels in the obstacle band
+        in_band = truth.band[observed]
+        tp_b = int(np.count_nonzero(called & y & in_band))
+        out["obs_band_iou"] = _ratio(tp_b, tp_b + int(np.count_nonzero(in_band & (called ^ y))))
+    else:
+        out["obs_band_iou"] = math.nan
     g = np.asarray(pred.obstacle_grid)
     pub_occ = g >= NAV2_OCCUPIED
     pub_free = (g >= 0) & (g < NAV2_FREE)
