@@ -103,6 +103,26 @@ def test_per_step_samples_are_fresh_observed_surface_biased_and_calibrated():
     assert math.isclose(float(torch.sigmoid(z.detach())), 0.2, abs_tol=1e-3)
 
 
+def test_band_weight_counts_the_band_voxels_that_many_times_and_keeps_a_mean_weight_of_one():
+    # one column of 4 voxels, z from -0.2 m: the ground's voxel holds a return, the three above are free
+    lab = torch.tensor([1, 0, 0, 0], dtype=torch.uint8).reshape(1, 1, 1, 4)
+    lower, voxel = [0.0, 0.0, -0.2], [0.4, 0.4, 0.4]
+    cfg = RayLossConfig(samples=8, occupied_share=0.25, near_free_share=0.25)  # counts 2, 2, 4
+    _, l0, w0 = ray_voxel_samples(lab, lower, voxel, cfg)
+    assert torch.allclose(w0, torch.ones(1, 8))  # pi / q = 1 in every stratum
+    cfg.band_weight = 3.0  # centres 0.4, 0.8, 1.2 m lie in the band [0.25, 2.0); the ground's (0) does not
+    p, l, w = ray_voxel_samples(lab, lower, voxel, cfg)
+    assert torch.equal(l, l0)
+    # mean multiplier over the 4 observed voxels (1 + 3 + 3 + 3) / 4 = 2.5: the ground 1 / 2.5, the band 3 / 2.5
+    assert torch.allclose(w, torch.tensor([[0.4] * 2 + [1.2] * 6]))
+    assert math.isclose(float(w.mean()), 1.0, rel_tol=1e-6)
+    assert (p[0, :2, 2] < 0.2).all() and (p[0, 2:, 2] >= 0.2).all()  # the ground voxel first, then the band
+    with pytest.raises(Exception, match="band_weight"):
+        RayLossConfig(band_weight=0.0).validate()
+    with pytest.raises(Exception, match="low < high"):
+        RayLossConfig(band=(2.0, 0.25)).validate()
+
+
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory):
     return make_cache(tmp_path_factory.mktemp("rays"), {"seq.mcap": 10})

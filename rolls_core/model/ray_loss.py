@@ -15,6 +15,14 @@ share of the samples. The weighted BCE (:func:`weighted_bce`) is then an unbiase
 the BCE averaged over all observed voxels alike, so its optimum is each place's true occupied
 frequency: the probabilities come out calibrated, not inflated by the surface-heavy sampling.
 Shares of a stratum a frame lacks go to its other strata (in proportion).
+
+``band_weight`` (default 1: off) weighs the voxels whose centre lies in ``band`` (grid z, m: on
+the ground-aligned grid the height above the ground; by default the obstacle band of the
+published grid) ``band_weight`` times the others, whatever their label, scaled so that each
+frame's weights keep a mean of 1 over its observed voxels. A weight that does not depend on the
+label leaves the optimum of each voxel at its occupied frequency (still calibrated); it moves
+the network's capacity towards what stands where the robot drives, away from the ground's layer
+and the air above the band.
 """
 from __future__ import annotations
 
@@ -42,10 +50,20 @@ class RayLossConfig:
     samples: int = 8192
     occupied_share: float = 0.3
     near_free_share: float = 0.3
+    band_weight: float = 1.0
+    band: tuple[float, float] = (0.25, 2.0)
 
     def validate(self) -> None:
         if self.samples < 1:
             raise RollsError(f"loss.rays.samples must be >= 1, got {self.samples}")
+        try:
+            lo, hi = (float(v) for v in self.band)
+        except (TypeError, ValueError):
+            raise RollsError(f"loss.rays.band must be [low, high] in metres, got {self.band!r}") from None
+        if not lo < hi:
+            raise RollsError(f"loss.rays.band must have low < high, got {list(self.band)}")
+        if not self.band_weight > 0 or self.band_weight == float("inf"):
+            raise RollsError(f"loss.rays.band_weight must be a positive number, got {self.band_weight!r}")
         a, b = self.occupied_share, self.near_free_share
         if not (0.0 <= a <= 1.0 and 0.0 <= b <= 1.0 and a + b <= 1.0 + 1e-9):
             raise RollsError(f"loss.rays: occupied_share {a} and near_free_share {b} must be in [0, 1] "
@@ -89,7 +107,8 @@ def ray_voxel_samples(ray_labels: torch.Tensor, lower, voxel, cfg: RayLossConfig
         ``points [B, S, 3]`` float32 (grid frame, m), ``labels [B, S]`` float32 (1 occupied,
         0 free) and ``weights [B, S]`` float32 (``pi_k / q_k``; 0 in a frame without an observed
         voxel). ``mean_s(weights)`` is 1 per frame with observed voxels, and
-        ``mean_s(weights * labels)`` its occupied share of the observed voxels, exactly.
+        ``mean_s(weights * labels)`` its occupied share of the observed voxels, exactly (with
+        ``band_weight`` 1; otherwise both in expectation, the band's voxels counted that many times).
     """
     dev = ray_labels.device
     B = ray_labels.shape[0]
@@ -128,6 +147,16 @@ def ray_voxel_samples(ray_labels: torch.Tensor, lower, voxel, cfg: RayLossConfig
     pi = n_vox.double() / n_obs.clamp(min=1)  # natural shares [B, 3]
     w = (pi / (n.double() / S).clamp(min=1e-12)) * (n > 0)  # [B, 3]
     weights = torch.gather(w, 1, stratum).float()
+    if cfg.band_weight != 1.0:
+        lo_b, hi_b = (float(v) for v in cfg.band)
+        zc = lo[2] + (torch.arange(Z, device=dev, dtype=torch.float64) + 0.5) * vs[2]  # voxel centres
+        in_band = (zc >= lo_b) & (zc < hi_b)  # [Z]
+        mult = torch.where(in_band, float(cfg.band_weight), 1.0)  # [Z]
+        observed = (strata < 3).reshape(B, X * Y, Z)
+        # each frame's mean multiplier over its observed voxels: the weights keep a mean of 1
+        mean_mult = (observed.double() * mult).sum((1, 2)) / observed.sum((1, 2)).clamp(min=1)
+        k = (flat % Z)
+        weights = (weights.double() * mult[k] / mean_mult.clamp(min=1e-12)[:, None]).float()
     return points, labels, weights
 
 
