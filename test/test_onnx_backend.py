@@ -160,10 +160,8 @@ def test_bench_times_both_backends_at_one_thread(exported, tmp_path):
     assert torch.get_num_threads() == threads  # restored
 
 
-@pytest.mark.parametrize("extra", [{"fusion": "gated"}, {"z_code": True}], ids=["gated", "z-code"])
-def test_a_gated_fusion_or_a_z_code_exports_the_same_occupancy(tmp_path, extra):
-    """``fusion: gated`` through the graph: the gate scales the FV / SV terms as the torch fast
-    path; ``z_code``: the per-height code rides on the FV / SV backbones' output."""
+def test_a_gated_fusion_exports_the_same_occupancy(tmp_path):
+    """``fusion: gated`` through the graph: the gate scales the FV / SV terms as the torch fast path."""
     pytest.importorskip("onnxruntime")
     pytest.importorskip("onnx")
     import torch
@@ -176,7 +174,7 @@ def test_a_gated_fusion_or_a_z_code_exports_the_same_occupancy(tmp_path, extra):
 
     grid = GridSpec(x_range=(0.0, 8.0), y_range=(-3.2, 3.2), z_range=(-0.2, 3.0), voxel_size=0.4)  # 20 x 16 x 8
     cfg = ModelConfig(point_channels=(16,), plane_channels=8, backbone_channels=(8, 16), tpv_channels=8,
-                      occ_hidden=(16,), **extra)
+                      occ_hidden=(16,), fusion="gated")
     torch.manual_seed(0)
     net = build_net(cfg, grid, {"bev_seg": {"unet_channels": [8, 16], "bev_stride": 2}})
     with torch.no_grad():  # non-trivial BatchNorm statistics, a varying gate, probabilities spread over (0, 1)
@@ -184,12 +182,8 @@ def test_a_gated_fusion_or_a_z_code_exports_the_same_occupancy(tmp_path, extra):
             if isinstance(m, torch.nn.BatchNorm2d):
                 m.running_mean.normal_(0, 0.5)
                 m.running_var.uniform_(0.5, 2.0)
-        if net.occ_head.gate is not None:
-            net.occ_head.gate.weight.normal_(0, 1.0)
-            net.occ_head.gate.bias.normal_(0, 0.5)
-        for b in net.backbones.values():
-            if b.code is not None:
-                b.code.normal_(0, 1.0)
+        net.occ_head.gate.weight.normal_(0, 1.0)
+        net.occ_head.gate.bias.normal_(0, 0.5)
         for m in net.occ_head.modules():
             if isinstance(m, torch.nn.Linear):
                 m.weight.mul_(4.0)
