@@ -38,9 +38,6 @@ def random_checkpoint(tmp_path, grid=SMALL_GRID, cfg=SMALL, name="m.pt", seed=0)
         if net.occ_head.gate is not None:  # a gate that varies over the columns (it starts at 1)
             net.occ_head.gate.weight.normal_(0, 1.0)
             net.occ_head.gate.bias.normal_(0, 0.5)
-        for b in net.backbones.values():  # a per-height code (it starts at 0)
-            if b.code is not None:
-                b.code.normal_(0, 1.0)
     return checkpoint.save(tmp_path / name, net.eval())
 
 
@@ -52,9 +49,8 @@ def radar_points(grid, n, seed):
 
 @pytest.mark.parametrize("cfg", [SMALL, ModelConfig(**{**SMALL.__dict__, "occ_hidden": (16, 8), "plane_stride": 2}),
                                  ModelConfig(**{**SMALL.__dict__, "fusion": "gated"}),
-                                 ModelConfig(**{**SMALL.__dict__, "fusion": "gated", "plane_stride": 2}),
-                                 ModelConfig(**{**SMALL.__dict__, "z_code": True, "plane_stride": 2})],
-                         ids=["one-hidden", "two-hidden-stride2", "gated", "gated-stride2", "z-code-stride2"])
+                                 ModelConfig(**{**SMALL.__dict__, "fusion": "gated", "plane_stride": 2})],
+                         ids=["one-hidden", "two-hidden-stride2", "gated", "gated-stride2"])
 def test_fast_equals_naive(tmp_path, cfg):
     path = random_checkpoint(tmp_path, cfg=cfg)
     # 3 x-rows per slab: a ragged last slab; the height head's map compared too
@@ -91,25 +87,6 @@ def test_a_gated_fusion_starts_as_the_sum_and_its_gate_acts_per_column(tmp_path)
         assert dense.std() > 0  # ... but still over x and y
     with pytest.raises(RollsError, match="fusion"):
         ModelConfig(fusion="product")
-
-
-def test_a_z_code_starts_as_the_plain_network_and_gives_an_empty_scan_a_height_profile():
-    torch.manual_seed(0)
-    plain = RollsNet(SMALL, SMALL_GRID).eval()
-    coded = RollsNet(ModelConfig(**{**SMALL.__dict__, "z_code": True}), SMALL_GRID).eval()
-    missing, unexpected = coded.load_state_dict(plain.state_dict(), strict=False)
-    assert sorted(missing) == ["backbones.fv.code", "backbones.sv.code"] and not unexpected
-    Z = SMALL_GRID.shape[2]
-    assert coded.backbones["fv"].code.shape == (SMALL.tpv_channels, 1, Z) and coded.backbones["bev"].code is None
-    none = torch.zeros(0, 5)
-    with torch.no_grad():
-        a, b = plain.encode(none, torch.zeros(0, dtype=torch.int64), 1), coded.encode(none, torch.zeros(0, dtype=torch.int64), 1)
-        assert torch.equal(coded.dense_logits(b["planes"]), plain.dense_logits(a["planes"]))  # a zero code
-        # one code value in one layer of the FV plane moves exactly that layer's logits
-        coded.backbones["fv"].code[:, 0, 2] = 3.0
-        b = coded.encode(none, torch.zeros(0, dtype=torch.int64), 1)
-        moved = (coded.dense_logits(b["planes"]) - plain.dense_logits(a["planes"])).abs()[0]  # [X, Y, Z]
-        assert moved[:, :, 2].min() > 0 and moved[:, :, [k for k in range(Z) if k != 2]].max() == 0
 
 
 def test_the_height_map_comes_from_the_occupancy_by_default(tmp_path):

@@ -21,16 +21,11 @@ class PlaneUNet(nn.Module):
     stride-2 conv and one 3x3 conv (strides 2, 4, ...). Decoder: from the deepest level, a 1x1
     conv to the next shallower width, nearest upsampling to the skip's exact size (bilinear
     costs several times more on CPU), add the skip, a 3x3 conv; finally a 1x1 conv to ``c_out`` (no activation: the TPV feature T).
-
-    ``code_len > 0``: a learned code ``[c_out, 1, code_len]``, zero at init, is added to the output
-    along its last axis (W must then be ``code_len``): on the FV and SV planes, whose last axis is
-    z, a per-height feature that does not depend on the scan (``ModelConfig.z_code``).
     """
 
-    def __init__(self, c_in: int, widths: tuple[int, ...], c_out: int, code_len: int = 0):
+    def __init__(self, c_in: int, widths: tuple[int, ...], c_out: int):
         super().__init__()
         widths = tuple(int(w) for w in widths)
-        self.code = nn.Parameter(torch.zeros(c_out, 1, int(code_len))) if code_len else None
         self.stem = conv_bn_relu(c_in, widths[0])
         self.down = nn.ModuleList(nn.Sequential(conv_bn_relu(a, b, stride=2), conv_bn_relu(b, b))
                                   for a, b in zip(widths[:-1], widths[1:]))
@@ -47,5 +42,4 @@ class PlaneUNet(nn.Module):
             skip = skips[i]
             y = F.interpolate(self.lateral[i](y), size=skip.shape[-2:], mode="nearest")
             y = self.fuse[i](y + skip)
-        out = self.out(y)
-        return out if self.code is None else out + self.code.to(out.dtype)
+        return self.out(y)

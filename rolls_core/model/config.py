@@ -40,10 +40,6 @@ class ModelConfig:
             can switch off the FV / SV features that are constant along x and y (the streaks a sum
             paints through the grid). The gate starts at 1: a ``sum`` checkpoint given as
             ``init_from`` starts as the same network.
-        z_code: a learned per-height code (``tpv_channels`` per z layer, zero at init) added to the
-            decoded FV and SV planes, so the occupancy head knows each voxel's height even where
-            the scan left the planes empty (:class:`~rolls_core.model.backbone.PlaneUNet`). A
-            checkpoint without it given as ``init_from`` starts as the same network.
     """
 
     input_key: str = "radar"
@@ -58,7 +54,6 @@ class ModelConfig:
     height_bias_init: float = 1.0
     age_feature: bool = False
     fusion: str = "sum"
-    z_code: bool = False
 
     def validate(self) -> None:
         if self.fusion not in FUSIONS:

@@ -34,8 +34,7 @@ class RollsNet(nn.Module):
             raise RollsError(f"model.plane_stride {s} must divide the grid's X and Y ({X} x {Y})")
         self.cfg, self.grid = cfg, grid
         self.encoder = TPVEncoder(cfg, grid)
-        self.backbones = nn.ModuleDict({p: PlaneUNet(cfg.plane_channels, cfg.backbone_channels, cfg.tpv_channels,
-                                                     code_len=Z if cfg.z_code and p != "bev" else 0)
+        self.backbones = nn.ModuleDict({p: PlaneUNet(cfg.plane_channels, cfg.backbone_channels, cfg.tpv_channels)
                                         for p in PLANES})
         self.height1 = HeightHead(cfg.plane_channels, (X, Y), cfg.height_bias_init)
         self.height2 = HeightHead(cfg.tpv_channels, (X, Y), cfg.height_bias_init)
