@@ -155,7 +155,7 @@ def ray_voxel_samples(ray_labels: torch.Tensor, lower, voxel, cfg: RayLossConfig
         observed = (strata < 3).reshape(B, X * Y, Z)
         # each frame's mean multiplier over its observed voxels: the weights keep a mean of 1
         mean_mult = (observed.double() * mult).sum((1, 2)) / observed.sum((1, 2)).clamp(min=1)
-        k = (flat % Z)
+        k = flat % Z  # each sample's z index
         weights = (weights.double() * mult[k] / mean_mult.clamp(min=1e-12)[:, None]).float()
     return points, labels, weights
 
