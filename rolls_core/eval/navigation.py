@@ -276,6 +276,7 @@ def observed_truth(eval_points, origin, grid: GridSpec, scene: NavScene, obstacl
     ``scene.radar_xyz`` can see (:func:`radar_line_of_sight` through the voxels holding hits);
     ``free_in_sight``: the free cells with an observed-free band voxel it can see (the same test)."""
     from ..labels import height_map
+    from ..labels.rays import ground_flags
     from ..labels.semantic import observed_free
 
     p = np.asarray(eval_points)[:, :3]
@@ -286,11 +287,12 @@ def observed_truth(eval_points, origin, grid: GridSpec, scene: NavScene, obstacl
     vis = scene.visible[:, :, None]
     occupied = hit & vis
     under = scene.ground if ground is None else np.asarray(ground, np.float64)
-    # the training labels' ground rule: a ray descending onto a return within half a voxel of the
-    # ground under its column stops one voxel height above it (it crossed the ground's layer)
-    on_ground = np.abs(p[:, 2] - under[idx[:, 0], idx[:, 1]]) < grid.voxel[2] / 2
+    under_p = under[idx[:, 0], idx[:, 1]]  # the truth's ground under each return
+    # the training labels' ground rule: a ray onto a return within half a voxel of the ground
+    # under its column stops one voxel height above it (it crossed the ground's layer)
+    on_ground = ground_flags(p, grid, ground_z=under_p)
     free = observed_free(p, origin, grid, rng, max_rays, free_margin, ground=on_ground) & ~hit & vis
-    band_hit = _in_band(p[:, 2], under[idx[:, 0], idx[:, 1]], obstacle)
+    band_hit = _in_band(p[:, 2], under_p, obstacle)
     bev_obstacle = np.zeros(grid.bev_shape, bool)
     bev_obstacle[idx[band_hit, 0], idx[band_hit, 1]] = True
     bev_obstacle &= scene.visible

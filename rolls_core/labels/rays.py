@@ -38,16 +38,20 @@ RAY_OCC = 1  # ray_labels: the voxel holds a LiDAR return
 RAY_UNKNOWN = 255  # ray_labels: no ray observed the voxel
 
 
-def ground_flags(points: np.ndarray, grid: GridSpec, classes: np.ndarray | None = None) -> np.ndarray | None:
+def ground_flags(points: np.ndarray, grid: GridSpec, classes: np.ndarray | None = None,
+                 ground_z: np.ndarray | float | None = None) -> np.ndarray | None:
     """``[N]`` bool: which returns lie on the ground, for the ground handling of
     :func:`~rolls_core.labels.semantic.observed_free`. From the per-point rolls ``classes``
-    (1 = ground) when given; else, on a ground-aligned grid, the returns within half a voxel
-    height of z = 0; else None (a legacy sensor-frame grid does not know where the ground is)."""
+    (1 = ground) when given; else the returns within half a voxel height of ``ground_z`` (grid
+    z, one value or ``[N]``: e.g. the ground under each return's column) when given, or on a
+    ground-aligned grid of z = 0; else None (a legacy sensor-frame grid does not know where the
+    ground is)."""
     if classes is not None:
         return np.asarray(classes).reshape(-1) == 1
-    if grid.ground_aligned:
-        return np.abs(np.asarray(points)[:, 2] - grid.height_origin) < grid.voxel[2] / 2
-    return None
+    if ground_z is None and not grid.ground_aligned:
+        return None
+    ground = grid.height_origin if ground_z is None else ground_z
+    return np.abs(np.asarray(points)[:, 2] - ground) < grid.voxel[2] / 2
 
 
 def ray_voxel_labels(points: np.ndarray, origin: np.ndarray, grid: GridSpec, rng: np.random.Generator,
