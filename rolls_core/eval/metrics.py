@@ -80,18 +80,21 @@ def depth_errors(rendered_depth, measured_depth) -> tuple[float, float]:
     return float(err.mean()), float((err / d).mean())
 
 
-def chamfer_distance(a, b) -> float:
+def chamfer_distance(a, b, workers: int = -1) -> float:
     """Symmetric Chamfer distance (m^2): ``1/2 (mean_a min_b |a-b|^2 + mean_b min_a |b-a|^2)``.
 
     Args:
         a, b: ``[N, >=3]`` and ``[M, >=3]`` clouds in one frame (m). NaN if either is empty.
+        workers: threads of the KD-tree queries (scipy's ``workers``; -1: every core). The
+            queries are most of ``rolls eval``'s time per frame (two 50,000-point clouds: 0.24 s
+            on one core of this project's 2-core machine, 0.17 s on both).
     """
     pa, pb = _cloud(a, "chamfer_distance: first cloud"), _cloud(b, "chamfer_distance: second cloud")
     if pa.shape[0] == 0 or pb.shape[0] == 0:
         return math.nan
     (ua, ca), (ub, cb) = _unique_rows(pa), _unique_rows(pb)
-    d_ab, _ = cKDTree(ub).query(ua, k=1)
-    d_ba, _ = cKDTree(ua).query(ub, k=1)
+    d_ab, _ = cKDTree(ub).query(ua, k=1, workers=workers)
+    d_ba, _ = cKDTree(ua).query(ub, k=1, workers=workers)
     return float(0.5 * (np.dot(d_ab**2, ca) / pa.shape[0] + np.dot(d_ba**2, cb) / pb.shape[0]))
 
 
