@@ -84,8 +84,9 @@ def main() -> int:
     ap.add_argument("--max-frames", type=int, default=8, help="radar scans scored per bag")
     ap.add_argument("--radar-keep", default="0.05,0.25,1", help="densities of the default radar's group")
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--truth-ground", choices=TRUTH_GROUNDS, default="plane",
-                    help="rolls eval --truth-ground: the BEV truth's band over the z = 0 plane or each frame's terrain")
+    ap.add_argument("--truth-ground", choices=TRUTH_GROUNDS, default="terrain",
+                    help="rolls eval --truth-ground: the truth's band over each frame's terrain (default) or the "
+                         "z = 0 plane")
     ap.add_argument("--ground-estimate", choices=GROUND_ESTIMATES, default=None,
                     help="rolls eval --ground-estimate: what every row's obstacle band stands on (default: the model's)")
     ap.add_argument("--occlusion", choices=OCCLUSIONS, default=None,

@@ -410,24 +410,27 @@ def test_rolls_eval_report_says_where_a_model_loses(report):
 
 
 def test_rolls_eval_terrain_truth(report, tmp_path):
-    """--truth-ground terrain: the same rows over each frame's terrain; the 3D metrics do not
-    change. With --ground-estimate terrain every row's band follows the terrain too, recorded."""
+    """The truth stands on each frame's terrain by default (the simulator's bag has its ground
+    truth, so no frame falls back to the plane); --truth-ground plane scores the same rows over
+    the base frame's z = 0 plane, recorded, and on this flat world the 3D metrics do not change.
+    With --ground-estimate terrain every row's band follows the terrain too, recorded."""
     from rolls_core.cli import main
 
-    out = tmp_path / "terrain"
+    out = tmp_path / "plane"
     ckpt = report["res"]["methods"]["rolls_stage1"]["checkpoint"]
     assert main(["eval", "--quiet", "--no-figures", "--checkpoint", ckpt, "--bag", str(report["bag"]), "--out", str(out),
-                 "--truth-ground", "terrain", "--ground-estimate", "terrain"]) == 0
+                 "--truth-ground", "plane", "--ground-estimate", "terrain"]) == 0
     res = json.loads((out / "metrics.json").read_text())
-    assert res["navigation"]["truth_ground"] == "terrain" and report["res"]["navigation"]["truth_ground"] == "plane"
+    assert res["navigation"]["truth_ground"] == "plane" and report["res"]["navigation"]["truth_ground"] == "terrain"
     assert res["navigation"]["obstacle"]["ground_estimate"] == "terrain"
     assert report["res"]["navigation"]["obstacle"]["ground_estimate"] == "auto"
     seq = report["bag"].name
-    assert "terrain_fallback" not in res["gt_source"][seq]  # the simulator's bag has its ground truth
-    plane, terrain = report["res"]["mean"]["rolls_stage1"], res["mean"]["rolls_stage1"]
-    assert terrain["obs_iou"] == pytest.approx(plane["obs_iou"])
-    assert all(0.0 <= terrain[k] <= 1.0 for k in ("bev_free_recall", "bev_decided") if math.isfinite(terrain[k]))
-    assert "each frame's terrain" in (out / "report.md").read_text()
+    assert "terrain_fallback" not in report["res"]["gt_source"][seq]  # the simulator's bag has its ground truth
+    terrain, plane = report["res"]["mean"]["rolls_stage1"], res["mean"]["rolls_stage1"]
+    assert plane["obs_iou"] == pytest.approx(terrain["obs_iou"])
+    assert all(0.0 <= plane[k] <= 1.0 for k in ("bev_free_recall", "bev_decided") if math.isfinite(plane[k]))
+    assert "each frame's terrain" in (report["out"] / "report.md").read_text()
+    assert "z = 0 plane" in (out / "report.md").read_text()
 
 
 def test_rolls_eval_without_the_shadow(report, tmp_path):

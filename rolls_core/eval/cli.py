@@ -99,9 +99,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--planar", action="store_true",
                         help="Doppler ego-velocity in the radar's xy plane (TI-like radars with a coarse elevation; "
                              "on by itself where the sensor preset says doppler_planar, as ti_iwr6843 does)")
-    parser.add_argument("--truth-ground", choices=TRUTH_GROUNDS, default="plane",
-                        help="the BEV truth's obstacle band stands on the base frame's z = 0 plane (default), or on "
-                             "each frame's terrain from its ground truth (a rising road is not an obstacle)")
+    parser.add_argument("--truth-ground", choices=TRUTH_GROUNDS, default="terrain",
+                        help="the truth's obstacle band stands on each frame's terrain from its ground truth (default: "
+                             "a rising road is not an obstacle; a frame without ground truth keeps the plane, counted), "
+                             "or on the base frame's z = 0 plane")
     parser.add_argument("--ground-estimate", choices=GROUND_ESTIMATES, default=None,
                         help="what every row's obstacle band stands on, as the node's obstacle.ground_estimate "
                              "(default: the first model's setting; terrain: a per-column ground that follows the "
@@ -246,7 +247,7 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
                  scene_out: dict | None = None, skipped_out: list | None = None,
                  radar_keep: tuple[float, ...] = (1.0,), points_out: dict | None = None, scans: int = 1,
                  planar: bool = False, temporal_out: dict | None = None,
-                 truth_ground: str = "plane", k_scan_references: bool = False) -> tuple[dict, dict | None, int]:
+                 truth_ground: str = "terrain", k_scan_references: bool = False) -> tuple[dict, dict | None, int]:
     """Evaluate ``methods`` on one bag at each radar density of ``radar_keep``
     (:mod:`rolls_core.eval.density`). Returns ``({keep: {method: FrameMetrics}}, figure frame or
     None, frames)``; rows that do not read the radar are scored once and shared by every density;
@@ -572,7 +573,7 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
              preset: str = "simulator", eval_topic: str | None = None, stride: int = 1, max_frames: int = 0,
              device: str = "cpu", figures: bool = True, progress: bool = True, bev_band=None,
              label_table: str | None = None, elevation_smear_deg: float | None = None, sensor: str | None = None,
-             radar_keep="1", scans: int | None = None, planar: bool = False, truth_ground: str = "plane",
+             radar_keep="1", scans: int | None = None, planar: bool = False, truth_ground: str = "terrain",
              ground_estimate: str | None = None, k_scan_references: bool = False,
              occlusion: str | None = None) -> dict:
     """Everything ``rolls eval`` does; returns the results dict written to ``metrics.json``.

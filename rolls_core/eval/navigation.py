@@ -57,11 +57,11 @@ radar (the same segment test); ``bev_free_in_sight`` = share of the free cells i
 radar gave no evidence for: a grid that keeps its dangerous error low there (-1, the shadow)
 reaches at most ``bev_free_in_sight`` of ``bev_free_recall`` from what its radar saw.
 
-``truth_ground: terrain`` (``rolls eval --truth-ground terrain``) measures the truth's band above
-the frame's own terrain instead (:func:`terrain_ground` of the frame's ground-truth class volume:
-the simulator's ``/eval/occupancy_gt`` or labelled LiDAR), so a road rising ahead is not an
-obstacle; frames without ground truth keep the plane and are counted. The published grids are
-unchanged: the node's band stands on the flat mounting ground.
+``truth_ground: terrain`` (``rolls eval``'s default; ``--truth-ground plane`` for the plane)
+measures the truth's band above the frame's own terrain (:func:`terrain_ground` of the frame's
+ground-truth class volume: the simulator's ``/eval/occupancy_gt`` or labelled LiDAR), so a road
+rising ahead is not an obstacle; frames without ground truth keep the plane and are counted. The
+published grids are unchanged: the node's band stands on the flat mounting ground.
 
 ``height_mae`` (m): mean ``|published height - highest evaluation hit z|`` over the visible
 columns holding at least one hit (grid z).
