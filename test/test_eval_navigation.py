@@ -433,6 +433,25 @@ def test_rolls_eval_terrain_truth(report, tmp_path):
     assert "z = 0 plane" in (out / "report.md").read_text()
 
 
+def test_rolls_eval_without_ground_truth_stands_on_the_plane(tmp_path):
+    """A recorded bag with neither the simulator's ground truth nor labelled LiDAR (a wall 10 m
+    ahead): under the default terrain truth every frame falls back to the z = 0 plane, counted
+    per bag and said in the report."""
+    from rolls_core.cli import main
+    from test_data_bags import MS, write_bag
+
+    tf = [("base_footprint", "base_link", (0.0, 0.0, 0.0), (0, 0, 0, 1)),
+          ("base_link", "lidar", (0.0, 0.0, 1.0), (0, 0, 0, 1)), ("base_link", "radar", (2.0, 0.0, 0.5), (0, 0, 0, 1))]
+    bag = write_bag(tmp_path / "wall", [0, 100 * MS, 200 * MS], [0, 100 * MS, 200 * MS], tf=tf,
+                    radar_pts=((8.0, 0.0, 0.5, 7.0, 1.5),))
+    out = tmp_path / "report"
+    assert main(["eval", "--quiet", "--no-figures", "--bag", str(bag), "--out", str(out)]) == 0
+    res = json.loads((out / "metrics.json").read_text())
+    assert res["navigation"]["truth_ground"] == "terrain"
+    assert res["gt_source"][bag.name] == {"none": 3, "terrain_fallback": 3}
+    assert "3 frames without ground truth on the base frame's z = 0 plane" in (out / "report.md").read_text()
+
+
 def test_rolls_eval_without_the_shadow(report, tmp_path):
     """--occlusion off: the same frames scored on grids without the shadow (recorded); only free
     cells turn -1 under it, so the 3D metrics and the obstacle precision / recall are the same and

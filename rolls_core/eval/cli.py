@@ -477,6 +477,7 @@ def navigation_markdown(results: dict, methods: list[Method], has_iou: bool) -> 
 
     metrics = NAV_METRICS + (("obs_gt_iou",) if has_iou else ())
     learned = [m.name for m in methods if m.learned]
+    fallback = sum(int(v.get("terrain_fallback", 0)) for v in results.get("gt_source", {}).values())
     lines = ["## Navigation", "",
              "Scored only where the evaluation LiDAR observed, inside the radar's field of view: voxels holding "
              "a hit are occupied, voxels a ray crossed before its hit are free, the rest is not scored. `obs_*`: "
@@ -485,7 +486,9 @@ def navigation_markdown(results: dict, methods: list[Method], has_iou: bool) -> 
              "`bev_obstacle_called_free` is the dangerous error, and `*_in_sight` scores only the obstacle (free) "
              "cells in the radar's line of sight (`bev_obstacle_in_sight`, `bev_free_in_sight`: their share; the "
              "LiDAR sees over what hides the rest from the radar); the band stands on "
-             + ("each frame's terrain (`--truth-ground terrain`: a rising road is no obstacle)"
+             + ("each frame's terrain (`--truth-ground terrain`: a rising road is no obstacle"
+                + (f"; {fallback} frame{'s' if fallback != 1 else ''} without ground truth on the base frame's "
+                   "z = 0 plane" if fallback else "") + ")"
                 if results.get("navigation", {}).get("truth_ground") == "terrain" else "the base frame's z = 0 plane")
              + ("; the grids publish -1 in the radar's shadow behind solid obstacles (`obstacle.occlusion: "
                 "unknown`: not free, not scored as free)"
