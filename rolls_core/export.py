@@ -64,6 +64,9 @@ class DenseGraph(nn.Module):
 
     def __init__(self, model: nn.Module, temperature: float, bias: float, chunk_voxels: int = 8192):
         super().__init__()
+        if getattr(model, "evidence", None) is not None:
+            raise RollsError("onnx export: the model's radar evidence term (model.evidence_reach) is not exported; "
+                             "run it with the torch backend")
         self.model = model
         self.grid = model.grid
         self.calibration = (float(temperature), float(bias))

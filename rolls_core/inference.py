@@ -753,6 +753,10 @@ class Predictor:
         if backend == "onnxruntime":
             from .export import OnnxBackend
 
+            if getattr(self.model, "evidence", None) is not None:
+                raise RollsError("predictor: backend onnxruntime: the model's radar evidence term "
+                                 "(model.evidence_reach) is not in the exported graph; use backend torch")
+
             self._onnx = OnnxBackend(ckpt, int(threads) if threads is not None else torch.get_num_threads(), onnx_path)
         if self.has_bev_seg:  # occupancy features [X', Y', Z, H] of the head's columns (every bev_stride-th
             st = self._seg.stride  # in x and y), gathered slab by slab and pooled once per frame (few large ops)
@@ -903,7 +907,10 @@ class Predictor:
             if self._onnx is not None:
                 return self._onnx.run(enc)["logits"]
             planes = {p: self._backbones[p](enc[p]) for p in enc}
-            return self._dense_logits(planes).cpu().numpy().copy(order="C")
+            logit = self._dense_logits(planes)
+            if getattr(m, "evidence", None) is not None:
+                m.add_evidence(logit, pts)
+            return logit.cpu().numpy().copy(order="C")
 
     def finish_bev_seg(self) -> np.ndarray | None:
         """``[X, Y]`` uint8 BEV segmentation of the last ``predict(points, bev_seg=False)``
@@ -961,6 +968,8 @@ class Predictor:
                           if self.height_source == "head" else None)
                 t2 = time.perf_counter()
                 logit = self._dense_logits(planes)
+                if getattr(m, "evidence", None) is not None:  # the returns' own voxels, before the calibration
+                    m.add_evidence(logit, pts)
                 if self._calibrated:  # every published probability (grid, 3D cloud) derives from this one
                     logit = logit.div_(self.temperature).add_(self.bias)
                 prob = logit.sigmoid_()

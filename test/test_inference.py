@@ -38,6 +38,8 @@ def random_checkpoint(tmp_path, grid=SMALL_GRID, cfg=SMALL, name="m.pt", seed=0)
         if net.occ_head.gate is not None:  # a gate that varies over the columns (it starts at 1)
             net.occ_head.gate.weight.normal_(0, 1.0)
             net.occ_head.gate.bias.normal_(0, 0.5)
+        if net.evidence is not None:  # evidence weights that move the logits (they start at 0)
+            net.evidence.weight.normal_(0, 1.0)
     return checkpoint.save(tmp_path / name, net.eval())
 
 
@@ -49,8 +51,9 @@ def radar_points(grid, n, seed):
 
 @pytest.mark.parametrize("cfg", [SMALL, ModelConfig(**{**SMALL.__dict__, "occ_hidden": (16, 8), "plane_stride": 2}),
                                  ModelConfig(**{**SMALL.__dict__, "fusion": "gated"}),
-                                 ModelConfig(**{**SMALL.__dict__, "fusion": "gated", "plane_stride": 2})],
-                         ids=["one-hidden", "two-hidden-stride2", "gated", "gated-stride2"])
+                                 ModelConfig(**{**SMALL.__dict__, "fusion": "gated", "plane_stride": 2}),
+                                 ModelConfig(**{**SMALL.__dict__, "evidence_reach": 2})],
+                         ids=["one-hidden", "two-hidden-stride2", "gated", "gated-stride2", "evidence"])
 def test_fast_equals_naive(tmp_path, cfg):
     path = random_checkpoint(tmp_path, cfg=cfg)
     # 3 x-rows per slab: a ragged last slab; the height head's map compared too
@@ -87,6 +90,53 @@ def test_a_gated_fusion_starts_as_the_sum_and_its_gate_acts_per_column(tmp_path)
         assert dense.std() > 0  # ... but still over x and y
     with pytest.raises(RollsError, match="fusion"):
         ModelConfig(fusion="product")
+
+
+def test_the_radar_evidence_term_by_hand(tmp_path):
+    """``evidence_reach``: a return adds (a_d + b_d x) log(1 + n) to the logits of its voxel's
+    column, d voxels below it; zero weights are the network without the term; dense and query
+    logits agree; the onnxruntime backend refuses it; its weights get gradients."""
+    torch.manual_seed(0)
+    cfg = ModelConfig(**{**SMALL.__dict__, "evidence_reach": 2})
+    plain, ev = RollsNet(SMALL, SMALL_GRID).eval(), RollsNet(cfg, SMALL_GRID).eval()
+    missing, unexpected = ev.load_state_dict(plain.state_dict(), strict=False)
+    assert missing == ["evidence.weight"] and not unexpected
+    pts = torch.from_numpy(radar_points(SMALL_GRID, 150, 1))
+    b0 = torch.zeros(150, dtype=torch.int64)
+    with torch.no_grad():
+        a, b = plain.encode(pts, b0, 1), ev.encode(pts, b0, 1)
+        assert torch.equal(ev.dense_logits(b["planes"], b["evidence"]), plain.dense_logits(a["planes"]))
+        # two returns in voxel (5, 8, 4) (x index 5 of 20: x = 5.5 / 20), one in (5, 8, 6), one off the grid
+        one = torch.tensor([[2.1, 0.1, -0.3, 10.0, 0.0], [2.3, 0.3, -0.1, 5.0, 1.0], [2.2, 0.2, 0.5, 1.0, 0.0],
+                            [9.0, 0.0, 0.0, 1.0, 0.0]])
+        assert [tuple(SMALL_GRID.point_to_index(r[:3].numpy()[None])[0]) for r in one[:3]] == [(5, 8, 4)] * 2 + [(5, 8, 6)]
+        ev.evidence.weight[0, 0] = torch.tensor([1.0, 2.0, 3.0, 4.0, 5.0])  # a_d, d = -2..2
+        ev.evidence.weight[1, 0] = torch.tensor([0.0, 0.0, 10.0, 0.0, 0.0])  # b_0
+        vol = ev.evidence_volume(one, torch.zeros(4, dtype=torch.int64), 1)[0]
+        x = 5.5 / 20
+        l3, l2 = math.log(3.0), math.log(2.0)  # log(1 + 2), log(1 + 1)
+        want = torch.zeros(8)
+        for k in range(8):  # voxel k gets a_d from the returns at k + d
+            for kk, lg in ((4, l3), (6, l2)):
+                d = kk - k
+                if -2 <= d <= 2:
+                    want[k] += (d + 3 + (10.0 * x if d == 0 else 0.0)) * lg
+        assert torch.allclose(vol[5, 8], want, atol=1e-6)
+        assert float(vol.abs().sum()) == pytest.approx(float(vol[5, 8].abs().sum()))  # nothing elsewhere
+        # the logit of a query is the dense logit of its voxel (queries at the voxel centres)
+        out = ev.encode(pts, b0, 1)
+        dense = ev.dense_logits(out["planes"], out["evidence"])[0]
+        centres = torch.from_numpy(SMALL_GRID.voxel_centers().reshape(1, -1, 3)).float()
+        q = ev(pts, b0, 1, centres)["occ_logits"].view(dense.shape)
+        assert torch.allclose(q, dense, atol=1e-5) and not torch.allclose(q, plain.dense_logits(a["planes"])[0])
+    net = RollsNet(cfg, SMALL_GRID)
+    net(pts, b0, 1, centres[:, :64])["occ_logits"].sum().backward()
+    assert net.evidence.weight.grad is not None and float(net.evidence.weight.grad.abs().sum()) > 0
+    path = checkpoint.save(tmp_path / "ev.pt", ev)
+    with pytest.raises(RollsError, match="evidence"):
+        Predictor.from_checkpoint(path, backend="onnxruntime")
+    with pytest.raises(RollsError, match="evidence_reach"):
+        ModelConfig(evidence_reach=-1)
 
 
 def test_the_height_map_comes_from_the_occupancy_by_default(tmp_path):

@@ -40,6 +40,13 @@ class ModelConfig:
             can switch off the FV / SV features that are constant along x and y (the streaks a sum
             paints through the grid). The gate starts at 1: a ``sum`` checkpoint given as
             ``init_from`` starts as the same network.
+        evidence_reach: 0 (default: off), or the reach r (voxels) of the per-voxel radar evidence
+            term (:class:`~rolls_core.model.heads.RadarEvidence`): the logit of voxel (i, j, k)
+            gains ``sum_{d=-r..r} (a_d + b_d x_i) log(1 + n(i, j, k + d))``, n the input points per
+            voxel and x_i the voxel's x across the grid in [0, 1], so each return's own voxel and
+            the r above and below it reach the logit at grid resolution, past the planes. The
+            weights start at 0: a checkpoint without the term given as ``init_from`` starts as
+            the same network. Not exported to ONNX.
     """
 
     input_key: str = "radar"
@@ -54,6 +61,7 @@ class ModelConfig:
     height_bias_init: float = 1.0
     age_feature: bool = False
     fusion: str = "sum"
+    evidence_reach: int = 0
 
     def validate(self) -> None:
         if self.fusion not in FUSIONS:
@@ -68,6 +76,8 @@ class ModelConfig:
             raise RollsError(f"model.pool_groups must be 3 positive integers, got {self.pool_groups!r}")
         if any(not (s > 0) for s in self.feature_scale):
             raise RollsError(f"model.feature_scale must be positive, got {self.feature_scale!r}")
+        if not 0 <= int(self.evidence_reach) <= 8:
+            raise RollsError(f"model.evidence_reach must be in 0..8 voxels, got {self.evidence_reach!r}")
         for name in ("plane_channels", "tpv_channels", "plane_stride"):
             if int(getattr(self, name)) < 1:
                 raise RollsError(f"model.{name} must be >= 1, got {getattr(self, name)!r}")

@@ -144,3 +144,40 @@ class OccupancyHead(nn.Module):
     def decode_hidden(self, h: torch.Tensor) -> torch.Tensor:
         """First-layer pre-activations ``[..., H]`` -> logits ``[...]`` (rest of the MLP)."""
         return self.rest(h)[..., 0]
+
+
+class RadarEvidence(nn.Module):
+    """Per-voxel occupancy-logit offset from the input points' own voxels
+    (``ModelConfig.evidence_reach``): ``sum_{d=-r..r} (a_d + b_d x_i) log(1 + n(i, j, k + d))``,
+    n the points per voxel, x_i the voxel's x across the grid in [0, 1]. The three planes pool a
+    return into cells that span the grid along one axis; this term keeps its voxel. Weights start
+    at 0, so the network is unchanged until it trains.
+
+    ``forward(idx [P, 3], batch [P], batch_size)`` (the encoder's in-grid voxel indices and batch
+    ids) -> ``[B, X, Y, Z]`` offsets, 0 in columns without a point."""
+
+    def __init__(self, reach: int, shape: tuple[int, int, int]):
+        super().__init__()
+        self.reach, self.shape = int(reach), tuple(int(n) for n in shape)
+        self.weight = nn.Parameter(torch.zeros(2, 1, 2 * self.reach + 1))  # conv1d: (a, b) x offsets d
+        X = self.shape[0]
+        self.register_buffer("xs", (torch.arange(X, dtype=torch.float32) + 0.5) / X, persistent=False)
+
+    def columns(self, idx: torch.Tensor, batch: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The columns holding a point, ``(flat (b, i, j) index [M], offsets [M, Z])``: what
+        :meth:`forward` writes into the zero volume (the Predictor adds them in place)."""
+        X, Y, Z = self.shape
+        column = (batch * X + idx[:, 0]) * Y + idx[:, 1]  # [P] flat (b, i, j)
+        cols, inverse = torch.unique(column, return_inverse=True)  # [M] columns holding a point
+        counts = self.weight.new_zeros(cols.numel() * Z)
+        counts.index_add_(0, inverse * Z + idx[:, 2], torch.ones_like(counts[:1]).expand(idx.shape[0]))
+        ab = F.conv1d(torch.log1p(counts).view(-1, 1, Z), self.weight, padding=self.reach)  # [M, 2, Z]
+        return cols, ab[:, 0] + ab[:, 1] * self.xs[(cols // Y) % X][:, None]
+
+    def forward(self, idx: torch.Tensor, batch: torch.Tensor, batch_size: int) -> torch.Tensor:
+        X, Y, Z = self.shape
+        out = self.weight.new_zeros(batch_size * X * Y, Z)
+        if idx.shape[0]:
+            cols, values = self.columns(idx, batch)
+            out = out.index_copy(0, cols, values)
+        return out.view(batch_size, X, Y, Z)

@@ -9,7 +9,7 @@ from ..grid import GridSpec
 from .backbone import PlaneUNet
 from .config import ModelConfig
 from .encoder import PLANES, TPVEncoder
-from .heads import HeightHead, OccupancyHead
+from .heads import HeightHead, OccupancyHead, RadarEvidence
 
 
 class RollsNet(nn.Module):
@@ -39,6 +39,7 @@ class RollsNet(nn.Module):
         self.height1 = HeightHead(cfg.plane_channels, (X, Y), cfg.height_bias_init)
         self.height2 = HeightHead(cfg.tpv_channels, (X, Y), cfg.height_bias_init)
         self.occ_head = OccupancyHead(cfg.tpv_channels, cfg.occ_hidden, gated=cfg.fusion == "gated")
+        self.evidence = RadarEvidence(cfg.evidence_reach, grid.shape) if cfg.evidence_reach else None
         self.register_buffer("lower", torch.tensor(grid.lower, dtype=torch.float32), persistent=False)
         self.register_buffer("extent", torch.tensor(grid.upper - grid.lower, dtype=torch.float32), persistent=False)
 
@@ -47,18 +48,53 @@ class RollsNet(nn.Module):
         return 2.0 * (queries - self.lower) / self.extent - 1.0
 
     def encode(self, points: torch.Tensor, batch_idx: torch.Tensor, batch_size: int) -> dict:
-        """Everything but the occupancy head: ``enc_planes``, ``planes``, ``height1``, ``height2``."""
+        """Everything but the occupancy head: ``enc_planes``, ``planes``, ``height1``, ``height2``,
+        and with ``evidence_reach`` the per-voxel logit offsets ``evidence [B, X, Y, Z]``."""
         enc = self.encoder(points, batch_idx, batch_size)
         planes = {p: self.backbones[p](enc[p]) for p in PLANES}
-        return {"enc_planes": enc, "planes": planes,
-                "height1": self.height1(enc["bev"]), "height2": self.height2(planes["bev"])}
+        out = {"enc_planes": enc, "planes": planes,
+               "height1": self.height1(enc["bev"]), "height2": self.height2(planes["bev"])}
+        if self.evidence is not None:
+            out["evidence"] = self.evidence_volume(points, batch_idx, batch_size)
+        return out
+
+    def evidence_volume(self, points: torch.Tensor, batch_idx: torch.Tensor, batch_size: int) -> torch.Tensor | None:
+        """``[B, X, Y, Z]`` logit offsets of :class:`~rolls_core.model.heads.RadarEvidence` (None
+        without the term), over the points the encoder keeps."""
+        if self.evidence is None:
+            return None
+        _, idx, b = self.encoder.point_features(points, batch_idx)
+        return self.evidence(idx, b, batch_size)
 
     def forward(self, points: torch.Tensor, batch_idx: torch.Tensor, batch_size: int,
                 queries: torch.Tensor | None = None) -> dict:
         out = self.encode(points, batch_idx, batch_size)
         if queries is not None:
-            out["occ_logits"] = self.occ_head(out["planes"], self.normalize(queries.to(self.lower.device)))
+            q = queries.to(self.lower.device)
+            out["occ_logits"] = self.occ_head(out["planes"], self.normalize(q))
+            if "evidence" in out:  # each query takes its voxel's offset (grid faces clamped inwards)
+                out["occ_logits"] = out["occ_logits"] + self.query_evidence(out["evidence"], q)
         return out
+
+    def add_evidence(self, logits: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+        """Add the evidence term of one frame's ``points`` to its ``logits [X, Y, Z]`` (any
+        strides) in place, in the columns holding a point only; returns ``logits``."""
+        if self.evidence is not None:
+            _, idx, _ = self.encoder.point_features(points, points.new_zeros(points.shape[0], dtype=torch.int64))
+            if idx.shape[0]:
+                cols, values = self.evidence.columns(idx, torch.zeros_like(idx[:, 0]))
+                Y = logits.shape[1]
+                logits.index_put_((cols // Y, cols % Y), values, accumulate=True)
+        return logits
+
+    def query_evidence(self, evidence: torch.Tensor, queries: torch.Tensor) -> torch.Tensor:
+        """``evidence [B, X, Y, Z]`` at the voxels of ``queries [B, Q, 3]`` (metres) -> ``[B, Q]``."""
+        B, X, Y, Z = evidence.shape
+        shape = torch.tensor([X, Y, Z], device=queries.device)
+        ijk = torch.floor((queries - self.lower) / self.extent * shape).long()
+        ijk = torch.minimum(torch.clamp(ijk, min=0), shape - 1)
+        flat = ((ijk[..., 0] * Y + ijk[..., 1]) * Z + ijk[..., 2])  # [B, Q]
+        return torch.gather(evidence.reshape(B, -1), 1, flat)
 
     def forward_batch(self, batch: dict, with_queries: bool = True) -> dict:
         """Run on a training batch (docs/contracts.md), reading the ``cfg.input_key`` points
@@ -71,8 +107,9 @@ class RollsNet(nn.Module):
         B = int(batch["queries"].shape[0]) if "queries" in batch else int(batch["height_map"].shape[0])
         return self.forward(points, bidx, B, batch["queries"] if with_queries else None)
 
-    def dense_logits(self, planes: dict[str, torch.Tensor]) -> torch.Tensor:
+    def dense_logits(self, planes: dict[str, torch.Tensor], evidence: torch.Tensor | None = None) -> torch.Tensor:
         """Occupancy logits at every voxel centre ``[B, X, Y, Z]`` via the plane-projected first
-        layer (exact; see :mod:`rolls_core.model.heads`)."""
+        layer (exact; see :mod:`rolls_core.model.heads`), plus ``evidence`` (``encode``'s) if given."""
         h = self.occ_head.dense_hidden(planes, self.grid.shape)  # [B, X, Z, H, Y]
-        return self.occ_head.decode_hidden(h.permute(0, 1, 4, 2, 3))  # [B, X, Y, Z, H] -> [B, X, Y, Z]
+        logits = self.occ_head.decode_hidden(h.permute(0, 1, 4, 2, 3))  # [B, X, Y, Z, H] -> [B, X, Y, Z]
+        return logits if evidence is None else logits + evidence

@@ -111,7 +111,8 @@ class Stage1(Objective):
                 "correct": (pred == labels).sum(), "bce": bce, "sq1": (e1 * e1).sum(), "sq2": (e2 * e2).sum(),
                 "abs1": e1.abs().sum(), "abs2": e2.abs().sum()}
         if "ray_labels" in batch:
-            sums.update(ray_sums(getattr(model, "module", model).dense_logits(out["planes"]), batch["ray_labels"]))
+            sums.update(ray_sums(getattr(model, "module", model).dense_logits(out["planes"], out.get("evidence")),
+                                  batch["ray_labels"]))
         return sums
 
     def val_metrics(self, s: dict[str, float]) -> dict[str, float]:
