@@ -84,7 +84,7 @@ class RollsNet(nn.Module):
             if idx.shape[0]:
                 cols, values = self.evidence.columns(idx, torch.zeros_like(idx[:, 0]))
                 Y = logits.shape[1]
-                logits.index_put_((cols // Y, cols % Y), values, accumulate=True)
+                logits.index_put_((cols // Y, cols % Y), values.to(logits.dtype), accumulate=True)
         return logits
 
     def query_evidence(self, evidence: torch.Tensor, queries: torch.Tensor) -> torch.Tensor:
