@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from rolls_core.errors import RollsError
-from rolls_core.eval.metrics import (FrameMetrics, NearField, average_sequences, chamfer_distance, depth_errors,
+from rolls_core.eval.metrics import (CloudIndex, FrameMetrics, MeasuredClouds, NearField, average_sequences, chamfer_distance, depth_errors,
                                      evaluate_frame, frame_metrics, mean_iou, near_field_chamfer_distance, occupancy_iou,
                                      per_class_iou)
 from rolls_core.eval.render import render_depth
@@ -136,3 +136,23 @@ def test_chamfer_distance_of_a_cloud_of_repeated_points_by_hand():
     b = np.array([[0.0, 0.0, 0.0], [3.0, 0.0, 0.0]])
     assert chamfer_distance(a, b) == pytest.approx(0.5 * (1.0 / 1001 + (0.0 + 4.0) / 2))
     assert chamfer_distance(b, a) == pytest.approx(chamfer_distance(a, b))
+
+
+def test_measured_clouds_shared_by_the_rows_of_a_frame_give_the_same_numbers():
+    """Two occupancies (walls at 11 m and 15 m) scored against one frame's measured wall at 10 m with
+    one shared index give exactly what each gives alone; another measured cloud is re-indexed."""
+    grid = GridSpec()
+    measured = np.array([[10.0, 0.0, 0.0], [10.0, 1.0, 0.0], [30.0, 5.0, 1.0]])
+    shared = MeasuredClouds()
+    for wall in (28, 38):
+        occ = np.zeros(grid.shape, np.float32)
+        occ[wall:] = 1.0
+        rays = render_depth(occ, grid, [0, 0, 0], measured)
+        assert frame_metrics(rays, measured=shared) == frame_metrics(rays)
+    other = render_depth(np.ones(grid.shape, np.float32), grid, [0, 0, 0], measured[:2])
+    assert frame_metrics(other, measured=shared) == frame_metrics(other)
+    assert shared.get(other.measured_points(), NearField())[0].size == 2
+    # an index stands for its cloud: the same distance as the array, and its repeats counted
+    a = np.vstack([np.zeros((3, 3)), [[1.0, 0.0, 0.0]]])
+    assert chamfer_distance(CloudIndex(a), measured) == chamfer_distance(a, measured)
+    assert CloudIndex(a).counts.tolist() == [3.0, 1.0]

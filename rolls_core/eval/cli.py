@@ -277,7 +277,7 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
     from ..sensors import sensor_fov
     from .density import keep_order, thin
     from .dynamic import BagTemporal
-    from .metrics import FrameMetrics, evaluate_frame
+    from .metrics import FrameMetrics, MeasuredClouds, evaluate_frame
     from .navigation import (Prediction, navigation_metrics, observed_truth, published_grid,
                              scene_from_bag, terrain_ground)
 
@@ -361,6 +361,7 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
         # one order per frame (its own stream): every row and density thins the scan the same way
         order = keep_order(len(scan.radar), frame_rng(cfg.cache.seed, stem, scan.index, stream=3))
         occs, grids = {}, {}
+        measured = MeasuredClouds()  # the frame's measured cloud, indexed once for every row
         # the K-scan input thins in its own order (stream 4): its current scan is its last rows
         model_order = order if scans == 1 else keep_order(len(model_radar), frame_rng(cfg.cache.seed, stem, scan.index,
                                                                                       stream=4))
@@ -380,7 +381,7 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
                 else:
                     points = (model_in if m.predictor is not None else radar) if m.input == "radar" else lidar_in
                     pred = complete(m.predict(points, scene), points if m.input == "radar" else None)
-                frame = evaluate_frame(pred.occupancy, grid, origin, eval_pts, iou_gt)
+                frame = evaluate_frame(pred.occupancy, grid, origin, eval_pts, iou_gt, measured=measured)
                 frame.update(navigation_metrics(pred, observed, iou_gt))
                 sums[keep][m.name].add(frame)
                 if ki == 0 and m.downstream is not None and gt is not None:

@@ -80,22 +80,40 @@ def depth_errors(rendered_depth, measured_depth) -> tuple[float, float]:
     return float(err.mean()), float((err / d).mean())
 
 
+class CloudIndex:
+    """A cloud prepared once for many Chamfer distances against it: its unique rows, their counts
+    and a KD tree over them. ``rolls eval`` scores every row of a frame against the same measured
+    cloud, so it builds this once per frame (:class:`MeasuredClouds`) instead of once per row.
+
+    Args:
+        points: ``[N, >=3]`` cloud (m); N may be 0.
+        name: what error messages call it.
+    """
+
+    def __init__(self, points, name: str = "cloud"):
+        self.points = _cloud(points, name)
+        self.size = int(self.points.shape[0])
+        self.unique, self.counts = _unique_rows(self.points) if self.size else (self.points, np.zeros(0))
+        self.tree = cKDTree(self.unique) if self.size else None
+
+
 def chamfer_distance(a, b, workers: int = -1) -> float:
     """Symmetric Chamfer distance (m^2): ``1/2 (mean_a min_b |a-b|^2 + mean_b min_a |b-a|^2)``.
 
     Args:
-        a, b: ``[N, >=3]`` and ``[M, >=3]`` clouds in one frame (m). NaN if either is empty.
+        a, b: ``[N, >=3]`` and ``[M, >=3]`` clouds in one frame (m), or a :class:`CloudIndex`
+            of either. NaN if either is empty.
         workers: threads of the KD-tree queries (scipy's ``workers``; -1: every core). The
             queries are most of ``rolls eval``'s time per frame (two 50,000-point clouds: 0.24 s
             on one core of this project's 2-core machine, 0.17 s on both).
     """
-    pa, pb = _cloud(a, "chamfer_distance: first cloud"), _cloud(b, "chamfer_distance: second cloud")
-    if pa.shape[0] == 0 or pb.shape[0] == 0:
+    ia = a if isinstance(a, CloudIndex) else CloudIndex(a, "chamfer_distance: first cloud")
+    ib = b if isinstance(b, CloudIndex) else CloudIndex(b, "chamfer_distance: second cloud")
+    if ia.size == 0 or ib.size == 0:
         return math.nan
-    (ua, ca), (ub, cb) = _unique_rows(pa), _unique_rows(pb)
-    d_ab, _ = cKDTree(ub).query(ua, k=1, workers=workers)
-    d_ba, _ = cKDTree(ua).query(ub, k=1, workers=workers)
-    return float(0.5 * (np.dot(d_ab**2, ca) / pa.shape[0] + np.dot(d_ba**2, cb) / pb.shape[0]))
+    d_ab, _ = ib.tree.query(ia.unique, k=1, workers=workers)
+    d_ba, _ = ia.tree.query(ib.unique, k=1, workers=workers)
+    return float(0.5 * (np.dot(d_ab**2, ia.counts) / ia.size + np.dot(d_ba**2, ib.counts) / ib.size))
 
 
 def _unique_rows(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -117,18 +135,41 @@ def near_field_chamfer_distance(a, b, near_field: NearField = NearField()) -> fl
     return chamfer_distance(pa[near_field.mask(pa)], pb[near_field.mask(pb)])
 
 
-def frame_metrics(rays, near_field: NearField = NearField()) -> dict:
+class MeasuredClouds:
+    """The measured clouds of one frame, indexed once for every row scored on it: the whole cloud
+    (CD) and its near-field crop (NFCD). :func:`render_depth`'s measured depths do not depend on
+    the occupancy, so every row's :class:`~rolls_core.eval.render.RenderedRays` of one frame
+    measures the same cloud; :meth:`get` checks that it does and rebuilds when it does not."""
+
+    def __init__(self):
+        self._points: np.ndarray | None = None
+        self._index: tuple[CloudIndex, CloudIndex] | None = None
+
+    def get(self, measured: np.ndarray, near_field: NearField) -> tuple[CloudIndex, CloudIndex]:
+        """``(whole, near field)`` indexes of ``measured [M, 3]``."""
+        if self._points is None or not np.array_equal(self._points, measured):
+            whole = CloudIndex(measured, "measured cloud")
+            near = CloudIndex(whole.points[near_field.mask(whole.points)], "measured cloud (near field)")
+            self._points, self._index = measured, (whole, near)
+        return self._index
+
+
+def frame_metrics(rays, near_field: NearField = NearField(), measured: MeasuredClouds | None = None) -> dict:
     """The depth metrics of one frame from a :class:`~rolls_core.eval.render.RenderedRays`.
+
+    ``measured``: a :class:`MeasuredClouds` shared by the rows of one frame (optional; the same
+    numbers, the measured cloud's KD trees built once).
 
     Returns ``{"CD", "NFCD", "AR", "L2"}`` (floats, NaN where undefined) plus ``"rays"`` (rays
     that counted) and ``"hit_fraction"`` (share of rays that met the threshold before the exit).
     """
     l2, ar = depth_errors(rays.rendered_depth, rays.measured_depth)
-    rendered, measured = rays.rendered_points(), rays.measured_points()
+    rendered = CloudIndex(rays.rendered_points(), "rendered cloud")
+    whole, near = (measured or MeasuredClouds()).get(rays.measured_points(), near_field)
     n = len(rays)
     return {
-        "CD": chamfer_distance(rendered, measured),
-        "NFCD": near_field_chamfer_distance(rendered, measured, near_field),
+        "CD": chamfer_distance(rendered, whole),
+        "NFCD": chamfer_distance(rendered.points[near_field.mask(rendered.points)], near),
         "AR": ar,
         "L2": l2,
         "rays": n,
@@ -137,7 +178,8 @@ def frame_metrics(rays, near_field: NearField = NearField()) -> dict:
 
 
 def evaluate_frame(occupancy, grid, lidar_origin, lidar_points, occupancy_gt=None,
-                   near_field: NearField = NearField(), threshold: float = 0.5) -> dict:
+                   near_field: NearField = NearField(), threshold: float = 0.5,
+                   measured: MeasuredClouds | None = None) -> dict:
     """Everything the protocol measures on one frame.
 
     Args:
@@ -147,13 +189,15 @@ def evaluate_frame(occupancy, grid, lidar_origin, lidar_points, occupancy_gt=Non
         lidar_points: ``[N, >=3]`` evaluation LiDAR scan in the grid frame (the clean scan in
             simulated bags).
         occupancy_gt: optional ``[X, Y, Z]`` ground-truth voxels (0 free, else class id).
+        measured: optional :class:`MeasuredClouds`, one per frame, shared by its rows.
     Returns:
         :func:`frame_metrics` plus ``"IoU"`` (:func:`occupancy_iou` at ``threshold``) when
         ``occupancy_gt`` is given.
     """
     from .render import render_depth
 
-    out = frame_metrics(render_depth(occupancy, grid, lidar_origin, lidar_points, threshold=threshold), near_field)
+    out = frame_metrics(render_depth(occupancy, grid, lidar_origin, lidar_points, threshold=threshold), near_field,
+                        measured)
     if occupancy_gt is not None:
         out["IoU"] = occupancy_iou(occupancy, occupancy_gt, threshold)
     return out
