@@ -8,8 +8,11 @@ pooling by ``scatter_reduce``, the sparse 1x1 compression) stays in torch before
 sizes depend on the number of points and of occupied cells, and it is a small share of a frame.
 
 Graph inputs (float32, NCHW; the encoder planes of :mod:`rolls_core.model.encoder`):
-``bev [1, C, X', Y']``, ``fv [1, C, Y', Z]``, ``sv [1, C, X', Z]`` with ``C = plane_channels``.
-Outputs: ``logits [X, Y, Z]`` (uncalibrated), ``occupancy [X, Y, Z]`` = sigmoid(logit / T + b),
+``bev [1, C, X', Y']``, ``fv [1, C, Y', Z]``, ``sv [1, C, X', Z]`` with ``C = plane_channels``;
+with the radar evidence term (``model.evidence_reach``) also ``evidence [X, Y, Z]``, its logit
+offsets (:meth:`~rolls_core.model.net.RollsNet.evidence_volume`, computed in torch beside the
+encoder: a scatter over the points, like it), added before the calibration.
+Outputs: ``logits [X, Y, Z]`` (uncalibrated, the evidence included), ``occupancy [X, Y, Z]`` = sigmoid(logit / T + b),
 ``height [X, Y]`` (m, grid-frame z), and ``bev_seg [X, Y]`` uint8 class ids when the model has that head.
 
 ``metadata_props`` records ``model_id``, ``grid`` (GridSpec.to_dict as JSON), ``calibration``
@@ -64,10 +67,8 @@ class DenseGraph(nn.Module):
 
     def __init__(self, model: nn.Module, temperature: float, bias: float, chunk_voxels: int = 8192):
         super().__init__()
-        if getattr(model, "evidence", None) is not None:
-            raise RollsError("onnx export: the model's radar evidence term (model.evidence_reach) is not exported; "
-                             "run it with the torch backend")
         self.model = model
+        self.has_evidence = getattr(model, "evidence", None) is not None
         self.grid = model.grid
         self.calibration = (float(temperature), float(bias))
         heads = getattr(model, "heads", None)
@@ -78,10 +79,13 @@ class DenseGraph(nn.Module):
         # loop is unrolled in the graph; one whole-grid tensor ran 2x slower in onnxruntime)
         self.slab = max(1, min(X, chunk_voxels // (Y * Z)))
 
+    def input_names(self) -> list[str]:
+        return list(INPUTS) + (["evidence"] if self.has_evidence else [])
+
     def output_names(self) -> list[str]:
         return ["logits", "occupancy", "height"] + (["bev_seg"] if self.seg is not None else [])
 
-    def forward(self, bev: torch.Tensor, fv: torch.Tensor, sv: torch.Tensor):
+    def forward(self, bev: torch.Tensor, fv: torch.Tensor, sv: torch.Tensor, evidence: torch.Tensor | None = None):
         m, head = self.model, self.model.occ_head
         planes = {"bev": m.backbones["bev"](bev), "fv": m.backbones["fv"](fv), "sv": m.backbones["sv"](sv)}
         height = m.height2(planes["bev"])[0] + float(self.grid.height_origin)  # above the origin -> grid z
@@ -114,6 +118,8 @@ class DenseGraph(nn.Module):
                 feats = torch.relu(rows + pb[first:x1:st, None, :, ::st])
                 bev.append(self.seg.pool(self.seg.normalize(feats[None]))[0][0])
         logits = torch.cat(slabs).permute(0, 2, 1)  # [X, Z, Y] -> [X, Y, Z]
+        if evidence is not None:  # the radar evidence term, before the calibration as in the torch path
+            logits = logits + evidence
         t, b = self.calibration
         calibrated = logits / t + b if (t, b) != (1.0, 0.0) else logits  # as the torch path: identity skips both
         out = [logits, torch.sigmoid(calibrated), height]
@@ -123,10 +129,12 @@ class DenseGraph(nn.Module):
 
 
 def plane_inputs(model: nn.Module) -> tuple[torch.Tensor, ...]:
-    """Zero encoder planes of the graph's input shapes (``bev``, ``fv``, ``sv``), for tracing."""
+    """Zero inputs of the graph's shapes (``bev``, ``fv``, ``sv``, and ``evidence`` for a model
+    with that term), for tracing."""
     enc = model.encoder
     C = enc.compress["bev"].out_features
-    return tuple(torch.zeros(1, C, *enc.plane_shapes[p]) for p in INPUTS)
+    planes = tuple(torch.zeros(1, C, *enc.plane_shapes[p]) for p in INPUTS)
+    return planes + ((torch.zeros(model.grid.shape),) if getattr(model, "evidence", None) is not None else ())
 
 
 def cache_key(ckpt: Checkpoint) -> str:
@@ -156,7 +164,7 @@ def export_onnx(ckpt: Checkpoint, out: str | Path, opset: int = OPSET) -> Path:
         # the tracer warns that shapes become constants: the graph is for this grid only, by design
         warnings.simplefilter("ignore", torch.jit.TracerWarning)
         warnings.simplefilter("ignore", DeprecationWarning)  # the TorchScript exporter's notice, chosen above
-        torch.onnx.export(graph, plane_inputs(graph.model), buf, input_names=list(INPUTS),
+        torch.onnx.export(graph, plane_inputs(graph.model), buf, input_names=graph.input_names(),
                           output_names=graph.output_names(), opset_version=int(opset), dynamo=False,
                           do_constant_folding=True)
     proto = onnx.load_from_string(buf.getvalue())
@@ -219,10 +227,17 @@ class OnnxBackend:
                                  "(export it again: rolls export --onnx)")
         self.path = path
         self.outputs = [o.name for o in self.session.get_outputs()]
+        # the model_id (a hash of the weights) matched, so the file has the input when the model has the term
+        self.has_evidence = "evidence" in {i.name for i in self.session.get_inputs()}
 
-    def run(self, planes: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
-        """Encoder planes (``{"bev", "fv", "sv"}`` ``[1, C, H, W]``, any memory format) -> output name -> array."""
+    def run(self, planes: dict[str, torch.Tensor], evidence: torch.Tensor | None = None) -> dict[str, np.ndarray]:
+        """Encoder planes (``{"bev", "fv", "sv"}`` ``[1, C, H, W]``, any memory format), and for a model
+        with the radar evidence term its ``evidence [X, Y, Z]`` -> output name -> array."""
         feeds = {p: planes[p].detach().cpu().contiguous().numpy() for p in INPUTS}
+        if self.has_evidence:
+            if evidence is None:
+                raise RollsError(f"onnx file {self.path}: the graph needs the radar evidence volume")
+            feeds["evidence"] = evidence.detach().cpu().contiguous().numpy()
         return dict(zip(self.outputs, self.session.run(self.outputs, feeds)))
 
 

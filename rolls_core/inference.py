@@ -753,10 +753,6 @@ class Predictor:
         if backend == "onnxruntime":
             from .export import OnnxBackend
 
-            if getattr(self.model, "evidence", None) is not None:
-                raise RollsError("predictor: backend onnxruntime: the model's radar evidence term "
-                                 "(model.evidence_reach) is not in the exported graph; use backend torch")
-
             self._onnx = OnnxBackend(ckpt, int(threads) if threads is not None else torch.get_num_threads(), onnx_path)
         if self.has_bev_seg:  # occupancy features [X', Y', Z, H] of the head's columns (every bev_stride-th
             st = self._seg.stride  # in x and y), gathered slab by slab and pooled once per frame (few large ops)
@@ -905,12 +901,20 @@ class Predictor:
         with torch.inference_mode():
             enc = m.encoder(pts, self._batch0.new_zeros(pts.shape[0]) if pts.shape[0] else self._batch0, 1)
             if self._onnx is not None:
-                return self._onnx.run(enc)["logits"]
+                return self._onnx.run(enc, self._evidence(pts))["logits"]
             planes = {p: self._backbones[p](enc[p]) for p in enc}
             logit = self._dense_logits(planes)
             if getattr(m, "evidence", None) is not None:
                 m.add_evidence(logit, pts)
             return logit.cpu().numpy().copy(order="C")
+
+    def _evidence(self, pts: torch.Tensor) -> torch.Tensor | None:
+        """The radar evidence volume ``[X, Y, Z]`` of one frame's points for the onnxruntime graph
+        (None for a model without the term)."""
+        m = self.model
+        if getattr(m, "evidence", None) is None:
+            return None
+        return m.evidence_volume(pts, self._batch0.new_zeros(pts.shape[0]), 1)[0]
 
     def finish_bev_seg(self) -> np.ndarray | None:
         """``[X, Y]`` uint8 BEV segmentation of the last ``predict(points, bev_seg=False)``
@@ -956,7 +960,7 @@ class Predictor:
             enc = m.encoder(pts, bidx, 1)
             t1 = time.perf_counter()
             if self._onnx is not None:  # the graph computes the calibration and the BEV head too
-                out = self._onnx.run(enc)
+                out = self._onnx.run(enc, self._evidence(pts))
                 t2 = time.perf_counter()
                 occupancy, height_map, seg = out["occupancy"], out["height"], out.get("bev_seg")
                 self._pending_seg = seg if not bev_seg else None

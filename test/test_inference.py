@@ -132,9 +132,6 @@ def test_the_radar_evidence_term_by_hand(tmp_path):
     net = RollsNet(cfg, SMALL_GRID)
     net(pts, b0, 1, centres[:, :64])["occ_logits"].sum().backward()
     assert net.evidence.weight.grad is not None and float(net.evidence.weight.grad.abs().sum()) > 0
-    path = checkpoint.save(tmp_path / "ev.pt", ev)
-    with pytest.raises(RollsError, match="evidence"):
-        Predictor.from_checkpoint(path, backend="onnxruntime")
     with pytest.raises(RollsError, match="evidence_reach"):
         ModelConfig(evidence_reach=-1)
 

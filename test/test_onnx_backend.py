@@ -195,3 +195,42 @@ def test_a_gated_fusion_exports_the_same_occupancy(tmp_path):
     a, b = torch_p.predict(pts), ort_p.predict(pts)
     assert a.occupancy.std() > 0.01 and np.abs(a.occupancy - b.occupancy).max() < 1e-4
     assert (a.bev_seg == b.bev_seg).mean() > 0.99
+
+
+def test_the_radar_evidence_term_exports_and_a_mismatched_file_is_refused(tmp_path):
+    """``model.evidence_reach``: the graph takes the evidence volume as an input and adds it before
+    the calibration, so both backends publish the same occupancy; the file of the network without
+    the term is refused for it (another model_id)."""
+    pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnx")
+    import torch
+
+    from rolls_core import checkpoint
+    from rolls_core.cli import main
+    from rolls_core.grid import GridSpec
+    from rolls_core.inference import Predictor
+    from rolls_core.model import ModelConfig, RollsNet
+
+    grid = GridSpec(x_range=(0.0, 8.0), y_range=(-3.2, 3.2), z_range=(-0.2, 3.0), voxel_size=0.4)  # 20 x 16 x 8
+    small = dict(point_channels=(16,), plane_channels=8, backbone_channels=(8, 16), tpv_channels=8, occ_hidden=(16,))
+    torch.manual_seed(0)
+    net = RollsNet(ModelConfig(**small, evidence_reach=2), grid)
+    with torch.no_grad():
+        net.evidence.weight.normal_(0, 1.0)  # it starts at 0: weights that move the logits
+    ev_path = checkpoint.save(tmp_path / "ev.pt", net.eval())
+    out = tmp_path / "ev.onnx"
+    assert main(["export", "--onnx", str(out), str(ev_path)]) == 0
+    torch_p, ort_p = _pair(load(ev_path), out)
+    pts = radar_like_points(grid, 300, seed=5)
+    a, b = torch_p.predict(pts), ort_p.predict(pts)
+    assert np.abs(a.occupancy - b.occupancy).max() < 1e-4
+    np.testing.assert_allclose(torch_p.logits(pts), ort_p.logits(pts), atol=1e-4)
+    without = RollsNet(ModelConfig(**small), grid)
+    without.load_state_dict({k: v for k, v in net.state_dict().items() if not k.startswith("evidence.")})
+    moved = np.abs(torch_p.logits(pts) - Predictor(load(checkpoint.save(tmp_path / "plain.pt", without.eval())),
+                                                    threads=1).logits(pts)).max()
+    assert moved > 0.1  # the term is in what both backends agree on
+    plain_onnx = tmp_path / "plain.onnx"  # the file of the same network without the term is another model's
+    assert main(["export", "--onnx", str(plain_onnx), str(tmp_path / "plain.pt")]) == 0
+    with pytest.raises(RollsError, match="model_id"):
+        Predictor(load(ev_path), threads=1, backend="onnxruntime", onnx_path=plain_onnx)
