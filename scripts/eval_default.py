@@ -31,8 +31,8 @@ HELDOUT = [("urban", "clear", 300, "default"), ("loop", "clear", 301, "default")
            ("parking", "fog", 312, "ti_iwr6843"), ("urban", "clear", 320, "zf_frgen21"),
            ("mixed", "clear", 321, "zf_frgen21"), ("industrial", "clear", 322, "zf_frgen21")]
 MOTION_KEYS = ("scans", "dynamic_precision", "dynamic_recall", "ego_velocity_error_median", "dynamic_truth")
-COLUMNS = ("obs_iou", "obs_band_iou", "obs_free_called_occupied", "ece", "bev_obstacle_f1", "bev_free_recall",
-           "bev_obstacle_called_free", "bev_obstacle_called_free_in_sight", "height_mae")
+COLUMNS = ("obs_iou", "obs_band_iou", "obs_free_called_occupied", "ece", "bev_obstacle_f1", "bev_obstacle_f1_near",
+           "bev_free_recall", "bev_obstacle_called_free", "bev_obstacle_called_free_in_sight", "height_mae")
 
 
 def motion_line(motion: dict) -> str:

@@ -150,6 +150,31 @@ def test_metrics_of_a_known_prediction():
     assert math.isnan(m["obs_band_iou"])  # no band given
 
 
+def test_obstacle_metrics_within_one_cell_by_hand():
+    """A wall of true obstacle cells at x = 3, y = 1..2, the free road in front of it (x = 2), a far
+    free cell (0, 1): publishing the wall one cell nearer (x = 2) is wrong cell for cell but right
+    within one cell; a published cell over the far road is wrong either way."""
+    t = truth_by_hand()
+    t.bev_obstacle = np.zeros(G.bev_shape, bool)
+    t.bev_free = np.zeros(G.bev_shape, bool)
+    t.bev_obstacle[3, 1:3] = True
+    t.bev_free[2, :] = t.bev_free[0, 1] = True
+    pred = prediction_by_hand()
+    pred.obstacle_grid = np.zeros(G.bev_shape, np.int8)
+    pred.obstacle_grid[2, 1:3] = 80  # the wall, one cell nearer
+    m = navigation_metrics(pred, t)
+    assert m["bev_obstacle_precision"] == 0.0 and m["bev_obstacle_recall"] == 0.0 and m["bev_obstacle_f1"] == 0.0
+    assert m["bev_obstacle_precision_near"] == 1.0 and m["bev_obstacle_recall_near"] == 1.0
+    assert m["bev_obstacle_f1_near"] == 1.0
+    pred.obstacle_grid[0, 1] = 65  # the far road published occupied: 1 of 2 near
+    pred.obstacle_grid[2, 2] = 0  # (3, 2) still has (2, 1), diagonally
+    m = navigation_metrics(pred, t)
+    assert m["bev_obstacle_precision_near"] == pytest.approx(1 / 2) and m["bev_obstacle_recall_near"] == 1.0
+    assert m["bev_obstacle_f1_near"] == pytest.approx(2 / 3)
+    pred.obstacle_grid[2, 1] = 0  # nothing near the wall: recall 0
+    assert navigation_metrics(pred, t)["bev_obstacle_recall_near"] == 0.0
+
+
 def test_band_iou_counts_only_the_observed_voxels_in_the_band():
     t = truth_by_hand()
     t.band = np.zeros(G.shape, bool)
@@ -338,7 +363,8 @@ def report(tmp_path_factory):
 
 
 NAV_KEYS = ("obs_iou", "obs_precision", "obs_recall", "obs_free_called_occupied", "ece", "bev_obstacle_precision",
-            "bev_obstacle_recall", "bev_obstacle_f1", "bev_free_recall", "bev_obstacle_called_free", "bev_decided",
+            "bev_obstacle_recall", "bev_obstacle_f1", "bev_obstacle_precision_near", "bev_obstacle_recall_near",
+            "bev_obstacle_f1_near", "bev_free_recall", "bev_obstacle_called_free", "bev_decided",
             "bev_obstacle_in_sight", "bev_obstacle_recall_in_sight", "bev_obstacle_called_free_in_sight",
             "bev_free_in_sight", "bev_free_recall_in_sight", "height_mae", "obs_gt_iou", "obs_band_iou")
 

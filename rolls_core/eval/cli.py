@@ -757,8 +757,8 @@ def run(args: argparse.Namespace) -> int:
                        args.label_table, args.elevation_smear_deg, args.sensor, args.radar_keep, args.scans,
                        args.planar, args.truth_ground, args.ground_estimate, args.k_scan_references,
                        args.occlusion)
-    shown = ("CD", "NFCD", "AR", "L2", "obs_iou", "obs_band_iou", "bev_obstacle_f1", "bev_free_recall",
-             "bev_obstacle_called_free", "bev_obstacle_called_free_in_sight", "height_mae")
+    shown = ("CD", "NFCD", "AR", "L2", "obs_iou", "obs_band_iou", "bev_obstacle_f1", "bev_obstacle_f1_near",
+             "bev_free_recall", "bev_obstacle_called_free", "bev_obstacle_called_free_in_sight", "height_mae")
     for name, m in results["mean"].items():
         print(f"rolls eval: {name}: " + ", ".join(f"{k} {m[k]:.4f}" for k in shown
                                                   if isinstance(m.get(k), float) and math.isfinite(m[k])))

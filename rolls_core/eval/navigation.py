@@ -36,7 +36,11 @@ grid; on a legacy LiDAR-frame grid, tilted in the grid frame when the LiDAR sits
 voxels': with 0.4 m voxels the voxel holding the road often reaches into the band's lowest
 0.25 m, and a voxel rule would call the road an obstacle. ``bev_obstacle_precision`` =
 obstacle cells among the truth cells published occupied, ``bev_obstacle_recall`` = obstacle
-cells published occupied, ``bev_obstacle_f1`` their harmonic mean, ``bev_free_recall`` = free
+cells published occupied, ``bev_obstacle_f1`` their harmonic mean; ``bev_obstacle_precision_near``
+= truth cells published occupied that lie within one cell (the 8-neighbourhood) of an obstacle
+cell, ``bev_obstacle_recall_near`` = obstacle cells within one cell of a cell published
+occupied, ``bev_obstacle_f1_near`` their harmonic mean (a radar places a return a cell off at
+range, and a costmap inflates every obstacle by more than a cell); ``bev_free_recall`` = free
 cells published free, ``bev_obstacle_called_free`` = obstacle cells published free (the
 dangerous error), and ``bev_decided`` = truth cells published occupied or free (not 25..64,
 not -1).
@@ -75,6 +79,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.ndimage import binary_dilation
 
 from ..frames import ground_plane_z
 from ..grid import GridSpec
@@ -86,7 +91,8 @@ ECE_BINS = 10
 BASE_FRAMES = ("base_footprint", "base_link")
 
 OBS_METRICS = ("obs_iou", "obs_precision", "obs_recall", "obs_free_called_occupied", "ece", "obs_band_iou")
-BEV_METRICS = ("bev_obstacle_precision", "bev_obstacle_recall", "bev_obstacle_f1", "bev_free_recall",
+BEV_METRICS = ("bev_obstacle_precision", "bev_obstacle_recall", "bev_obstacle_f1", "bev_obstacle_precision_near",
+               "bev_obstacle_recall_near", "bev_obstacle_f1_near", "bev_free_recall",
                "bev_obstacle_called_free", "bev_decided", "bev_obstacle_in_sight", "bev_obstacle_recall_in_sight",
                "bev_obstacle_called_free_in_sight", "bev_free_in_sight", "bev_free_recall_in_sight")
 NAV_METRICS = OBS_METRICS + BEV_METRICS + ("height_mae",)
@@ -96,6 +102,7 @@ LOWER_IS_BETTER = ("obs_free_called_occupied", "ece", "bev_obstacle_called_free"
 # a target voxel is in the radar's sight when nothing blocks the segment up to this many voxel
 # edges (the xy edge) before it: a wall seen at a slant crosses its own neighbouring voxels
 SIGHT_MARGIN_VOXELS = 1.5
+NEIGHBOURHOOD = np.ones((3, 3), bool)  # "within one cell" of the ``_near`` BEV metrics
 SIGHT_CHUNK = 4096  # segments per vectorised pass of radar_line_of_sight (~100 samples each)
 
 
@@ -360,6 +367,13 @@ def expected_calibration_error(p, occupied, bins: int = ECE_BINS) -> float:
     return float(np.abs(sum_y - sum_p).sum() / p.size)  # n_b/N |y_b/n_b - p_b/n_b|
 
 
+def _f1(precision: float, recall: float) -> float:
+    """Their harmonic mean; 0 when both are 0, NaN when either is."""
+    if precision + recall > 0:
+        return 2 * precision * recall / (precision + recall)
+    return 0.0 if precision == 0 and recall == 0 else math.nan
+
+
 def navigation_metrics(pred: Prediction, truth: ObservedTruth, occupancy_gt=None, threshold: float = 0.5) -> dict:
     """The navigation metrics of one frame (module docstring) from a complete
     :class:`Prediction` (obstacle grid and height map set); ``obs_gt_iou`` when
@@ -392,11 +406,16 @@ def navigation_metrics(pred: Prediction, truth: ObservedTruth, occupancy_gt=None
     called_occ = int(np.count_nonzero(pub_occ & (obst | free)))
     precision, recall = _ratio(hit, called_occ), _ratio(hit, n_obst)
     out.update(bev_obstacle_precision=precision, bev_obstacle_recall=recall,
-               bev_obstacle_f1=(2 * precision * recall / (precision + recall) if precision + recall > 0 else
-                                (0.0 if precision == 0 and recall == 0 else math.nan)),
+               bev_obstacle_f1=_f1(precision, recall),
                bev_free_recall=_ratio(int(np.count_nonzero(pub_free & free)), n_free),
                bev_obstacle_called_free=_ratio(int(np.count_nonzero(pub_free & obst)), n_obst),
                bev_decided=_ratio(int(np.count_nonzero((pub_occ | pub_free) & (obst | free))), n_obst + n_free))
+    # within one cell: the 8-neighbourhood of the published obstacles and of the true ones
+    near_obst, near_pub = (binary_dilation(m, NEIGHBOURHOOD) for m in (obst, pub_occ))
+    p_near = _ratio(int(np.count_nonzero(pub_occ & (obst | free) & near_obst)), called_occ)
+    r_near = _ratio(int(np.count_nonzero(obst & near_pub)), n_obst)
+    out.update(bev_obstacle_precision_near=p_near, bev_obstacle_recall_near=r_near,
+               bev_obstacle_f1_near=_f1(p_near, r_near))
     sight = truth.in_sight
     n_sight = int(np.count_nonzero(sight)) if sight is not None else 0
     out.update(bev_obstacle_in_sight=_ratio(n_sight, n_obst) if sight is not None else math.nan,
