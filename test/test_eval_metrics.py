@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from rolls_core.errors import RollsError
-from rolls_core.eval.metrics import (CloudIndex, FrameMetrics, MeasuredClouds, NearField, average_sequences, chamfer_distance, depth_errors,
-                                     evaluate_frame, frame_metrics, mean_iou, near_field_chamfer_distance, occupancy_iou,
-                                     per_class_iou)
+from rolls_core.eval.metrics import (CloudIndex, FrameMetrics, MeasuredClouds, NearField, average_sequences,
+                                     chamfer_distance, depth_errors, evaluate_frame, frame_metrics, mean_iou,
+                                     near_field_chamfer_distance, occupancy_iou, per_class_iou)
 from rolls_core.eval.render import render_depth
 from rolls_core.grid import GridSpec
 
@@ -152,6 +152,9 @@ def test_measured_clouds_shared_by_the_rows_of_a_frame_give_the_same_numbers():
     other = render_depth(np.ones(grid.shape, np.float32), grid, [0, 0, 0], measured[:2])
     assert frame_metrics(other, measured=shared) == frame_metrics(other)
     assert shared.get(other.measured_points(), NearField())[0].size == 2
+    narrow = NearField(x_max=5.0)  # another crop of the same cloud is indexed again: nothing within 5 m
+    a, b = frame_metrics(other, narrow, measured=shared), frame_metrics(other, narrow)
+    assert math.isnan(a.pop("NFCD")) and math.isnan(b.pop("NFCD")) and a == b
     # an index stands for its cloud: the same distance as the array, and its repeats counted
     a = np.vstack([np.zeros((3, 3)), [[1.0, 0.0, 0.0]]])
     assert chamfer_distance(CloudIndex(a), measured) == chamfer_distance(a, measured)

@@ -139,18 +139,19 @@ class MeasuredClouds:
     """The measured clouds of one frame, indexed once for every row scored on it: the whole cloud
     (CD) and its near-field crop (NFCD). :func:`render_depth`'s measured depths do not depend on
     the occupancy, so every row's :class:`~rolls_core.eval.render.RenderedRays` of one frame
-    measures the same cloud; :meth:`get` checks that it does and rebuilds when it does not."""
+    measures the same cloud; :meth:`get` checks that it does (and the crop is the same) and
+    rebuilds when not."""
 
     def __init__(self):
-        self._points: np.ndarray | None = None
+        self._key: tuple[np.ndarray, NearField] | None = None
         self._index: tuple[CloudIndex, CloudIndex] | None = None
 
     def get(self, measured: np.ndarray, near_field: NearField) -> tuple[CloudIndex, CloudIndex]:
         """``(whole, near field)`` indexes of ``measured [M, 3]``."""
-        if self._points is None or not np.array_equal(self._points, measured):
+        if self._key is None or self._key[1] != near_field or not np.array_equal(self._key[0], measured):
             whole = CloudIndex(measured, "measured cloud")
             near = CloudIndex(whole.points[near_field.mask(whole.points)], "measured cloud (near field)")
-            self._points, self._index = measured, (whole, near)
+            self._key, self._index = (measured, near_field), (whole, near)
         return self._index
 
 
