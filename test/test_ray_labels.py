@@ -10,7 +10,8 @@ import torch
 from rolls_core.data.dataset import RollsDataset, collate, mirror_y, rotate_yaw
 from rolls_core.grid import GridSpec
 from rolls_core.labels.rays import RAY_FREE, RAY_OCC, RAY_UNKNOWN, ray_voxel_labels
-from rolls_core.model.ray_loss import RayLossConfig, ray_strata, ray_voxel_samples, weighted_bce
+from rolls_core.model.ray_loss import (ColumnLossConfig, RayLossConfig, band_layers, column_bce, column_samples,
+                                      column_truth, ray_strata, ray_voxel_samples, weighted_bce)
 from rolls_core.train import train
 from test_train import config, make_cache
 
@@ -123,6 +124,39 @@ def test_band_weight_counts_the_band_voxels_that_many_times_and_keeps_a_mean_wei
         RayLossConfig(band=(2.0, 0.25)).validate()
 
 
+def test_column_truth_and_samples_by_hand():
+    """Four columns of 7 voxels, z from -0.2 m (band [0.25, 2.0): the layers 0.2-2.2 m, not the
+    ground's nor the top one): a car (a return at 0.6-1.0 m), the road (its ground voxel hit, the
+    air above crossed), the road under an overhang (a return at 2.2-2.6 m, above the band) and an
+    unseen column. Two obstacle and two free draws of 4: weights pi / q = (1/3) / (1/2) and (2/3) / (1/2)."""
+    U, F_, O = RAY_UNKNOWN, RAY_FREE, RAY_OCC
+    lab = torch.tensor([[O, F_, O, U, U, U, U], [O] + [F_] * 6, [O] + [F_] * 5 + [O], [U] * 7],
+                       dtype=torch.uint8).reshape(1, 4, 1, 7)
+    lower, voxel = [0.0, 0.0, -0.2], [0.4, 0.4, 0.4]
+    layers = band_layers(-0.2, 0.4, 7, (0.25, 2.0))
+    assert layers.tolist() == [False, True, True, True, True, True, False]
+    obstacle, free = column_truth(lab, layers)
+    assert obstacle[0, :, 0].tolist() == [True, False, False, False]
+    assert free[0, :, 0].tolist() == [False, True, True, False]
+    cfg = ColumnLossConfig(samples=4, obstacle_share=0.5)
+    points, labels, weights = column_samples(lab, lower, voxel, cfg)
+    assert points.shape == (1, 20, 3) and labels.tolist() == [[1.0, 1.0, 0.0, 0.0]]
+    assert torch.allclose(weights, torch.tensor([[2 / 3, 2 / 3, 4 / 3, 4 / 3]]))
+    col = points.reshape(1, 4, 5, 3)
+    assert torch.allclose(col[0, :2, :, 0], torch.tensor(0.2))  # the car's column centre, x = 0.2 m
+    assert torch.allclose(col[0, 0, :, 2], torch.tensor([0.4, 0.8, 1.2, 1.6, 2.0]))
+    assert all(math.isclose(x, 0.6, abs_tol=1e-6) or math.isclose(x, 1.0, abs_tol=1e-6)
+               for x in col[0, 2:, 0, 0].tolist())  # the two free columns
+    cfg.obstacle_weight = 2.0
+    assert torch.allclose(column_samples(lab, lower, voxel, cfg)[2], torch.tensor([[4 / 3, 4 / 3, 4 / 3, 4 / 3]]))
+    # the term reads each column's largest band logit: the obstacle column's 3.0, the free one's 0.0
+    logits = torch.tensor([[-5.0, 3.0, -5.0, -5.0, -1.0, 0.0, -2.0, -3.0]])
+    bce = column_bce(logits, torch.tensor([[1.0, 0.0]]), torch.ones(1, 2))
+    assert math.isclose(float(bce), (math.log1p(math.exp(-3.0)) + math.log(2.0)) / 2, rel_tol=1e-6)
+    with pytest.raises(Exception, match="obstacle_weight"):
+        ColumnLossConfig(obstacle_weight=0.0).validate()
+
+
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory):
     return make_cache(tmp_path_factory.mktemp("rays"), {"seq.mcap": 10})
@@ -157,3 +191,16 @@ def test_three_steps_with_the_ray_term(cache, tmp_path):
         assert math.isfinite(r["rays"]) and r["rays"] > 0
         assert math.isclose(r["loss"], r["height1"] + r["height2"] + r["occ"] + r["rays"], rel_tol=1e-5)
     assert 0.0 <= res.val["ray_iou"] <= 1.0 and math.isfinite(res.val["ray_bce"]) and "rays" in res.val
+
+
+def test_three_steps_with_the_column_term(cache, tmp_path):
+    res = train(config(cache, "max_steps=3", "loss.supervision=rays", "loss.rays.samples=256", "loss.w_columns=0.5",
+                       "loss.columns.samples=64", "data.resample_queries=true"), tmp_path / "run")
+    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    for r in (r for r in rows if r["kind"] == "train"):
+        assert math.isfinite(r["columns"]) and r["columns"] > 0
+        assert math.isclose(r["loss"], r["height1"] + r["height2"] + r["occ"] + r["rays"] + 0.5 * r["columns"],
+                            rel_tol=1e-5)
+    assert math.isfinite(res.val["column_bce"]) and 0.0 <= res.val["column_f1"] <= 1.0 and "columns" in res.val
+    with pytest.raises(Exception, match="w_columns"):
+        train(config(cache, "max_steps=1", "loss.w_columns=1.0"), tmp_path / "bad")

@@ -17,7 +17,7 @@ from ..data.dataset import AugmentConfig
 from ..data.temporal import TemporalConfig
 from ..errors import RollsError
 from ..model import ModelConfig
-from ..model.ray_loss import RayLossConfig
+from ..model.ray_loss import ColumnLossConfig, RayLossConfig
 
 SCHEDULES = ("none", "cosine", "onecycle")
 DEVICES = ("auto", "cpu", "cuda")
@@ -75,6 +75,9 @@ class LossConfig:
             the batch's ``ray_labels``; :mod:`rolls_core.model.ray_loss`).
         w_rays: weight of L_rays (``rays`` only).
         rays: its sampling (:class:`rolls_core.model.ray_loss.RayLossConfig`).
+        w_columns: weight of the column term L_columns (0: off; ``rays`` only): the BCE of each
+            sampled column's largest band logit against the LiDAR's obstacle / free column.
+        columns: its sampling (:class:`rolls_core.model.ray_loss.ColumnLossConfig`).
     """
 
     w1: float = 1.0
@@ -83,14 +86,19 @@ class LossConfig:
     supervision: str = "paper"
     w_rays: float = 1.0
     rays: RayLossConfig = field(default_factory=RayLossConfig)
+    w_columns: float = 0.0
+    columns: ColumnLossConfig = field(default_factory=ColumnLossConfig)
 
     def validate(self) -> None:
-        for k in ("w1", "w2", "w3", "w_rays"):
+        for k in ("w1", "w2", "w3", "w_rays", "w_columns"):
             if getattr(self, k) < 0:
                 raise RollsError(f"loss.{k} must be >= 0, got {getattr(self, k)}")
         if self.supervision not in SUPERVISIONS:
             raise RollsError(f"loss.supervision must be one of {list(SUPERVISIONS)}, got {self.supervision!r}")
         self.rays.validate()
+        self.columns.validate()
+        if self.w_columns > 0 and self.supervision != "rays":
+            raise RollsError("loss.w_columns needs loss.supervision: rays (the columns come from the ray labels)")
 
 
 @dataclass

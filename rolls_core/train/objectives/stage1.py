@@ -2,6 +2,8 @@
 computes its loss terms."""
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -9,7 +11,7 @@ from torch import nn
 from ...errors import RollsError
 from ...labels.rays import RAY_OCC, RAY_UNKNOWN
 from ...model import RollsNet, stage1_losses, weighted_loss
-from ...model.ray_loss import ray_voxel_samples, weighted_bce
+from ...model.ray_loss import band_layers, column_bce, column_samples, column_truth, ray_voxel_samples, weighted_bce
 from .base import Objective, model_inputs
 
 
@@ -63,25 +65,43 @@ class Stage1(Objective):
                              "ray labels existed); rebuild the cache with `rolls labels`")
         return ray_voxel_samples(batch["ray_labels"], self.grid.lower, self.grid.voxel, self.cfg.loss.rays)
 
+    @property
+    def columns(self) -> bool:
+        """``loss.w_columns`` > 0 (with ray supervision): the column term is trained."""
+        return self.rays and self.cfg.loss.w_columns > 0
+
+    def column_targets(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """This step's ``(points [B, C * L, 3], labels [B, C], weights [B, C])`` of the column
+        term, drawn afresh from ``batch["ray_labels"]``."""
+        return column_samples(batch["ray_labels"], self.grid.lower, self.grid.voxel, self.cfg.loss.columns)
+
     @staticmethod
-    def split_rays(out: dict, n: int, rays) -> dict:
-        """``out`` of a model run at ``n`` points followed by the ray samples: ``occ_logits`` keeps
-        the first ``n``; ``ray_logits`` / ``ray_targets`` the rest (nothing when ``rays`` is None)."""
-        if rays is None:
-            return out
-        logits = out["occ_logits"]
-        return {**out, "occ_logits": logits[:, :n], "ray_logits": logits[:, n:], "ray_targets": rays}
+    def split_rays(out: dict, n: int, rays, columns=None) -> dict:
+        """``out`` of a model run at ``n`` points followed by the ray samples, then the column
+        samples: ``occ_logits`` keeps the first ``n``; ``ray_logits`` / ``ray_targets`` the ray
+        samples, ``column_logits`` / ``column_targets`` the rest (each absent when None)."""
+        logits, out = out["occ_logits"], {**out, "occ_logits": out["occ_logits"][:, :n]}
+        if rays is not None:
+            s = rays[0].shape[1]
+            out.update(ray_logits=logits[:, n:n + s], ray_targets=rays)
+            n += s
+        if columns is not None:
+            out.update(column_logits=logits[:, n:], column_targets=columns)
+        return out
 
     def forward(self, model: nn.Module, batch: dict, rays: bool = True) -> dict:
-        """The model at the queries (and, with ``rays`` and ray supervision, this step's ray samples)."""
+        """The model at the queries (and, with ``rays`` and ray supervision, this step's ray
+        samples and, with ``loss.w_columns``, its column samples)."""
         points, bidx, B = model_inputs(batch, self.cfg.model.input_key)
         queries = batch["queries"]
         extra = self.ray_targets(batch) if rays and self.rays else None
-        at = queries if extra is None else torch.cat([queries, extra[0].to(queries.device)], 1)
-        return self.split_rays(model(points, bidx, B, at), queries.shape[1], extra)
+        cols = self.column_targets(batch) if rays and self.columns else None
+        at = torch.cat([queries] + [t[0].to(queries.device) for t in (extra, cols) if t is not None], 1)
+        return self.split_rays(model(points, bidx, B, at), queries.shape[1], extra, cols)
 
     def loss_weights(self) -> dict[str, float]:
-        return {**stage1_weights(self.cfg.loss), **({"rays": self.cfg.loss.w_rays} if self.rays else {})}
+        return {**stage1_weights(self.cfg.loss), **({"rays": self.cfg.loss.w_rays} if self.rays else {}),
+                **({"columns": self.cfg.loss.w_columns} if self.columns else {})}
 
     def terms(self, out: dict, batch: dict) -> dict[str, torch.Tensor]:
         """Unweighted loss terms of one batch from the :meth:`forward` output."""
@@ -90,6 +110,10 @@ class Stage1(Objective):
             _, labels, weights = out["ray_targets"]
             t["rays"] = weighted_bce(out["ray_logits"], labels.to(out["ray_logits"].device),
                                      weights.to(out["ray_logits"].device))
+        if "column_logits" in out:
+            _, labels, weights = out["column_targets"]
+            dev = out["column_logits"].device
+            t["columns"] = column_bce(out["column_logits"], labels.to(dev), weights.to(dev))
         return t
 
     def loss(self, model: nn.Module, batch: dict) -> dict[str, torch.Tensor]:
@@ -111,8 +135,11 @@ class Stage1(Objective):
                 "correct": (pred == labels).sum(), "bce": bce, "sq1": (e1 * e1).sum(), "sq2": (e2 * e2).sum(),
                 "abs1": e1.abs().sum(), "abs2": e2.abs().sum()}
         if "ray_labels" in batch:
-            sums.update(ray_sums(getattr(model, "module", model).dense_logits(out["planes"], out.get("evidence")),
-                                  batch["ray_labels"]))
+            dense = getattr(model, "module", model).dense_logits(out["planes"], out.get("evidence"))
+            sums.update(ray_sums(dense, batch["ray_labels"]))
+            g = self.grid
+            layers = band_layers(float(g.lower[2]), float(g.voxel[2]), g.shape[2], self.cfg.loss.columns.band)
+            sums.update(column_sums(dense, batch["ray_labels"], layers))
         return sums
 
     def val_metrics(self, s: dict[str, float]) -> dict[str, float]:
@@ -125,6 +152,12 @@ class Stage1(Objective):
                     "ray_iou": s["ray_tp"] / max(s["ray_tp"] + s["ray_fp"] + s["ray_fn"], 1.0)}
             if self.rays:
                 t["rays"], weights = rays["ray_bce"], {**weights, "rays": self.cfg.loss.w_rays}
+        if s.get("columns", 0) > 0:
+            p = s["col_tp"] / max(s["col_tp"] + s["col_fp"], 1.0)
+            r = s["col_tp"] / max(s["col_tp"] + s["col_fn"], 1.0)
+            rays.update(column_bce=s["col_bce"] / s["columns"], column_f1=2 * p * r / max(p + r, 1e-12))
+            if self.columns:
+                t["columns"], weights = rays["column_bce"], {**weights, "columns": self.cfg.loss.w_columns}
         return {"loss": weighted_loss(t, weights), **t,
                 "query_acc": s["correct"] / q, "occ_iou": s["tp"] / max(s["tp"] + s["fp"] + s["fn"], 1.0),
                 "height_mae": s["abs2"] / cells, "height1_mae": s["abs1"] / cells, **rays}
@@ -141,3 +174,24 @@ def ray_sums(dense_logits: torch.Tensor, ray_labels: torch.Tensor) -> dict[str, 
     return {"ray_voxels": obs.sum().to(torch.float64),
             "ray_bce": F.binary_cross_entropy_with_logits(logits, occ.to(logits.dtype), reduction="sum"),
             "ray_tp": (pred & occ).sum(), "ray_fp": (pred & ~occ).sum(), "ray_fn": (~pred & occ).sum()}
+
+
+# the published grid's occupied threshold (Nav2's 65 on 0..100), as a logit
+OCCUPIED_LOGIT = math.log(0.65 / 0.35)
+
+
+def column_sums(dense_logits: torch.Tensor, ray_labels: torch.Tensor, layers: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Validation sums of the published grid's columns: over the decided columns of
+    ``ray_labels [B, X, Y, Z]`` (:func:`~rolls_core.model.ray_loss.column_truth` over the band's
+    ``layers [Z]``), their count, the BCE sum of each column's largest band logit of
+    ``dense_logits [B, X, Y, Z]``, and TP / FP / FN with the column published occupied at p >= 0.65."""
+    lab = ray_labels.to(dense_logits.device)
+    layers = layers.to(dense_logits.device)
+    obstacle, free = column_truth(lab, layers)
+    decided = obstacle | free
+    peak = dense_logits[..., layers].amax(-1)[decided]
+    y = obstacle[decided]
+    called = peak >= OCCUPIED_LOGIT
+    return {"columns": decided.sum().to(torch.float64),
+            "col_bce": F.binary_cross_entropy_with_logits(peak, y.to(peak.dtype), reduction="sum"),
+            "col_tp": (called & y).sum(), "col_fp": (called & ~y).sum(), "col_fn": (~called & y).sum()}
