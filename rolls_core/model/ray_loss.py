@@ -44,6 +44,21 @@ from ..labels.rays import RAY_FREE, RAY_OCC
 STRATA = ("occupied", "near_free", "far_free")
 
 
+def _check_sampling(key: str, samples: int, band, weight_name: str, weight: float) -> None:
+    """:class:`RollsError` unless ``samples`` >= 1, ``band`` is [low, high] metres with low < high
+    and ``weight`` is a positive finite number (``key``: the config section the message names)."""
+    if samples < 1:
+        raise RollsError(f"{key}.samples must be >= 1, got {samples}")
+    try:
+        lo, hi = (float(v) for v in band)
+    except (TypeError, ValueError):
+        raise RollsError(f"{key}.band must be [low, high] in metres, got {band!r}") from None
+    if not lo < hi:
+        raise RollsError(f"{key}.band must have low < high, got {list(band)}")
+    if not 0.0 < weight < float("inf"):
+        raise RollsError(f"{key}.{weight_name} must be a positive number, got {weight!r}")
+
+
 @dataclass
 class RayLossConfig:
     """Sampling of the ray term (``loss.rays``).
@@ -61,16 +76,7 @@ class RayLossConfig:
     band: tuple[float, float] = (0.25, 2.0)
 
     def validate(self) -> None:
-        if self.samples < 1:
-            raise RollsError(f"loss.rays.samples must be >= 1, got {self.samples}")
-        try:
-            lo, hi = (float(v) for v in self.band)
-        except (TypeError, ValueError):
-            raise RollsError(f"loss.rays.band must be [low, high] in metres, got {self.band!r}") from None
-        if not lo < hi:
-            raise RollsError(f"loss.rays.band must have low < high, got {list(self.band)}")
-        if not self.band_weight > 0 or self.band_weight == float("inf"):
-            raise RollsError(f"loss.rays.band_weight must be a positive number, got {self.band_weight!r}")
+        _check_sampling("loss.rays", self.samples, self.band, "band_weight", self.band_weight)
         a, b = self.occupied_share, self.near_free_share
         if not (0.0 <= a <= 1.0 and 0.0 <= b <= 1.0 and a + b <= 1.0 + 1e-9):
             raise RollsError(f"loss.rays: occupied_share {a} and near_free_share {b} must be in [0, 1] "
@@ -101,15 +107,9 @@ class ColumnLossConfig:
     band: tuple[float, float] = (0.25, 2.0)
 
     def validate(self) -> None:
-        if self.samples < 1:
-            raise RollsError(f"loss.columns.samples must be >= 1, got {self.samples}")
+        _check_sampling("loss.columns", self.samples, self.band, "obstacle_weight", self.obstacle_weight)
         if not 0.0 <= self.obstacle_share <= 1.0:
             raise RollsError(f"loss.columns.obstacle_share must be in [0, 1], got {self.obstacle_share}")
-        if not 0.0 < self.obstacle_weight < float("inf"):
-            raise RollsError(f"loss.columns.obstacle_weight must be a positive number, got {self.obstacle_weight!r}")
-        lo, hi = (float(v) for v in self.band)
-        if not lo < hi:
-            raise RollsError(f"loss.columns.band must have low < high, got {list(self.band)}")
 
 
 def band_layers(z_lower: float, voxel_z: float, Z: int, band) -> torch.Tensor:
