@@ -9,6 +9,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ...errors import RollsError
+from ...inference import OCCUPIED_FROM
 from ...labels.rays import RAY_OCC, RAY_UNKNOWN
 from ...model import RollsNet, stage1_losses, weighted_loss
 from ...model.ray_loss import band_layers, column_bce, column_samples, column_truth, ray_voxel_samples, weighted_bce
@@ -177,7 +178,7 @@ def ray_sums(dense_logits: torch.Tensor, ray_labels: torch.Tensor) -> dict[str, 
 
 
 # the published grid's occupied threshold (Nav2's 65 on 0..100), as a logit
-OCCUPIED_LOGIT = math.log(0.65 / 0.35)
+OCCUPIED_LOGIT = math.log(OCCUPIED_FROM / (100.0 - OCCUPIED_FROM))
 
 
 def column_sums(dense_logits: torch.Tensor, ray_labels: torch.Tensor, layers: torch.Tensor) -> dict[str, torch.Tensor]:
