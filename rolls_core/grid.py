@@ -21,6 +21,13 @@ from .errors import RollsError
 BASE_FRAME = "base_footprint"
 
 
+def layers_overlapping(z_lower: float, voxel_z: float, Z: int, lo: float, hi: float) -> np.ndarray:
+    """``[Z]`` bool: the layers of a grid starting at ``z_lower`` (m, ``voxel_z`` high) whose voxel
+    overlaps ``[lo, hi)``: the published grid's obstacle band over a flat ground."""
+    z0 = z_lower + np.arange(Z) * voxel_z  # voxel bottoms
+    return (z0 + voxel_z > lo) & (z0 < hi)
+
+
 def _pair(v: Sequence[float], name: str) -> tuple[float, float]:
     try:
         lo, hi = float(v[0]), float(v[1])
@@ -178,6 +185,10 @@ class GridSpec:
         """``[n]`` float64 centres of the voxels along ``axis`` (0 = x, 1 = y, 2 = z)."""
         lo, _ = self.ranges[axis]
         return lo + (np.arange(self.shape[axis]) + 0.5) * self.voxel_size[axis]
+
+    def layers_overlapping(self, lo: float, hi: float) -> np.ndarray:
+        """``[Z]`` bool: the layers whose voxel overlaps grid z ``[lo, hi)`` (:func:`layers_overlapping`)."""
+        return layers_overlapping(self.z_range[0], self.voxel_size[2], self.shape[2], lo, hi)
 
     def normalize(self, points: np.ndarray) -> np.ndarray:
         """``[N, 3]`` xyz mapped to [-1, 1] per axis (the ``align_corners=False`` convention of

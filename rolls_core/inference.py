@@ -510,11 +510,11 @@ def band_grid(grid: GridSpec, cfg: ObstacleConfig, occupancy: np.ndarray, visibl
     per_column = np.ndim(lo) > 0
     if per_column:  # each column's own band, from the first voxel whose centre lies in it; layer by layer
         peak = np.zeros(grid.bev_shape, np.float32)
-        for k in np.nonzero((z_lo + vz > np.min(lo)) & (z_lo < np.max(hi)))[0]:
+        for k in np.nonzero(grid.layers_overlapping(np.min(lo), np.max(hi)))[0]:
             np.maximum(peak, np.where((z_lo[k] + 0.5 * vz >= lo) & (z_lo[k] < hi), occupancy[:, :, k], 0.0), out=peak)
         out = np.rint(peak * 100.0).astype(np.int8)
     else:
-        in_band = np.nonzero((z_lo + vz > lo) & (z_lo < hi))[0]
+        in_band = np.nonzero(grid.layers_overlapping(lo, hi))[0]
         if in_band.size:
             peak = occupancy[:, :, in_band[0]].copy()
             for k in in_band[1:]:  # layer by layer: a max over a short strided last axis is 15x slower

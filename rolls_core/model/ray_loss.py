@@ -39,6 +39,7 @@ import torch
 import torch.nn.functional as F
 
 from ..errors import RollsError
+from ..grid import layers_overlapping
 from ..labels.rays import RAY_FREE, RAY_OCC
 
 STRATA = ("occupied", "near_free", "far_free")
@@ -114,10 +115,9 @@ class ColumnLossConfig:
 
 def band_layers(z_lower: float, voxel_z: float, Z: int, band) -> torch.Tensor:
     """``[Z]`` bool: the layers whose voxel overlaps ``band`` (grid z, m), the published grid's
-    rule over a flat ground (:func:`rolls_core.inference.band_grid`)."""
+    rule over a flat ground (:func:`rolls_core.grid.layers_overlapping`)."""
     lo, hi = (float(v) for v in band)
-    z0 = z_lower + torch.arange(Z, dtype=torch.float64) * voxel_z  # voxel bottoms
-    return (z0 + voxel_z > lo) & (z0 < hi)
+    return torch.from_numpy(layers_overlapping(z_lower, voxel_z, Z, lo, hi))
 
 
 def column_truth(ray_labels: torch.Tensor, layers: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -12,7 +12,7 @@ from ...errors import RollsError
 from ...inference import OCCUPIED_FROM
 from ...labels.rays import RAY_OCC, RAY_UNKNOWN
 from ...model import RollsNet, stage1_losses, weighted_loss
-from ...model.ray_loss import band_layers, column_bce, column_samples, column_truth, ray_voxel_samples, weighted_bce
+from ...model.ray_loss import column_bce, column_samples, column_truth, ray_voxel_samples, weighted_bce
 from .base import Objective, model_inputs
 
 
@@ -138,8 +138,7 @@ class Stage1(Objective):
         if "ray_labels" in batch:
             dense = getattr(model, "module", model).dense_logits(out["planes"], out.get("evidence"))
             sums.update(ray_sums(dense, batch["ray_labels"]))
-            g = self.grid
-            layers = band_layers(float(g.lower[2]), float(g.voxel[2]), g.shape[2], self.cfg.loss.columns.band)
+            layers = torch.from_numpy(self.grid.layers_overlapping(*self.cfg.loss.columns.band))
             sums.update(column_sums(dense, batch["ray_labels"], layers))
         return sums
 
