@@ -61,4 +61,5 @@ occupancy_node:
       latency_budget_ms: 100.0        # WARN when p99 latency exceeds this
       expected_rate_hz: 0.0           # WARN below this input rate (minus rate_tolerance); 0 = off
       rate_tolerance: 0.1
+      detection_limit: -1             # WARN when most clouds hold the radar's maximum; -1 = the sensor preset's
       timeout: 3.0                    # ERROR when no cloud for this long

@@ -66,6 +66,9 @@ class SensorPreset:
         typical_power: ``(p5, p50, p95)`` power per point in the sensor's own unit, measured on
             recordings, or None where not measured.
         typical_points: ``(p5, p50, p95)`` points per scan, or None where not measured.
+        max_detections: the most detections the radar reports in one scan (its datasheet's), or
+            None where not known. A scan that holds that many is the strongest of more: far, weak
+            returns can be missing from it, and the node's /diagnostics says so.
         description: where the numbers come from.
     """
 
@@ -83,6 +86,7 @@ class SensorPreset:
     doppler_planar: bool = False
     typical_power: tuple[float, float, float] | None = None
     typical_points: tuple[float, float, float] | None = None
+    max_detections: int | None = None
     description: str = ""
 
     def validate(self) -> None:
@@ -111,6 +115,10 @@ class SensorPreset:
                              f"{self.elevation_sigma_deg}, {self.azimuth_half_deg}")
         if self.max_range_m is not None and not (np.isfinite(self.max_range_m) and self.max_range_m > 0):
             raise RollsError(f"max_range_m must be a positive number (m) or null, got {self.max_range_m}")
+        if self.max_detections is not None and not (isinstance(self.max_detections, int)
+                                                    and not isinstance(self.max_detections, bool)
+                                                    and self.max_detections > 0):
+            raise RollsError(f"max_detections must be a positive whole number or null, got {self.max_detections!r}")
         for key in ("typical_power", "typical_points"):
             v = getattr(self, key)
             if v is not None and not (np.all(np.isfinite(v)) and v[0] <= v[1] <= v[2]):
@@ -183,9 +191,10 @@ class SensorPreset:
 BUILTIN: dict[str, SensorPreset] = {p.name: p for p in (
     SensorPreset(
         name="sim", power_unit="db_snr", elevation_sigma_deg=1.5, azimuth_half_deg=56.0,
-        typical_power=(8.8, 24.0, 34.9), typical_points=(671, 2286, 2557),
+        typical_power=(8.8, 24.0, 34.9), typical_points=(671, 2286, 2557), max_detections=3000,
         description="the rolls simulator (rolls sim): power an SNR-like dB; measured on 24 scans of the six "
-                    "scenario/weather bags, points inside the default grid (per-scene medians 15 to 31 dB)"),
+                    "scenario/weather bags, points inside the default grid (per-scene medians 15 to 31 dB); "
+                    "its default radar reports its 3,000 strongest detections"),
     SensorPreset(
         name="ti_iwr6843", power_fields=("intensity", "snr"), doppler_fields=("velocity", "doppler"),
         power_unit="db_snr", elevation_sigma_deg=10.0, azimuth_half_deg=60.0, max_range_m=25.0, doppler_planar=True,
@@ -196,9 +205,10 @@ BUILTIN: dict[str, SensorPreset] = {p.name: p for p in (
     SensorPreset(
         name="conti_ars548", power_fields=("RCS", "rcs"), doppler_fields=("v", "v_r", "range_rate"),
         power_unit="dbsm", power_offset_db=28.0, power_range=(-128.0, 127.0), elevation_sigma_deg=1.5,
-        azimuth_half_deg=60.0,
+        azimuth_half_deg=60.0, max_detections=800,
         description="Continental ARS548 with the ars548_ros driver (RCS int8 dBsm, v radial velocity); RCS "
-                    "shifted like the ZF FRGen21's (not measured on recordings)"),
+                    "shifted like the ZF FRGen21's (not measured on recordings); at most 800 detections per "
+                    "cycle (datasheet)"),
     SensorPreset(
         name="oculii_eagle", power_fields=("snr_db", "Power", "power"), doppler_fields=("doppler", "Doppler"),
         power_unit="db_snr", elevation_sigma_deg=1.5, azimuth_half_deg=60.0,

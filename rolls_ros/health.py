@@ -15,7 +15,10 @@ WARN
     cloud wins while the worker is busy) above ``diagnostics.max_drop_rate``; the window's p99
     latency above ``diagnostics.latency_budget_ms``; the window's input rate below
     ``diagnostics.expected_rate_hz`` x (1 - ``diagnostics.rate_tolerance``); bad inputs counted
-    since the previous report.
+    since the previous report; more than half of the window's clouds (at least
+    :data:`MIN_WINDOW_CLOUDS`) holding the radar's detection limit (``diagnostics.detection_limit``,
+    :meth:`PipelineStats.saturated`): such a radar reported its strongest returns only, so far, weak
+    obstacles can be missing from the grid and published free.
 
 The drop rate needs :data:`MIN_WINDOW_CLOUDS` clouds in the window (one dropped cloud of two
 says nothing), the input rate a whole window since the start.
@@ -73,6 +76,11 @@ def assess(snap: dict, config, new_errors: int = 0) -> tuple[int, str]:
     if expected > 0 and not silent and since_start >= window and snap["window.rate_hz"] < low:
         problems.append((WARN, f"input rate {snap['window.rate_hz']:.1f} Hz on {topic} is below the expected "
                                f"{expected:g} Hz"))
+    saturated, limit = snap.get("window.saturated", 0), snap.get("detection_limit", 0)
+    if limit and received >= MIN_WINDOW_CLOUDS and 2 * saturated > received:
+        problems.append((WARN, f"{saturated} of the {received} radar clouds of the last {window:g} s hold {limit} "
+                               "points, the radar's detection limit (diagnostics.detection_limit): it kept its "
+                               "strongest returns, so far, weak obstacles can be missing and published free"))
     if new_errors and not all_rejected:
         problems.append((WARN, f"{new_errors} bad input(s) since last report; last: {snap['last_error']}"))
     if not problems:
@@ -106,7 +114,9 @@ class PipelineStats:
         self.wait_ms: deque = deque(maxlen=self.window)  # arrival -> the worker takes the cloud
         self.arrivals: deque = deque(maxlen=self.window)  # monotonic seconds of received clouds
         # (clock s, value) of the recent events; bounded so that no snapshot for a while cannot grow them
-        self._recent = {k: deque(maxlen=100 * self.window) for k in ("received", "dropped", "rejected", "published")}
+        self._recent = {k: deque(maxlen=100 * self.window)
+                        for k in ("received", "dropped", "rejected", "published", "saturated")}
+        self.detection_limit = 0  # the radar's detections per scan (0: not checked), set by the pipeline
         self.started = self.clock()
         self.last_arrival: float | None = None
 
@@ -128,6 +138,12 @@ class PipelineStats:
             self.last_error = message
             if kind != "blind":
                 self._recent["rejected"].append((self.clock(), message))
+
+    def saturated(self) -> None:
+        """A received cloud holds :attr:`detection_limit` points or more."""
+        with self._lock:
+            self.counters["clouds_saturated"] += 1
+            self._recent["saturated"].append((self.clock(), 1))
 
     def arrival(self, t: float) -> None:
         with self._lock:
@@ -158,6 +174,7 @@ class PipelineStats:
         return {
             "window.seconds": float(self.window_s), "window.received": int(received),
             "window.dropped": int(dropped), "window.rejected": len(self._recent["rejected"]),
+            "window.saturated": len(self._recent["saturated"]), "detection_limit": int(self.detection_limit),
             "window.published": int(lat.size),
             "window.drop_rate": dropped / received if received else 0.0,
             "window.rate_hz": received / span if span > 0 else 0.0,

@@ -145,6 +145,10 @@ PARAMS: tuple[ParamSpec, ...] = (
               "falls below it by more than diagnostics.rate_tolerance; 0 = not checked", low=0.0, high=1000.0),
     ParamSpec("diagnostics.rate_tolerance", 0.1, "float", "allowed shortfall of the input rate, a share of "
               "diagnostics.expected_rate_hz", low=0.0, high=1.0),
+    ParamSpec("diagnostics.detection_limit", -1, "int", "the most detections the radar reports per scan: WARN "
+              "when more than half of the window's clouds hold that many (the radar kept its strongest returns, "
+              "far weak obstacles can be missing); -1 = the sensor preset's max_detections, 0 = not checked",
+              low=-1, high=10_000_000),
     ParamSpec("diagnostics.timeout", 3.0, "float", "ERROR when no radar cloud has arrived for this many seconds "
               "(since the start too)", low=0.1, high=3600.0),
 )

@@ -140,7 +140,8 @@ class OccupancyPipeline:
         is loaded here (a bad name or YAML raises :class:`RollsError`); ``fields.power`` /
         ``fields.doppler`` override its fields; its azimuth and reach (or ``fov.azimuth_half`` /
         ``fov.max_range`` when set) make the field of view (:func:`rolls_core.sensors.sensor_fov`:
-        unknown past the radar's range)."""
+        unknown past the radar's range). ``diagnostics.detection_limit`` -1 takes the preset's
+        ``max_detections``."""
         xyz, rpy = config.extrinsic
         same = self.sensor is not None and config["sensor"] == self.config["sensor"]
         sensor = self.sensor if same else load_sensor(config["sensor"])
@@ -148,10 +149,13 @@ class OccupancyPipeline:
         seen = replace(sensor, **({"max_range_m": float(reach)} if reach > 0 else {}),
                        **({"azimuth_half_deg": float(half)} if half > 0 else {}))
         fov = sensor_fov(self._model_fov, seen) if self._model_fov is not None else None
+        limit = int(config["diagnostics.detection_limit"])
+        limit = (sensor.max_detections or 0) if limit < 0 else limit  # -1: the preset's; 0: not checked
         with self._config_lock:
             self._pending_fov = fov
             self.config = config
             self.sensor = sensor
+            self.stats.detection_limit = limit
             self.temporal.elevation_sigma_deg = float(sensor.elevation_sigma_deg)  # the moving test's
             self.temporal.planar = bool(config["temporal.planar"] or sensor.doppler_planar)
             self._aliases = config.aliases
@@ -228,6 +232,8 @@ class OccupancyPipeline:
         if n > config["max_points"]:  # checked before decoding: a 2M-point cloud costs nothing
             raise InputRejected("too_many_points", f"radar cloud ({frame!r}) has {n} points, more than "
                                                    f"max_points={config['max_points']}")
+        if 0 < self.stats.detection_limit <= n:  # the radar's list is full: /diagnostics judges how often
+            self.stats.saturated()
         try:
             feats = self.sensor.decode(cloud, aliases=self._aliases)
         except AdapterError as exc:

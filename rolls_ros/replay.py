@@ -365,6 +365,7 @@ def replay_offline(bag: Path, out: Path, config: NodeConfig, topic: str | None =
             "temporal": {"k": config["temporal.k"], "odom_topic": odom_topic, "odometry": odometry, "modes": modes},
             "rejected": {k.split(".", 1)[1]: v for k, v in snap.items() if k.startswith("errors.")},
             "shadow_share": snap.get("shadow_share"),
+            "saturated": {"clouds": snap.get("clouds_saturated", 0), "detection_limit": snap["detection_limit"]},
             "stages": {k: {"p50_ms": float(np.median(v)), "p99_ms": float(np.percentile(v, 99))}
                        for k, v in timings.items()}}
 
@@ -403,6 +404,10 @@ def format_summary(summary: dict, max_skipped: int = 20) -> str:
     if summary.get("shadow_share") is not None:
         lines.append(f"shadow: {summary['shadow_share']:.1%} of the visible cells published unknown behind obstacles "
                      "(obstacle.occlusion)")
+    sat = summary.get("saturated") or {}
+    if sat.get("clouds"):
+        lines.append(f"saturated: {sat['clouds']} clouds held {sat['detection_limit']} points, the radar's detection "
+                     "limit: far, weak obstacles can be missing from them (diagnostics.detection_limit)")
     lines.append("stage       p50_ms   p99_ms")
     for k, v in summary["stages"].items():
         lines.append(f"{k:<10} {v['p50_ms']:8.2f} {v['p99_ms']:8.2f}")

@@ -101,6 +101,43 @@ def test_blind_scans_are_published_not_rejected():
     assert snap["window.rejected"] == 0 and assess(snap, CONFIG)[0] != ERROR
 
 
+def test_a_full_detection_list_warns_when_it_is_most_of_the_window():
+    config = CONFIG.replace({"diagnostics.expected_rate_hz": 0.0})  # no rate check across the gap
+    clock = Clock()
+    stats = PipelineStats(clock=clock)
+    stats.detection_limit = 800
+    for k in range(10):  # 10 clouds in 1 s, the first 6 saturated
+        clock.t += 0.1
+        stats.arrival(clock.t)
+        stats.latency(40.0, 30.0)
+        if k < 6:
+            stats.saturated()
+    snap = stats.snapshot()
+    assert (snap["window.saturated"], snap["clouds_saturated"], snap["detection_limit"]) == (6, 6, 800)
+    assert assess(snap, config) == (WARN, "6 of the 10 radar clouds of the last 5 s hold 800 points, the radar's "
+                                          "detection limit (diagnostics.detection_limit): it kept its strongest "
+                                          "returns, so far, weak obstacles can be missing and published free")
+    for _ in range(2):  # 6 of 12: not more than half
+        clock.t += 0.1
+        stats.arrival(clock.t)
+        stats.latency(40.0, 30.0)
+    assert assess(stats.snapshot(), config) == (OK, "ok")
+    clock.t += 5.0  # the saturated clouds leave the window; 4 new clouds are too few to judge
+    for _ in range(4):
+        clock.t += 0.1
+        stats.arrival(clock.t)
+        stats.latency(40.0, 30.0)
+        stats.saturated()
+    assert stats.snapshot()["window.saturated"] == 4 and assess(stats.snapshot(), config) == (OK, "ok")
+    stats.detection_limit = 0  # not checked
+    for _ in range(6):
+        clock.t += 0.1
+        stats.arrival(clock.t)
+        stats.latency(40.0, 30.0)
+        stats.saturated()
+    assert assess(stats.snapshot(), config) == (OK, "ok")
+
+
 # ---- live, over DDS ---------------------------------------------------------------------------------
 pytest.importorskip("rclpy")
 

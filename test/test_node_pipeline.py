@@ -132,6 +132,25 @@ def test_pipeline_rejects_bad_clouds_by_kind(pipeline, mutate, kind):
     assert p.stats.errors[kind] == 1 and p.predictor.seen is None
 
 
+def test_clouds_that_fill_the_radars_detection_list_are_counted(pipeline):
+    p, c = pipeline
+    assert p.stats.detection_limit == 3000  # -1: the sensor preset's (sim: its radar's 3,000 strongest)
+    pts = np.zeros(3000, [("x", "<f4"), ("y", "<f4"), ("z", "<f4")])
+    pts["x"] = 2.0
+    p.process(_cloud(c, pts))
+    p.process(_cloud(c, pts[:2999]))
+    assert p.stats.counters["clouds_saturated"] == 1
+    p.apply_config(p.config.replace({"diagnostics.detection_limit": 100}))
+    assert p.stats.detection_limit == 100
+    p.process(_cloud(c, pts[:100]))
+    assert p.stats.counters["clouds_saturated"] == 2
+    p.apply_config(p.config.replace({"diagnostics.detection_limit": 0}))
+    p.process(_cloud(c, pts))
+    assert p.stats.counters["clouds_saturated"] == 2 and p.stats.snapshot()["detection_limit"] == 0
+    p.apply_config(p.config.replace({"diagnostics.detection_limit": -1, "sensor": "zf_frgen21"}))
+    assert p.stats.detection_limit == 0  # a preset without a known limit: not checked
+
+
 def test_device_auto_falls_back_to_cpu_and_cuda_without_a_gpu_is_refused():
     from rolls_ros.predictor import resolve_device
 

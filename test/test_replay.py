@@ -135,6 +135,23 @@ def test_extrinsic_from_bag_replays_like_the_shipped_params(ckpt, bag, replayed,
     assert len(a) == len(b) and np.mean([np.mean(x == y) for x, y in zip(a, b)]) >= 0.999
 
 
+def test_clouds_at_the_radars_detection_limit_are_counted_and_named(ckpt, bag, tmp_path, capsys):
+    import yaml
+
+    shipped = Path(__file__).resolve().parents[1] / "params" / "occupancy_node.yaml"
+    params = yaml.safe_load(shipped.read_text())
+    params["occupancy_node"]["ros__parameters"]["diagnostics"]["detection_limit"] = 50  # every scan holds more
+    path = tmp_path / "params.yaml"
+    path.write_text(yaml.safe_dump(params))
+    out = tmp_path / "limited"
+    assert rolls(["replay", "--bag", str(bag), "--out", str(out), "--checkpoint", str(ckpt), "--params", str(path)]) == 0
+    n = len(bag_messages(bag, "/radar/points"))
+    assert (f"saturated: {n} clouds held 50 points, the radar's detection limit: far, weak obstacles can be "
+            "missing from them") in capsys.readouterr().out
+    values = {kv.key: kv.value for kv in bag_messages(out, "/diagnostics")[-1][1].status[0].values}
+    assert int(values["clouds_saturated"]) == n and int(values["detection_limit"]) == 50
+
+
 def test_live_arguments_are_checked(bag, capsys):
     assert rolls(["replay", "--bag", str(bag), "--live", "--rate", "0"]) == 1
     assert "--rate must be a positive number" in capsys.readouterr().err

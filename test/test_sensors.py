@@ -48,7 +48,7 @@ def test_a_yaml_preset_round_trips(tmp_path):
     preset = SensorPreset(name="my_radar", power_fields=("snr",), doppler_fields=("vel", "v"), power_unit="dbsm",
                           power_offset_db=25.0, power_scale=1.5, doppler_scale=-1.0, power_range=(-60.0, 40.0),
                           elevation_sigma_deg=4.0, azimuth_half_deg=70.0, typical_power=(-30.0, -10.0, 5.0),
-                          typical_points=(100.0, 200.0, 300.0), description="a radar of my own")
+                          typical_points=(100.0, 200.0, 300.0), max_detections=512, description="a radar of my own")
     path = tmp_path / "my_radar.yaml"
     path.write_text(yaml.safe_dump(to_dict(preset)))
     assert load_sensor(str(path)) == preset
@@ -63,6 +63,8 @@ def test_a_yaml_preset_round_trips(tmp_path):
     ("power_fields: [rcs\n", r"radar\.yaml: not valid YAML at line 2"),
     ("max_range_m: -3\n", r"radar\.yaml: max_range_m must be a positive number \(m\) or null, got -3"),
     ("doppler_planar: maybe\n", r"radar\.yaml\.doppler_planar: expected true/false, got 'maybe'"),
+    ("max_detections: 0\n", r"radar\.yaml: max_detections must be a positive whole number or null, got 0"),
+    ("max_detections: 2.5\n", r"radar\.yaml\.max_detections: expected"),
 ])
 def test_a_bad_yaml_preset_gives_one_error_naming_file_and_key(tmp_path, text, message):
     path = tmp_path / "radar.yaml"
