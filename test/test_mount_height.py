@@ -5,8 +5,8 @@ pose read from each bag's /tf_static. Measured with the bundled model (trained w
 of 0.4-1.5 m) over the 9 worlds of WORLDS, 4 frames each, pooled: 0.86 of the low mount's
 occupied cells lie near the high mount's and 0.91 the other way. 6 of the 9 worlds reach 0.8
 both ways. Two urban worlds do not (seed 41: 0.74, seed 45: 0.46 from the low mount): the simulated
-radar keeps its 3,000 strongest detections, and the high mount's stronger ground backscatter fills
-that budget and pushes out far obstacle returns (with the cap lifted those two reach 0.89 / 0.85
+radar keeps its 3,000 strongest detections; from the high mount the returns of vehicles within
+10 m fill that budget and push out far obstacle returns (with the cap lifted those two reach 0.89 / 0.85
 and 0.86 / 0.82). Loop 47 falls just short from the high mount (0.788, the cap not binding; the
 model's precision within a cell there is 0.44 from either mount). Heights agree to a median
 0.000 m. docs/readme/training.md has the per-mount precision and recall.
