@@ -31,6 +31,7 @@ occupancy_node:
       power: ""                       #   (sim: power, Power, rcs, RCS, intensity, snr, snr_db)
       doppler: ""                     #   (sim: doppler, Doppler, velocity, v, v_r, v_doppler_mps)
     max_points: 100000                # bigger clouds are rejected and counted
+    detection_limit: -1               # the most detections the radar reports per scan; -1 = the sensor preset's, 0 = none
     height:
       source: occupancy               # * /rolls/height from: occupancy (highest voxel >= 0.5) | head
     publish:
@@ -54,6 +55,7 @@ occupancy_node:
       return_floor: 65                # * least value of a cell holding a radar return at obstacle height (65: occupied)
       occlusion: unknown              # * unknown | off: a would-be free cell behind a published obstacle is -1
       occlusion_keep_free: 8          # * a shadowed cell published below this stays free (0: none does)
+      saturated_reach: false          # * a full detection list: free beyond its reach is -1 (safety-first)
     diagnostics_period: 1.0           # * seconds between /diagnostics messages
     diagnostics:                      # /diagnostics levels (docs/readme/node.md)
       window: 5.0                     # seconds of recent input judged
@@ -61,5 +63,4 @@ occupancy_node:
       latency_budget_ms: 100.0        # WARN when p99 latency exceeds this
       expected_rate_hz: 0.0           # WARN below this input rate (minus rate_tolerance); 0 = off
       rate_tolerance: 0.1
-      detection_limit: -1             # WARN when most clouds hold the radar's maximum; -1 = the sensor preset's
       timeout: 3.0                    # ERROR when no cloud for this long

@@ -48,6 +48,12 @@ the held-out simulated worlds (docs/readme/model.md, "The shadow"), with the bun
 obstacles published free fall from 0.24 to 0.14 and the free cells published free from 0.88 to
 0.75. ``occlusion: off`` publishes the model's value everywhere in the field of view.
 
+A full detection list (:func:`rolls_core.sensors.saturated_reach`, the ``reach_m`` of
+:meth:`Predictor.predict`): a radar that reports at most N detections keeps the strongest, so
+when a scan holds N, its silence far out says nothing. Beyond the reach of a typical obstacle at
+the scan's weakest kept power, a cell that would be published free is -1. Obstacles and
+undecided cells keep their values.
+
 The height map (grid z, m) is, by default (``height_source: occupancy``), the centre of each
 column's highest voxel with p >= 0.5, and the ground where no voxel is: on held-out simulated
 worlds that is closer to the evaluation LiDAR's highest return (``height_mae`` 0.36 m) than the
@@ -174,7 +180,10 @@ class ObstacleConfig:
     ``return_floor``: the least value (0..100) of a visible cell holding a radar return at
     obstacle height. ``occlusion``: ``unknown`` publishes -1 for a cell that would be free (at
     least ``occlusion_keep_free``, below ``FREE_BELOW``) but lies behind a published obstacle, seen
-    from the radar (module docstring); ``off`` publishes the model's value there."""
+    from the radar (module docstring); ``off`` publishes the model's value there.
+    ``saturated_reach``: a scan that filled the radar's detection list is cut at its reach
+    (the ``reach_m`` of :meth:`Predictor.predict`; off by default, a trade measured in
+    docs/readme/model.md); False publishes the model's value there."""
 
     reference: str = "ground"
     band: tuple[float, float] = (0.25, 2.0)
@@ -187,6 +196,7 @@ class ObstacleConfig:
     terrain_slope: float = 0.2
     occlusion: str = "unknown"
     occlusion_keep_free: int = 8
+    saturated_reach: bool = False
 
     def validate(self) -> None:
         if self.reference not in ("ground", "grid"):
@@ -239,6 +249,8 @@ class OccupancyResult:
         mounting ground), ``"mount"`` (the mounting ground), ``"terrain"`` (``ground_map``), or
         None (``reference: grid``).
     ground_map [X, Y] float64: the per-column ground (grid z, m) of ``ground_estimate: terrain``, else None.
+    reach_m: the reach of a full detection list the grid was cut at
+        (:func:`rolls_core.sensors.saturated_reach`), or None.
     timings: stage -> milliseconds (encode, backbone, occupancy, obstacle, total; bev_seg: the
         segmentation U-Net, when the model has that head).
     """
@@ -252,6 +264,7 @@ class OccupancyResult:
     ground_source: str | None = None
     ground_map: np.ndarray | None = None
     timings: dict[str, float] = field(default_factory=dict)
+    reach_m: float | None = None
 
 
 class RadarPose:
@@ -807,6 +820,14 @@ class Predictor:
     def _take_pose(self, pose: "RadarPose", ground: float) -> None:
         self.radar_pose, self.mount_ground_z = pose, ground
         self.visible = visible_cells(self.grid, self.fov, pose.xyz, pose.rpy)
+        self._ranges = None
+
+    def _cell_range(self) -> np.ndarray:
+        """``[X, Y]`` horizontal distance (m) of each BEV cell's centre from the radar (per pose)."""
+        if getattr(self, "_ranges", None) is None:
+            c = self.grid.voxel_centers()[:, :, 0, :2]
+            self._ranges = np.hypot(c[..., 0] - self.radar_pose.xyz[0], c[..., 1] - self.radar_pose.xyz[1])
+        return self._ranges
 
     def _require_pose(self) -> "RadarPose":
         if self.radar_pose is None:  # only a legacy grid of unknown pose starts without one
@@ -944,9 +965,14 @@ class Predictor:
             bev = self._seg.pooled(feats)
         return self._seg.bev_classes(bev)[0].cpu().numpy()
 
-    def predict(self, points, bev_seg: bool = True) -> OccupancyResult:
+    def predict(self, points, bev_seg: bool = True, reach_m: float | None = None) -> OccupancyResult:
         """``points [N, 5]`` float32 (x y z power doppler, grid frame) -> :class:`OccupancyResult`.
         Points outside the grid or with non-finite values are ignored; N may be 0.
+
+        ``reach_m`` (the scan filled the radar's detection list,
+        :func:`rolls_core.sensors.saturated_reach`): the obstacle grid's cells whose centre lies
+        farther than this from the radar, and that would be published free, are -1 (with
+        ``obstacle.saturated_reach``).
 
         ``bev_seg=False`` (a model with a BEV head) leaves ``result.bev_seg`` None and keeps what the
         head needs, so :meth:`finish_bev_seg` computes it later: the node publishes the
@@ -989,6 +1015,8 @@ class Predictor:
                                      self.radar_pose.xyz[:2])
         obstacle = band_grid(self.grid, self.obstacle, occupancy, self.visible, ground, pts.cpu().numpy(),
                              self.radar_pose.xyz[:2])
+        if reach_m is not None and self.obstacle.saturated_reach:  # a full list: silence far out is not free
+            obstacle[(self._cell_range() > reach_m) & (obstacle >= 0) & (obstacle < FREE_BELOW)] = -1
         ground_map = ground if source == "terrain" else None
         if ground_map is not None:
             ground = float(self.mount_ground_z)
@@ -1003,4 +1031,5 @@ class Predictor:
             timings["bev_seg"] = ms(t3, t3s)  # the U-Net; fast mode pools inside "occupancy"
         return OccupancyResult(occupancy=occupancy, obstacle_grid=obstacle, height_map=height_map,
                                visible=self.visible.copy(), bev_seg=bev_seg, ground_z=ground,
-                               ground_source=source, ground_map=ground_map, timings=timings)
+                               ground_source=source, ground_map=ground_map, timings=timings,
+                               reach_m=reach_m if self.obstacle.saturated_reach else None)

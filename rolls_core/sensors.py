@@ -253,6 +253,32 @@ def sensor_fov(fov, sensor: SensorPreset):
     return out
 
 
+def saturated_reach(power: np.ndarray, reported: int, limit: int, floor_db: float | None,
+                    reach_m: float) -> float | None:
+    """The range (m, from the radar) within which a scan that filled the radar's detection list
+    still shows a typical obstacle; None when the list was not full (``reported < limit``, or
+    ``limit`` 0) or the sensor's floor ``floor_db`` is unknown (None).
+
+    A radar that reports at most ``limit`` detections keeps the strongest. The weakest it kept,
+    ``P_min`` (dB, the least of ``power [N]``, the model's scale), is then its detection threshold
+    in place of the floor of its usual returns, ``floor_db``. An obstacle whose return reaches that
+    floor at ``reach_m`` (the field of view's reach) falls below ``P_min`` beyond
+    ``reach_m * 10 ** (-(P_min - floor_db) / 20)``. That is the radar equation of an extended
+    target, power ~ r^-2 (the simulator's law); a point target (r^-4) would lose only the square
+    root of that factor, so the reach is the shorter, safer one for both.
+
+    Measured in the simulator on an urban world with the radar 1.0 m up, whose 3,000 detections
+    were all vehicle returns within 10 m: reaches of 13 to 46 m. The grid then published 0.047 of
+    the true obstacle cells free instead of 0.385, and 0.503 of the free cells free instead of
+    0.874 (docs/readme/model.md, "A full detection list")."""
+    if limit <= 0 or reported < limit or floor_db is None or not len(power):
+        return None
+    p_min = float(np.min(power))
+    if not np.isfinite(p_min):
+        return None
+    return float(reach_m) * 10.0 ** (-max(p_min - float(floor_db), 0.0) / 20.0)
+
+
 def load_sensor(name_or_yaml_path: str) -> SensorPreset:
     """The built-in preset of that name, or the preset in that YAML file (validated; errors
     name the file and the key). Raises :class:`RollsError`."""

@@ -16,7 +16,7 @@ WARN
     latency above ``diagnostics.latency_budget_ms``; the window's input rate below
     ``diagnostics.expected_rate_hz`` x (1 - ``diagnostics.rate_tolerance``); bad inputs counted
     since the previous report; more than half of the window's clouds (at least
-    :data:`MIN_WINDOW_CLOUDS`) holding the radar's detection limit (``diagnostics.detection_limit``,
+    :data:`MIN_WINDOW_CLOUDS`) holding the radar's detection limit (``detection_limit``,
     :meth:`PipelineStats.saturated`): such a radar reported its strongest returns only, so far, weak
     obstacles can be missing from the grid and published free.
 
@@ -79,7 +79,7 @@ def assess(snap: dict, config, new_errors: int = 0) -> tuple[int, str]:
     saturated, limit = snap.get("window.saturated", 0), snap.get("detection_limit", 0)
     if limit and received >= MIN_WINDOW_CLOUDS and 2 * saturated > received:
         problems.append((WARN, f"{saturated} of the {received} radar clouds of the last {window:g} s hold {limit} "
-                               "points, the radar's detection limit (diagnostics.detection_limit): it kept its "
+                               "points, the radar's detection limit (detection_limit): it kept its "
                                "strongest returns, so far, weak obstacles can be missing and published free"))
     if new_errors and not all_rejected:
         problems.append((WARN, f"{new_errors} bad input(s) since last report; last: {snap['last_error']}"))

@@ -92,6 +92,10 @@ PARAMS: tuple[ParamSpec, ...] = (
               "comma-separated PointField names tried for Doppler velocity; empty = the sensor preset's"),
     ParamSpec("max_points", 100000, "int", "clouds with more points are rejected (counted, not processed)",
               low=1, high=10_000_000),
+    ParamSpec("detection_limit", -1, "int", "the most detections the radar reports per scan (its datasheet's): a "
+              "cloud that holds that many kept the strongest, so /diagnostics warns when most do and "
+              "obstacle.saturated_reach cuts the free space; -1 = the sensor preset's max_detections, 0 = none",
+              low=-1, high=10_000_000),
     ParamSpec("publish.height", True, "bool", "publish /rolls/height (sensor_msgs/Image 32FC1)"),
     ParamSpec("height.source", "occupancy", "str", "what /rolls/height comes from: occupancy = the centre of each "
               "column's highest voxel with p >= 0.5 (the ground where none is); head = the model's height head",
@@ -133,6 +137,9 @@ PARAMS: tuple[ParamSpec, ...] = (
               "value", choices=OCCLUSIONS, runtime=False),
     ParamSpec("obstacle.occlusion_keep_free", 8, "int", "a shadowed cell the model publishes below this stays free "
               "(obstacle.occlusion: unknown; 0 = every shadowed free cell is unknown)", low=0, high=25, runtime=False),
+    ParamSpec("obstacle.saturated_reach", False, "bool", "a cloud that holds detection_limit points: a cell that "
+              "would be free beyond the reach of a typical obstacle at its weakest kept power is -1 (the radar "
+              "dropped weaker returns; a safety-first trade, docs/readme/model.md)", runtime=False),
     ParamSpec("diagnostics_period", 1.0, "float", "seconds between /diagnostics messages", low=0.1, high=60.0,
               runtime=False),
     ParamSpec("diagnostics.window", 5.0, "float", "seconds of recent input the /diagnostics level judges "
@@ -145,10 +152,6 @@ PARAMS: tuple[ParamSpec, ...] = (
               "falls below it by more than diagnostics.rate_tolerance; 0 = not checked", low=0.0, high=1000.0),
     ParamSpec("diagnostics.rate_tolerance", 0.1, "float", "allowed shortfall of the input rate, a share of "
               "diagnostics.expected_rate_hz", low=0.0, high=1.0),
-    ParamSpec("diagnostics.detection_limit", -1, "int", "the most detections the radar reports per scan: WARN "
-              "when more than half of the window's clouds hold that many (the radar kept its strongest returns, "
-              "far weak obstacles can be missing); -1 = the sensor preset's max_detections, 0 = not checked",
-              low=-1, high=10_000_000),
     ParamSpec("diagnostics.timeout", 3.0, "float", "ERROR when no radar cloud has arrived for this many seconds "
               "(since the start too)", low=0.1, high=3600.0),
 )
@@ -257,7 +260,8 @@ class NodeConfig:
                 "terrain_slope": self.values["obstacle.terrain_slope"],
                 "return_floor": self.values["obstacle.return_floor"],
                 "occlusion": self.values["obstacle.occlusion"],
-                "occlusion_keep_free": self.values["obstacle.occlusion_keep_free"]}
+                "occlusion_keep_free": self.values["obstacle.occlusion_keep_free"],
+                "saturated_reach": self.values["obstacle.saturated_reach"]}
 
     @property
     def temporal(self) -> dict:

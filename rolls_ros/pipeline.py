@@ -19,6 +19,11 @@ Temporal input: every decoded cloud goes through a :class:`rolls_core.temporal.T
 ``temporal.k`` > 1 the model reads its K-scan cloud (the cost counts in the ``transform`` stage);
 with k = 1 the model reads the decoded cloud itself and the moving detections are computed after
 the grid is out (in ``build``), so the grid's latency is today's.
+
+A full detection list: a cloud of ``detection_limit`` points or more (default: the sensor
+preset's ``max_detections``) counts in ``clouds_saturated``; with ``obstacle.saturated_reach``
+its grid is cut at the list's reach (:func:`rolls_core.sensors.saturated_reach`, from the
+preset's floor, its ``typical_power`` p5), counted in ``clouds_cut_at_reach``.
 """
 from __future__ import annotations
 
@@ -36,7 +41,7 @@ from msg_adapters import AdapterError, DiagnosticClasses
 from rolls_core.eval.palette import PALETTE
 from rolls_core.errors import RollsError
 from rolls_core.geometry import from_xyz_rpy
-from rolls_core.sensors import load_sensor, range_warnings, reference_range, sensor_fov
+from rolls_core.sensors import load_sensor, range_warnings, reference_range, saturated_reach, sensor_fov
 from rolls_core.temporal import TemporalInput, TemporalOutput, recorded_scans
 
 from .health import PipelineStats, assess
@@ -140,7 +145,7 @@ class OccupancyPipeline:
         is loaded here (a bad name or YAML raises :class:`RollsError`); ``fields.power`` /
         ``fields.doppler`` override its fields; its azimuth and reach (or ``fov.azimuth_half`` /
         ``fov.max_range`` when set) make the field of view (:func:`rolls_core.sensors.sensor_fov`:
-        unknown past the radar's range). ``diagnostics.detection_limit`` -1 takes the preset's
+        unknown past the radar's range). ``detection_limit`` -1 takes the preset's
         ``max_detections``."""
         xyz, rpy = config.extrinsic
         same = self.sensor is not None and config["sensor"] == self.config["sensor"]
@@ -149,13 +154,16 @@ class OccupancyPipeline:
         seen = replace(sensor, **({"max_range_m": float(reach)} if reach > 0 else {}),
                        **({"azimuth_half_deg": float(half)} if half > 0 else {}))
         fov = sensor_fov(self._model_fov, seen) if self._model_fov is not None else None
-        limit = int(config["diagnostics.detection_limit"])
+        limit = int(config["detection_limit"])
         limit = (sensor.max_detections or 0) if limit < 0 else limit  # -1: the preset's; 0: not checked
+        typical = sensor.typical_range()  # the floor of the usual returns: the p5 power, the model's scale
+        floor = typical["power_db"][0] if typical else None
         with self._config_lock:
             self._pending_fov = fov
             self.config = config
             self.sensor = sensor
             self.stats.detection_limit = limit
+            self._power_floor = floor
             self.temporal.elevation_sigma_deg = float(sensor.elevation_sigma_deg)  # the moving test's
             self.temporal.planar = bool(config["temporal.planar"] or sensor.doppler_planar)
             self._aliases = config.aliases
@@ -292,6 +300,7 @@ class OccupancyPipeline:
         t1 = time.perf_counter()
         self._sync_predictor()
         ns = stamp_ns(stamp)
+        reach = self._saturated_reach(points, int(cloud.height) * int(cloud.width))
         if self.temporal.k > 1:  # the model reads the last k scans; this scan's moving points after the grid
             scans = self._temporal_step(points, ns, defer_moving=True)
             points, temporal = scans.points, partial(self._complete_temporal, scans)
@@ -305,7 +314,7 @@ class OccupancyPipeline:
                                             "points lies inside the grid (check radar_to_grid)", t0, emit)
         t2 = time.perf_counter()
         try:  # with a BEV head: occupancy first, the segmentation after the grid is out (build_messages)
-            result = self.predictor.predict(points, bev_seg=False)
+            result = self.predictor.predict(points, bev_seg=False, reach_m=reach)
         except RollsError as exc:
             self.stats.error("predict", str(exc))
             raise
@@ -313,6 +322,8 @@ class OccupancyPipeline:
         messages = self.build_messages(result, stamp, emit, temporal)
         t4 = time.perf_counter()
         self.stats.count("clouds_processed")
+        if reach is not None:
+            self.stats.count("clouds_cut_at_reach")
         if result.ground_source:  # which ground the band stood on: "mount" or "frame"
             self.stats.count(f"ground_from_{result.ground_source}")
         visible = result.obstacle_grid[result.visible]  # -1 in view: the radar's shadow (obstacle.occlusion)
@@ -321,6 +332,17 @@ class OccupancyPipeline:
         timings = {"decode": (t1 - t0) * 1e3, "transform": (t2 - t1) * 1e3, "predict": (t3 - t2) * 1e3,
                    "build": (t4 - t3) * 1e3, "total": (t4 - t0) * 1e3}
         return PipelineOutput(ns, result, messages, timings)
+
+    def _saturated_reach(self, points: np.ndarray, reported: int) -> float | None:
+        """The reach (m) the grid of a cloud of ``reported`` points that filled the radar's
+        detection list is cut at (:func:`rolls_core.sensors.saturated_reach` over the cloud's
+        decoded ``points [N, 5]``, the field of view's reach), or None: the list was not full,
+        ``obstacle.saturated_reach`` is off, or the sensor preset has no measured power floor
+        (``typical_power``)."""
+        limit, fov = self.stats.detection_limit, getattr(self.predictor, "fov", None)
+        if not limit or reported < limit or fov is None or not self.config["obstacle.saturated_reach"]:
+            return None
+        return saturated_reach(points[:, 3], reported, limit, self._power_floor, fov.max_range_m)
 
     def blind_output(self, stamp: Any, reason: str, t0: float,
                      emit: Callable[[str, Any], None] | None = None) -> PipelineOutput:

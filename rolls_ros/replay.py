@@ -407,7 +407,7 @@ def format_summary(summary: dict, max_skipped: int = 20) -> str:
     sat = summary.get("saturated") or {}
     if sat.get("clouds"):
         lines.append(f"saturated: {sat['clouds']} clouds held {sat['detection_limit']} points, the radar's detection "
-                     "limit: far, weak obstacles can be missing from them (diagnostics.detection_limit)")
+                     "limit: far, weak obstacles can be missing from them (detection_limit)")
     lines.append("stage       p50_ms   p99_ms")
     for k, v in summary["stages"].items():
         lines.append(f"{k:<10} {v['p50_ms']:8.2f} {v['p99_ms']:8.2f}")

@@ -115,7 +115,7 @@ def test_a_full_detection_list_warns_when_it_is_most_of_the_window():
     snap = stats.snapshot()
     assert (snap["window.saturated"], snap["clouds_saturated"], snap["detection_limit"]) == (6, 6, 800)
     assert assess(snap, config) == (WARN, "6 of the 10 radar clouds of the last 5 s hold 800 points, the radar's "
-                                          "detection limit (diagnostics.detection_limit): it kept its strongest "
+                                          "detection limit (detection_limit): it kept its strongest "
                                           "returns, so far, weak obstacles can be missing and published free")
     for _ in range(2):  # 6 of 12: not more than half
         clock.t += 0.1

@@ -130,3 +130,28 @@ def test_other_user_errors(setup, tmp_path):
         evaluate([str(c) for c in setup["ckpts"]], setup["bags"][:1], tmp_path / "o", methods=["uno_r"])
     with pytest.raises(RollsError, match="no evaluation LiDAR topic '/nope'"):
         evaluate([], setup["bags"][:1], tmp_path / "o", eval_topic="/nope")
+
+
+def test_a_model_row_is_cut_at_the_reach_of_a_full_detection_list():
+    """The eval's model rows take the node's rule: the current scan (age 0 of the K-scan input)
+    filled the sensor's detection list, so the grid is cut at that list's reach."""
+    from dataclasses import replace
+
+    from rolls_core.eval.cli import _predictor_fn
+    from rolls_core.eval.navigation import NavScene
+    from test_node_support import FakePredictor
+
+    pred = FakePredictor()
+    predict = _predictor_fn(pred)
+    g = pred.grid
+    scene = NavScene(np.zeros(3), np.zeros(3), np.ones(g.bev_shape, bool), np.zeros(g.bev_shape), 0.0, "grid",
+                     pred.fov, detection_limit=3, power_floor_db=8.8)
+    pts = np.zeros((5, 6), np.float32)
+    pts[:, 3] = [28.8, 30.0, 40.0, 1.0, 1.0]  # the current scan's 3 points, 20 dB over the floor at the weakest
+    pts[3:, 5] = 0.2  # two points of an older scan: neither counted nor the weakest
+    predict(pts, scene)
+    assert pred.reach_m == pytest.approx(pred.fov.max_range_m / 10)
+    predict(pts[1:], scene)  # 2 current points: the list was not full
+    assert pred.reach_m is None
+    predict(pts, replace(scene, detection_limit=0))  # a sensor without a known limit
+    assert pred.reach_m is None

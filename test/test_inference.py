@@ -172,6 +172,26 @@ def test_result_fields(tmp_path):
     np.testing.assert_array_equal(r.occupancy, before)
 
 
+def test_a_full_detection_lists_grid_is_unknown_where_it_would_be_free_beyond_its_reach(tmp_path):
+    from dataclasses import replace
+
+    pred = Predictor.from_checkpoint(random_checkpoint(tmp_path, seed=5))  # a seed whose grid has free cells
+    pts = radar_points(SMALL_GRID, 50, 1)
+    base = pred.predict(pts).obstacle_grid
+    assert pred.obstacle.saturated_reach is False  # off by default: the grid is as without a reach
+    off = pred.predict(pts, reach_m=3.0)
+    np.testing.assert_array_equal(off.obstacle_grid, base)
+    assert off.reach_m is None
+    pred.obstacle = replace(pred.obstacle, saturated_reach=True)  # obstacle.saturated_reach: true
+    cut = pred.predict(pts, reach_m=3.0)
+    c = SMALL_GRID.voxel_centers()[:, :, 0, :2]
+    far = np.hypot(c[..., 0] - pred.radar_pose.xyz[0], c[..., 1] - pred.radar_pose.xyz[1]) > 3.0
+    free = (base >= 0) & (base < 25)
+    assert (far & free).any() and (far & (base >= 25)).any() and (~far & free).any()  # every case is there
+    np.testing.assert_array_equal(cut.obstacle_grid, np.where(far & free, -1, base))  # only far free cells
+    assert cut.reach_m == 3.0 and pred.predict(pts).reach_m is None
+
+
 def test_bad_inputs(tmp_path):
     path = random_checkpoint(tmp_path)
     with pytest.raises(RollsError, match="mode"):

@@ -132,23 +132,41 @@ def test_pipeline_rejects_bad_clouds_by_kind(pipeline, mutate, kind):
     assert p.stats.errors[kind] == 1 and p.predictor.seen is None
 
 
-def test_clouds_that_fill_the_radars_detection_list_are_counted(pipeline):
+def test_clouds_that_fill_the_radars_detection_list_are_counted_and_cut_at_their_reach(pipeline):
     p, c = pipeline
     assert p.stats.detection_limit == 3000  # -1: the sensor preset's (sim: its radar's 3,000 strongest)
-    pts = np.zeros(3000, [("x", "<f4"), ("y", "<f4"), ("z", "<f4")])
-    pts["x"] = 2.0
+    p.apply_config(p.config.replace({"obstacle.saturated_reach": True}))  # off by default
+    pts = np.zeros(3000, [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("power", "<f4")])
+    pts["x"], pts["power"] = -2.0, 40.0  # (3, 0, 0.5) in the grid
+    pts["power"][7] = 28.8  # the weakest kept: 20 dB over the sim preset's floor (its p5 power, 8.8 dB)
     p.process(_cloud(c, pts))
+    assert p.predictor.reach_m == pytest.approx(p.predictor.fov.max_range_m / 10)  # 10 ** (-20 / 20)
     p.process(_cloud(c, pts[:2999]))
-    assert p.stats.counters["clouds_saturated"] == 1
-    p.apply_config(p.config.replace({"diagnostics.detection_limit": 100}))
+    assert p.predictor.reach_m is None  # not full
+    assert p.stats.counters["clouds_saturated"] == 1 and p.stats.counters["clouds_cut_at_reach"] == 1
+    p.apply_config(p.config.replace({"detection_limit": 100}))
     assert p.stats.detection_limit == 100
     p.process(_cloud(c, pts[:100]))
     assert p.stats.counters["clouds_saturated"] == 2
-    p.apply_config(p.config.replace({"diagnostics.detection_limit": 0}))
+    p.apply_config(p.config.replace({"detection_limit": 0}))
     p.process(_cloud(c, pts))
     assert p.stats.counters["clouds_saturated"] == 2 and p.stats.snapshot()["detection_limit"] == 0
-    p.apply_config(p.config.replace({"diagnostics.detection_limit": -1, "sensor": "zf_frgen21"}))
+    p.apply_config(p.config.replace({"detection_limit": -1, "sensor": "zf_frgen21"}))
     assert p.stats.detection_limit == 0  # a preset without a known limit: not checked
+
+
+def test_the_reach_cut_is_off_by_default():
+    from msg_adapters import rosbags_classes
+
+    c = rosbags_classes()
+    cfg = NodeConfig().replace({"radar_to_grid.xyz": [1.0, 0.0, 0.5], "radar_to_grid.rpy": [0.0, 0.0, math.pi],
+                                "radar_frame": "radar", "detection_limit": 10})
+    p = OccupancyPipeline(_fixed(), cfg, c, rosbags_diagnostic_classes(c.typestore))
+    pts = np.zeros(10, [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("power", "<f4")])
+    pts["x"], pts["power"] = -2.0, 30.0
+    p.process(_cloud(c, pts))
+    assert p.predictor.reach_m is None and p.stats.counters["clouds_saturated"] == 1
+    assert "clouds_cut_at_reach" not in p.stats.counters
 
 
 def test_device_auto_falls_back_to_cpu_and_cuda_without_a_gpu_is_refused():

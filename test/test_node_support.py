@@ -106,10 +106,10 @@ class FakePredictor:
     def to_grid(self, points: np.ndarray) -> np.ndarray:
         return self.radar_pose.to_grid(points)
 
-    def predict(self, points: np.ndarray, bev_seg: bool = True):
+    def predict(self, points: np.ndarray, bev_seg: bool = True, reach_m: float | None = None):
         from rolls_core.inference import OccupancyResult
 
-        self.seen = points
+        self.seen, self.reach_m = points, reach_m
         return OccupancyResult(occupancy=self.occupancy.copy(), obstacle_grid=self.obstacle_grid.copy(),
                                height_map=np.zeros(self.grid.bev_shape, np.float32),
                                visible=self.obstacle_grid >= 0)

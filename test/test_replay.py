@@ -140,7 +140,8 @@ def test_clouds_at_the_radars_detection_limit_are_counted_and_named(ckpt, bag, t
 
     shipped = Path(__file__).resolve().parents[1] / "params" / "occupancy_node.yaml"
     params = yaml.safe_load(shipped.read_text())
-    params["occupancy_node"]["ros__parameters"]["diagnostics"]["detection_limit"] = 50  # every scan holds more
+    params["occupancy_node"]["ros__parameters"]["detection_limit"] = 50  # every scan holds more
+    params["occupancy_node"]["ros__parameters"]["obstacle"]["saturated_reach"] = True
     path = tmp_path / "params.yaml"
     path.write_text(yaml.safe_dump(params))
     out = tmp_path / "limited"
@@ -150,6 +151,7 @@ def test_clouds_at_the_radars_detection_limit_are_counted_and_named(ckpt, bag, t
             "missing from them") in capsys.readouterr().out
     values = {kv.key: kv.value for kv in bag_messages(out, "/diagnostics")[-1][1].status[0].values}
     assert int(values["clouds_saturated"]) == n and int(values["detection_limit"]) == 50
+    assert int(values["clouds_cut_at_reach"]) == n  # obstacle.saturated_reach: each grid cut at its reach
 
 
 def test_live_arguments_are_checked(bag, capsys):

@@ -303,3 +303,17 @@ def test_rolls_info_shows_the_training_input_range_or_not_recorded(tmp_path, cap
     out = capsys.readouterr().out
     assert "## Radar input range (training data)\n\n(not recorded;" in out
     assert checkpoint.load(tmp_path / "bare.pt").input_range is None
+
+
+def test_a_full_detection_lists_reach_by_hand():
+    from rolls_core.sensors import saturated_reach
+
+    power = np.array([30.0, 28.8, 40.0])
+    assert saturated_reach(power, 3, 3, 8.8, 80.0) == pytest.approx(8.0)  # weakest 20 dB over the floor: a tenth
+    assert saturated_reach(power, 5, 3, 8.8, 80.0) == pytest.approx(8.0)  # more than the limit: full too
+    assert saturated_reach(power, 2, 3, 8.8, 80.0) is None  # not full
+    assert saturated_reach(power, 3, 0, 8.8, 80.0) is None  # no limit known
+    assert saturated_reach(power, 3, 3, None, 80.0) is None  # no floor known
+    assert saturated_reach(np.array([5.0, 30.0]), 2, 2, 8.8, 80.0) == 80.0  # a kept return below the floor
+    assert BUILTIN["sim"].max_detections == 3000 and BUILTIN["conti_ars548"].max_detections == 800
+    assert BUILTIN["zf_frgen21"].max_detections is None

@@ -111,6 +111,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="what every row publishes for a would-be free cell behind a published obstacle, as the "
                              "node's obstacle.occlusion (default: the first model's setting; unknown: -1, off: the "
                              "model's value)")
+    parser.add_argument("--saturated-reach", choices=("on", "off"), default=None,
+                        help="a scan that filled the radar's detection list (the sensor preset's max_detections): "
+                             "its would-be free cells beyond the list's reach are -1, as the node's "
+                             "obstacle.saturated_reach (default: the first model's setting, off)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -144,6 +148,7 @@ def _predictor_fn(predictor, published: bool = True) -> Callable:
     its occupancy, height map and (``published``) its own obstacle grid."""
     from dataclasses import replace
 
+    from ..sensors import saturated_reach
     from .navigation import Prediction
 
     current = {}
@@ -155,8 +160,12 @@ def _predictor_fn(predictor, published: bool = True) -> Callable:
                 predictor.set_field_of_view(scene.fov)
             predictor.set_radar_pose_in_grid(scene.radar_xyz, scene.radar_rpy)  # the scene is in the grid frame
             current["scene"] = scene
+        # a current scan that filled the radar's detection list: the grid is cut at its reach, as the node's
+        now = points[points[:, 5] == 0] if points.shape[1] > 5 else points
+        reach = saturated_reach(now[:, 3], len(now), scene.detection_limit, scene.power_floor_db,
+                                predictor.fov.max_range_m)
         # the K-scan input carries the age last; a model without the age feature reads x y z power doppler
-        r = predictor.predict(points if getattr(predictor, "age_feature", False) else points[:, :5])
+        r = predictor.predict(points if getattr(predictor, "age_feature", False) else points[:, :5], reach_m=reach)
         return Prediction(r.occupancy, r.obstacle_grid if published else None, r.height_map)
 
     return predict
@@ -264,6 +273,7 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
     (:mod:`~rolls_core.eval.navigation`); frames scored on the plane for want of ground truth count
     in ``gt_sources`` as ``terrain_fallback``."""
     import copy
+    from dataclasses import replace
 
     import numpy as np
     from tqdm import tqdm
@@ -311,6 +321,10 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
     sensor = cfg.data.radar_sensor(bag)  # the preset that decodes this bag's radar
     fov = sensor_fov(fov, sensor)  # the radar's azimuth and reach: scored inside them
     scene = scene_from_bag(bag, report, grid, fov, obstacle, np.concatenate(ground_scans))
+    if obstacle.saturated_reach and sensor.max_detections:  # a full detection list is cut at its reach
+        typical = sensor.typical_range()
+        scene = replace(scene, detection_limit=int(sensor.max_detections),
+                        power_floor_db=typical["power_db"][0] if typical else None)
     if scene_out is not None:
         scene_out.update(radar_xyz=scene.radar_xyz.round(6).tolist(), radar_rpy=scene.radar_rpy.round(6).tolist(),
                          ground_z=round(scene.ground_z, 6), ground_source=scene.ground_source,
@@ -579,7 +593,7 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
              label_table: str | None = None, elevation_smear_deg: float | None = None, sensor: str | None = None,
              radar_keep="1", scans: int | None = None, planar: bool = False, truth_ground: str = "terrain",
              ground_estimate: str | None = None, k_scan_references: bool = False,
-             occlusion: str | None = None) -> dict:
+             occlusion: str | None = None, saturated_reach: bool | None = None) -> dict:
     """Everything ``rolls eval`` does; returns the results dict written to ``metrics.json``.
 
     The navigation metrics use the field of view and obstacle band of the first learned model
@@ -596,6 +610,8 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
     row's band, :class:`~rolls_core.inference.ObstacleConfig`); None keeps the first model's.
     ``occlusion``: replaces their ``obstacle.occlusion`` the same way (``off``: cells behind a
     published obstacle keep their free value, as before the shadow rule).
+    ``saturated_reach``: replaces their ``obstacle.saturated_reach`` (False: a scan that filled the
+    radar's detection list keeps its free cells beyond the list's reach).
     ``k_scan_references``: the reference radar rows read the K-scan cloud too
     (``metrics.json["reference_scans"]``: K, else 1)."""
     import copy
@@ -658,6 +674,8 @@ def evaluate(checkpoints: list[str], bags: list[str | Path], out: str | Path, me
         if occlusion not in OCCLUSIONS:
             raise RollsError(f"--occlusion must be one of {', '.join(OCCLUSIONS)}, got {occlusion!r}")
         overrides["occlusion"] = occlusion
+    if saturated_reach is not None:
+        overrides["saturated_reach"] = bool(saturated_reach)
     if overrides:
         from dataclasses import replace
 
@@ -756,7 +774,7 @@ def run(args: argparse.Namespace) -> int:
                        args.max_frames, args.device, not args.no_figures, not args.quiet, args.bev_band,
                        args.label_table, args.elevation_smear_deg, args.sensor, args.radar_keep, args.scans,
                        args.planar, args.truth_ground, args.ground_estimate, args.k_scan_references,
-                       args.occlusion)
+                       args.occlusion, None if args.saturated_reach is None else args.saturated_reach == "on")
     shown = ("CD", "NFCD", "AR", "L2", "obs_iou", "obs_band_iou", "bev_obstacle_f1", "bev_obstacle_f1_near",
              "bev_free_recall", "bev_obstacle_called_free", "bev_obstacle_called_free_in_sight", "height_mae")
     for name, m in results["mean"].items():
