@@ -50,9 +50,9 @@ obstacles published free fall from 0.24 to 0.14 and the free cells published fre
 
 A full detection list (:func:`rolls_core.sensors.saturated_reach`, the ``reach_m`` of
 :meth:`Predictor.predict`): a radar that reports at most N detections keeps the strongest, so
-when a scan holds N, its silence far out says nothing. Beyond the reach of a typical obstacle at
-the scan's weakest kept power, a cell that would be published free is -1. Obstacles and
-undecided cells keep their values.
+when a scan holds N, its silence far out says nothing. Beyond the reach of a weak obstacle at the
+scan's weakest kept power, a cell that would be published free is -1. Obstacles and undecided
+cells keep their values.
 
 The height map (grid z, m) is, by default (``height_source: occupancy``), the centre of each
 column's highest voxel with p >= 0.5, and the ground where no voxel is: on held-out simulated

@@ -256,7 +256,7 @@ def sensor_fov(fov, sensor: SensorPreset):
 def saturated_reach(power: np.ndarray, reported: int, limit: int, floor_db: float | None,
                     reach_m: float) -> float | None:
     """The range (m, from the radar) within which a scan that filled the radar's detection list
-    still shows a typical obstacle; None when the list was not full (``reported < limit``, or
+    still shows a weak obstacle (one at the sensor's floor at full reach); None when the list was not full (``reported < limit``, or
     ``limit`` 0) or the sensor's floor ``floor_db`` is unknown (None).
 
     A radar that reports at most ``limit`` detections keeps the strongest. The weakest it kept,

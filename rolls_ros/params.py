@@ -138,7 +138,7 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("obstacle.occlusion_keep_free", 8, "int", "a shadowed cell the model publishes below this stays free "
               "(obstacle.occlusion: unknown; 0 = every shadowed free cell is unknown)", low=0, high=25, runtime=False),
     ParamSpec("obstacle.saturated_reach", False, "bool", "a cloud that holds detection_limit points: a cell that "
-              "would be free beyond the reach of a typical obstacle at its weakest kept power is -1 (the radar "
+              "would be free beyond the reach of a weak obstacle at its weakest kept power is -1 (the radar "
               "dropped weaker returns; a safety-first trade, docs/readme/model.md)", runtime=False),
     ParamSpec("diagnostics_period", 1.0, "float", "seconds between /diagnostics messages", low=0.1, high=60.0,
               runtime=False),
