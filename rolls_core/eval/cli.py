@@ -509,6 +509,9 @@ def navigation_markdown(results: dict, methods: list[Method], has_iou: bool) -> 
                 "unknown`: not free, not scored as free)"
                 if results.get("navigation", {}).get("obstacle", {}).get("occlusion", "off") == "unknown"
                 else "; the grids carry no shadow (`--occlusion off`)")
+             + ("; a scan that filled the radar's detection list publishes its would-be free cells beyond the "
+                "list's reach as -1 (`--saturated-reach on`)"
+                if results.get("navigation", {}).get("obstacle", {}).get("saturated_reach") else "")
              + "; `height_mae` (m): the published height map "
              "against the highest LiDAR return per observed column"
              + ("; `obs_gt_iou`: IoU against `/eval/occupancy_gt` over the observed voxels" if has_iou else "")
