@@ -69,6 +69,9 @@ class SensorPreset:
         max_detections: the most detections the radar reports in one scan (its datasheet's), or
             None where not known. A scan that holds that many is the strongest of more: far, weak
             returns can be missing from it, and the node's /diagnostics says so.
+        detection_threshold: the power (the sensor's own unit) at which the radar detects a return
+            half the time, or None where not known: the floor a full detection list's reach is
+            measured from (:func:`saturated_reach`).
         description: where the numbers come from.
     """
 
@@ -87,6 +90,7 @@ class SensorPreset:
     typical_power: tuple[float, float, float] | None = None
     typical_points: tuple[float, float, float] | None = None
     max_detections: int | None = None
+    detection_threshold: float | None = None
     description: str = ""
 
     def validate(self) -> None:
@@ -115,6 +119,8 @@ class SensorPreset:
                              f"{self.elevation_sigma_deg}, {self.azimuth_half_deg}")
         if self.max_range_m is not None and not (np.isfinite(self.max_range_m) and self.max_range_m > 0):
             raise RollsError(f"max_range_m must be a positive number (m) or null, got {self.max_range_m}")
+        if self.detection_threshold is not None and not np.isfinite(self.detection_threshold):
+            raise RollsError(f"detection_threshold must be a finite number or null, got {self.detection_threshold}")
         if self.max_detections is not None and not (isinstance(self.max_detections, int)
                                                     and not isinstance(self.max_detections, bool)
                                                     and self.max_detections > 0):
@@ -179,6 +185,12 @@ class SensorPreset:
         feats.features = self._convert(feats.features, feats.missing)  # the adapter applied the limits
         return feats
 
+    def detection_floor_db(self) -> float | None:
+        """:attr:`detection_threshold` on the model's scale (dB), or None where not known."""
+        if self.detection_threshold is None:
+            return None
+        return float(self.to_model_power(np.asarray([self.detection_threshold]))[0])
+
     def typical_range(self) -> dict | None:
         """:func:`input_range`-style record of :attr:`typical_power` (on the model's scale) and
         :attr:`typical_points`, or None where the preset has no measured figures."""
@@ -192,9 +204,11 @@ BUILTIN: dict[str, SensorPreset] = {p.name: p for p in (
     SensorPreset(
         name="sim", power_unit="db_snr", elevation_sigma_deg=1.5, azimuth_half_deg=56.0,
         typical_power=(8.8, 24.0, 34.9), typical_points=(671, 2286, 2557), max_detections=3000,
+        detection_threshold=12.0,
         description="the rolls simulator (rolls sim): power an SNR-like dB; measured on 24 scans of the six "
                     "scenario/weather bags, points inside the default grid (per-scene medians 15 to 31 dB); "
-                    "its default radar reports its 3,000 strongest detections"),
+                    "its default radar reports its 3,000 strongest detections and detects half the returns "
+                    "of 12 dB (radar.detection_threshold_db)"),
     SensorPreset(
         name="ti_iwr6843", power_fields=("intensity", "snr"), doppler_fields=("velocity", "doppler"),
         power_unit="db_snr", elevation_sigma_deg=10.0, azimuth_half_deg=60.0, max_range_m=25.0, doppler_planar=True,
@@ -261,15 +275,15 @@ def saturated_reach(power: np.ndarray, reported: int, limit: int, floor_db: floa
 
     A radar that reports at most ``limit`` detections keeps the strongest. The weakest it kept,
     ``P_min`` (dB, the least of ``power [N]``, the model's scale), is then its detection threshold
-    in place of the floor of its usual returns, ``floor_db``. An obstacle whose return reaches that
+    in place of its own, ``floor_db`` (:meth:`SensorPreset.detection_floor_db`). An obstacle whose return reaches that
     floor at ``reach_m`` (the field of view's reach) falls below ``P_min`` beyond
     ``reach_m * 10 ** (-(P_min - floor_db) / 20)``. That is the radar equation of an extended
     target, power ~ r^-2 (the simulator's law); a point target (r^-4) would lose only the square
     root of that factor, so the reach is the shorter, safer one for both.
 
     Measured in the simulator on an urban world with the radar 1.0 m up, whose 3,000 detections
-    were all vehicle returns within 10 m: reaches of 13 to 46 m. The grid then published 0.047 of
-    the true obstacle cells free instead of 0.385, and 0.503 of the free cells free instead of
+    were all vehicle returns within 10 m: reaches of 19 to 66 m. The grid then published 0.047 of
+    the true obstacle cells free instead of 0.385, and 0.645 of the free cells free instead of
     0.874 (docs/readme/model.md, "A full detection list")."""
     if limit <= 0 or reported < limit or floor_db is None or not len(power):
         return None

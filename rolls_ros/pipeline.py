@@ -23,7 +23,7 @@ the grid is out (in ``build``), so the grid's latency is today's.
 A full detection list: a cloud of ``detection_limit`` points or more (default: the sensor
 preset's ``max_detections``) counts in ``clouds_saturated``; with ``obstacle.saturated_reach``
 its grid is cut at the list's reach (:func:`rolls_core.sensors.saturated_reach`, from the
-preset's floor, its ``typical_power`` p5), counted in ``clouds_cut_at_reach``.
+preset's ``detection_threshold``), counted in ``clouds_cut_at_reach``.
 """
 from __future__ import annotations
 
@@ -156,8 +156,7 @@ class OccupancyPipeline:
         fov = sensor_fov(self._model_fov, seen) if self._model_fov is not None else None
         limit = int(config["detection_limit"])
         limit = (sensor.max_detections or 0) if limit < 0 else limit  # -1: the preset's; 0: not checked
-        typical = sensor.typical_range()  # the floor of the usual returns: the p5 power, the model's scale
-        floor = typical["power_db"][0] if typical else None
+        floor = sensor.detection_floor_db()  # the radar's own detection threshold, the model's scale
         with self._config_lock:
             self._pending_fov = fov
             self.config = config
@@ -337,8 +336,7 @@ class OccupancyPipeline:
         """The reach (m) the grid of a cloud of ``reported`` points that filled the radar's
         detection list is cut at (:func:`rolls_core.sensors.saturated_reach` over the cloud's
         decoded ``points [N, 5]``, the field of view's reach), or None: the list was not full,
-        ``obstacle.saturated_reach`` is off, or the sensor preset has no measured power floor
-        (``typical_power``)."""
+        ``obstacle.saturated_reach`` is off, or the sensor preset gives no ``detection_threshold``."""
         limit, fov = self.stats.detection_limit, getattr(self.predictor, "fov", None)
         if not limit or reported < limit or fov is None or not self.config["obstacle.saturated_reach"]:
             return None

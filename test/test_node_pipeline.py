@@ -138,7 +138,7 @@ def test_clouds_that_fill_the_radars_detection_list_are_counted_and_cut_at_their
     p.apply_config(p.config.replace({"obstacle.saturated_reach": True}))  # off by default
     pts = np.zeros(3000, [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("power", "<f4")])
     pts["x"], pts["power"] = -2.0, 40.0  # (3, 0, 0.5) in the grid
-    pts["power"][7] = 28.8  # the weakest kept: 20 dB over the sim preset's floor (its p5 power, 8.8 dB)
+    pts["power"][7] = 32.0  # the weakest kept: 20 dB over the sim preset's detection threshold (12 dB)
     p.process(_cloud(c, pts))
     assert p.predictor.reach_m == pytest.approx(p.predictor.fov.max_range_m / 10)  # 10 ** (-20 / 20)
     p.process(_cloud(c, pts[:2999]))

@@ -48,7 +48,8 @@ def test_a_yaml_preset_round_trips(tmp_path):
     preset = SensorPreset(name="my_radar", power_fields=("snr",), doppler_fields=("vel", "v"), power_unit="dbsm",
                           power_offset_db=25.0, power_scale=1.5, doppler_scale=-1.0, power_range=(-60.0, 40.0),
                           elevation_sigma_deg=4.0, azimuth_half_deg=70.0, typical_power=(-30.0, -10.0, 5.0),
-                          typical_points=(100.0, 200.0, 300.0), max_detections=512, description="a radar of my own")
+                          typical_points=(100.0, 200.0, 300.0), max_detections=512, detection_threshold=-20.0,
+                          description="a radar of my own")
     path = tmp_path / "my_radar.yaml"
     path.write_text(yaml.safe_dump(to_dict(preset)))
     assert load_sensor(str(path)) == preset
@@ -65,6 +66,7 @@ def test_a_yaml_preset_round_trips(tmp_path):
     ("doppler_planar: maybe\n", r"radar\.yaml\.doppler_planar: expected true/false, got 'maybe'"),
     ("max_detections: 0\n", r"radar\.yaml: max_detections must be a positive whole number or null, got 0"),
     ("max_detections: 2.5\n", r"radar\.yaml\.max_detections: expected"),
+    ("detection_threshold: .nan\n", r"radar\.yaml: detection_threshold must be a finite number or null"),
 ])
 def test_a_bad_yaml_preset_gives_one_error_naming_file_and_key(tmp_path, text, message):
     path = tmp_path / "radar.yaml"
@@ -317,3 +319,7 @@ def test_a_full_detection_lists_reach_by_hand():
     assert saturated_reach(np.array([5.0, 30.0]), 2, 2, 8.8, 80.0) == 80.0  # a kept return below the floor
     assert BUILTIN["sim"].max_detections == 3000 and BUILTIN["conti_ars548"].max_detections == 800
     assert BUILTIN["zf_frgen21"].max_detections is None
+    # the floor: the radar's detection threshold on the model's scale (the simulator's radar.detection_threshold_db)
+    assert BUILTIN["sim"].detection_floor_db() == 12.0 and BUILTIN["conti_ars548"].detection_floor_db() is None
+    dbsm = SensorPreset(power_unit="dbsm", power_offset_db=28.0, detection_threshold=-16.0)
+    assert dbsm.detection_floor_db() == pytest.approx(12.0)

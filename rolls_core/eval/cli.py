@@ -322,9 +322,7 @@ def evaluate_bag(bag: Path, methods: list[Method], cfg, eval_topic: str | None, 
     fov = sensor_fov(fov, sensor)  # the radar's azimuth and reach: scored inside them
     scene = scene_from_bag(bag, report, grid, fov, obstacle, np.concatenate(ground_scans))
     if obstacle.saturated_reach and sensor.max_detections:  # a full detection list is cut at its reach
-        typical = sensor.typical_range()
-        scene = replace(scene, detection_limit=int(sensor.max_detections),
-                        power_floor_db=typical["power_db"][0] if typical else None)
+        scene = replace(scene, detection_limit=int(sensor.max_detections), power_floor_db=sensor.detection_floor_db())
     if scene_out is not None:
         scene_out.update(radar_xyz=scene.radar_xyz.round(6).tolist(), radar_rpy=scene.radar_rpy.round(6).tolist(),
                          ground_z=round(scene.ground_z, 6), ground_source=scene.ground_source,

@@ -127,8 +127,8 @@ class NavScene:
     ground_z: float
     ground_source: str
     fov: object = None  # the FovConfig ``visible`` was made with (None: not recorded)
-    # the radar's detection list (the sensor preset's max_detections; 0: not known or not applied) and the
-    # floor of its usual returns (dB, the model's scale): a full list's reach (rolls_core.sensors.saturated_reach)
+    # the radar's detection list (the sensor preset's max_detections; 0: not known or not applied) and its
+    # detection threshold (dB, the model's scale): a full list's reach (rolls_core.sensors.saturated_reach)
     detection_limit: int = 0
     power_floor_db: float | None = None
 
