@@ -822,8 +822,9 @@ class Predictor:
         self.visible = visible_cells(self.grid, self.fov, pose.xyz, pose.rpy)
         self._ranges = None
 
-    def _cell_range(self) -> np.ndarray:
-        """``[X, Y]`` horizontal distance (m) of each BEV cell's centre from the radar (per pose)."""
+    def cell_range(self) -> np.ndarray:
+        """``[X, Y]`` horizontal distance (m) of each BEV cell's centre from the radar (computed once
+        per pose; the cells a ``reach_m`` of :meth:`predict` cuts are those farther than it)."""
         if getattr(self, "_ranges", None) is None:
             c = self.grid.voxel_centers()[:, :, 0, :2]
             self._ranges = np.hypot(c[..., 0] - self.radar_pose.xyz[0], c[..., 1] - self.radar_pose.xyz[1])
@@ -1016,7 +1017,7 @@ class Predictor:
         obstacle = band_grid(self.grid, self.obstacle, occupancy, self.visible, ground, pts.cpu().numpy(),
                              self.radar_pose.xyz[:2])
         if reach_m is not None and self.obstacle.saturated_reach:  # a full list: silence far out is not free
-            obstacle[(self._cell_range() > reach_m) & (obstacle >= 0) & (obstacle < FREE_BELOW)] = -1
+            obstacle[(self.cell_range() > reach_m) & (obstacle >= 0) & (obstacle < FREE_BELOW)] = -1
         ground_map = ground if source == "terrain" else None
         if ground_map is not None:
             ground = float(self.mount_ground_z)

@@ -23,7 +23,8 @@ the grid is out (in ``build``), so the grid's latency is today's.
 A full detection list: a cloud of ``detection_limit`` points or more (default: the sensor
 preset's ``max_detections``) counts in ``clouds_saturated``; with ``obstacle.saturated_reach``
 its grid is cut at the list's reach (:func:`rolls_core.sensors.saturated_reach`, from the
-preset's ``detection_threshold``), counted in ``clouds_cut_at_reach``.
+preset's ``detection_threshold``), counted in ``clouds_cut_at_reach`` and ``cells_cut_at_reach``
+(apart from the shadow's ``cells_in_shadow``).
 """
 from __future__ import annotations
 
@@ -321,13 +322,17 @@ class OccupancyPipeline:
         messages = self.build_messages(result, stamp, emit, temporal)
         t4 = time.perf_counter()
         self.stats.count("clouds_processed")
-        if reach is not None:
+        if result.reach_m is not None:
             self.stats.count("clouds_cut_at_reach")
         if result.ground_source:  # which ground the band stood on: "mount" or "frame"
             self.stats.count(f"ground_from_{result.ground_source}")
-        visible = result.obstacle_grid[result.visible]  # -1 in view: the radar's shadow (obstacle.occlusion)
-        self.stats.count("cells_visible", int(visible.size))
-        self.stats.count("cells_in_shadow", int(np.count_nonzero(visible < 0)))
+        unknown = result.obstacle_grid[result.visible] < 0  # -1 in view: the radar's shadow (obstacle.occlusion)
+        self.stats.count("cells_visible", int(unknown.size))
+        if result.reach_m is not None:  # and the cells a full detection list's reach cut, counted apart
+            beyond = unknown & (self.predictor.cell_range()[result.visible] > result.reach_m)
+            self.stats.count("cells_cut_at_reach", int(np.count_nonzero(beyond)))
+            unknown &= ~beyond
+        self.stats.count("cells_in_shadow", int(np.count_nonzero(unknown)))
         timings = {"decode": (t1 - t0) * 1e3, "transform": (t2 - t1) * 1e3, "predict": (t3 - t2) * 1e3,
                    "build": (t4 - t3) * 1e3, "total": (t4 - t0) * 1e3}
         return PipelineOutput(ns, result, messages, timings)

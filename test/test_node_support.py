@@ -106,13 +106,17 @@ class FakePredictor:
     def to_grid(self, points: np.ndarray) -> np.ndarray:
         return self.radar_pose.to_grid(points)
 
+    def cell_range(self) -> np.ndarray:
+        c = self.grid.voxel_centers()[:, :, 0, :2]
+        return np.hypot(c[..., 0] - self.radar_pose.xyz[0], c[..., 1] - self.radar_pose.xyz[1])
+
     def predict(self, points: np.ndarray, bev_seg: bool = True, reach_m: float | None = None):
         from rolls_core.inference import OccupancyResult
 
         self.seen, self.reach_m = points, reach_m
         return OccupancyResult(occupancy=self.occupancy.copy(), obstacle_grid=self.obstacle_grid.copy(),
                                height_map=np.zeros(self.grid.bev_shape, np.float32),
-                               visible=self.obstacle_grid >= 0)
+                               visible=self.obstacle_grid >= 0, reach_m=reach_m)
 
     def logits(self, points: np.ndarray) -> np.ndarray:
         p = np.clip(self.occupancy, 1e-6, 1 - 1e-6)

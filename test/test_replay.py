@@ -135,8 +135,12 @@ def test_extrinsic_from_bag_replays_like_the_shipped_params(ckpt, bag, replayed,
     assert len(a) == len(b) and np.mean([np.mean(x == y) for x, y in zip(a, b)]) >= 0.999
 
 
-def test_clouds_at_the_radars_detection_limit_are_counted_and_named(ckpt, bag, tmp_path, capsys):
+def test_clouds_at_the_radars_detection_limit_are_counted_and_named(bag, tmp_path, capsys):
     import yaml
+
+    from test_node_support import require_default_model
+
+    require_default_model()  # a model whose grid has free cells to cut
 
     shipped = Path(__file__).resolve().parents[1] / "params" / "occupancy_node.yaml"
     params = yaml.safe_load(shipped.read_text())
@@ -145,13 +149,21 @@ def test_clouds_at_the_radars_detection_limit_are_counted_and_named(ckpt, bag, t
     path = tmp_path / "params.yaml"
     path.write_text(yaml.safe_dump(params))
     out = tmp_path / "limited"
-    assert rolls(["replay", "--bag", str(bag), "--out", str(out), "--checkpoint", str(ckpt), "--params", str(path)]) == 0
+    sensor = tmp_path / "low_threshold.yaml"  # the simulator's fields, a threshold far below every return:
+    sensor.write_text("detection_threshold: -40.0\n")  # a reach of a few metres, so the cut bites
+    assert rolls(["replay", "--bag", str(bag), "--out", str(out), "--params", str(path), "--sensor", str(sensor)]) == 0
     n = len(bag_messages(bag, "/radar/points"))
     assert (f"saturated: {n} clouds held 50 points, the radar's detection limit: far, weak obstacles can be "
             "missing from them") in capsys.readouterr().out
     values = {kv.key: kv.value for kv in bag_messages(out, "/diagnostics")[-1][1].status[0].values}
     assert int(values["clouds_saturated"]) == n and int(values["detection_limit"]) == 50
     assert int(values["clouds_cut_at_reach"]) == n  # obstacle.saturated_reach: each grid cut at its reach
+    # every -1 in view is the shadow's or the cut's, never both: the cells still add up
+    from msg_adapters import occupancy_grid_to_numpy
+
+    unknown = sum(int((occupancy_grid_to_numpy(m).grid == -1).sum()) for _, m in bag_messages(out, "/rolls/occupancy"))
+    shadow, cut = int(values["cells_in_shadow"]), int(values["cells_cut_at_reach"])
+    assert cut > 0 and int(values["cells_visible"]) + unknown - shadow - cut == 128 * 128 * n
 
 
 def test_live_arguments_are_checked(bag, capsys):
